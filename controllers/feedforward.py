@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from cosim.interfaces import Decision, Measurement, Preview, SolveStatus
+from models.contract import Decision, Measurement, Preview, SolveStatus
 
 AUTHORS_U_NOM = (0.499278, 0.41847)
 AUTHORS_GAIN = 0.666

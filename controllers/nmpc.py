@@ -59,8 +59,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from cosim.interfaces import (Constraints, ControllerContext, Decision, Measurement, Preview,
-                              SolveStatus)
+from models.contract import (Constraints, ControllerContext, Decision, Measurement, Preview,
+                             SolveStatus)
 from models.twosite.equations import NU, NX, outputs_function, rhs_function, rk4_expr
 from models.twosite.equilibrium import steady_output_map
 from models.twosite.params import TwoSiteParams, derived

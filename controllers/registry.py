@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from cosim.interfaces import Controller, ControllerContext
+from models.contract import Controller, ControllerContext
 
 REGISTRY = {
     "feedforward": "controllers.feedforward:from_settings",

@@ -1,4 +1,4 @@
-"""The plant as an FMI 2.0 co-simulation FMU driven through fmpy (``cosim.interfaces.Plant``).
+"""The plant as an FMI 2.0 co-simulation FMU driven through fmpy (``models.contract.Plant``).
 
 Any FMI 2.0 CS FMU whose variables can be mapped onto the plant interface works:
 
@@ -256,7 +256,7 @@ def _split_overrides(overrides: Mapping[str, Any]) -> tuple[TwoSiteParams, dict[
 
 
 class FMUPlant:
-    """An FMI 2.0 co-simulation FMU behind the ``cosim.interfaces.Plant`` protocol.
+    """An FMI 2.0 co-simulation FMU behind the ``models.contract.Plant`` protocol.
 
     Parameters
     ----------

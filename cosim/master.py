@@ -2,7 +2,7 @@
 
 One step k (sampling instant ``t_k = t0 + k·Ts`` from the integer k, never an accumulated sum):
 
-1. **measure**: the plant's full state x(t_k) (13,) and outputs → :class:`~cosim.interfaces.Measurement`;
+1. **measure**: the plant's full state x(t_k) (13,) and outputs → :class:`~models.contract.Measurement`;
 2. **decide**: ``controller.decide(measurement, preview)`` with the reference preview of
    ``controller.preview_length`` samples at t_k, t_k + Ts, … (wall time measured; a decision
    slower than the deadline — default Ts — is counted and flagged, never aborted);
@@ -37,8 +37,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from cosim.interfaces import Controller, Decision, Measurement, Plant, Preview, SolveStatus
 from cosim.signals import power_reference_mw
+from models.contract import Controller, Decision, Measurement, Plant, Preview, SolveStatus
 from models.twosite.equations import NX, STATE_NAMES
 
 __all__ = [
@@ -70,7 +70,7 @@ def trajectory_columns(info_keys=()) -> list[str]:
     ``k`` step index; ``t_s`` = t_k [s]; ``regd`` [-]; references and measured outputs at t_k
     (``*_mw`` MW, ``*_mjps`` MJ/s, ``pressure_kpa`` kPa); ``u1``, ``u2`` the input applied over
     [t_k, t_{k+1}] and ``u1_cmd``, ``u2_cmd`` the controller's value before saturation; ``status`` the
-    :class:`~cosim.interfaces.SolveStatus` name; ``solve_time_s`` as the controller reported it;
+    :class:`~models.contract.SolveStatus` name; ``solve_time_s`` as the controller reported it;
     ``decide_time_s`` the wall time of ``decide`` measured by the master [s]; ``deadline_missed``;
     the 13 states at t_k under their model names; then ``info_<key>`` for each decision info entry.
     """
@@ -246,8 +246,8 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
 
     Parameters
     ----------
-    plant : ``cosim.interfaces.Plant``. Reset here to ``settings.x0`` at t0 (or to the checkpoint).
-    controller : ``cosim.interfaces.Controller``. ``reset(measurement)`` is called before the first
+    plant : ``models.contract.Plant``. Reset here to ``settings.x0`` at t0 (or to the checkpoint).
+    controller : ``models.contract.Controller``. ``reset(measurement)`` is called before the first
         decision, and on a resume whose checkpoint carries no controller state (else ``set_state``).
         An optional ``info_keys`` attribute names decision-info keys in advance (column order).
     signal_source : :class:`ReferenceSource` (e.g. :class:`RegDReference`).

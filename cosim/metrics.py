@@ -295,7 +295,7 @@ def compute_metrics(
         Regulation amplitude and nominal power [MW] used to normalize y1 for the PJM score.
     ok_status : iterable of str, optional
         ``status`` values (case-insensitive) that count as a successful decision; default: the
-        names of the :class:`cosim.interfaces.SolveStatus` members that are not fallbacks, as the
+        names of the :class:`models.contract.SolveStatus` members that are not fallbacks, as the
         master records them.
 
     Returns
@@ -387,7 +387,7 @@ def compute_metrics(
         out["deadline_misses"] = int(sel["deadline_missed"].fillna(False).astype(bool).sum())
     if "status" in sel.columns:
         if ok_status is None:
-            from cosim.interfaces import SolveStatus
+            from models.contract import SolveStatus
             ok_status = [m.name for m in SolveStatus if not m.is_fallback]
         ok = {s.lower() for s in ok_status}
         status = sel["status"].astype(str).str.lower()

@@ -65,7 +65,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
-from cosim.interfaces import Constraints, ControllerContext
+from models.contract import Constraints, ControllerContext
 
 __all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", "SignalSpec", "RunSpec", "ControllerSpec",
            "load_scenario", "parse_scenario", "apply_overrides", "resolve", "prepare", "Prepared",

@@ -1,4 +1,4 @@
-"""The contracts between the master loop, plants and controllers.
+"""The contract between the master loop, plants and controllers (it imports only numpy).
 
 Conventions (written once, used everywhere):
 

@@ -7,9 +7,9 @@ import casadi as ca
 
 from controllers.ltv_mpc import LTVMPC, from_settings
 from controllers.ltv_mpc.transform import inner_loop_symbols, outer_model, stage_average_law_function
-from cosim.interfaces import ControllerContext
 from cosim.master import run, score
 from cosim.scenario import REPO, load_scenario, prepare
+from models.contract import ControllerContext
 from models.twosite.equations import outputs_function
 from models.twosite.equilibrium import equilibrium
 from models.twosite.params import TwoSiteParams

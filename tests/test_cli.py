@@ -12,9 +12,9 @@ import pytest
 
 from controllers import registry
 from cosim.cli import available_benchmarks, main
-from cosim.interfaces import Decision
 from cosim.recording import load_run
 from cosim.scenario import REPO
+from models.contract import Decision
 
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
 SHORT = ["--set", "run.duration_s=600", "--quiet"]

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cosim.fmu_plant import FMUInterfaceError, FMUPlant, FMUStepError, check_interface
-from cosim.interfaces import Plant
+from models.contract import Plant
 from models.twosite.equations import STATE_NAMES
 from models.twosite.equilibrium import equilibrium
 from models.twosite.params import TwoSiteParams

@@ -22,7 +22,7 @@ from controllers.ltv_mpc.linearize import HorizonLinearizer
 from controllers.ltv_mpc.problem import MPCProblem, QPSettings, StageData
 from controllers.ltv_mpc.transform import (dare, inner_loop_symbols, outer_model,
                                            phi_jacobian_function, selection_matrix)
-from cosim.interfaces import (ControllerContext, Constraints, Measurement, Preview, SolveStatus)
+from models.contract import (ControllerContext, Constraints, Measurement, Preview, SolveStatus)
 from models.twosite.equilibrium import equilibrium
 from models.twosite.params import TwoSiteParams
 from models.twosite.plant import PythonPlant

@@ -12,12 +12,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cosim.interfaces import Decision, SolveStatus
 from cosim.master import (Checkpoint, ControllerError, MasterSettings, RegDReference, run,
                           run_scenario, trajectory_columns)
 from cosim.recording import _EXACT_FLOATS, RunDirError, RunRecorder, load_run, resume_point
 from cosim.scenario import REPO, load_scenario, prepare
 from cosim.signals import RegDSignal
+from models.contract import Decision, SolveStatus
 from models.twosite.equations import STATE_NAMES
 from models.twosite.plant import PythonPlant
 

@@ -15,7 +15,7 @@ from controllers.feedforward import FeedForward
 from controllers.ltv_mpc.transform import outer_model
 from controllers.nmpc import (FIG5_Q_DIAG, NMPC, from_settings, reference_trajectory,
                               terminal_weight)
-from cosim.interfaces import Constraints, ControllerContext, Measurement, Preview, SolveStatus
+from models.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus
 from models.twosite.equations import outputs_function
 from models.twosite.params import TwoSiteParams
 from models.twosite.plant import PythonPlant

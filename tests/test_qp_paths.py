@@ -25,9 +25,9 @@ import pytest
 
 from controllers.ltv_mpc import LTVMPC, from_settings
 from controllers.ltv_mpc.problem import QPDataLengthError
-from cosim.interfaces import ControllerContext, Measurement, Preview, SolveStatus
 from cosim.master import run
 from cosim.scenario import REPO, load_scenario, prepare
+from models.contract import ControllerContext, Measurement, Preview, SolveStatus
 from models.twosite.equations import outputs_function
 from models.twosite.equilibrium import equilibrium
 from models.twosite.params import TwoSiteParams

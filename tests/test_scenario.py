@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from cosim.interfaces import Constraints
 from cosim.scenario import (REPO, ScenarioError, apply_overrides, load_scenario, parse_scenario,
                             prepare, resolve)
 from cosim.signals import shared_data_dir
+from models.contract import Constraints
 
 SCENARIOS = sorted((REPO / "scenarios").glob("*.toml"))
 

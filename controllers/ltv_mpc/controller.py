@@ -21,7 +21,7 @@ from math import comb
 
 import numpy as np
 
-from cosim.interfaces import Decision, Measurement, Preview, SolveStatus
+from models.contract import Decision, Measurement, Preview, SolveStatus
 from models.twosite.equilibrium import equilibrium, input_limit_halfplanes
 from models.twosite.params import TwoSiteParams, derived
 
