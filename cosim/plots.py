@@ -10,11 +10,15 @@ passed in by the caller.
 
 from __future__ import annotations
 
+import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib as mpl
-import matplotlib.ticker  # noqa: F401  (mpl.ticker below)
+import matplotlib.colors  # noqa: F401  (mpl.colors, mpl.patches, mpl.ticker below)
+import matplotlib.patches  # noqa: F401
+import matplotlib.ticker  # noqa: F401
 import numpy as np
 import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -43,7 +47,17 @@ _STYLE = {
     "mathtext.fontset": "dejavuserif",
 }
 _REF_STYLE = {"color": "k", "linestyle": "--", "linewidth": 0.7}
+# The band is shaded with solid grey edges, so that it never reads as a reference (black dashed).
+_BAND_EDGE = {"color": "0.45", "linestyle": "-", "linewidth": 0.7}
+_BAND_FILL = {"color": "0.5", "alpha": 0.12, "linewidth": 0}
+_BAND_GID = "pressure band"
 _DPI_PNG = 150
+# Overlaid runs in a portrait: the earlier runs are drawn wider and underneath, the later ones
+# narrower and in other line styles on top, so a run that coincides with another stays visible.
+_PORTRAIT_WIDTHS = (2.0, 1.1, 0.9, 0.8)
+_PORTRAIT_STYLES = ("-", "--", "-.", ":")
+# where a legend of a panel goes: beside it, never over its data
+_LEGEND_BESIDE = {"loc": "upper left", "bbox_to_anchor": (1.005, 1.0), "borderaxespad": 0.0}
 
 # A line given to plot_portrait: (a, b, c, label) for a·y1_mw + b·y2_mjps = c.
 LineSpec = tuple[float, float, float, str]
@@ -63,6 +77,31 @@ def _check_columns(traj: pd.DataFrame, cols: Sequence[str], label: str) -> None:
     missing = [c for c in cols if c not in traj.columns]
     if missing:
         raise ValueError(f"trajectory {label!r} lacks column(s) {missing}")
+
+
+def _log_labels(ax, min_sep_pt: float) -> mpl.ticker.Formatter:
+    """Tick labels for a log axis with 1-2-5 major ticks and unlabelled minor ticks by default:
+    a minor tick is labelled only where it keeps ``min_sep_pt`` points from every other label, so
+    that a view of less than a decade still has numbers and close ticks (0.8, 0.9, 1) never overlap.
+    The choice is made at draw time from the axis height, so it holds at any figure size."""
+
+    def chosen() -> set[float]:
+        lo, hi = ax.get_ylim()
+        if not (lo > 0 and hi > lo):
+            return set()
+        height_pt = ax.get_window_extent().height * 72.0 / ax.figure.dpi
+        pt_per_decade = height_pt / math.log10(hi / lo)
+        inside = [v for v in ax.yaxis.get_majorticklocs() if lo <= v <= hi]
+        picked = list(inside)
+        for v in sorted(v for v in ax.yaxis.get_minorticklocs() if lo <= v <= hi):
+            if all(abs(math.log10(v / w)) * pt_per_decade >= min_sep_pt for w in picked):
+                picked.append(v)
+        return {round(v, 12) for v in picked if v not in inside}
+
+    def minor(v: float, _pos: int) -> str:
+        return f"{v:g}" if round(v, 12) in chosen() else ""
+
+    return mpl.ticker.FuncFormatter(minor)
 
 
 def _stacked(
@@ -109,10 +148,14 @@ def _stacked(
                 ok = np.isfinite(st) & (st > 0)  # log axis: drop steps without a solve
                 axes[4].plot(t[ok], st[ok], color=c, linestyle="none", marker=".", markersize=1.5, label=label)
 
+        band_handle = None
         if band_kpa is not None:
-            for bound in band_kpa:
-                ax_p.axhline(bound, color="k", linestyle="--", linewidth=0.7)
-            ax_p.plot([], [], color="k", linestyle="--", linewidth=0.7, label="band")
+            lo, hi = sorted(float(b) for b in band_kpa)
+            ax_p.axhspan(lo, hi, zorder=0.5, **_BAND_FILL)
+            for bound in (lo, hi):
+                ax_p.axhline(bound, gid=_BAND_GID, zorder=1.5, **_BAND_EDGE)
+            band_handle = mpl.patches.Patch(facecolor=mpl.colors.to_rgba(_BAND_FILL["color"], 0.25),
+                                            edgecolor=_BAND_EDGE["color"], linewidth=0.7, label="pressure band")
 
         ax_y1.set_ylabel("$y_1$ [MW]")
         ax_y2.set_ylabel("$y_2$ [MJ/s]")
@@ -126,35 +169,35 @@ def _stacked(
             ax_st = axes[4]
             ax_st.yaxis.set_major_locator(mpl.ticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
             ax_st.yaxis.set_major_formatter(mpl.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-
-            def minor(v: float, _pos: int) -> str:
-                lo, hi = ax_st.get_ylim()
-                # Label minor ticks only when less than a decade is shown (no major tick may be).
-                return f"{v:g}" if lo > 0 and hi / lo < 10.0 else ""
-
-            ax_st.yaxis.set_minor_formatter(mpl.ticker.FuncFormatter(minor))
+            ax_st.yaxis.set_minor_formatter(_log_labels(ax_st, 1.6 * _STYLE["ytick.labelsize"]))
             axes[4].set_ylabel("solve time [ms]")
             panels.append("(e)")
         for ax, tag in zip(axes, panels):
             ax.grid(True, which="major")
-            ax.text(0.005, 0.96, tag, transform=ax.transAxes, va="top", ha="left", fontweight="bold")
-            if single and ax.get_legend_handles_labels()[0]:
-                ax.legend(loc="upper right", ncol=min(4, len(ax.get_legend_handles_labels()[0])))
-        if not single:
+            ax.text(0.005, 0.96, tag, transform=ax.transAxes, va="top", ha="left", fontweight="bold",
+                    bbox={"boxstyle": "square,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.7})
+        if single:
+            # Legends beside their panels: inside, they cover the curves wherever those go.
+            for ax in axes:
+                handles, labels = ax.get_legend_handles_labels()
+                if ax is ax_p and band_handle is not None:
+                    handles.append(band_handle)
+                if handles:
+                    ax.legend(handles=handles, **_LEGEND_BESIDE)
+        else:
             # One legend of the runs above the panels: per-panel legends with several long run
-            # labels would cover the curves. Panel (d) only says which line style is which input.
+            # labels would cover the curves. Panel (d) only says which line style is which input,
+            # beside the panel.
             handles, labels = ax_y1.get_legend_handles_labels()
-            hb, lb = ax_p.get_legend_handles_labels()
-            if "band" in lb:
-                handles.append(hb[lb.index("band")])
-                labels.append("pressure band")
+            if band_handle is not None:
+                handles.append(band_handle)
             # the title goes on the legend: constrained layout stacks a suptitle and an outside
             # legend on top of each other
-            fig.legend(handles, labels, loc="outside upper center", ncol=min(len(handles), 3),
+            fig.legend(handles=handles, loc="outside upper center", ncol=min(len(handles), 3),
                        title=title, title_fontsize=9)
             ax_u.legend(handles=[Line2D([], [], color="k", label="$u_1$"),
                                  Line2D([], [], color="k", linestyle="-.", label="$u_2$")],
-                        loc="upper right", ncol=2)
+                        **_LEGEND_BESIDE)
         axes[-1].set_xlabel("time [s]")
         axes[-1].set_xlim(min(tr["t_s"].min() for tr in trajs.values()), max(tr["t_s"].max() for tr in trajs.values()))
         if title and single:
@@ -244,6 +287,21 @@ def _segment(
     return (c - b * y) / a, y, False
 
 
+def _label_spot(x: np.ndarray, y: np.ndarray, xd: np.ndarray, yd: np.ndarray,
+                xlim: tuple[float, float], ylim: tuple[float, float], k: int) -> tuple[float, float]:
+    """A point on the segment (x, y) for its label: of a few candidates along it, the one farthest
+    (in axes fractions) from the data points (xd, yd); ``k`` staggers ties between lines."""
+    sx, sy = xlim[1] - xlim[0], ylim[1] - ylim[0]
+    fractions = (0.08, 0.92, 0.25, 0.75, 0.5, 0.15 + 0.1 * (k % 5))
+    best, spot = -1.0, (float(x[0]), float(y[0]))
+    for f in fractions:
+        xm, ym = x[0] + f * (x[1] - x[0]), y[0] + f * (y[1] - y[0])
+        d = float(np.min(np.hypot((xd - xm) / sx, (yd - ym) / sy))) if xd.size else 1.0
+        if d > best + 1e-9:
+            best, spot = d, (float(xm), float(ym))
+    return spot
+
+
 def plot_portrait(
     trajs: Mapping[str, pd.DataFrame],
     *,
@@ -251,7 +309,7 @@ def plot_portrait(
     input_limit_lines: Sequence[Sequence],
     points: Mapping[str, tuple[float, float]] | None = None,
     title: str | None = None,
-    figsize: tuple[float, float] = (3.5, 3.0),
+    figsize: tuple[float, float] = (6.4, 5.6),
     margin: float = 0.08,
 ) -> Figure:
     """(y1 [MW], y2 [MJ/s]) phase portrait, as the paper's Fig. 9.
@@ -259,7 +317,9 @@ def plot_portrait(
     Parameters
     ----------
     trajs : mapping label → trajectory DataFrame
-        Each drawn as a thin line of y2_mjps against y1_mw, colours as :data:`RUN_COLORS`.
+        Each drawn as a line of y2_mjps against y1_mw, colours as :data:`RUN_COLORS`; the first
+        widest and underneath, later ones narrower and dashed, dash-dotted, … on top, so that runs
+        that coincide (e.g. before a constraint becomes active) are all visible.
     equilibrium_line : (a, b, c, label) or ((a, b, c), label)
         The line a·y1_mw + b·y2_mjps = c of the plant's equilibria; red dotted, in the legend.
     input_limit_lines : sequence of (a, b, c, label) or ((a, b, c), label)
@@ -267,11 +327,14 @@ def plot_portrait(
         line. The caller computes them (this module does not know the plant).
     points : mapping label → (y1_mw, y2_mjps), optional
         Marked and labelled points (e.g. "A", "B").
-    figsize : inches; margin : fraction of the data range added around the trajectories and points.
+    figsize : inches (default 6.4 × 5.6: 960 × 840 px at the saved 150 dpi); margin : fraction of the
+        data range added around the trajectories and points.
 
     The axes limits are set from the trajectories and points (plus ``margin``) and the lines are
-    clipped to that box, so a far-away line does not shrink the data. Line2D objects carry the
-    labels given, so tests and callers can find them in ``ax.get_lines()``.
+    clipped to that box, so a far-away line does not shrink the data; line and point labels are
+    kept inside the axes. The legend is below the axes (never over the data); a long title is
+    wrapped. Line2D objects carry the labels given, so tests and callers can find them in
+    ``ax.get_lines()``.
     """
     eq = _normalize_line(equilibrium_line, "equilibrium_line")
     limits = [_normalize_line(s, f"input_limit_lines[{i}]") for i, s in enumerate(input_limit_lines)]
@@ -296,42 +359,58 @@ def plot_portrait(
 
     xlim, ylim = padded(x_all), padded(y_all)
 
+    def inward(x: float, y: float, pad: float) -> dict:
+        """Text placement for a label at (x, y): offset and alignment towards the box's centre, so
+        that the text stays inside the axes."""
+        right = x > 0.5 * (xlim[0] + xlim[1])
+        top = y > 0.5 * (ylim[0] + ylim[1])
+        return {"xytext": (-pad if right else pad, -pad if top else pad), "textcoords": "offset points",
+                "ha": "right" if right else "left", "va": "top" if top else "bottom"}
+
     with mpl.rc_context(_STYLE):
         fig = _new_figure(figsize)
         ax = fig.add_subplot(1, 1, 1)
         handles = []
+        widths = _PORTRAIT_WIDTHS if len(trajs) > 1 else _PORTRAIT_WIDTHS[1:]
         for i, (label, traj) in enumerate(trajs.items()):
-            (h,) = ax.plot(traj["y1_mw"], traj["y2_mjps"], color=_color(i), label=label)
+            (h,) = ax.plot(traj["y1_mw"], traj["y2_mjps"], color=_color(i), label=label,
+                           linewidth=widths[min(i, len(widths) - 1)],
+                           linestyle=_PORTRAIT_STYLES[i % len(_PORTRAIT_STYLES)], zorder=2.0 + 0.01 * i)
             handles.append(h)
         a, b, c, label = eq
         x, y, _ = _segment(a, b, c, xlim, ylim)
-        (h,) = ax.plot(x, y, color="red", linestyle=":", linewidth=1.0, label=label)
+        (h,) = ax.plot(x, y, color="red", linestyle=":", linewidth=1.0, label=label, zorder=2.2)
         handles.append(h)
         for k, (a, b, c, label) in enumerate(limits):
             x, y, crosses = _segment(a, b, c, xlim, ylim)
-            ax.plot(x, y, color="k", linestyle="--", linewidth=0.7, label=label)
-            # Text on the visible part of the line, staggered along it so that parallel lines do not
-            # stack their labels; a line outside the box keeps its (hidden) text for lookup.
-            f = 0.2 + 0.6 * ((k * 0.37) % 1.0)
-            xm, ym = x[0] + f * (x[1] - x[0]), y[0] + f * (y[1] - y[0])
+            ax.plot(x, y, color="k", linestyle="--", linewidth=0.7, label=label, zorder=2.2)
+            # Text on the visible part of the line where it is farthest from the data (a limit line
+            # is where a constrained run travels); a line outside the box keeps its (hidden) text
+            # for lookup.
+            xm, ym = _label_spot(x, y, x_all, y_all, xlim, ylim, k)
             ax.annotate(
-                label, (xm, ym), xytext=(2, 2), textcoords="offset points", fontsize=7,
-                visible=crosses, annotation_clip=True, zorder=2.5,
+                # under the runs: a label's box must not hide a trajectory passing by
+                label, (xm, ym), fontsize=7, visible=crosses, annotation_clip=True, zorder=1.9,
                 bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
+                **inward(xm, ym, 3),
             )
         for label, (px, py) in points.items():
             ax.plot(
-                [px], [py], marker="o", markersize=3, color="k", linestyle="none", label=f"point {label}", zorder=4
+                [px], [py], marker="o", markersize=4, color="k", linestyle="none", label=f"point {label}", zorder=4
             )
-            ax.annotate(label, (px, py), xytext=(3, 3), textcoords="offset points", fontweight="bold", zorder=4)
+            ax.annotate(label, (px, py), fontweight="bold", zorder=4,
+                        bbox={"boxstyle": "round,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.7},
+                        **inward(px, py, 4))
         ax.set_xlim(*xlim)
         ax.set_ylim(*ylim)
         ax.set_xlabel("$y_1$ [MW]")
         ax.set_ylabel("$y_2$ [MJ/s]")
         ax.grid(True)
-        ax.legend(handles=handles, loc="best")
+        fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 3))
         if title:
-            ax.set_title(title)
+            # wrapped to the figure's width: a title wider than the figure is cut at its edges
+            width_chars = max(20, int(figsize[0] * 72 / (0.55 * _STYLE["axes.titlesize"] * 1.2)))
+            ax.set_title("\n".join(textwrap.wrap(title, width_chars)))
     return fig
 
 

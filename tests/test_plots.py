@@ -58,13 +58,11 @@ def test_plot_run_panels_and_files(tmp_path):
     np.testing.assert_array_equal(ref.get_ydata(), traj["y1_ref_mw"])
     np.testing.assert_array_equal(run.get_ydata(), traj["y1_mw"])
     assert run.get_label() == "LTV-MPC"
-    # (c): the two band limits are horizontal dashed lines at 730 and 830 kPa.
-    band = sorted(
-        float(line.get_ydata()[0])
-        for line in axes[2].get_lines()
-        if line.get_linestyle() == "--" and len(line.get_ydata()) == 2
-    )
-    assert band == [730.0, 830.0]
+    # (c): the two band limits are horizontal lines at 730 and 830 kPa, not in the reference's style.
+    band_lines = [line for line in axes[2].get_lines() if line.get_gid() == "pressure band"]
+    assert sorted(float(line.get_ydata()[0]) for line in band_lines) == [730.0, 830.0]
+    assert all(line.get_linestyle() != ref.get_linestyle() or not matplotlib.colors.same_color(
+        line.get_color(), ref.get_color()) for line in band_lines)
     # (e): NaN solve times of the warm-up are dropped, the rest shown in ms.
     st_line = axes[4].get_lines()[0]
     np.testing.assert_allclose(st_line.get_ydata(), traj["solve_time_s"].dropna() * 1e3)
@@ -74,7 +72,7 @@ def test_plot_run_panels_and_files(tmp_path):
 def test_plot_run_without_solve_times_has_four_panels(tmp_path):
     fig = plot_run(_traj(with_solve=False), band_kpa=None)
     assert len(fig.get_axes()) == 4
-    assert not [ln for ln in fig.get_axes()[2].get_lines() if ln.get_linestyle() == "--"]
+    assert not [ln for ln in fig.get_axes()[2].get_lines() if ln.get_gid() == "pressure band"]
     _assert_saved(fig, tmp_path / "run4.png")  # a suffix on the stem is replaced
     assert (tmp_path / "run4.pdf").is_file()
 
@@ -128,7 +126,8 @@ def test_plot_portrait_draws_given_lines(tmp_path):
     x0, x1 = ax.get_xlim()
     assert x0 <= min(r["y1_mw"].min() for r in runs.values()) and x1 >= 5.45
     assert x1 < 8.0
-    legend_labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    (legend,) = fig.legends
+    legend_labels = [t.get_text() for t in legend.get_texts()]
     assert legend_labels == ["u1 ≤ 1", "u1 ≤ 0.6", "equilibria"]
     _assert_saved(fig, tmp_path / "portrait")
 
@@ -141,3 +140,85 @@ def test_no_pyplot_state_created():
         import matplotlib.pyplot as plt
 
         assert plt.get_fignums() == []
+
+
+# ------------------------------------------------------------------------- layout, checked on the
+# rendered figure: what a reader sees must not overlap or be cut
+
+
+def _boxes(fig):
+    fig.canvas.draw()
+    return fig.canvas.get_renderer(), fig.bbox
+
+
+def _overlap(a, b) -> bool:
+    return a.x0 < b.x1 and b.x0 < a.x1 and a.y0 < b.y1 and b.y0 < a.y1
+
+
+def _legends(fig):
+    return list(fig.legends) + [ax.get_legend() for ax in fig.get_axes() if ax.get_legend()]
+
+
+@pytest.mark.parametrize("kind", ["run", "comparison"])
+def test_stacked_figures_reference_and_band_are_told_apart_and_legends_cover_no_data(kind):
+    runs = {"proposed": _traj(0.0), "a second run with a long label": _traj(0.4)}
+    fig = plot_run(runs["proposed"], title="t") if kind == "run" else plot_comparison(runs, title="t")
+    renderer, page = _boxes(fig)
+    entries = {}
+    for leg in _legends(fig):
+        for handle, text in zip(leg.legend_handles, leg.get_texts()):
+            entries[text.get_text()] = handle
+        box = leg.get_window_extent(renderer)
+        assert page.x0 - 1 <= box.x0 and box.x1 <= page.x1 + 1 and box.y1 <= page.y1 + 1
+        for ax in fig.get_axes():  # beside or above the panels, never over the data
+            assert not _overlap(box, ax.get_window_extent(renderer)), (kind, [t.get_text() for t in leg.get_texts()])
+    ref, band = entries["reference"], entries["pressure band"]
+    assert isinstance(band, matplotlib.patches.Patch)  # a shaded band, not a second dashed line
+    assert isinstance(ref, matplotlib.lines.Line2D) and ref.get_linestyle() == "--"
+
+
+@pytest.mark.parametrize("scale", [(0.8, 1.9), (0.75, 3.5), (0.5, 40.0), (0.95, 1.05)])
+def test_solve_time_labels_do_not_overlap(scale):
+    lo, hi = scale
+    traj = _traj()
+    st = np.linspace(lo, hi, len(traj)) * 1e-3
+    traj["solve_time_s"] = st
+    fig = plot_run(traj)
+    renderer, _ = _boxes(fig)
+    ax = fig.get_axes()[4]
+    labels = [t for t in ax.yaxis.get_ticklabels(which="both") if t.get_visible() and t.get_text()
+              and ax.get_ylim()[0] <= t.get_position()[1] <= ax.get_ylim()[1]]
+    assert len(labels) >= 2, "a solve-time axis needs at least two numbers to be read"
+    boxes = [t.get_window_extent(renderer) for t in labels]
+    for i in range(len(boxes)):
+        for j in range(i + 1, len(boxes)):
+            assert not _overlap(boxes[i], boxes[j]), (labels[i].get_text(), labels[j].get_text())
+
+
+def test_portrait_is_large_uncut_and_shows_coinciding_runs(tmp_path):
+    same = _traj(0.0)
+    runs = {"first": same, "second, on top of the first": same.copy()}
+    title = "A long portrait title that would not fit on one line of the figure at its font size, so wrapped"
+    fig = plot_portrait(runs, equilibrium_line=(0.5, 1.0, 4.2, "equilibria"),
+                        input_limit_lines=[(0.77, 1.0, 5.6, "u1 = 0.6"), (1.0, 0.0, 5.2, "vertical")],
+                        points={"A": (5.0, 1.69), "B": (6.8, 1.88)}, title=title)
+    png, _ = save_figure(fig, tmp_path / "p")
+    import struct
+    width, height = struct.unpack(">II", png.read_bytes()[16:24])
+    assert width >= 900 and height >= 700
+    renderer, page = _boxes(fig)
+    (ax,) = fig.get_axes()
+    axbox = ax.get_window_extent(renderer)
+    t = ax.title.get_window_extent(renderer)
+    assert page.x0 <= t.x0 and t.x1 <= page.x1 and t.y1 <= page.y1
+    for text in ax.texts:  # line and point labels inside the axes
+        if text.get_visible():
+            b = text.get_window_extent(renderer)
+            assert axbox.x0 <= b.x0 and b.x1 <= axbox.x1 and axbox.y0 <= b.y0 and b.y1 <= axbox.y1, text.get_text()
+    (legend,) = fig.legends
+    assert not _overlap(legend.get_window_extent(renderer), axbox)
+    # the earlier run is wider and underneath; the later in another line style on top
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    first, second = lines["first"], lines["second, on top of the first"]
+    assert first.get_linewidth() > second.get_linewidth()
+    assert first.get_zorder() < second.get_zorder() and first.get_linestyle() != second.get_linestyle()
