@@ -20,6 +20,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -35,6 +36,7 @@ __all__ = [
     "NOMINAL_MW",
     "AMPLITUDE_MW",
     "BASE_MW",
+    "RegDReference",
 ]
 
 NOMINAL_MW = 5.0
@@ -318,3 +320,34 @@ def mw_to_pu(x_mw: float | np.ndarray, base_mw: float = BASE_MW) -> float | np.n
     """Convert power [MW] to per unit of ``base_mw`` [MW]; scalar or array like ``x_mw``."""
     out = np.asarray(x_mw, dtype=float) / base_mw
     return float(out) if out.ndim == 0 else out
+
+
+@dataclass(frozen=True)
+class RegDReference:
+    """The power reference from a RegD signal and a constant heat-flow set-point.
+
+    ``regd(t) = 0`` for t < 0 (warm-up, reference held at nominal), else the signal's sample-and-hold
+    value at signal time ``signal.t_s[0] + start_offset_s + t`` (last sample held past the end).
+    ``y1_ref = nominal_mw + amplitude_mw·regd`` [MW]; ``y2_ref = y2_ref_mjps`` [MJ/s], by default
+    y2 on the default model's equilibrium line at the nominal power.
+    """
+
+    signal: Any  # cosim.signals.RegDSignal
+    nominal_mw: float = 5.0
+    amplitude_mw: float = 2.0
+    y2_ref_mjps: float | None = None
+    start_offset_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.y2_ref_mjps is None:
+            from models.twosite.equilibrium import equilibrium_heat_flow_mjps
+            from models.twosite.params import TwoSiteParams
+            base_mw = TwoSiteParams().base_mw
+            object.__setattr__(self, "y2_ref_mjps", equilibrium_heat_flow_mjps(self.nominal_mw / base_mw))
+
+    def sample(self, t_s):
+        t = np.asarray(t_s, dtype=float)
+        inside = self.signal.value_at(float(self.signal.t_s[0]) + self.start_offset_s + t)
+        regd = np.where(t < 0.0, 0.0, np.asarray(inside, dtype=float))
+        return (regd, np.asarray(power_reference_mw(regd, self.nominal_mw, self.amplitude_mw)),
+                np.full(t.shape, float(self.y2_ref_mjps)))

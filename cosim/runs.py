@@ -1,0 +1,199 @@
+"""Running a scenario end to end: prepare, run, record, score, draw (what ``cosim run`` and
+``cosim report`` do on top of the loop in :mod:`cosim.master`)."""
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from cosim.master import OK_STATUSES, Checkpoint, RunResult, run
+
+
+def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | None = None,
+                 figures: bool = True, start: Checkpoint | None = None) -> RunResult:
+    """Prepare, run, record, score and draw one scenario (what ``cosim run`` does).
+
+    ``run_dir``: the run directory (must not hold a previous run; default
+    ``<run.output_dir>/<name>-<UTC timestamp>``); ``plant_kind`` overrides ``plant.kind``;
+    ``figures=False`` skips the figures. Writes trajectory.csv/.parquet, metadata.json,
+    metrics.json and figures/ (see :mod:`cosim.recording`). On an exception the recording is
+    finished as interrupted (every completed step kept) and the exception propagates.
+    """
+    from cosim.recording import RunRecorder, default_run_dir
+    from cosim.scenario import prepare, resolve
+
+    prep = prepare(scenario, plant_kind=plant_kind)
+    try:
+        out = Path(run_dir) if run_dir is not None else default_run_dir(scenario)
+        meta = {"scenario": resolve(scenario), "plant": prep.plant_info,
+                "controller": {"type": scenario.controller.type, "name": prep.controller.name},
+                "n_steps": prep.settings.n_steps, "warnings": list(prep.warnings)}
+        recorder = RunRecorder(out, metadata=meta, resume=start is not None)
+        result = run(prep.plant, prep.controller, prep.reference, prep.settings, recorder,
+                     progress=progress, start=start)
+    finally:
+        prep.plant.close()
+    traj = recorder.trajectory()
+    result.metrics = score(traj, scenario)
+    recorder.write_metrics(result.metrics)
+    if figures and recorder.run_dir is not None and len(traj):
+        try:
+            draw_figures(traj, recorder.run_dir / "figures", scenario)
+        except Exception as exc:  # the recorded run stays valid; `cosim report` can redraw it
+            msg = f"figures not drawn: {type(exc).__name__}: {exc}"
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+            recorder.metadata.setdefault("warnings", []).append(msg)
+    result.metadata = recorder.metadata
+    return result
+
+
+#: the supply-agreement pressure band of the paper (Sec. IV-A), scored even when not enforced
+SCORED_BAND_KPA = (730.0, 830.0)
+
+
+def score(traj, scenario=None, *, band_kpa=(730.0, 830.0), u_min=(0.0, 0.0), u_max=(1.0, 1.0),
+          nominal_mw: float = 5.0, amplitude_mw: float = 2.0) -> dict:
+    """Metrics of a trajectory (``cosim.metrics.compute_metrics`` over t ≥ 0, PJM score from the
+    recorded ``regd``); limits and reference scale from ``scenario`` if given, else the keywords
+    (``band_kpa=None``: no pressure band). A scenario whose controller does not enforce a band is
+    still scored against :data:`SCORED_BAND_KPA`, the band promised to customers, so that runs with
+    and without the constraint compare on one yardstick (paper Fig. 5 vs 6). An empty dict with a
+    ``"note"`` if the run is too short (fewer than 2 samples at t ≥ 0)."""
+    from cosim.metrics import compute_metrics
+
+    if scenario is not None:
+        c = scenario.constraints
+        band_kpa, u_min, u_max = c.pressure_band_kpa or SCORED_BAND_KPA, c.u_min, c.u_max
+        nominal_mw, amplitude_mw = scenario.signal.nominal_mw, scenario.signal.amplitude_mw
+    band = tuple(band_kpa) if band_kpa is not None else (-math.inf, math.inf)
+    try:
+        return compute_metrics(traj, band_kpa=band, u_min=tuple(u_min), u_max=tuple(u_max), t_from_s=0.0,
+                               regd=traj["regd"].to_numpy(dtype=float), amplitude_mw=amplitude_mw,
+                               nominal_mw=nominal_mw, ok_status=OK_STATUSES)
+    except (ValueError, KeyError) as exc:
+        return {"note": f"no metrics: {exc}"}
+
+
+def draw_figures(traj, fig_dir: Path, scenario=None, *, label: str | None = None, title: str | None = None,
+                 band_kpa=(730.0, 830.0), u_min=(0.0, 0.0), u_max=(1.0, 1.0), params=None) -> list[Path]:
+    """The run figure (outputs with references and the pressure band, inputs, solve times) and
+    the (y1, y2) portrait with the equilibrium and input-limit lines (paper Fig. 9), PNG and PDF in
+    ``fig_dir`` (``run.*``, ``portrait.*``). Limits and model from ``scenario`` if given, else the
+    keywords (``params``: a TwoSiteParams, default the model's defaults)."""
+    from cosim.plots import plot_run, save_figure
+
+    if scenario is not None:
+        band_kpa = scenario.constraints.pressure_band_kpa or SCORED_BAND_KPA
+        u_min, u_max = scenario.constraints.u_min, scenario.constraints.u_max
+        params = scenario.model_params()
+        title = title or scenario.name
+    written = list(save_figure(plot_run(traj, title=title, band_kpa=band_kpa, label=label),
+                               Path(fig_dir) / "run"))
+    written += save_figure(portrait({label or "run": traj}, u_min=u_min, u_max=u_max, params=params,
+                                    title=title), Path(fig_dir) / "portrait")
+    return written
+
+
+def portrait(trajs: dict, *, u_min=(0.0, 0.0), u_max=(1.0, 1.0), params=None, title=None):
+    """(y1 [MW], y2 [MJ/s]) portrait of ``trajs`` (label → trajectory) with the model's equilibrium
+    line and the lines of the input limits for quasi-steady flows (paper Fig. 9).
+
+    Marked points: A, the nominal equilibrium; B, where a reduced limit u1_max < 1 meets the
+    equilibrium line (the paper's point B), when a synchronous equilibrium exists there.
+    """
+    from cosim.plots import plot_portrait
+    from models.twosite.equations import outputs_function
+    from models.twosite.equilibrium import (equilibrium, equilibrium_at_input, equilibrium_line,
+                                            input_limit_halfplanes)
+    from models.twosite.params import TwoSiteParams
+
+    params = params if params is not None else TwoSiteParams()
+    base_mw = params.base_mw
+    eq = equilibrium_line(params).scaled_to_mw(base_mw)
+    lines = [h.scaled_to_mw(base_mw) for h in input_limit_halfplanes(tuple(u_min), tuple(u_max), params)]
+
+    def point(x):
+        yp = np.asarray(outputs_function()(x, params.vector())[1]).ravel()
+        return (float(yp[0]), float(yp[1]))
+
+    points = {"A": point(equilibrium(P=params)[0])}
+    if u_max[0] < 1.0:
+        try:
+            points["B"] = point(equilibrium_at_input(u_max[0], P=params)[0])
+        except ValueError:  # no synchronous equilibrium at that input: no point B to mark
+            pass
+    return plot_portrait(trajs, equilibrium_line=(eq.a, eq.b, eq.c, eq.label),
+                         input_limit_lines=[(h.a, h.b, h.c, h.label) for h in lines], title=title,
+                         points=points)
+
+
+#: override prefixes that a figure's other runs share with the main run (``--set run.duration_s=…``)
+SHARED_OVERRIDE_PREFIXES = ("run.", "plant.", "signal.")
+
+
+def run_figure(scenario, main: RunResult, *, overrides=(), progress_factory=None,
+               plant_kind: str | None = None) -> dict:
+    """Run the other runs of the scenario's ``[figure]`` and draw the paper's overlay figure.
+
+    Each other run is recorded as a full run directory under ``<main run>/figure_runs/<label>/``.
+    The command-line ``overrides`` apply to them too: all of them to a variant of this scenario (an
+    entry with ``set`` only), those of the run, plant and signal sections to another scenario file,
+    so a shortened main run is compared with equally short runs. Draws ``figures/paper.*`` (outputs,
+    band, inputs) and ``figures/paper_portrait.*`` (the (y1, y2) portrait) in the main run directory.
+    Returns label → run metrics.
+    """
+    import dataclasses
+    import re
+
+    from cosim.plots import plot_comparison, save_figure
+    from cosim.recording import load_run
+    from cosim.scenario import load_scenario
+
+    spec = scenario.figure
+    shared = [o for o in overrides if o.split("=", 1)[0].strip().startswith(SHARED_OVERRIDE_PREFIXES)]
+    trajs, metrics = {}, {}
+    for fr in spec.runs:
+        if fr.is_main:
+            trajs[fr.label] = load_run(main.run_dir)[0]
+            metrics[fr.label] = main.metrics
+            continue
+        # a variant of this scenario takes every command-line override; another scenario file only
+        # those of the run, plant and signal (its controller settings are its own)
+        inherited = list(overrides) if fr.scenario is None else shared
+        other = load_scenario(fr.scenario or scenario.source, [*inherited, *fr.overrides])
+        other = dataclasses.replace(other, figure=None)
+        slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", fr.label).strip("_") or "run"
+        res = run_scenario(other, run_dir=main.run_dir / "figure_runs" / slug,
+                           progress=progress_factory(fr.label) if progress_factory else None,
+                           plant_kind=plant_kind, figures=False)
+        trajs[fr.label] = load_run(res.run_dir)[0]
+        metrics[fr.label] = res.metrics
+    c = scenario.constraints
+    title = spec.title or scenario.name
+    fig_dir = main.run_dir / "figures"
+    save_figure(plot_comparison(trajs, title=title, band_kpa=c.pressure_band_kpa or SCORED_BAND_KPA), fig_dir / "paper")
+    save_figure(portrait(trajs, u_min=c.u_min, u_max=c.u_max, params=scenario.model_params(), title=title),
+                fig_dir / "paper_portrait")
+    return metrics
+
+
+def settings_from_metadata(meta: dict) -> dict:
+    """Keywords for :func:`score` / :func:`draw_figures` from a run's metadata (its resolved scenario)."""
+    from models.twosite.params import TwoSiteParams
+    from dataclasses import fields as _fields
+
+    sc = meta.get("scenario") or {}
+    cons, sig, pl = sc.get("constraints", {}), sc.get("signal", {}), sc.get("plant", {})
+    band = cons.get("pressure_band_kpa") or SCORED_BAND_KPA
+    names = {f.name for f in _fields(TwoSiteParams)}
+    try:
+        params = TwoSiteParams(**{k: v for k, v in (pl.get("params") or {}).items() if k in names})
+    except (TypeError, ValueError) as exc:
+        warnings.warn(f"the run's plant parameters are unusable ({exc}); figures use the default "
+                      f"model's equilibrium and input-limit lines", RuntimeWarning, stacklevel=2)
+        params = TwoSiteParams()
+    return {"band_kpa": tuple(band), "u_min": tuple(cons.get("u_min", (0.0, 0.0))),
+            "u_max": tuple(cons.get("u_max", (1.0, 1.0))), "nominal_mw": sig.get("nominal_mw", 5.0),
+            "amplitude_mw": sig.get("amplitude_mw", 2.0), "params": params}
