@@ -94,8 +94,8 @@ def metrics_table(columns: dict[str, dict]) -> str:
 
 
 def _cmd_run(args) -> int:
-    from cosim.master import run_scenario
     from cosim.progress import ProgressBar
+    from cosim.runs import run_scenario
     from cosim.scenario import default_scenario_path, load_scenario, prepare
 
     path = Path(args.scenario) if args.scenario else default_scenario_path()
@@ -126,8 +126,8 @@ def _cmd_run(args) -> int:
 
 def _paper_figure(args, scenario, result, overrides) -> None:
     """The scenario's ``[figure]``: run the other runs it overlays and draw the paper's figure."""
-    from cosim.master import run_figure
     from cosim.progress import ProgressBar
+    from cosim.runs import run_figure
 
     others = [r.label for r in scenario.figure.runs if not r.is_main]
     print(f"\n{scenario.figure.title or scenario.name}: {len(others)} more run(s) for the figure: "
@@ -178,9 +178,9 @@ def _summary(result, scenario) -> None:
 
 
 def _cmd_report(args) -> int:
-    from cosim.master import draw_figures, portrait, score, settings_from_metadata
     from cosim.plots import plot_comparison, save_figure
     from cosim.recording import load_run
+    from cosim.runs import draw_figures, portrait, score, settings_from_metadata
 
     runs = {}
     for d in args.run_dirs:

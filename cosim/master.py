@@ -20,7 +20,7 @@ duck-typed; the checkpoint then carries that object); otherwise it is ``reset`` 
 Row k is recorded only after the plant has completed step k, so a recording with K rows holds
 exactly the completed steps 0…K−1, and the plant is then at t_K.
 
-Reference (see :class:`RegDReference`): ``y1_ref = nominal + amplitude·regd`` [MW]. During the warm-up
+Reference (see :class:`cosim.signals.RegDReference`): ``y1_ref = nominal + amplitude·regd`` [MW]. During the warm-up
 (t < 0; the paper starts at t = −180 s) the reference is held at nominal (regd = 0); run time 0 is
 signal time ``start_offset_s``; past the end of the signal its last sample is held (the paper's
 authors fall back to nominal instead; holding avoids an artificial step when a preview reaches
@@ -30,16 +30,15 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Mapping, Protocol
 
 import numpy as np
+import pandas as pd
 
-from cosim.signals import power_reference_mw
 from models.contract import Controller, Decision, Measurement, Plant, Preview, SolveStatus
-from models.twosite.equations import NX, STATE_NAMES
+from models.twosite.equations import STATE_NAMES
 
 __all__ = [
     "MasterSettings",
@@ -47,6 +46,7 @@ __all__ = [
     "RunResult",
     "StepTiming",
     "ReferenceSource",
+    "MemoryRecorder",
     "ControllerError",
     "trajectory_columns",
     "run",
@@ -201,6 +201,77 @@ class RunResult:
         return self.recorder.trajectory()
 
 
+def typed_trajectory(df: pd.DataFrame) -> pd.DataFrame:
+    """Column types of a trajectory: k int, status str, deadline_missed bool, the rest numeric
+    where every value parses as a number (info columns may hold text)."""
+    for c in df.columns:
+        if c == "status":
+            df[c] = df[c].astype(str)
+        elif c == "deadline_missed":
+            df[c] = df[c].map(lambda v: v is True or str(v) == "True").astype(bool)
+        elif c == "k":
+            df[c] = pd.to_numeric(df[c]).astype("int64")
+        elif df[c].dtype == object:
+            conv = pd.to_numeric(df[c], errors="coerce")
+            if conv.notna().sum() == df[c].notna().sum():
+                df[c] = conv
+    return df
+
+
+class MemoryRecorder:
+    """The recorder protocol of :func:`run`, keeping the trajectory in memory.
+
+    ``begin(columns, start_k=…) -> columns`` opens the table (rows of steps ≥ ``start_k`` from an
+    earlier call are dropped; columns only they had are kept and returned after ``columns``);
+    ``record(row)`` appends one step, ``row`` a mapping column name → value (a column it lacks is
+    left empty); ``extend_columns(names)`` adds columns (earlier rows get empty cells);
+    ``finish(status, resume=checkpoint)``; ``trajectory()`` the DataFrame. ``metadata`` holds
+    ``status`` and ``steps_completed``, plus the entries given here.
+    """
+
+    run_dir = None
+
+    def __init__(self, *, metadata: dict | None = None) -> None:
+        self.metadata: dict[str, Any] = {}
+        self._extra = dict(metadata or {})
+        self.columns: list[str] = []
+        self._rows: list[list] = []
+        self.n_rows = 0
+
+    def begin(self, columns: list[str], *, start_k: int = 0) -> list[str]:
+        old_cols, old_rows = self.columns, self._rows
+        kept = [r for r in old_rows if r[0] < start_k] if start_k else []
+        self.columns = list(columns) + [c for c in old_cols if c not in columns]
+        idx = {c: i for i, c in enumerate(old_cols)}
+        self._rows = [[r[idx[c]] if c in idx else None for c in self.columns] for r in kept]
+        self.n_rows = len(self._rows)
+        self.metadata.update(status="running", steps_completed=self.n_rows, **self._extra)
+        return self.columns
+
+    def record(self, row: Mapping[str, Any]) -> None:
+        self._rows.append([row.get(c) for c in self.columns])
+        self.n_rows += 1
+
+    def extend_columns(self, names: list[str]) -> None:
+        names = [n for n in names if n not in self.columns]
+        self.columns += names
+        for r in self._rows:
+            r.extend([None] * len(names))
+
+    def finish(self, status: str, *, resume: Checkpoint | None = None) -> None:
+        self.metadata.update(status=status, steps_completed=self.n_rows, resume=_resume_entry(resume))
+
+    def trajectory(self) -> pd.DataFrame:
+        return typed_trajectory(pd.DataFrame(self._rows, columns=self.columns))
+
+
+def _resume_entry(cp: Checkpoint | None) -> dict | None:
+    """A checkpoint as metadata stores it: {k, t_s, x}."""
+    if cp is None:
+        return None
+    return {"k": int(cp.k), "t_s": float(cp.t_s), "x": [float(v) for v in np.asarray(cp.x, dtype=float)]}
+
+
 class _NullProgress:
     def start(self, **kw) -> None: ...
     def update(self, *a) -> None: ...
@@ -219,8 +290,9 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         An optional ``info_keys`` attribute names decision-info keys in advance (column order).
     signal_source : :class:`ReferenceSource` (e.g. :class:`RegDReference`).
     settings : :class:`MasterSettings`.
-    recorder : ``cosim.recording.RunRecorder`` (or anything with ``begin``/``record``/
-        ``extend_columns``/``finish``); ``None`` keeps the trajectory in memory.
+    recorder : a :class:`MemoryRecorder` (the default, ``None``: the trajectory kept in memory), a
+        ``cosim.recording.RunRecorder`` (a run directory), or anything with the same ``begin``/
+        ``record``/``extend_columns``/``finish`` methods.
     progress : object with ``start(**info)``, ``update(k, t_s, y1_mw, y1_ref_mw, pressure_kpa,
         decide_s, deadline_missed)`` (``decide_s`` the wall time of ``decide`` as the master
         measured it), ``finish(status)`` (see ``cosim.progress``), optional.
@@ -237,8 +309,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     :class:`ControllerError` for a decision whose u is not 2 finite numbers.
     """
     if recorder is None:
-        from cosim.recording import RunRecorder
-        recorder = RunRecorder(None)
+        recorder = MemoryRecorder()
     progress = progress or _NullProgress()
     n, ts = int(settings.n_steps), float(settings.ts_s)
     k0 = 0 if start is None else int(start.k)
@@ -277,9 +348,8 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
 
     declared = list(getattr(controller, "info_keys", ()) or ())
     columns = recorder.begin(trajectory_columns(declared), start_k=k0)
-    # the recorder may keep info columns of an earlier part of a resumed run: follow its order
-    n_fixed = len(_BASE_COLUMNS) + NX
-    info_keys = [c[len(INFO_PREFIX):] for c in columns[n_fixed:]]
+    # the recorder may keep info columns of an earlier part of a resumed run: record them too
+    info_keys = [c[len(INFO_PREFIX):] for c in columns if c.startswith(INFO_PREFIX)]
     known_info = set(info_keys)
     n_exec = max(0, k_stop - k0)
     t_dec = np.zeros(n_exec)
@@ -329,12 +399,15 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
                 known_info.update(new)
                 recorder.extend_columns([INFO_PREFIX + key for key in new])
             status = decision.status
-            row = [k, t_k, regd[k], y1_ref[k], m.y1_mw, y2_ref[k], m.y2_mjps, m.pressure_kpa,
-                   a1, a2, c1, c2, status.name if isinstance(status, SolveStatus) else str(status),
-                   float(decision.solve_time_s), dt_dec, missed]
-            row += m.x.tolist()
-            if info_keys:
-                row += [_cell(info.get(key)) for key in info_keys]
+            row = {"k": k, "t_s": t_k, "regd": regd[k], "y1_ref_mw": y1_ref[k], "y1_mw": m.y1_mw,
+                   "y2_ref_mjps": y2_ref[k], "y2_mjps": m.y2_mjps, "pressure_kpa": m.pressure_kpa,
+                   "u1": a1, "u2": a2, "u1_cmd": c1, "u2_cmd": c2,
+                   "status": status.name if isinstance(status, SolveStatus) else str(status),
+                   "solve_time_s": float(decision.solve_time_s), "decide_time_s": dt_dec,
+                   "deadline_missed": missed}
+            row.update(zip(STATE_NAMES, m.x.tolist()))
+            for key in info_keys:
+                row[INFO_PREFIX + key] = _cell(info.get(key))
             recorder.record(row)
             k_done, advancing = k + 1, False
             progress.update(k, t_k, m.y1_mw, y1_ref[k], m.pressure_kpa, dt_dec, missed)

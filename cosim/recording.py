@@ -34,6 +34,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from cosim.master import Checkpoint, MemoryRecorder, _resume_entry, typed_trajectory
+from models.twosite.equations import STATE_NAMES
+
 __all__ = ["RunRecorder", "load_run", "resume_point", "versions", "git_commit", "default_run_dir",
            "RunDirError"]
 
@@ -123,11 +126,12 @@ def _jsonable_metrics(metrics: dict) -> dict:
     return out
 
 
-class RunRecorder:
+class RunRecorder(MemoryRecorder):
     """Records a run into ``run_dir`` (or only in memory if ``run_dir`` is None).
 
-    Protocol used by ``cosim.master.run``: ``begin(columns, start_k)`` → ``record(row)`` per
-    step (``extend_columns`` when a new decision-info key appears) → ``finish(status, resume)``.
+    The recorder protocol of ``cosim.master.run`` (see :class:`cosim.master.MemoryRecorder`):
+    ``begin(columns, start_k)`` → ``record(row)`` per step, ``row`` keyed by column name
+    (``extend_columns`` when a new decision-info key appears) → ``finish(status, resume)``.
 
     Parameters
     ----------
@@ -139,18 +143,13 @@ class RunRecorder:
 
     def __init__(self, run_dir=None, *, metadata: dict | None = None, flush_every: int = 1,
                  resume: bool = False) -> None:
+        super().__init__(metadata=metadata)
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.flush_every = max(1, int(flush_every))
         self._resume = bool(resume)
-        self.metadata: dict[str, Any] = {}
-        self._extra = dict(metadata or {})
-        self.columns: list[str] = []
-        self._rows: list[list] = []   # memory-only mode
-        self._mem_columns: list[str] = []
         self._fh = None
         self._writer = None
         self._n_unflushed = 0
-        self.n_rows = 0
         if self.run_dir is not None and not self._resume:
             if (self.run_dir / META_NAME).exists() or (self.run_dir / CSV_NAME).exists():
                 raise RunDirError(f"{self.run_dir} already holds a run; choose another directory")
@@ -163,17 +162,9 @@ class RunRecorder:
         Returns the columns actually used: ``columns`` followed by any column only the earlier part
         of a resumed run had (e.g. decision-info keys); rows must follow this order.
         """
-        self.columns = list(columns)
         if self.run_dir is None:
-            old_cols, old_rows = self._mem_columns, self._rows
-            kept = [r for r in old_rows if r[0] < start_k] if start_k else []
-            self.columns += [c for c in old_cols if c not in self.columns]
-            idx = {c: i for i, c in enumerate(old_cols)}
-            self._rows = [[r[idx[c]] if c in idx else None for c in self.columns] for r in kept]
-            self._mem_columns = self.columns
-            self.n_rows = len(self._rows)
-            self.metadata.update(status="running", steps_completed=self.n_rows, **self._extra)
-            return self.columns
+            return super().begin(columns, start_k=start_k)
+        self.columns = list(columns)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         csv_path = self.run_dir / CSV_NAME
         previous = self._read_meta() if self._resume else None
@@ -221,16 +212,16 @@ class RunRecorder:
         self._fh = path.open("a", newline="", encoding="utf-8")
         self._writer = csv.writer(self._fh, lineterminator="\n")
 
-    def record(self, row: list) -> None:
-        """Append one step's row (values in :attr:`columns` order)."""
+    def record(self, row) -> None:
+        """Append one step's row, a mapping column name → value (a column it lacks stays empty)."""
         if self._writer is None:
-            self._rows.append(row)
-        else:
-            self._writer.writerow(row)
-            self._n_unflushed += 1
-            if self._n_unflushed >= self.flush_every:
-                self._fh.flush()
-                self._n_unflushed = 0
+            super().record(row)
+            return
+        self._writer.writerow([row.get(c) for c in self.columns])
+        self._n_unflushed += 1
+        if self._n_unflushed >= self.flush_every:
+            self._fh.flush()
+            self._n_unflushed = 0
         self.n_rows += 1
 
     def extend_columns(self, names: list[str]) -> None:
@@ -238,15 +229,13 @@ class RunRecorder:
 
         The CSV is rewritten once with the wider header; rare (only when a new key appears).
         """
+        if self._writer is None:
+            super().extend_columns(names)
+            return
         names = [n for n in names if n not in self.columns]
         if not names:
             return
         self.columns += names
-        if self._writer is None:
-            for r in self._rows:
-                r.extend([None] * len(names))
-            self._mem_columns = self.columns
-            return
         self._fh.flush()
         self._fh.close()
         _, rows = _read_csv_rows(self.run_dir / CSV_NAME)
@@ -258,14 +247,12 @@ class RunRecorder:
     def finish(self, status: str, *, resume=None) -> None:
         """Close the CSV, write the Parquet copy and the final metadata (status, end time, resume point).
 
-        ``resume``: a ``cosim.master.Checkpoint`` (its k, t_s, x are stored) or None.
+        ``resume``: a :class:`cosim.master.Checkpoint` (its k, t_s, x are stored) or None.
         """
-        if resume is not None:
-            resume = {"k": int(resume.k), "t_s": float(resume.t_s),
-                      "x": [float(v) for v in np.asarray(resume.x, dtype=float)]}
         if self._writer is None:
-            self.metadata.update(status=status, steps_completed=self.n_rows, resume=resume)
+            super().finish(status, resume=resume)
             return
+        resume = _resume_entry(resume)
         self._fh.flush()
         self._fh.close()
         self._writer = None
@@ -283,7 +270,7 @@ class RunRecorder:
     def trajectory(self) -> pd.DataFrame:
         """The recorded rows as a DataFrame (read back from the CSV when recording to a directory)."""
         if self.run_dir is None:
-            return _typed(pd.DataFrame(self._rows, columns=self.columns))
+            return super().trajectory()
         if self._fh is not None:
             self._fh.flush()
         return _read_trajectory_csv(self.run_dir / CSV_NAME)
@@ -319,29 +306,12 @@ def _read_csv_rows(path: Path) -> tuple[list[str], list[list[str]]]:
     return rows[0], rows[1:]
 
 
-def _typed(df: pd.DataFrame) -> pd.DataFrame:
-    """Column types of a trajectory: k int, status str, deadline_missed bool, the rest numeric
-    where every value parses as a number (info columns may hold text)."""
-    for c in df.columns:
-        if c == "status":
-            df[c] = df[c].astype(str)
-        elif c == "deadline_missed":
-            df[c] = df[c].map(lambda v: v is True or str(v) == "True").astype(bool)
-        elif c == "k":
-            df[c] = pd.to_numeric(df[c]).astype("int64")
-        elif df[c].dtype == object:
-            conv = pd.to_numeric(df[c], errors="coerce")
-            if conv.notna().sum() == df[c].notna().sum():
-                df[c] = conv
-    return df
-
-
 def _read_trajectory_csv(path: Path) -> pd.DataFrame:
     text = _complete_text(path)
     if not text.strip():
         return pd.DataFrame()
     df = pd.read_csv(io.StringIO(text), keep_default_na=True, dtype={"status": str}, **_EXACT_FLOATS)
-    return _typed(df)
+    return typed_trajectory(df)
 
 
 def load_run(run_dir) -> tuple[pd.DataFrame, dict]:
@@ -382,16 +352,13 @@ def load_run(run_dir) -> tuple[pd.DataFrame, dict]:
 
 
 def resume_point(run_dir, k: int | None = None):
-    """A ``cosim.master.Checkpoint`` to continue a recorded run.
+    """A :class:`cosim.master.Checkpoint` to continue a recorded run.
 
     ``k=None``: the metadata's resume point (the state before the first step not completed) if
     recorded, else the last recorded row (that step is then redone). ``k`` given: the state of row k,
     i.e. before step k. The checkpoint carries only the 13 states; the plant is re-initialized there
     and the controller reset (exact for controllers without memory, such as the feed-forward law).
     """
-    from cosim.master import Checkpoint
-    from models.twosite.equations import STATE_NAMES
-
     traj, meta = load_run(run_dir)
     if k is None and meta.get("resume"):
         r = meta["resume"]

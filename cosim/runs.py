@@ -1,14 +1,35 @@
 """Running a scenario end to end: prepare, run, record, score, draw (what ``cosim run`` and
-``cosim report`` do on top of the loop in :mod:`cosim.master`)."""
+``cosim report`` do on top of the loop in :mod:`cosim.master`).
+
+Resolve once, carry forward: a scenario is resolved once (:func:`cosim.scenario.resolve`, every
+default filled in, the dict that ``metadata.json`` stores); scoring and figures take their limits,
+reference scale and model from that dict through :func:`run_settings`, both right after a run and
+when ``cosim report`` redraws a saved one, so the three cannot disagree.
+"""
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 import warnings
+from collections.abc import Mapping
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
 from cosim.master import OK_STATUSES, Checkpoint, RunResult, run
+from cosim.metrics import compute_metrics
+from cosim.plots import plot_comparison, plot_portrait, plot_run, save_figure
+from cosim.recording import RunRecorder, default_run_dir, load_run
+from cosim.scenario import Scenario, load_scenario, prepare, resolve
+from models.twosite.equations import outputs_function
+from models.twosite.equilibrium import (equilibrium, equilibrium_at_input, equilibrium_line,
+                                        input_limit_halfplanes)
+from models.twosite.params import TwoSiteParams
+
+__all__ = ["run_scenario", "score", "draw_figures", "portrait", "run_figure", "run_settings",
+           "settings_from_metadata", "SCORED_BAND_KPA", "SHARED_OVERRIDE_PREFIXES"]
 
 
 def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | None = None,
@@ -21,13 +42,10 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
     metrics.json and figures/ (see :mod:`cosim.recording`). On an exception the recording is
     finished as interrupted (every completed step kept) and the exception propagates.
     """
-    from cosim.recording import RunRecorder, default_run_dir
-    from cosim.scenario import prepare, resolve
-
     prep = prepare(scenario, plant_kind=plant_kind)
     try:
         out = Path(run_dir) if run_dir is not None else default_run_dir(scenario)
-        meta = {"scenario": resolve(scenario), "plant": prep.plant_info,
+        meta = {"scenario": prep.resolved, "plant": prep.plant_info,
                 "controller": {"type": scenario.controller.type, "name": prep.controller.name},
                 "n_steps": prep.settings.n_steps, "warnings": list(prep.warnings)}
         recorder = RunRecorder(out, metadata=meta, resume=start is not None)
@@ -36,11 +54,11 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
     finally:
         prep.plant.close()
     traj = recorder.trajectory()
-    result.metrics = score(traj, scenario)
+    result.metrics = score(traj, prep.resolved)
     recorder.write_metrics(result.metrics)
     if figures and recorder.run_dir is not None and len(traj):
         try:
-            draw_figures(traj, recorder.run_dir / "figures", scenario)
+            draw_figures(traj, recorder.run_dir / "figures", prep.resolved)
         except Exception as exc:  # the recorded run stays valid; `cosim report` can redraw it
             msg = f"figures not drawn: {type(exc).__name__}: {exc}"
             warnings.warn(msg, RuntimeWarning, stacklevel=2)
@@ -56,17 +74,16 @@ SCORED_BAND_KPA = (730.0, 830.0)
 def score(traj, scenario=None, *, band_kpa=(730.0, 830.0), u_min=(0.0, 0.0), u_max=(1.0, 1.0),
           nominal_mw: float = 5.0, amplitude_mw: float = 2.0) -> dict:
     """Metrics of a trajectory (``cosim.metrics.compute_metrics`` over t ≥ 0, PJM score from the
-    recorded ``regd``); limits and reference scale from ``scenario`` if given, else the keywords
+    recorded ``regd``); limits and reference scale from ``scenario`` (a resolved scenario dict or a
+    :class:`~cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the keywords
     (``band_kpa=None``: no pressure band). A scenario whose controller does not enforce a band is
     still scored against :data:`SCORED_BAND_KPA`, the band promised to customers, so that runs with
     and without the constraint compare on one yardstick (paper Fig. 5 vs 6). An empty dict with a
     ``"note"`` if the run is too short (fewer than 2 samples at t ≥ 0)."""
-    from cosim.metrics import compute_metrics
-
     if scenario is not None:
-        c = scenario.constraints
-        band_kpa, u_min, u_max = c.pressure_band_kpa or SCORED_BAND_KPA, c.u_min, c.u_max
-        nominal_mw, amplitude_mw = scenario.signal.nominal_mw, scenario.signal.amplitude_mw
+        kw = run_settings(scenario)
+        band_kpa, u_min, u_max = kw["band_kpa"], kw["u_min"], kw["u_max"]
+        nominal_mw, amplitude_mw = kw["nominal_mw"], kw["amplitude_mw"]
     band = tuple(band_kpa) if band_kpa is not None else (-math.inf, math.inf)
     try:
         return compute_metrics(traj, band_kpa=band, u_min=tuple(u_min), u_max=tuple(u_max), t_from_s=0.0,
@@ -80,15 +97,13 @@ def draw_figures(traj, fig_dir: Path, scenario=None, *, label: str | None = None
                  band_kpa=(730.0, 830.0), u_min=(0.0, 0.0), u_max=(1.0, 1.0), params=None) -> list[Path]:
     """The run figure (outputs with references and the pressure band, inputs, solve times) and
     the (y1, y2) portrait with the equilibrium and input-limit lines (paper Fig. 9), PNG and PDF in
-    ``fig_dir`` (``run.*``, ``portrait.*``). Limits and model from ``scenario`` if given, else the
+    ``fig_dir`` (``run.*``, ``portrait.*``). Limits and model from ``scenario`` (resolved dict or
+    :class:`~cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the
     keywords (``params``: a TwoSiteParams, default the model's defaults)."""
-    from cosim.plots import plot_run, save_figure
-
     if scenario is not None:
-        band_kpa = scenario.constraints.pressure_band_kpa or SCORED_BAND_KPA
-        u_min, u_max = scenario.constraints.u_min, scenario.constraints.u_max
-        params = scenario.model_params()
-        title = title or scenario.name
+        kw = run_settings(scenario)
+        band_kpa, u_min, u_max, params = kw["band_kpa"], kw["u_min"], kw["u_max"], kw["params"]
+        title = title or kw["name"]
     written = list(save_figure(plot_run(traj, title=title, band_kpa=band_kpa, label=label),
                                Path(fig_dir) / "run"))
     written += save_figure(portrait({label or "run": traj}, u_min=u_min, u_max=u_max, params=params,
@@ -103,12 +118,6 @@ def portrait(trajs: dict, *, u_min=(0.0, 0.0), u_max=(1.0, 1.0), params=None, ti
     Marked points: A, the nominal equilibrium; B, where a reduced limit u1_max < 1 meets the
     equilibrium line (the paper's point B), when a synchronous equilibrium exists there.
     """
-    from cosim.plots import plot_portrait
-    from models.twosite.equations import outputs_function
-    from models.twosite.equilibrium import (equilibrium, equilibrium_at_input, equilibrium_line,
-                                            input_limit_halfplanes)
-    from models.twosite.params import TwoSiteParams
-
     params = params if params is not None else TwoSiteParams()
     base_mw = params.base_mw
     eq = equilibrium_line(params).scaled_to_mw(base_mw)
@@ -144,13 +153,6 @@ def run_figure(scenario, main: RunResult, *, overrides=(), progress_factory=None
     band, inputs) and ``figures/paper_portrait.*`` (the (y1, y2) portrait) in the main run directory.
     Returns label → run metrics.
     """
-    import dataclasses
-    import re
-
-    from cosim.plots import plot_comparison, save_figure
-    from cosim.recording import load_run
-    from cosim.scenario import load_scenario
-
     spec = scenario.figure
     shared = [o for o in overrides if o.split("=", 1)[0].strip().startswith(SHARED_OVERRIDE_PREFIXES)]
     trajs, metrics = {}, {}
@@ -170,24 +172,28 @@ def run_figure(scenario, main: RunResult, *, overrides=(), progress_factory=None
                            plant_kind=plant_kind, figures=False)
         trajs[fr.label] = load_run(res.run_dir)[0]
         metrics[fr.label] = res.metrics
-    c = scenario.constraints
-    title = spec.title or scenario.name
+    kw = run_settings(main.metadata.get("scenario") or scenario)
+    title = spec.title or kw["name"]
     fig_dir = main.run_dir / "figures"
-    save_figure(plot_comparison(trajs, title=title, band_kpa=c.pressure_band_kpa or SCORED_BAND_KPA), fig_dir / "paper")
-    save_figure(portrait(trajs, u_min=c.u_min, u_max=c.u_max, params=scenario.model_params(), title=title),
+    save_figure(plot_comparison(trajs, title=title, band_kpa=kw["band_kpa"]), fig_dir / "paper")
+    save_figure(portrait(trajs, u_min=kw["u_min"], u_max=kw["u_max"], params=kw["params"], title=title),
                 fig_dir / "paper_portrait")
     return metrics
 
 
-def settings_from_metadata(meta: dict) -> dict:
-    """Keywords for :func:`score` / :func:`draw_figures` from a run's metadata (its resolved scenario)."""
-    from models.twosite.params import TwoSiteParams
-    from dataclasses import fields as _fields
-
-    sc = meta.get("scenario") or {}
+def run_settings(scenario) -> dict:
+    """What scoring and figures need from a resolved scenario (the dict :func:`cosim.scenario.resolve`
+    returns and ``metadata["scenario"]`` stores; a :class:`~cosim.scenario.Scenario` is resolved
+    first): ``band_kpa`` (the enforced band, else :data:`SCORED_BAND_KPA`), ``u_min``, ``u_max``,
+    ``nominal_mw``, ``amplitude_mw``, ``params`` (TwoSiteParams of the model fields of
+    ``plant.params``), ``name``. Missing entries (a run directory from an older version) take the
+    defaults; unusable plant parameters fall back to the default model with a warning."""
+    if isinstance(scenario, Scenario):
+        scenario = resolve(scenario)
+    sc = scenario if isinstance(scenario, Mapping) else {}
     cons, sig, pl = sc.get("constraints", {}), sc.get("signal", {}), sc.get("plant", {})
     band = cons.get("pressure_band_kpa") or SCORED_BAND_KPA
-    names = {f.name for f in _fields(TwoSiteParams)}
+    names = {f.name for f in fields(TwoSiteParams)}
     try:
         params = TwoSiteParams(**{k: v for k, v in (pl.get("params") or {}).items() if k in names})
     except (TypeError, ValueError) as exc:
@@ -196,4 +202,9 @@ def settings_from_metadata(meta: dict) -> dict:
         params = TwoSiteParams()
     return {"band_kpa": tuple(band), "u_min": tuple(cons.get("u_min", (0.0, 0.0))),
             "u_max": tuple(cons.get("u_max", (1.0, 1.0))), "nominal_mw": sig.get("nominal_mw", 5.0),
-            "amplitude_mw": sig.get("amplitude_mw", 2.0), "params": params}
+            "amplitude_mw": sig.get("amplitude_mw", 2.0), "params": params, "name": sc.get("name")}
+
+
+def settings_from_metadata(meta: dict) -> dict:
+    """Keywords for :func:`score` / :func:`draw_figures` from a run's metadata (its resolved scenario)."""
+    return run_settings(meta.get("scenario") or {})

@@ -65,7 +65,15 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
+from controllers.registry import REGISTRY, make_controller
+from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
+from cosim.master import MasterSettings
+from cosim.signals import RegDReference, SignalError, load_regd, require_duration, shared_data_dir
 from models.contract import Constraints, ControllerContext
+from models.twosite.equations import NX
+from models.twosite.equilibrium import equilibrium_heat_flow_mjps
+from models.twosite.params import TwoSiteParams
+from models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
 
 __all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", "SignalSpec", "RunSpec", "ControllerSpec",
            "load_scenario", "parse_scenario", "apply_overrides", "resolve", "prepare", "Prepared",
@@ -167,7 +175,6 @@ class Scenario:
     def model_params(self):
         """The plant's ``TwoSiteParams`` (defaults with the ``[plant.params]`` fields that are model
         parameters; FMU-only parameters do not enter the model)."""
-        from models.twosite.params import TwoSiteParams
         names = {f.name for f in fields(TwoSiteParams)}
         return TwoSiteParams(**{k: v for k, v in self.plant.params.items() if k in names})
 
@@ -175,7 +182,6 @@ class Scenario:
         """The heat-flow reference [MJ/s]: given, or y2 on the model's equilibrium line at nominal power."""
         if self.signal.y2_ref_mjps is not None:
             return float(self.signal.y2_ref_mjps)
-        from models.twosite.equilibrium import equilibrium_heat_flow_mjps
         P = self.model_params()
         return equilibrium_heat_flow_mjps(self.signal.nominal_mw / P.base_mw, P)
 
@@ -285,11 +291,6 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
 
     Raises :class:`ScenarioError` listing every unknown key, wrong type, bad value and missing file.
     """
-    from cosim.signals import shared_data_dir
-    from models.twosite.equations import NX
-    from models.twosite.params import TwoSiteParams
-    from cosim.fmu_plant import _MAPPABLE
-
     chk = _Checker()
     base = source.parent if source is not None else None
     chk.unknown(raw, "", {"name", "description", "plant", "signal", "run", "constraints", "controller",
@@ -404,7 +405,6 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     constraints = Constraints(pressure_band_kpa=band, u_min=u_min, u_max=u_max)
 
     # [controller]
-    from controllers.registry import REGISTRY
     known = ", ".join(sorted(REGISTRY))
     ct = raw.get("controller", _NOTHING)
     ctype: Any = ""
@@ -582,7 +582,8 @@ def _plain(m):
 
 @dataclass
 class Prepared:
-    """Everything ``cosim.master.run`` needs, built from a scenario."""
+    """Everything ``cosim.master.run`` needs, built from a scenario, and the scenario resolved once
+    (``resolved``: :func:`resolve`'s dict, what the run's metadata stores and scoring and figures use)."""
 
     plant: Any
     controller: Any
@@ -590,11 +591,10 @@ class Prepared:
     settings: Any
     plant_info: dict
     warnings: list[str]
+    resolved: dict = field(default_factory=dict)
 
 
 def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str]):
-    from models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
-
     params = sc.model_params()
     info: dict[str, Any] = {"kind": kind}
     if kind == "fmu":
@@ -626,7 +626,6 @@ def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str])
             else:
                 path = Path(built)
         if kind == "fmu":
-            from cosim.fmu_plant import FMUInterfaceError, FMUPlant
             import hashlib
             try:
                 plant = FMUPlant(path, params_overrides=dict(sc.plant.params),
@@ -652,10 +651,6 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
     factory rejects, an FMU that does not fit the interface) is collected into one
     :class:`ScenarioError`. The caller closes ``prepared.plant``.
     """
-    from controllers.registry import make_controller
-    from cosim.master import MasterSettings, RegDReference
-    from cosim.signals import SignalError, load_regd, require_duration
-
     problems: list[str] = []
     notes: list[str] = []
     if plant_kind is not None and plant_kind not in ("fmu", "python"):
@@ -711,4 +706,4 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
     reference = RegDReference(signal, nominal_mw=sc.signal.nominal_mw, amplitude_mw=sc.signal.amplitude_mw,
                               y2_ref_mjps=sc.y2_ref_mjps(), start_offset_s=sc.signal.start_offset_s)
     return Prepared(plant=plant, controller=controller, reference=reference, settings=settings,
-                    plant_info=info, warnings=notes)
+                    plant_info=info, warnings=notes, resolved=resolve(sc))

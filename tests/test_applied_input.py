@@ -7,7 +7,8 @@ import casadi as ca
 
 from controllers.ltv_mpc import LTVMPC, from_settings
 from controllers.ltv_mpc.transform import inner_loop_symbols, outer_model, stage_average_law_function
-from cosim.master import run, score
+from cosim.master import run
+from cosim.runs import score
 from cosim.scenario import REPO, load_scenario, prepare
 from models.contract import ControllerContext
 from models.twosite.equations import outputs_function

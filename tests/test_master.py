@@ -12,11 +12,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cosim.master import (Checkpoint, ControllerError, MasterSettings, RegDReference, run,
-                          run_scenario, trajectory_columns)
+from cosim.master import Checkpoint, ControllerError, MasterSettings, run, trajectory_columns
 from cosim.recording import _EXACT_FLOATS, RunDirError, RunRecorder, load_run, resume_point
+from cosim.runs import run_scenario
 from cosim.scenario import REPO, load_scenario, prepare
-from cosim.signals import RegDSignal
+from cosim.signals import RegDReference, RegDSignal
 from models.contract import Decision, SolveStatus
 from models.twosite.equations import STATE_NAMES
 from models.twosite.plant import PythonPlant
@@ -414,7 +414,7 @@ def test_failure_between_plant_step_and_its_row_stores_no_wrong_resume_point(tmp
 
     class FailingRecorder(RunRecorder):
         def record(self, row):
-            if row[0] == 3:
+            if row["k"] == 3:
                 raise OSError("disk full")
             super().record(row)
 

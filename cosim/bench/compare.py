@@ -19,7 +19,7 @@ Printed and written as JSON:
 * **closed-loop quality** over t ≥ 0: y1 RMS error [MW], PJM composite score, y2 RMS deviation
   [MJ/s], and the pressure band violation (largest excursion [kPa], time outside [s]) against the
   scenario's band, or the promised 730–830 kPa where the controller enforces none
-  (:func:`cosim.master.score`);
+  (:func:`cosim.runs.score`);
 * the **targets** beside the numbers: proposed (direct) median ≤ 1 ms, proposed (cvxpy) median ≤ 3 ms,
   NMPC / proposed (direct) ≥ 10× at equal or better tracking (here: y1 RMS error at most 1 % above
   the NMPC's and a PJM composite at most 0.01 below it).
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.bench.controller import run_once
-from cosim.master import score
+from cosim.runs import score
 from cosim.scenario import REPO, load_scenario
 
 DEFAULT_SCENARIO = REPO / "scenarios" / "fig5.toml"

@@ -25,9 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from cosim.bench import stats
-from cosim.master import run, score
+from cosim.master import run
 from cosim.progress import ProgressBar
 from cosim.recording import RunRecorder
+from cosim.runs import score
 from cosim.scenario import REPO, load_scenario, prepare
 
 

@@ -14,9 +14,8 @@ import numpy as np
 
 from controllers.feedforward import FeedForward
 from cosim.bench import stats
-from cosim.master import RegDReference
 from cosim.scenario import REPO, load_scenario
-from cosim.signals import load_regd
+from cosim.signals import RegDReference, load_regd
 from models.twosite.plant import PythonPlant
 
 
