@@ -1,0 +1,257 @@
+"""State and disturbance estimation for the two-site plant from its measured signals.
+
+The estimator's model is the one symbolic model (``models.twosite.equations``) with the controller's
+parameters θ, augmented with disturbance states d that are *offsets of physical parameters*:
+θ_eff = θ + E·d, e.g. d = (ΔQ_L1 [MJ/s], ΔQ_L2 [MJ/s], Δk_e1, Δk_e2, Δλ). They follow random walks;
+the plant state follows RK4 at ``substep_s`` with the input held over Ts (the controller's
+prediction discretization). The readings are the physical signals of ``models.twosite.sensors``
+(powers [MW], speeds [Hz], valve and fuel [p.u.], pressures [kPa], steam velocity [m/s]) predicted
+with θ_eff, so every normalization uses the estimator's own model, never the plant's.
+
+Because the disturbances are parameter offsets, ``Estimate.params_vector`` (θ_eff) can be written
+straight into the controller's prediction model: the offset-free mechanism.
+
+Which disturbances can be estimated depends on the sensors: with the default instrument set the
+five above are detectable; a heat demand Q_L and a boiler gain k_h at the same site alias (only
+one of them per site), total power alone cannot separate the turbine gains, and the friction offset
+needs both p2 and the steam-flow meter. :meth:`TwoSiteEKF.check_observability` (run when the filter is
+built) applies the Hautus test to the augmented model linearized at the nominal equilibrium and
+sampling period and names what cannot be estimated.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import casadi as ca
+import numpy as np
+
+from models.twosite.equations import NX, STATE_NAMES, rhs_function, rk4_expr
+from models.twosite.equilibrium import equilibrium
+from models.twosite.params import TwoSiteParams, derived, numeric_names
+from models.twosite.sensors import SIGNAL_NAMES, UNITS, signal_expressions
+
+from .kalman import ExtendedKalmanFilter
+from .observability import hautus
+
+#: disturbance states that can be chosen: parameter name -> (unit, random-walk σ per Ts, prior σ).
+#: Defaults from the tuning that worked on this plant (``../shared/spec/estimation.md``).
+DISTURBANCE_CHOICES: dict[str, tuple[str, float, float]] = {
+    "Q_L1": ("MJ/s", 0.01, 0.5),
+    "Q_L2": ("MJ/s", 0.01, 0.5),
+    "k_h1": ("MJ/s", 0.01, 0.6),
+    "k_h2": ("MJ/s", 0.01, 0.6),
+    "k_e1": ("1", 0.003, 0.15),
+    "k_e2": ("1", 0.003, 0.06),
+    "lam": ("1", 5e-4, 0.005),
+}
+DEFAULT_DISTURBANCES = ("Q_L1", "Q_L2", "k_e1", "k_e2", "lam")
+#: the estimator's default readings (y1 and the derived heat flow / mean pressure add nothing)
+DEFAULT_SENSORS = ("pe1_mw", "pe2_mw", "f1_dev_hz", "f2_dev_hz", "valve1_pu", "valve2_pu",
+                   "fuel1_pu", "fuel2_pu", "p1_kpa", "p2_kpa", "steam_velocity_mps")
+#: measurement-noise σ the filter assumes per signal, in the signal's unit
+DEFAULT_NOISE_STD: dict[str, float] = {
+    "y1_mw": 0.01, "pe1_mw": 0.01, "pe2_mw": 0.01,
+    "f1_dev_hz": 1e-3, "f2_dev_hz": 1e-3,
+    "valve1_pu": 0.003, "valve2_pu": 0.003, "fuel1_pu": 0.003, "fuel2_pu": 0.003,
+    "p1_kpa": 0.2, "p2_kpa": 0.2, "pressure_kpa": 0.2,
+    "steam_velocity_mps": 0.075, "y2_mjps": 0.02,
+}
+#: process-noise σ per Ts on the normalized plant states (unmodelled dynamics)
+DEFAULT_STATE_STD = 1e-4
+
+
+class ObservabilityError(ValueError):
+    """The chosen disturbances cannot all be estimated from the chosen sensors."""
+
+
+@dataclass
+class Estimate:
+    """The estimator's answer at t_k.
+
+    ``x`` (13,) normalized states in the estimator's model; ``d`` disturbance name -> value (the
+    parameter offset, in the parameter's unit); ``params_vector`` (n_p,) θ + E·d;
+    ``sigma_pressure_kpa`` the standard deviation of the mean-pressure estimate [kPa];
+    ``info`` scalar diagnostics to record (x̂, d̂, covariance diagonal, innovations)."""
+
+    x: np.ndarray
+    d: dict[str, float] = field(default_factory=dict)
+    params_vector: np.ndarray | None = None
+    sigma_pressure_kpa: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class PerfectEstimator:
+    """The paper's full-state assumption: the plant's internal state, read directly.
+
+    Labelled as such in every record. It needs a plant that exposes its 13 normalized states
+    (normalized by the *plant's* parameters: with a mismatched model they are not the controller's
+    units), and it estimates no disturbance."""
+
+    name = "perfect"
+
+    def __init__(self, params: TwoSiteParams | None = None) -> None:
+        self.params = params if params is not None else TwoSiteParams()
+        self._p = np.asarray(self.params.vector(), dtype=float)
+
+    info_keys = ("estimator",)
+
+    def reset(self, measurement=None) -> None:
+        pass
+
+    def update(self, measurement, u_prev=None) -> Estimate:
+        x = getattr(measurement, "x", None)
+        if x is None:
+            raise ValueError("estimator 'perfect' needs the plant's internal state, and this plant "
+                             "exposes only measured signals: use estimator = \"ekf\"")
+        return Estimate(x=np.asarray(x, dtype=float), params_vector=self._p,
+                        info={"estimator": self.name})
+
+
+def _augmented_functions(disturbances: tuple[str, ...], sensors: tuple[str, ...], substep_s: float):
+    """(f_sub(xa, u, θ), h(xa, θ)) of the augmented model (CasADi SX functions)."""
+    names = numeric_names()
+    n_p, nd = len(names), len(disturbances)
+    E = np.zeros((n_p, nd))
+    for j, dn in enumerate(disturbances):
+        E[names.index(dn), j] = 1.0
+    xa = ca.SX.sym("xa", NX + nd)
+    u = ca.SX.sym("u", 2)
+    th = ca.SX.sym("th", n_p)
+    x, d = xa[:NX], xa[NX:]
+    p_eff = th + ca.mtimes(ca.DM(E), d) if nd else th
+    x_next = rk4_expr(rhs_function(), x, u, p_eff, substep_s)
+    f_sub = ca.Function("twosite_aug_rk4", [xa, u, th], [ca.vertcat(x_next, d)])
+    y_all = signal_expressions(x, p_eff)
+    idx = [SIGNAL_NAMES.index(s) for s in sensors]
+    h = ca.Function("twosite_aug_sensors", [xa, th], [ca.vertcat(*[y_all[i] for i in idx])])
+    return f_sub, h, E
+
+
+class TwoSiteEKF:
+    """EKF of the two-site plant, augmented with parameter-offset disturbances (module docstring).
+
+    ``params`` the estimator's model (the controller's); ``ts_s`` the sampling period;
+    ``disturbances`` names of :data:`DISTURBANCE_CHOICES`; ``sensors`` names of
+    ``models.twosite.sensors.SIGNAL_NAMES`` the filter reads; ``noise_std`` per-signal σ overrides
+    (the unit of the signal); ``process_std`` per-disturbance random-walk σ overrides (per Ts);
+    ``state_std`` process σ on the normalized states; ``substep_s`` the RK4 step; ``check``: run
+    :meth:`check_observability` now (raises :class:`ObservabilityError`).
+    """
+
+    name = "ekf"
+
+    def __init__(self, params: TwoSiteParams | None = None, ts_s: float = 2.0, *,
+                 disturbances=DEFAULT_DISTURBANCES, sensors=DEFAULT_SENSORS,
+                 noise_std: Mapping[str, float] | None = None,
+                 process_std: Mapping[str, float] | None = None,
+                 state_std: float = DEFAULT_STATE_STD, substep_s: float = 0.05,
+                 compiled: bool = True, check: bool = True) -> None:
+        self.params = params if params is not None else TwoSiteParams()
+        self.ts_s = float(ts_s)
+        self.disturbances = tuple(disturbances)
+        self.sensors = tuple(sensors)
+        bad = [f"disturbance {d!r} (choose from {', '.join(DISTURBANCE_CHOICES)})"
+               for d in self.disturbances if d not in DISTURBANCE_CHOICES]
+        bad += [f"sensor {s!r} (choose from {', '.join(SIGNAL_NAMES)})"
+                for s in self.sensors if s not in SIGNAL_NAMES]
+        if len(set(self.disturbances)) != len(self.disturbances):
+            bad.append("a disturbance is listed twice")
+        noise = dict(DEFAULT_NOISE_STD)
+        noise.update(noise_std or {})
+        rw = {k: v[1] for k, v in DISTURBANCE_CHOICES.items()}
+        rw.update(process_std or {})
+        bad += [f"noise_std.{k} = {v!r} must be a positive number"
+                for k, v in noise.items() if not (isinstance(v, (int, float)) and v > 0)]
+        if bad:
+            raise ValueError("estimator settings: " + "; ".join(bad))
+        n_sub = max(1, int(round(self.ts_s / float(substep_s))))
+        self.substep_s = self.ts_s / n_sub
+        f_sub, h, self.E = _augmented_functions(self.disturbances, self.sensors, self.substep_s)
+        nd = len(self.disturbances)
+        self.noise_std = np.array([noise[s] for s in self.sensors])
+        q = np.concatenate([np.full(NX, float(state_std)), [rw[d] for d in self.disturbances]])
+        self.prior_std = np.concatenate([np.full(NX, 1e-3), [DISTURBANCE_CHOICES[d][2]
+                                                            for d in self.disturbances]])
+        self._theta = np.asarray(self.params.vector(), dtype=float)
+        x0 = np.concatenate([equilibrium(P=self.params)[0], np.zeros(nd)])
+        self.kf = ExtendedKalmanFilter(f_sub, n_sub, h, self._theta, np.diag(q ** 2),
+                                       np.diag(self.noise_std ** 2), x0, np.diag(self.prior_std ** 2),
+                                       compiled=compiled, name=f"twosite_ekf_{n_sub}_{nd}_{len(self.sensors)}")
+        D = derived(self.params)
+        # mean pressure [kPa] = p_origin/1e3 + c·(x11 + x12)
+        self._c_mean = D.p_r / 1e3 / 2.0
+        self._i_p = (STATE_NAMES.index("p1"), STATE_NAMES.index("p2"))
+        self.names = list(STATE_NAMES) + [f"d_{d}" for d in self.disturbances]
+        self.info_keys = (["estimator", "est_sigma_pressure_kpa"]
+                          + [f"est_{n}" for n in self.names]
+                          + [f"est_var_{n}" for n in self.names]
+                          + [f"innov_{s}" for s in self.sensors])
+        self.detectability = None
+        if check:
+            self.check_observability()
+
+    def check_observability(self, u=None):
+        """Hautus test of the augmented model at the nominal equilibrium and Ts; raises
+        :class:`ObservabilityError` naming every disturbance (and state) that cannot be estimated."""
+        x_eq, u_eq = equilibrium(P=self.params)
+        xa = np.concatenate([x_eq, np.zeros(len(self.disturbances))])
+        _, A, C = self.kf.jacobians(xa, u_eq if u is None else u)
+        det = hautus(A, C / self.noise_std[:, None], self.names, scale=self.prior_std)
+        self.detectability = det
+        if not det.ok:
+            dist = [n[2:] for n in det.unobservable if n.startswith("d_")]
+            states = [n for n in det.unobservable if not n.startswith("d_")]
+            parts = []
+            if dist:
+                parts.append("these disturbances cannot be estimated: " + ", ".join(dist))
+            if states:
+                parts.append("these states take part in an unobservable mode: " + ", ".join(states))
+            raise ObservabilityError(
+                f"with the sensors {', '.join(self.sensors)} and the disturbances "
+                f"{', '.join(self.disturbances) or '(none)'}, " + "; ".join(parts)
+                + ". Add a sensor (each generator's power separates the turbine gains; p2 and the "
+                "steam-flow meter the pipe friction; the pressures the heat balance) or drop a "
+                "disturbance (a heat demand and a boiler gain at one site alias: keep one).")
+        return det
+
+    # ----------------------------------------------------------------- estimator protocol
+    def reset(self, measurement=None, x0=None) -> None:
+        """Prior: the model's nominal equilibrium (or ``x0``) and zero disturbances."""
+        x = equilibrium(P=self.params)[0] if x0 is None else np.asarray(x0, dtype=float)
+        self.kf.reset(np.concatenate([x, np.zeros(len(self.disturbances))]),
+                      np.diag(self.prior_std ** 2))
+
+    def readings(self, signals: Mapping[str, float]) -> np.ndarray:
+        """The filter's reading vector from a mapping signal name -> value (missing: NaN)."""
+        return np.array([float(signals.get(s, math.nan)) for s in self.sensors])
+
+    def update(self, measurement, u_prev) -> Estimate:
+        """Predict over the last step with ``u_prev`` (the input applied over it) and correct with
+        ``measurement.signals`` (physical units)."""
+        ks = self.kf.step(np.asarray(u_prev, dtype=float), self.readings(measurement.signals))
+        return self._estimate(ks)
+
+    def _estimate(self, ks) -> Estimate:
+        xa = ks.x
+        nd = len(self.disturbances)
+        d = {n: float(v) for n, v in zip(self.disturbances, xa[NX:])}
+        p = self._theta + self.E @ xa[NX:] if nd else self._theta.copy()
+        i, j = self._i_p
+        P = self.kf.P
+        var_mean = P[i, i] + P[j, j] + 2 * P[i, j]
+        sigma = self._c_mean * math.sqrt(max(var_mean, 0.0))
+        info: dict[str, Any] = {"estimator": self.name, "est_sigma_pressure_kpa": sigma}
+        for n, v in zip(self.names, xa):
+            info["est_" + n] = float(v)
+        for n, v in zip(self.names, ks.P_diag):
+            info["est_var_" + n] = float(v)
+        for s, v in zip(self.sensors, ks.innovation):
+            info["innov_" + s] = float(v)
+        return Estimate(x=xa[:NX].copy(), d=d, params_vector=p, sigma_pressure_kpa=sigma, info=info)
+
+
+def sensor_units(sensors=DEFAULT_SENSORS) -> dict[str, str]:
+    """Unit of each named signal."""
+    return {s: UNITS[s] for s in sensors}

@@ -1,0 +1,88 @@
+"""What a real two-site plant measures, in physical units, as functions of the model's state.
+
+The instrument set of a real site (``MEASURED_SIGNALS``): the power into the grid and each
+generator's electrical power, each generator's speed (as a frequency deviation), each gas
+turbine's valve position and fuel flow, both site pressures, the pipe's steam velocity, plus the
+derived heat flow and mean pressure the operator also reads. Not measured: the fuel signals after the
+compressor-discharge lag (x3, x6) and the rotor angles (δ1, δ2).
+
+:func:`measured_signals_function` is ``(x[13], p[n_p]) -> y[n_s]`` in that order: a plant evaluates
+it with its *own* (true) parameters to produce readings; an estimator evaluates it with its model's
+parameters to predict them. The applied inputs ``u1``, ``u2`` are measured too, but they are the
+plant's inputs, not a function of the state.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+
+from .equations import symbolic_model
+from .params import Derived, numeric_names
+
+
+@dataclass(frozen=True)
+class Signal:
+    """One measured signal: ``name`` (the key everywhere), ``unit``, ``description``."""
+
+    name: str
+    unit: str
+    description: str
+
+
+#: the default instrument set, in the order of :func:`measured_signals_function`'s output
+MEASURED_SIGNALS: tuple[Signal, ...] = (
+    Signal("y1_mw", "MW", "active power into the infinite bus"),
+    Signal("y2_mjps", "MJ/s", "heat transfer rate site 1 -> site 2 through the pipe"),
+    Signal("pressure_kpa", "kPa", "mean steam pressure (p1 + p2)/2"),
+    Signal("pe1_mw", "MW", "generator 1 electrical power"),
+    Signal("pe2_mw", "MW", "generator 2 electrical power"),
+    Signal("f1_dev_hz", "Hz", "generator 1 speed deviation as a frequency, d(delta1)/dt / 2pi"),
+    Signal("f2_dev_hz", "Hz", "generator 2 speed deviation as a frequency, d(delta2)/dt / 2pi"),
+    Signal("valve1_pu", "1", "GT1 valve position (positioner output)"),
+    Signal("valve2_pu", "1", "GT2 valve position (positioner output)"),
+    Signal("fuel1_pu", "1", "GT1 fuel flow out of the fuel system"),
+    Signal("fuel2_pu", "1", "GT2 fuel flow out of the fuel system"),
+    Signal("p1_kpa", "kPa", "steam pressure at site 1"),
+    Signal("p2_kpa", "kPa", "steam pressure at site 2"),
+    Signal("steam_velocity_mps", "m/s", "steam velocity in the pipe"),
+)
+SIGNAL_NAMES = tuple(s.name for s in MEASURED_SIGNALS)
+#: the applied inputs, measured as well (read back from the actuators)
+INPUT_SIGNALS = (Signal("u1", "1", "GT1 fuel reference applied over the last step"),
+                 Signal("u2", "1", "GT2 fuel reference applied over the last step"))
+UNITS = {s.name: s.unit for s in MEASURED_SIGNALS + INPUT_SIGNALS}
+
+
+def signal_expressions(x, p) -> ca.SX:
+    """The measured signals (n_s,) as CasADi expressions of state ``x`` (13) and parameters ``p``."""
+    P = {n: p[i] for i, n in enumerate(numeric_names())}
+    D = Derived(P)
+    d1, d2 = x[6], x[8]
+    pe10 = P["E1"] * P["E0"] * P["B10"] * ca.sin(d1)
+    pe20 = P["E2"] * P["E0"] * P["B20"] * ca.sin(d2)
+    pe12 = P["E1"] * P["E2"] * P["B12"] * ca.sin(d1 - d2)
+    mw = P["P_base"] / 1e6
+    kpa = lambda ps: (D.p_origin + D.p_r * ps) / 1e3  # noqa: E731
+    return ca.vertcat(
+        (pe10 + pe20) * mw,
+        D.k_Q * x[12] * D.q_unit_mjps,
+        kpa((x[10] + x[11]) / 2),
+        (pe10 + pe12) * mw,
+        (pe20 - pe12) * mw,
+        x[7] / (2 * math.pi * P["t_e1"]),
+        x[9] / (2 * math.pi * P["t_e2"]),
+        x[0], x[3], x[1], x[4],
+        kpa(x[10]), kpa(x[11]),
+        D.w_r * x[12],
+    )
+
+
+@functools.lru_cache(maxsize=None)
+def measured_signals_function() -> ca.Function:
+    """``twosite_sensors(x[13], p[n_p]) -> y[n_s]`` (order :data:`SIGNAL_NAMES`)."""
+    m = symbolic_model()
+    return ca.Function("twosite_sensors", [m.x, m.p], [signal_expressions(m.x, m.p)],
+                       ["x", "p"], ["y"])

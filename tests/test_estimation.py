@@ -1,0 +1,99 @@
+"""The estimator core: EKF against the DARE oracle, observability check, convergence on the plant."""
+import casadi as ca
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from controllers.estimation import ExtendedKalmanFilter, ObservabilityError, PerfectEstimator, TwoSiteEKF
+from controllers.estimation.twosite import DEFAULT_SENSORS
+from models.twosite.equations import STATE_NAMES
+from models.twosite.equilibrium import equilibrium
+from models.twosite.params import TwoSiteParams
+from models.twosite.plant import PythonPlant
+from models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
+
+
+class _M:
+    def __init__(self, signals, x=None):
+        self.signals, self.x = signals, x
+
+
+def test_ekf_on_a_linear_plant_is_the_steady_state_kalman_filter_of_the_dare():
+    rng = np.random.default_rng(3)
+    n, m, nu = 4, 2, 1
+    A = np.array([[0.9, 0.2, 0.0, 0.0], [0.0, 0.8, 0.1, 0.0], [0.0, 0.0, 0.7, 0.3], [0.1, 0.0, 0.0, 0.95]])
+    B = rng.normal(size=(n, nu))
+    C = rng.normal(size=(m, n))
+    Q = np.diag([0.01, 0.02, 0.015, 0.03])
+    R = np.diag([0.1, 0.2])
+    x, u, th = ca.SX.sym("x", n), ca.SX.sym("u", nu), ca.SX.sym("th", 1)
+    f = ca.Function("lin_f", [x, u, th], [ca.mtimes(ca.DM(A), x) + ca.mtimes(ca.DM(B), u)])
+    h = ca.Function("lin_h", [x, th], [ca.mtimes(ca.DM(C), x)])
+    kf = ExtendedKalmanFilter(f, 1, h, [0.0], Q, R, np.zeros(n), np.eye(n), compiled=False)
+    P_pred = solve_discrete_are(A.T, C.T, Q, R)              # a-priori steady-state covariance
+    K = P_pred @ C.T @ np.linalg.inv(C @ P_pred @ C.T + R)
+    xt = rng.normal(size=n)
+    x_ss = None
+    for k in range(400):
+        uk = rng.normal(size=nu)
+        y = C @ xt + rng.multivariate_normal(np.zeros(m), R)
+        kf.step(uk_prev if k else uk, y)
+        if k == 300:                          # from here the steady-state filter runs beside it
+            x_ss = kf.x.copy()
+        elif k > 300:
+            xp = A @ x_ss + B @ uk_prev
+            x_ss = xp + K @ (y - C @ xp)
+            assert np.allclose(kf.x, x_ss, atol=1e-10)
+        uk_prev = uk
+        xt = A @ xt + B @ uk + rng.multivariate_normal(np.zeros(n), Q)
+    P_post = (np.eye(n) - K @ C) @ P_pred
+    assert np.allclose(kf.P, P_post, atol=1e-10)
+
+
+def test_observability_check_names_what_cannot_be_estimated():
+    no_pressure = tuple(s for s in DEFAULT_SENSORS if s not in ("p1_kpa", "p2_kpa"))
+    with pytest.raises(ObservabilityError) as e:
+        TwoSiteEKF(sensors=no_pressure, compiled=False)
+    msg = str(e.value)
+    assert "cannot be estimated: Q_L1, Q_L2, lam" in msg and "p1, p2" in msg
+    with pytest.raises(ObservabilityError, match="cannot be estimated: Q_L2, k_h2;?"):
+        TwoSiteEKF(disturbances=("Q_L2", "k_h2"), compiled=False)
+    total_only = ("y1_mw",) + tuple(s for s in DEFAULT_SENSORS if s not in ("pe1_mw", "pe2_mw"))
+    with pytest.raises(ObservabilityError, match="cannot be estimated: k_e1, k_e2"):
+        TwoSiteEKF(sensors=total_only, compiled=False)
+    no_flow = tuple(s for s in DEFAULT_SENSORS if s != "steam_velocity_mps")
+    with pytest.raises(ObservabilityError, match="lam"):
+        TwoSiteEKF(sensors=no_flow, compiled=False)
+    # the default instrument set estimates the default disturbances, and a k_h per site instead of Q_L
+    assert TwoSiteEKF(compiled=False).detectability.ok
+    assert TwoSiteEKF(disturbances=("k_h1", "Q_L2", "k_e1", "k_e2", "lam"), compiled=False).detectability.ok
+
+
+def test_noise_free_estimate_converges_to_the_true_state_and_disturbances():
+    truth = TwoSiteParams(Q_L2=5.5, k_e1=1.65, lam=0.018)
+    plant = PythonPlant(truth)
+    plant.reset(None, 0.0)
+    est = TwoSiteEKF()
+    est.reset()
+    sens = measured_signals_function()
+    u0 = equilibrium(y1_pu=1.05, P=truth)[1]
+    u_prev = u0
+    for k in range(150):
+        x_true = plant.x
+        e = est.update(_M(dict(zip(SIGNAL_NAMES, np.asarray(sens(x_true, truth.vector())).ravel()))), u_prev)
+        u_prev = u0 if k < 60 else u0 * 1.02        # a step mid-way: the estimate follows the transient
+        plant.step(u_prev, 2.0)
+    assert np.max(np.abs(e.x - x_true)) < 1e-6, dict(zip(STATE_NAMES, e.x - x_true))
+    assert e.d["Q_L2"] == pytest.approx(0.5, abs=1e-5)
+    assert e.d["k_e1"] == pytest.approx(0.15, abs=1e-6)
+    assert e.d["lam"] == pytest.approx(0.002, abs=1e-6)
+    assert abs(e.d["Q_L1"]) < 1e-5 and abs(e.d["k_e2"]) < 1e-6
+    assert 0 < e.sigma_pressure_kpa < 0.2
+    assert len(e.info) == len(est.info_keys) and set(e.info) == set(est.info_keys)
+
+
+def test_perfect_estimator_reads_the_internal_state_and_says_what_it_needs():
+    x = equilibrium()[0]
+    assert np.array_equal(PerfectEstimator().update(_M({}, x)).x, x)
+    with pytest.raises(ValueError, match="exposes only measured signals"):
+        PerfectEstimator().update(_M({}, None))
