@@ -66,12 +66,12 @@ from models.twosite.equilibrium import steady_output_map
 from models.twosite.params import TwoSiteParams, derived
 from models.twosite.structure import structure
 
-# the tracking cost (terminal weight, reference construction, default weights) is the proposed
-# controller's; importing it keeps "the same cost" true by construction
+# the tracking cost (reference construction, default weights, terminal weight) is the proposed
+# controller's, from the shared tracking module; the cost is built from the same terms
 from controllers.cache import build_shared
-from controllers.ltv_mpc.controller import DEFAULT_Q_Z, DEFAULT_R, reference_trajectory
-from controllers.ltv_mpc.problem import default_penalty_per_kpa
-from controllers.ltv_mpc.transform import dare, outer_model
+from controllers.terms import NLPVariables, Term, make_term
+from controllers.tracking import (DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa,  # noqa: F401
+                                  reference_trajectory, terminal_weight)
 
 NZ = 9
 #: the Figs. 4–5 weights (authors' script): on z = ξ, and R on v
@@ -93,14 +93,6 @@ _STATUS_OK = {"Solve_Succeeded": SolveStatus.OK,
 # --------------------------------------------------------------------------------------------------
 # The cost data are the proposed controller's, by construction
 # --------------------------------------------------------------------------------------------------
-
-def terminal_weight(q_diag, r_diag, ts_s: float = 2.0) -> np.ndarray:
-    """Terminal weight P_z (9,9) of the proposed controller: the DARE solution for the ZOH of its
-    inner closed loop (:func:`controllers.ltv_mpc.transform.outer_model`, poles (s+5)⁵ and (s+1)⁴),
-    so that both controllers minimize one cost. ``q_diag`` (9,), ``r_diag`` (2,), Ts in s."""
-    om = outer_model(ts_s)
-    return dare(om.F, om.G, np.diag(q_diag), np.diag(r_diag))
-
 
 def rk4_amplification(params: TwoSiteParams, step_s: float) -> float:
     """max |R(hλ)| over the eigenvalues λ of ∂f/∂x at the nominal equilibrium, R(z) = Σ_{k≤4} z^k/k!.
@@ -245,7 +237,10 @@ class NMPC:
     """Multiple-shooting NMPC on the two-site plant (module docstring for the formulation).
 
     ``params`` the prediction model's :class:`TwoSiteParams`; ``ts_s`` the sampling period [s];
-    ``constraints`` the input box and optional pressure band [kPa]; ``base_mw`` the power base [MW] (default: the model's P_base).
+    ``constraints`` the input box and optional pressure band [kPa]; ``base_mw`` the power base [MW] (default: the model's P_base);
+    ``terms`` user terms (:class:`controllers.terms.Term` with an NLP builder, e.g.
+    ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), added after the built-in ``tracking``,
+    ``terminal`` and ``input`` terms (the same terms as the proposed controller's cost).
     The heat-flow reference comes from the preview. Call :meth:`reset` (or :meth:`set_state`) before
     :meth:`decide`; the NLP is built (and compiled, if selected) there, once.
     """
@@ -255,6 +250,7 @@ class NMPC:
     ts_s: float = 2.0
     constraints: Constraints = Constraints()
     base_mw: float | None = None
+    terms: tuple = ()
     name: str = "nmpc"
     preview_length: int = field(init=False, default=0)   # horizon + 1, set in __post_init__
     #: the Decision.info keys, in the order the master records them
@@ -268,6 +264,17 @@ class NMPC:
                              f"step of {h:g} s, unstable for the plant's fastest modes (|R(hλ)| = "
                              f"{amp:.3g} > 1); use a larger n_substeps")
         self.P = terminal_weight(self.settings.Q_z, self.settings.R, self.ts_s)
+        #: the cost as terms: the built-in tracking, terminal and input terms, then the user's
+        self.cost_terms: list[Term] = [make_term("tracking", {"Q_z": self.settings.Q_z}),
+                                       make_term("terminal", {"P_z": self.P}),
+                                       make_term("input", {"R": self.settings.R})] + list(self.terms)
+        names = [t.name for t in self.cost_terms]
+        bad = [t.name for t in self.cost_terms if t.nlp is None]
+        if bad:
+            raise ValueError(f"invalid nmpc settings: term(s) {', '.join(bad)} have no meaning for the "
+                             "NMPC (no NLP builder)")
+        if len(set(names)) != len(names):
+            raise ValueError(f"invalid nmpc settings: term names must be unique, got {names}")
         self._r = structure().normal_form.relative_degree
         if self.base_mw is None:
             self.base_mw = self.params.base_mw
@@ -322,27 +329,46 @@ class NMPC:
         x0 = ca.SX.sym("x0", NX)
         zd = ca.SX.sym("zd", N * NZ)
         vd = ca.SX.sym("vd", N * NU)
-        Lq = np.sqrt(np.asarray(st.Q_z))
-        Lr = np.sqrt(np.asarray(st.R))
         M, c = ca.DM(self._M_s), ca.DM(self._c_s)
 
-        w, g, J = [], [], 0
+        w, g = [], []
         xl = x0
+        X, U, XI, VE, Y1, Y2, PK, SIG = [], [], [], [], [], [], [], []
         for l in range(N):
             ul = ca.SX.sym(f"u{l}", NU)
             xn = ca.SX.sym(f"x{l + 1}", NX)
             w += [ul, xn]
             g.append(xn - self.F(xl, ul))
-            J += ca.sumsqr(Lr * (ca.mtimes(M, ul) + c - vd[l * NU:(l + 1) * NU]))
-            e = xi_fun(xn, p)[0] - zd[l * NZ:(l + 1) * NZ]
-            J += ca.sumsqr(Lq * e) if l < N - 1 else ca.bilin(ca.DM(self.P), e, e)
+            y = y_fun(xn, p)[1]
+            X.append(xn)
+            U.append(ul)
+            XI.append(xi_fun(xn, p)[0])
+            VE.append(ca.mtimes(M, ul) + c)
+            Y1.append(y[0])
+            Y2.append(y[1])
+            PK.append(y[2])
             if self.band is not None:
                 sig = ca.SX.sym(f"sigma{l + 1}")
                 w.append(sig)
-                pk = y_fun(xn, p)[1][2]
-                g += [pk + sig, pk - sig]   # ≥ p_lo and ≤ p_hi
-                J += self.settings.rho * sig
+                g += [y[2] + sig, y[2] - sig]   # ≥ p_lo and ≤ p_hi
+                SIG.append(sig)
             xl = xn
+        m = NLPVariables(x0=x0, x=X, u=U, xi=XI, v_equiv=VE, y1_mw=Y1, y2_mjps=Y2, pressure_kpa=PK,
+                         zd=[None] + [zd[l * NZ:(l + 1) * NZ] for l in range(N)],
+                         vd=[vd[l * NU:(l + 1) * NU] for l in range(N)], n_stages=N, ts_s=self.ts_s)
+        J = 0
+        extra_g, self._extra_lbg, self._extra_ubg = [], [], []
+        for t in self.cost_terms:
+            parts = t.nlp(m)
+            if parts.cost is not None:
+                J = J + parts.cost
+            for expr, lo, hi in parts.constraints:
+                extra_g.append(expr)
+                self._extra_lbg.append(float(lo))
+                self._extra_ubg.append(float(hi))
+        if SIG:   # the soft band's exact L1 penalty (its slacks are NLP variables)
+            J = J + self.settings.rho * sum(SIG)
+        g += extra_g
         nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(x0, zd, vd), "f": J, "g": ca.vertcat(*g)}
 
         ipopt = {"hessian_approximation": "exact", "print_level": 0, "sb": "yes",
@@ -377,7 +403,8 @@ class NMPC:
             lo, hi = self.band
             lbg_b = np.concatenate([lbg_b, [lo, -np.inf]])
             ubg_b = np.concatenate([ubg_b, [np.inf, hi]])
-        return (np.tile(lbw, N), np.tile(ubw, N), np.tile(lbg_b, N), np.tile(ubg_b, N))
+        return (np.tile(lbw, N), np.tile(ubw, N), np.concatenate([np.tile(lbg_b, N), self._extra_lbg]),
+                np.concatenate([np.tile(ubg_b, N), self._extra_ubg]))
 
     def _cold_guess(self, x0: np.ndarray, vd: np.ndarray) -> np.ndarray:
         """Inputs whose quasi-steady outputs are v_d (clipped to the box), states simulated from x0."""
@@ -404,8 +431,10 @@ class NMPC:
         last = np.concatenate([u_last, x_new, self._sigma_guess(x_new)])
         ws = np.vstack([w[1:], last]).ravel()
         lx = plan.lam_x.reshape(-1, bw)
-        lg = plan.lam_g.reshape(-1, bg)
-        return _Plan(ws, np.vstack([lx[1:], lx[-1:]]).ravel(), np.vstack([lg[1:], lg[-1:]]).ravel())
+        n_stage_g = self.settings.horizon * bg
+        lg = plan.lam_g[:n_stage_g].reshape(-1, bg)   # then the terms' rows, kept as they are
+        return _Plan(ws, np.vstack([lx[1:], lx[-1:]]).ravel(),
+                     np.concatenate([np.vstack([lg[1:], lg[-1:]]).ravel(), plan.lam_g[n_stage_g:]]))
 
     # ---- Controller protocol -----------------------------------------------------------------
     def reset(self, measurement: Measurement) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from controllers.feedforward import FeedForward
-from controllers.ltv_mpc.transform import outer_model
+from controllers.tracking import outer_model
 from controllers.nmpc import (FIG5_Q_DIAG, NMPC, from_settings, reference_trajectory,
                               terminal_weight)
 from models.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus

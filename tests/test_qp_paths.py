@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from controllers.ltv_mpc import LTVMPC, from_settings
-from controllers.ltv_mpc.problem import QPDataLengthError
+from controllers.ltv_mpc.backends import QPDataLengthError
 from cosim.master import run
 from cosim.scenario import REPO, load_scenario, prepare
 from models.contract import ControllerContext, Measurement, Preview, SolveStatus
@@ -152,7 +152,7 @@ def test_direct_path_detects_a_length_mismatch_before_updating(solved_direct, mo
     """One entry too few (or too many) in any vector handed to OSQP is refused before OSQP sees it
     (OSQP 1.x would keep its old data and report "solved"), and the instance stays usable."""
     c, x = solved_direct
-    qp = c.qp
+    qp = c.qp.backend
     solver = qp._osqp
     right = qp._data_now
 
@@ -171,7 +171,7 @@ def test_direct_path_detects_a_length_mismatch_before_updating(solved_direct, mo
 
 def test_length_check_also_guards_the_first_setup(monkeypatch):
     c = LTVMPC(pressure_band_kpa=None)
-    qp = c.qp
+    qp = c.qp.backend
     right = qp._data_now
     monkeypatch.setattr(qp, "_data_now", lambda: (lambda q, A, l, u: (q, A[:-3], l, u))(*right()))
     x = equilibrium()[0]

@@ -1,8 +1,10 @@
 """The proposed controller: feedback linearization + successive linearization + CVXPY LTV-MPC.
 
-Modules: :mod:`.transform` (Φ, inner loop, F, G, DARE), :mod:`.linearize` (nominal and sensitivities,
-one compiled CasADi function), :mod:`.problem` (the QP, built once, DPP, OSQP), :mod:`.controller`
-(the step), :mod:`.extensions` (formulation experiments).
+Modules: :mod:`.transform` (Φ, inner loop; F, G and the DARE from :mod:`controllers.tracking`),
+:mod:`.linearize` (nominal and sensitivities, one compiled CasADi function), :mod:`.problem` (the QP:
+the prediction model plus named terms, :mod:`controllers.terms`, built once, DPP), :mod:`.datamap`
+(the QP data as an affine map of the Parameters), :mod:`.backends` (solving paths), :mod:`.verify`
+(plan verification), :mod:`.controller` (the step), :mod:`.extensions` (formulation experiments).
 
 Scenario factory :func:`from_settings` (registry name ``ltv_mpc``). Settings (all optional):
 
@@ -133,7 +135,7 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
         if key in settings:
             kw[key] = float(settings[key])
     return LTVMPC(ctx.params, ts_s=ctx.ts_s, pressure_band_kpa=band, replication=rep,
-                  extra_constraints=extra, osqp=settings.get("osqp"),
+                  terms=extra, osqp=settings.get("osqp"),
                   compiled=settings.get("compiled", True), base_mw=ctx.base_mw,
                   qp_path=settings.get("qp_path", "direct"),
                   applied_input=settings.get("applied_input", "sampled"), **kw)

@@ -13,11 +13,9 @@ Each decision at t_k:
 """
 from __future__ import annotations
 
-import functools
 import gc
 import time
 from dataclasses import dataclass
-from math import comb
 
 import numpy as np
 
@@ -25,45 +23,14 @@ from models.contract import Decision, Measurement, Preview, SolveStatus
 from models.twosite.equilibrium import equilibrium, input_limit_halfplanes
 from models.twosite.params import TwoSiteParams, derived
 
+from controllers.tracking import (DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa,  # noqa: F401
+                                  reference_trajectory)
+
 from .linearize import DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
-from .problem import MPCProblem, QPSettings, StageData, Units, default_penalty_per_kpa
+from .problem import MPCProblem, QPSettings, StageData, Units
 from .transform import (APPLIED_INPUTS, DEFAULT_POLES_E, DEFAULT_POLES_H, NV, NZ, dare,
                         inner_law_function, stage_average_law_function,
                         outer_model)
-
-#: the Fig. 6 weights of the paper (Eq. (19)); the default when none are given
-DEFAULT_Q_Z = (10.0, 1.0, 1.0, 1.0, 1.0, 10.0, 1.0, 1.0, 1.0)
-DEFAULT_R = (0.01, 0.01)
-
-
-@functools.lru_cache(maxsize=None)
-def _difference_operator(n_stages: int, ts_s: float, r: int, n: int) -> np.ndarray:
-    """D (N+1, r, n) with (D @ s)[i, k] = Δᵏs_i / Tsᵏ (so the reference costs one product)."""
-    D = np.zeros((n_stages + 1, r, n))
-    for i in range(n_stages + 1):
-        for k in range(r):
-            for j in range(k + 1):
-                D[i, k, i + j] = (-1) ** (k - j) * comb(k, j) / ts_s ** k
-    return D
-
-
-def reference_trajectory(y1_pu: np.ndarray, y2: np.ndarray, n_stages: int, ts_s: float,
-                         r: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """(z_d (N+1, 9), v_d (N, 2)) from reference previews (spec step 5).
-
-    ``y1_pu`` and ``y2`` are the preview samples (now, now + Ts, …) in the QP's units; both are padded
-    with their last sample to 2N+1 (at least N + r₁) samples, i.e. the reference is held past the
-    preview. z_d,i = (s_i, Δ¹s_i/Ts, …, Δ^{r₁−1}s_i/Ts^{r₁−1}, y2_i, Δ¹y2_i/Ts, …) — the y2 differences
-    vanish for the constant set-point of the paper; v_d,i = (s_i, y2_i).
-    """
-    n = max(2 * n_stages + 1, n_stages + max(r))
-    y1_pu, y2 = np.asarray(y1_pu, float), np.asarray(y2, float)
-    s = np.concatenate([y1_pu[:n], np.full(max(0, n - len(y1_pu)), y1_pu[-1])])
-    q = np.concatenate([y2[:n], np.full(max(0, n - len(y2)), y2[-1])])
-    zd = np.concatenate([_difference_operator(n_stages, ts_s, r[0], n) @ s,
-                         _difference_operator(n_stages, ts_s, r[1], n) @ q], axis=1)
-    vd = np.column_stack([s[:n_stages], q[:n_stages]])
-    return zd, vd
 
 
 @dataclass(frozen=True)
@@ -114,8 +81,11 @@ class LTVMPC:
     z = ξ and v; ``poles_e`` (5), ``poles_h`` (4) inner-loop poles [1/s]; ``pressure_band_kpa`` (lo, hi)
     or None; ``backoff_kpa`` tightens the band on the prediction (a margin for the plant's ZOH input);
     ``penalty_per_kpa`` ρ of the soft band (default 10·max diag Q_z per kPa); ``u_min``, ``u_max``;
-    ``replication`` (:class:`ReplicationOptions`); ``extra_cost``, ``extra_constraints`` (hooks, see
-    :mod:`controllers.ltv_mpc.problem`); ``substep_s`` the prediction's RK4 step;
+    ``replication`` (:class:`ReplicationOptions`); ``extra_cost``, ``extra_constraints`` (hook
+    callables or :class:`~controllers.terms.Term` objects) and ``terms`` (user terms, e.g.
+    ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), see :mod:`controllers.terms` and
+    :mod:`controllers.ltv_mpc.problem`; ``parametric_limits`` makes the input-limit half-planes
+    Parameters (``qp.set_parameter("input_limits.coef"/".rhs", …)`` per step); ``substep_s`` the prediction's RK4 step;
     ``det_min`` the regularity threshold on |det A| (default 1 % of its value at the nominal point);
     ``qp_path`` how the QP is solved, ``"direct"`` (OSQP driven directly on CVXPY's tabulated data
     map, the default) or ``"cvxpy"`` (``problem.solve``), see :mod:`controllers.ltv_mpc.problem`;
@@ -136,7 +106,7 @@ class LTVMPC:
                  extra_constraints=(), substep_s: float = DEFAULT_SUBSTEP_S,
                  det_min: float | None = None, osqp: dict | None = None, compiled: bool = True,
                  base_mw: float | None = None, qp_path: str = "direct",
-                 applied_input: str = "sampled") -> None:
+                 applied_input: str = "sampled", terms=(), parametric_limits: bool = False) -> None:
         self.params = params if params is not None else TwoSiteParams()
         self.ts_s, self.N = float(ts_s), int(horizon)
         if self.N < 1:
@@ -175,7 +145,7 @@ class LTVMPC:
                         penalty_per_kpa=self.penalty_per_kpa,
                         authors_input_weight_sign=replication.input_weight_sign,
                         extra_cost=tuple(extra_cost), extra_constraints=tuple(extra_constraints),
-                        qp_path=qp_path)
+                        terms=tuple(terms), parametric_limits=parametric_limits, qp_path=qp_path)
         if osqp:
             qs.osqp.update(osqp)
         self.qp = MPCProblem(self.N, self.ts_s, self.outer.F, self.outer.G, self.units, qs)

@@ -21,84 +21,12 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
 from models.twosite.equations import symbolic_model
 from models.twosite.structure import INTERNAL_STATE_SPEC, structure
 
-NZ, NW, NV = 9, 4, 2
-#: default inner-loop poles [1/s]: (s+5)⁵ for ξ_e and (s+1)⁴ for ξ_h (the authors' choice)
-DEFAULT_POLES_E = (-5.0,) * 5
-DEFAULT_POLES_H = (-1.0,) * 4
-
-
-def char_poly_gains(poles) -> np.ndarray:
-    """Coefficients (c₀, …, c_{r−1}) of Π(s − pᵢ) = sʳ + c_{r−1}sʳ⁻¹ + … + c₀ (shape (r,)).
-
-    Complex poles must come in conjugate pairs (the coefficients must be real).
-    """
-    coeffs = np.poly(np.asarray(poles, dtype=complex))  # leading 1 first
-    if np.max(np.abs(coeffs.imag)) > 1e-9 * max(1.0, np.max(np.abs(coeffs.real))):
-        raise ValueError(f"poles {poles!r} are not closed under conjugation")
-    return coeffs.real[1:][::-1].copy()
-
-
-def companion(gains: np.ndarray) -> np.ndarray:
-    """Companion matrix (r, r) of the chain ξ̇_j = ξ_{j+1}, ξ̇_r = −Σ c_j ξ_{j+1}."""
-    r = len(gains)
-    A = np.zeros((r, r))
-    A[:-1, 1:] = np.eye(r - 1)
-    A[-1, :] = -np.asarray(gains)
-    return A
-
-
-def zoh(A: np.ndarray, B: np.ndarray, ts_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """(F, G) = (e^{A Ts}, ∫₀^Ts e^{Aτ}B dτ) from exp([[A, B], [0, 0]]·Ts) (paper Eq. (7)–(8))."""
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = A, B
-    E = scipy.linalg.expm(M * ts_s)
-    return E[:n, :n], E[:n, n:]
-
-
-def dare(F, G, Q, R) -> np.ndarray:
-    """P_z solving P = FᵀPF − FᵀPG(R + GᵀPG)⁻¹GᵀPF + Q (the terminal weight of paper Eq. (9))."""
-    P = scipy.linalg.solve_discrete_are(F, G, Q, R)
-    return 0.5 * (P + P.T)
-
-
-@dataclass(frozen=True)
-class OuterModel:
-    """The linear outer model of the closed inner loop.
-
-    ``gains`` (9,) = (c_e (5), c_h (4)); ``A_z`` (9, 9), ``B_z`` (9, 2) continuous;
-    ``F`` (9, 9), ``G`` (9, 2) its ZOH discretization at ``ts_s``; ``r`` the relative degrees.
-    """
-
-    gains: np.ndarray
-    A_z: np.ndarray
-    B_z: np.ndarray
-    F: np.ndarray
-    G: np.ndarray
-    ts_s: float
-    r: tuple[int, int]
-
-
-def outer_model(ts_s: float, poles_e=DEFAULT_POLES_E, poles_h=DEFAULT_POLES_H) -> OuterModel:
-    """A_z, B_z (paper Eq. (5a,b) closed by the inner loop) and their ZOH (F, G) at ``ts_s`` [s]."""
-    r = structure().normal_form.relative_degree
-    if len(poles_e) != r[0] or len(poles_h) != r[1]:
-        raise ValueError(f"need {r[0]} poles for y1 and {r[1]} for y2 (the relative degrees), "
-                         f"got {len(poles_e)} and {len(poles_h)}")
-    if any(np.real(p) >= 0 for p in (*poles_e, *poles_h)):
-        raise ValueError("inner-loop poles must have negative real parts")
-    ce, ch = char_poly_gains(poles_e), char_poly_gains(poles_h)
-    A_z = scipy.linalg.block_diag(companion(ce), companion(ch))
-    E = np.zeros((NZ, NV))
-    E[0, 0], E[r[0], 1] = 1.0, 1.0
-    B_z = -A_z @ E
-    F, G = zoh(A_z, B_z, ts_s)
-    return OuterModel(np.concatenate([ce, ch]), A_z, B_z, F, G, float(ts_s), tuple(r))
+from ..tracking import (DEFAULT_POLES_E, DEFAULT_POLES_H, NV, NW, NZ, OuterModel,  # noqa: F401
+                        char_poly_gains, companion, dare, outer_model, zoh)
 
 
 def selection_matrix() -> np.ndarray:
