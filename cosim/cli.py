@@ -7,6 +7,8 @@
     cosim report RUN_DIR [RUN_DIR …] [--out DIR] [--no-figures]
     cosim fmu build [--force] [--output PATH]
     cosim fmu info PATH
+    cosim sweep STUDY.toml [--workers N | --scheduler ADDRESS] [--out DIR] [--set KEY=VALUE …]
+                [--retry-failed] [--check] [--quiet]
     cosim bench NAME [ARGS …]
 
 ``cosim run`` without a scenario runs ``scenarios/fig6.toml`` (the paper's main case) if it exists,
@@ -216,6 +218,34 @@ def _cmd_report(args) -> int:
     return 0
 
 
+# -------------------------------------------------------------------------------------------- sweep
+
+
+def _cmd_sweep(args) -> int:
+    from cosim.sweep import SweepProgress, load_study, run_sweep, summary_table
+
+    study = load_study(args.study, list(args.set or []))
+    out = Path(args.out) if args.out else Path("sweeps") / study.name
+    if args.check:
+        print(f"{args.study}: valid; {len(study.cases)} case(s) of {study.base} over "
+              f"{', '.join(study.axes) or 'no axis'}; results would go to {out}/")
+        return 0
+    progress = SweepProgress(None if args.quiet else sys.stderr)
+    try:
+        res = run_sweep(study, out, workers=args.workers, scheduler=args.scheduler,
+                        retry_failed=args.retry_failed, progress=progress)
+    except KeyboardInterrupt:
+        print(f"interrupted: finished cases are kept in {out}/cases/; rerun the same command to "
+              f"run only the unfinished ones", file=sys.stderr)
+        return 130
+    print(summary_table(res.results, study.axes))
+    print(f"{len(res.ran)} case(s) run, {len(res.skipped)} already finished, {len(res.failed)} failed; "
+          f"results: {out / 'results.parquet'}")
+    for _, row in res.results[res.results["status"] == "failed"].iterrows():
+        print(f"  case {row['case_index']} {row['overrides']}: {row['error']}", file=sys.stderr)
+    return 1 if res.failed else 0
+
+
 # ---------------------------------------------------------------------------------------------- fmu
 
 
@@ -287,6 +317,22 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", metavar="DIR", help="where comparison figures go (default: current directory)")
     rp.add_argument("--no-figures", action="store_true")
     rp.set_defaults(func=_cmd_report)
+
+    sw = sub.add_parser("sweep", help="run a study: many closed-loop runs on Dask",
+                        description="Run every case of a study file (a base scenario and axes to vary) "
+                                    "on a Dask cluster; rerunning continues an interrupted sweep.")
+    sw.add_argument("study", metavar="STUDY.toml")
+    sw.add_argument("--workers", type=int, metavar="N",
+                    help="local worker processes, one thread each (default: the CPU count)")
+    sw.add_argument("--scheduler", metavar="ADDRESS",
+                    help="use a running Dask scheduler (e.g. tcp://127.0.0.1:8786) instead of a local cluster")
+    sw.add_argument("--out", metavar="DIR", help="output directory (default: sweeps/<study name>)")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a key of the base scenario for every case (repeatable)")
+    sw.add_argument("--retry-failed", action="store_true", help="rerun cases whose row says failed")
+    sw.add_argument("--check", action="store_true", help="validate the study, do not run")
+    sw.add_argument("--quiet", action="store_true", help="no progress lines")
+    sw.set_defaults(func=_cmd_sweep)
 
     f = sub.add_parser("fmu", help="build or inspect FMUs")
     fsub = f.add_subparsers(dest="fmu_cmd", required=True)

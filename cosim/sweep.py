@@ -1,0 +1,671 @@
+"""Parameter sweeps: many whole closed-loop runs of one scenario, executed on Dask distributed.
+
+A **study file** (TOML) names a base scenario and the axes to vary::
+
+    name = "amplitude_vs_heat"          # default: the file's stem
+    base = "../scenarios/fig6.toml"     # relative to the study file, the repository, or scenarios/
+    set = ["run.duration_s=600"]        # overrides of the base applied to every case (--set syntax)
+    trajectories = false                # keep each case's run directory (trajectory, metadata)
+
+    [grid]                              # every combination of the axes (Cartesian product)
+    "signal.amplitude_mw" = [1.0, 2.0, 3.0]
+    "plant.params.Q_L2" = [4.5, 5.5]
+
+    [[cases]]                           # and/or an explicit list; each entry is crossed with the grid
+    "signal.file" = "regd_pjm_2020-07-16_2s.csv"
+    [[cases]]
+    "signal.file" = "regd_pjm_2020-07-17_2s.csv"
+
+An axis is any scenario key by its dotted path (quoted, or as a TOML dotted key: both read the same),
+its values native TOML values. Every case is validated through the scenario parser before anything
+runs; all problems are reported at once, each with the axis (``grid.<path>``, ``cases[i].<path>``)
+that caused it.
+
+**Identity.** A case is keyed by a hash of its *resolved* scenario (every default filled in, the
+name, description, figure and output directory left out): two axis values that resolve to the same
+scenario are one case, and a restarted sweep recognises the cases it already ran.
+
+**Results** in the output directory::
+
+    study.toml          the study file as given
+    cases/<id>.parquet  one row per finished case, written as it finishes (the resume journal)
+    results.parquet     every finished case of the study, one row each (written at the end)
+    runs/<id>/          each case's run directory (only with ``trajectories = true``)
+
+A row holds ``case_id``, ``case_index``, one column per axis (its value), ``overrides`` (JSON),
+``status`` (the run's status, ``"failed"`` if it raised), ``error``, ``wall_s``, ``worker``,
+``finished_utc`` and every metric of :func:`case_metrics` (the run's metrics incl. the three PJM
+components and the composite, each site's pressure against the band, restarts and fallbacks).
+
+**Execution.** A local cluster (``workers`` processes, one thread each) or an existing one
+(``scheduler`` address; its workers must import this package and see the same files, e.g. one
+machine or a shared file system). The compiled code every case needs (the plant FMU, the
+controller's compiled linearization) is built once in the calling process before any case is
+dispatched, so workers only load it from the cache. A case that raises becomes a ``"failed"`` row
+with its error; the sweep goes on. Rerunning an interrupted sweep into the same directory runs only
+the cases without a row (``retry_failed`` also reruns failed ones).
+"""
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+import hashlib
+import itertools
+import json
+import math
+import os
+import shutil
+import socket
+import sys
+import time
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import pandas as pd
+
+from cosim.scenario import REPO, Scenario, ScenarioError, apply_overrides, parse_scenario, resolve
+
+__all__ = ["StudyError", "Study", "Case", "load_study", "parse_study", "expand_cases", "case_id",
+           "run_case", "run_sweep", "SweepResult", "SweepProgress", "case_metrics", "read_results", "set_path",
+           "prebuild", "summary_table",
+           "flatten"]
+
+CASES_DIR = "cases"
+RESULTS_NAME = "results.parquet"
+RUNS_DIR = "runs"
+_STUDY_KEYS = {"name", "description", "base", "set", "trajectories", "grid", "cases"}
+#: resolved-scenario entries that do not change what a case computes (left out of its hash)
+_NOT_HASHED = ("name", "description", "source", "figure")
+
+
+class StudyError(ScenarioError):
+    """A study file that cannot run; ``problems`` lists each one with its dotted path."""
+
+
+@dataclass(frozen=True)
+class Case:
+    """One case: its ``index`` in the study, its ``overrides`` (dotted path → value), the
+    validated ``scenario``, the ``raw`` scenario table it was parsed from and its ``id``."""
+
+    index: int
+    overrides: dict
+    scenario: Scenario
+    raw: dict
+    id: str
+
+
+@dataclass(frozen=True)
+class Study:
+    """A validated study: ``base`` scenario file, fixed ``sets``, the expanded ``cases``."""
+
+    name: str
+    description: str
+    source: Path | None
+    base: Path
+    sets: tuple[str, ...]
+    axes: tuple[str, ...]
+    cases: tuple[Case, ...]
+    trajectories: bool = False
+
+
+# --------------------------------------------------------------------------------------------------
+# dotted paths
+# --------------------------------------------------------------------------------------------------
+
+
+def flatten(tbl: dict, prefix: str = "") -> dict:
+    """``{"signal": {"amplitude_mw": 2}}`` and ``{"signal.amplitude_mw": 2}`` → the latter.
+
+    Tables are descended into; any other value (also a list) is a leaf."""
+    out = {}
+    for k, v in tbl.items():
+        path = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            out.update(flatten(v, path + "."))
+        else:
+            out[path] = v
+    return out
+
+
+def set_path(raw: dict, path: str, value) -> str | None:
+    """Set ``raw[a][b][c] = value`` for ``path`` "a.b.c" in place (tables created as needed).
+    Returns a problem text if a prefix of the path is not a table, else None."""
+    parts = path.split(".")
+    if not all(parts):
+        return f"empty name in the dotted key {path!r}"
+    node = raw
+    for i, p in enumerate(parts[:-1]):
+        nxt = node.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            return f"{'.'.join(parts[:i + 1])} is not a table"
+        node = nxt
+    node[parts[-1]] = copy.deepcopy(value)
+    return None
+
+
+# --------------------------------------------------------------------------------------------------
+# study files
+# --------------------------------------------------------------------------------------------------
+
+
+def _find_base(value, study_dir: Path | None) -> Path | None:
+    p = Path(value).expanduser()
+    if p.is_absolute():
+        return p if p.is_file() else None
+    for d in ([study_dir] if study_dir else []) + [Path.cwd(), REPO, REPO / "scenarios"]:
+        if (d / p).is_file():
+            return (d / p).resolve()
+    return None
+
+
+def load_study(path, overrides: Iterable[str] = ()) -> Study:
+    """Read and validate a study file; ``overrides`` ("key=value") apply to the base scenario of
+    every case (after the study's own ``set``). Raises :class:`StudyError` listing every problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise StudyError(str(path), ["study file not found"])
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(str(path), [f"not valid TOML: {exc}"]) from None
+    return parse_study(raw, source=path.resolve(), overrides=overrides)
+
+
+def parse_study(raw: dict, *, source: Path | None = None, overrides: Iterable[str] = ()) -> Study:
+    """Validate a study table (see the module docstring) and expand its cases."""
+    where = str(source) if source else "study"
+    problems: list[str] = []
+    for k in raw:
+        if k not in _STUDY_KEYS:
+            problems.append(f"{k}: unknown key (known: {', '.join(sorted(_STUDY_KEYS))})")
+    name = raw.get("name", source.stem if source else "study")
+    if not isinstance(name, str) or not name:
+        problems.append(f"name: must be a non-empty string, got {name!r}")
+        name = "study"
+    description = raw.get("description", "")
+    if not isinstance(description, str):
+        problems.append(f"description: must be a string, got {description!r}")
+        description = ""
+    trajectories = raw.get("trajectories", False)
+    if not isinstance(trajectories, bool):
+        problems.append(f"trajectories: must be true or false, got {trajectories!r}")
+        trajectories = False
+    sets = raw.get("set", [])
+    if not (isinstance(sets, list) and all(isinstance(s, str) and "=" in s for s in sets)):
+        problems.append(f"set: must be a list of \"key=value\" strings, got {sets!r}")
+        sets = []
+    sets = [*sets, *overrides]
+    base_path = None
+    base_raw: dict = {}
+    if "base" not in raw:
+        problems.append("base: missing (the scenario file every case varies)")
+    elif not isinstance(raw["base"], str):
+        problems.append(f"base: must be a scenario file name, got {raw['base']!r}")
+    else:
+        base_path = _find_base(raw["base"], source.parent if source else None)
+        if base_path is None:
+            problems.append(f"base: scenario {raw['base']!r} not found")
+        else:
+            try:
+                base_raw = tomllib.loads(base_path.read_text(encoding="utf-8"))
+            except tomllib.TOMLDecodeError as exc:
+                problems.append(f"base: {base_path} is not valid TOML: {exc}")
+    grid = raw.get("grid", {})
+    axes: dict[str, list] = {}
+    if not isinstance(grid, dict):
+        problems.append(f"grid: must be a table of axis = [values], got {grid!r}")
+    else:
+        for axis, values in flatten(grid).items():
+            if not isinstance(values, list) or not values:
+                problems.append(f"grid.{axis}: must be a non-empty list of values, got {values!r}")
+            else:
+                axes[axis] = values
+    listed = raw.get("cases", [])
+    entries: list[dict] = []
+    if not (isinstance(listed, list) and all(isinstance(e, dict) for e in listed)):
+        problems.append("cases: must be an array of tables ([[cases]])")
+    else:
+        entries = [flatten(e) for e in listed]
+        for i, e in enumerate(entries):
+            if not e:
+                problems.append(f"cases[{i}]: empty (give at least one key = value)")
+            for k in e:
+                if k in axes:
+                    problems.append(f"cases[{i}].{k}: also a grid axis; vary it in one place only")
+    if base_path is None:
+        raise StudyError(where, problems)
+
+    base_raw, set_problems = apply_overrides(base_raw, sets)
+    problems += [f"set: {p}" for p in set_problems]
+    cases, case_problems = expand_cases(base_raw, base_path, axes, entries)
+    problems += case_problems
+    if problems:
+        raise StudyError(where, problems)
+    all_axes = list(axes) + [k for e in entries for k in e if k not in axes]
+    return Study(name=name, description=description, source=source, base=base_path, sets=tuple(sets),
+                 axes=tuple(dict.fromkeys(all_axes)), cases=tuple(cases), trajectories=trajectories)
+
+
+def expand_cases(base_raw: dict, base_path: Path, axes: dict[str, list],
+                 entries: list[dict]) -> tuple[list[Case], list[str]]:
+    """Every (list entry × grid combination) as a validated :class:`Case`, and the problems.
+
+    A problem of a case's scenario is reported once, under the axis whose value caused it
+    (``grid.<axis> = value: …`` or ``cases[i].<key> = value: …``); a problem not traced to an
+    axis is the base scenario's (``base: …``). Cases resolving to one scenario are kept once.
+    """
+    names = list(axes)
+    combos = list(itertools.product(*(axes[a] for a in names))) if names else [()]
+    entry_list = entries or [{}]
+    problems: dict[Any, None] = {}
+    traced: dict[tuple[str, str], list[str]] = {}
+    cases: list[Case] = []
+    seen: set[str] = set()
+    index = 0
+    for ei, entry in enumerate(entry_list):
+        for combo in combos:
+            over = {**entry, **dict(zip(names, combo))}
+            origin = {a: f"grid.{a}" for a in names}
+            origin.update({k: f"cases[{ei}].{k}" for k in entry})
+            raw = copy.deepcopy(base_raw)
+            bad = False
+            for path, value in over.items():
+                msg = set_path(raw, path, value)
+                if msg is not None:
+                    problems[f"{origin[path]}: {msg}"] = None
+                    bad = True
+            try:
+                sc = parse_scenario(raw, source=base_path)
+            except ScenarioError as exc:
+                bad = True
+                for p in exc.problems:
+                    key = p.split(":", 1)[0].strip()
+                    hit = [a for a in over if key == a or key.startswith(a + ".") or a.startswith(key + ".")]
+                    if hit:
+                        a = hit[0]
+                        vals = traced.setdefault((origin[a], p), [])
+                        text = json.dumps(over[a], default=str)
+                        if text not in vals:
+                            vals.append(text)
+                        problems[(origin[a], p)] = None
+                    else:
+                        problems[f"base: {p}"] = None
+                continue
+            if bad:
+                continue
+            cid = case_id(sc)
+            if cid in seen:
+                continue
+            seen.add(cid)
+            cases.append(Case(index=index, overrides=over, scenario=sc, raw=raw, id=cid))
+            index += 1
+    out = []
+    for item in problems:
+        if isinstance(item, tuple):   # an axis problem: with the values that cause it
+            where, p = item
+            axis = where.split(".", 1)[1] if where.startswith("grid.") else None
+            vals = traced[item]
+            every = axis is not None and len(vals) == len(axes[axis])
+            out.append(f"{where}: {p}" if every else f"{where} = {', '.join(vals)}: {p}")
+        else:
+            out.append(item)
+    return cases, out
+
+
+def case_id(scenario: Scenario) -> str:
+    """16 hex digits of the SHA-256 of the resolved scenario (JSON, sorted keys), without the
+    entries that do not change the run (name, description, source, figure, output directory)."""
+    res = resolve(scenario)
+    for k in _NOT_HASHED:
+        res.pop(k, None)
+    res.get("run", {}).pop("output_dir", None)
+    text = json.dumps(res, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------------------------------
+# one case (runs on a worker)
+# --------------------------------------------------------------------------------------------------
+
+
+def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
+    """The run's metrics (``cosim.master.score``) plus what a regulation study ranks by.
+
+    * ``p1_*``, ``p2_*`` each site's pressure [kPa] (states p̃1, p̃2, p = p_origin + p_r·p̃): ``min``,
+      ``max``, ``max_excursion_kpa`` beyond the scored band, ``outside_band_time_s``;
+      ``site_pressure_max_excursion_kpa`` the larger of the two excursions;
+    * ``nominal_restarts``, ``fallbacks`` the controller's counters at the end of the run (if it
+      reports them), ``n_fallback_steps`` decisions not solved normally.
+    """
+    import numpy as np
+
+    from cosim.master import SCORED_BAND_KPA, score
+    from models.twosite.params import derived
+
+    m = dict(score(traj, scenario))
+    sel = traj[traj["t_s"] >= -1e-9]
+    if len(sel):
+        d = derived(scenario.model_params())
+        lo, hi = scenario.constraints.pressure_band_kpa or SCORED_BAND_KPA
+        exc = []
+        for site in ("p1", "p2"):
+            p = (d.p_origin + d.p_r * sel[site].to_numpy(dtype=float)) / 1e3
+            m[f"{site}_min_kpa"] = float(p.min())
+            m[f"{site}_max_kpa"] = float(p.max())
+            e = float(max(0.0, lo - p.min(), p.max() - hi))
+            m[f"{site}_max_excursion_kpa"] = e
+            m[f"{site}_outside_band_time_s"] = float(((p < lo) | (p > hi)).sum() * scenario.run.ts_s)
+            exc.append(e)
+        m["site_pressure_max_excursion_kpa"] = max(exc)
+    for col, key in (("info_nominal_restarts", "nominal_restarts"), ("info_fallbacks", "fallbacks")):
+        if col in traj.columns and len(traj):
+            v = pd.to_numeric(traj[col], errors="coerce").to_numpy(dtype=float)
+            v = v[np.isfinite(v)]
+            if v.size:
+                m[key] = int(v[-1])
+    if "n_status_not_ok" in m:
+        m["n_fallback_steps"] = m["n_status_not_ok"]
+    return {k: v for k, v in m.items() if isinstance(v, (int, float, str, bool)) or v is None}
+
+
+def _worker_name() -> str:
+    try:
+        from distributed import get_worker
+        return str(get_worker().address)
+    except (ImportError, ValueError):
+        return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def run_case(payload: dict) -> dict:
+    """Run one case from its ``payload`` (``raw`` scenario table, ``source``, ``id``, ``index``,
+    ``overrides``, ``run_dir`` or None) and return its result row; never raises (an exception
+    becomes ``status = "failed"`` with ``error``)."""
+    from cosim.master import run
+    from cosim.recording import RunRecorder
+    from cosim.scenario import prepare
+
+    t0 = time.perf_counter()
+    row: dict[str, Any] = {"case_id": payload["id"], "case_index": int(payload["index"]),
+                           "overrides": json.dumps(payload["overrides"], sort_keys=True, default=str),
+                           "worker": _worker_name(), "error": None}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            sc = parse_scenario(payload["raw"], source=Path(payload["source"]))
+            prep = prepare(sc)
+            run_dir = payload.get("run_dir")
+            if run_dir is not None:
+                shutil.rmtree(run_dir, ignore_errors=True)   # a half-run case from an interrupted sweep
+            try:
+                meta = {"scenario": resolve(sc), "plant": prep.plant_info, "case_id": payload["id"],
+                        "overrides": payload["overrides"]}
+                rec = RunRecorder(run_dir, metadata=meta, flush_every=500)
+                result = run(prep.plant, prep.controller, prep.reference, prep.settings, rec)
+            finally:
+                prep.plant.close()
+            traj = rec.trajectory()
+            metrics = case_metrics(traj, sc)
+            rec.write_metrics(metrics)
+        row["status"] = result.status
+        row.update({k: v for k, v in metrics.items() if k not in row})
+    except Exception as exc:   # a failed case is a result too; the sweep goes on
+        row["status"] = "failed"
+        row["error"] = f"{type(exc).__name__}: {exc}"
+    row["wall_s"] = time.perf_counter() - t0
+    row["finished_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    return row
+
+
+# --------------------------------------------------------------------------------------------------
+# the sweep
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SweepResult:
+    """``results`` one row per case of the study (finished ones); ``ran`` ids run in this call,
+    ``skipped`` ids already finished before it; ``failed`` ids whose row says failed."""
+
+    out_dir: Path
+    results: pd.DataFrame
+    ran: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+    workers: int = 0
+
+
+def _journal(out_dir: Path, cid: str) -> Path:
+    return out_dir / CASES_DIR / f"{cid}.parquet"
+
+
+def _write_row(out_dir: Path, row: dict, axes_values: dict) -> None:
+    """One case's row as a one-row Parquet file, written next to its place and renamed into it (a
+    killed sweep never leaves a half-written row that would count as finished)."""
+    full = {**{f"{a}": _cell(v) for a, v in axes_values.items()}, **row}
+    df = pd.DataFrame([full])
+    path = _journal(out_dir, row["case_id"])
+    part = path.with_name(f".{path.name}.part")
+    df.to_parquet(part, index=False)
+    os.replace(part, path)
+
+
+def _cell(v):
+    """An axis value as a table cell: numbers, strings and bools as they are, lists as JSON text."""
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    return json.dumps(v, default=str)
+
+
+def read_results(out_dir, case_ids: Iterable[str] | None = None) -> pd.DataFrame:
+    """The journal rows of ``out_dir`` (those of ``case_ids`` if given), one per case, by case index."""
+    out_dir = Path(out_dir)
+    files = sorted((out_dir / CASES_DIR).glob("*.parquet"))
+    if case_ids is not None:
+        wanted = set(case_ids)
+        files = [f for f in files if f.stem in wanted]
+    if not files:
+        return pd.DataFrame()
+    frames = [pd.read_parquet(f) for f in files]
+    df = pd.concat(frames, ignore_index=True, sort=False)
+    return df.sort_values("case_index", kind="stable").reset_index(drop=True)
+
+
+def _finished(out_dir: Path, cases, retry_failed: bool) -> set[str]:
+    done = set()
+    for c in cases:
+        p = _journal(out_dir, c.id)
+        if not p.is_file():
+            continue
+        if retry_failed:
+            try:
+                if str(pd.read_parquet(p, columns=["status"])["status"].iloc[0]) == "failed":
+                    continue
+            except Exception:
+                continue
+        done.add(c.id)
+    return done
+
+
+def prebuild(cases: Iterable[Case], log: Callable[[str], None] = lambda s: None) -> list[str]:
+    """Build the compiled code the cases need in this process, once per distinct plant/controller
+    configuration, before any worker starts a case: the plant FMU (``fmus.build``) and the
+    controller's compiled functions (``controllers.cache``) land in their caches, where the workers
+    find them, so no two workers ever compile the same code. Returns the problems of configurations
+    whose settings are rejected (e.g. by the controller's factory), each naming its case; any other
+    failure is left to its cases (they fail with the reason)."""
+    from cosim.scenario import prepare
+
+    keys: dict[str, Case] = {}
+    for c in cases:
+        res = resolve(c.scenario)
+        key = json.dumps([res["plant"]["kind"], res["plant"]["fmu"], res["controller"]],
+                         sort_keys=True, default=str)
+        keys.setdefault(key, c)
+    problems: dict[str, None] = {}
+    for c in keys.values():
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                prep = prepare(c.scenario)
+            prep.plant.close()
+        except ScenarioError as exc:   # e.g. controller settings its factory rejects
+            where = ", ".join(f"{k} = {json.dumps(v, default=str)}" for k, v in c.overrides.items())
+            for p in exc.problems:
+                if not p.startswith("controller"):   # per case, not per configuration: the case's own row
+                    continue
+                problems[f"case {c.index}" + (f" ({where})" if where else "") + f": {p}"] = None
+        except Exception as exc:   # noqa: BLE001 — reported by the case itself
+            log(f"prebuild: case {c.index} cannot be prepared ({type(exc).__name__}); left to the case")
+    return list(problems)
+
+
+def _fmt_s(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+class SweepProgress:
+    """Progress lines: ``sweep NAME: 3/8 done, 2 running, 1 failed; 1m02s elapsed, ETA 0m40s``."""
+
+    def __init__(self, stream=None, *, interval_s: float = 10.0) -> None:
+        self.stream = stream
+        self.interval_s = interval_s
+        self._last = -math.inf
+
+    def start(self, name: str, total: int, skipped: int, workers: int) -> None:
+        self.name, self.total, self.skipped, self.workers = name, total, skipped, workers
+        self.t0 = time.perf_counter()
+        if self.stream is not None:
+            print(f"sweep {name}: {total} case(s), {skipped} already finished, "
+                  f"{total - skipped} to run on {workers} worker(s)", file=self.stream, flush=True)
+
+    def update(self, done: int, running: int, failed: int, walls: list[float], force=False) -> str:
+        now = time.perf_counter()
+        elapsed = now - self.t0
+        left = self.total - self.skipped - done
+        if done:
+            eta = elapsed / done * left if left else 0.0
+        else:
+            eta = math.inf
+        line = (f"sweep {self.name}: {self.skipped + done}/{self.total} done, {running} running, "
+                f"{failed} failed; {_fmt_s(elapsed)} elapsed, ETA {_fmt_s(eta)}")
+        if self.stream is not None and (force or now - self._last >= self.interval_s):
+            print(line, file=self.stream, flush=True)
+            self._last = now
+        return line
+
+
+def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: str | None = None,
+              retry_failed: bool = False, progress: SweepProgress | None = None,
+              cluster_kwargs: dict | None = None) -> SweepResult:
+    """Run every unfinished case of ``study`` into ``out_dir`` on Dask; see the module docstring.
+
+    ``workers`` local worker processes (default: the CPU count; ignored with ``scheduler``);
+    ``scheduler`` the address of a running Dask scheduler (e.g. ``tcp://10.0.0.5:8786``).
+    On KeyboardInterrupt the rows written so far stay; rerunning continues from them.
+    """
+    from distributed import Client, LocalCluster, wait
+
+    out_dir = Path(out_dir)
+    (out_dir / CASES_DIR).mkdir(parents=True, exist_ok=True)
+    if study.source is not None and study.source.is_file():
+        shutil.copyfile(study.source, out_dir / "study.toml")
+    progress = progress or SweepProgress(None)
+    done_ids = _finished(out_dir, study.cases, retry_failed)
+    todo = [c for c in study.cases if c.id not in done_ids]
+    t_start = time.perf_counter()
+    result = SweepResult(out_dir=out_dir, results=pd.DataFrame(), skipped=sorted(done_ids))
+    if todo:
+        bad = prebuild(todo, log=lambda s: progress.stream and print(s, file=progress.stream))
+        if bad:
+            raise StudyError(str(study.source or study.name), bad)
+        cluster = None
+        if scheduler is None:
+            n = int(workers or os.cpu_count() or 1)
+            # processes, one thread each: the controllers hold the GIL and keep solver state
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, **(cluster_kwargs or {}))
+            client = Client(cluster)
+        else:
+            client = Client(scheduler, timeout=30)
+        try:
+            n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+            result.workers = n_workers
+            progress.start(study.name, len(study.cases), len(done_ids), n_workers)
+            by_key = {}
+            futures = []
+            for c in todo:
+                payload = {"raw": c.raw, "source": str(c.scenario.source or study.base), "id": c.id,
+                           "index": c.index, "overrides": c.overrides,
+                           "run_dir": str(out_dir / RUNS_DIR / c.id) if study.trajectories else None}
+                fut = client.submit(run_case, payload, key=f"case-{c.id}", pure=False)
+                by_key[fut.key] = c
+                futures.append(fut)
+            pending = set(futures)
+            walls: list[float] = []
+            n_done = n_failed = 0
+            while pending:
+                try:
+                    finished, pending = wait(pending, timeout=progress.interval_s, return_when="FIRST_COMPLETED")
+                except TimeoutError:
+                    finished = set()
+                for fut in finished:
+                    c = by_key[fut.key]
+                    try:
+                        row = fut.result()
+                    except Exception as exc:   # the worker died (e.g. a crash in compiled code)
+                        row = {"case_id": c.id, "case_index": c.index, "status": "failed",
+                               "overrides": json.dumps(c.overrides, sort_keys=True, default=str),
+                               "error": f"{type(exc).__name__}: {exc}", "worker": None, "wall_s": math.nan,
+                               "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+                    _write_row(out_dir, row, c.overrides)
+                    fut.release()
+                    n_done += 1
+                    walls.append(float(row.get("wall_s") or 0.0))
+                    result.ran.append(c.id)
+                    if row["status"] == "failed":
+                        n_failed += 1
+                running = _n_running(client, {f.key for f in pending})
+                progress.update(n_done, running, n_failed, walls, force=bool(finished))
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    df = read_results(out_dir, [c.id for c in study.cases])
+    if len(df):
+        df.to_parquet(out_dir / RESULTS_NAME, index=False)
+        result.failed = df.loc[df["status"] == "failed", "case_id"].tolist()
+    result.results = df
+    result.wall_s = time.perf_counter() - t_start
+    return result
+
+
+def _n_running(client, keys: set) -> int:
+    """Cases executing now: a worker's ``processing`` set also holds tasks queued on it, so at most
+    one per worker thread counts."""
+    try:
+        proc = client.processing()
+        threads = client.nthreads()
+    except Exception:   # progress only
+        return 0
+    return sum(min(sum(1 for k in ks if k in keys), int(threads.get(w, 1))) for w, ks in proc.items())
+
+
+def summary_table(df: pd.DataFrame, axes: Iterable[str], metrics=("pjm_composite", "pjm_accuracy",
+                  "pjm_delay", "pjm_precision", "y1_err_rms_mw", "site_pressure_max_excursion_kpa",
+                  "y2_min_mjps", "nominal_restarts", "wall_s")) -> str:
+    """A text table of the results: the axes, then the chosen metrics, status last."""
+    cols = [a for a in axes if a in df.columns] + [m for m in metrics if m in df.columns] + ["status"]
+    if df.empty:
+        return "no results"
+    view = df[cols].copy()
+    for m in view.columns:
+        if pd.api.types.is_float_dtype(view[m]):
+            view[m] = view[m].map(lambda v: "-" if pd.isna(v) else f"{v:.4g}")
+    return view.to_string(index=False)
