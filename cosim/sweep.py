@@ -427,7 +427,9 @@ def run_case(payload: dict) -> dict:
 @dataclass
 class SweepResult:
     """``results`` one row per case of the study (finished ones); ``ran`` ids run in this call,
-    ``skipped`` ids already finished before it; ``failed`` ids whose row says failed."""
+    ``skipped`` ids already finished before it; ``failed`` ids whose row says failed; ``wall_s``
+    the whole call [s], ``dispatch_s`` from the first case handed to the cluster to the last row
+    written [s] (no build, no cluster start-up); ``workers`` the cluster's worker count."""
 
     out_dir: Path
     results: pd.DataFrame
@@ -435,6 +437,7 @@ class SweepResult:
     skipped: list[str] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    dispatch_s: float = 0.0
     workers: int = 0
 
 
@@ -600,6 +603,7 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
             progress.start(study.name, len(study.cases), len(done_ids), n_workers)
             by_key = {}
             futures = []
+            t_dispatch = time.perf_counter()
             for c in todo:
                 payload = {"raw": c.raw, "source": str(c.scenario.source or study.base), "id": c.id,
                            "index": c.index, "overrides": c.overrides,
@@ -633,6 +637,7 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
                         n_failed += 1
                 running = _n_running(client, {f.key for f in pending})
                 progress.update(n_done, running, n_failed, walls, force=bool(finished))
+            result.dispatch_s = time.perf_counter() - t_dispatch
         finally:
             client.close()
             if cluster is not None:

@@ -207,3 +207,13 @@ base = "fig6.toml"
 """, name="ok.toml")
     r = subprocess.run([*COSIM, "sweep", str(ok), "--check"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "2 case(s)" in r.stdout
+
+
+def test_readme_study_example_is_valid():
+    import re
+    import tomllib
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    block = next(b for b in re.findall(r"```toml\n(.*?)```", text, flags=re.S) if b.startswith("base ="))
+    st = parse_study(tomllib.loads(block), source=REPO / "README_study.toml")
+    assert len(st.cases) == 2 * 3 * 2 and set(st.axes) == {"signal.amplitude_mw", "plant.params.Q_L2",
+                                                            "signal.file"}
