@@ -332,7 +332,7 @@ def case_id(scenario: Scenario) -> str:
 
 
 def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
-    """The run's metrics (``cosim.master.score``) plus what a regulation study ranks by.
+    """The run's metrics (``cosim.runs.score``) plus what a regulation study ranks by.
 
     * ``p1_*``, ``p2_*`` each site's pressure [kPa] (states p̃1, p̃2, p = p_origin + p_r·p̃): ``min``,
       ``max``, ``max_excursion_kpa`` beyond the scored band, ``outside_band_time_s``;
@@ -342,7 +342,7 @@ def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
     """
     import numpy as np
 
-    from cosim.master import SCORED_BAND_KPA, score
+    from cosim.runs import SCORED_BAND_KPA, score
     from models.twosite.params import derived
 
     m = dict(score(traj, scenario))
