@@ -576,9 +576,6 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
     from distributed import Client, LocalCluster, wait
 
     out_dir = Path(out_dir)
-    (out_dir / CASES_DIR).mkdir(parents=True, exist_ok=True)
-    if study.source is not None and study.source.is_file():
-        shutil.copyfile(study.source, out_dir / "study.toml")
     progress = progress or SweepProgress(None)
     done_ids = _finished(out_dir, study.cases, retry_failed)
     todo = [c for c in study.cases if c.id not in done_ids]
@@ -586,8 +583,12 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
     result = SweepResult(out_dir=out_dir, results=pd.DataFrame(), skipped=sorted(done_ids))
     if todo:
         bad = prebuild(todo, log=lambda s: progress.stream and print(s, file=progress.stream))
-        if bad:
+        if bad:   # before anything is written: a rejected study leaves no output directory
             raise StudyError(str(study.source or study.name), bad)
+    (out_dir / CASES_DIR).mkdir(parents=True, exist_ok=True)
+    if study.source is not None and study.source.is_file():
+        shutil.copyfile(study.source, out_dir / "study.toml")
+    if todo:
         cluster = None
         if scheduler is None:
             n = int(workers or os.cpu_count() or 1)
