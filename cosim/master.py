@@ -29,6 +29,8 @@ past the data).
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -278,6 +280,45 @@ class _NullProgress:
     def finish(self, status: str) -> None: ...
 
 
+class _InterruptFlag:
+    """Ctrl-C seen during the run, even where a C extension swallowed the KeyboardInterrupt.
+
+    CasADi calls Python's signal check inside IPOPT's iterations and discards the KeyboardInterrupt
+    that it raises, so an NMPC run would otherwise carry on to the end as "complete". While the loop
+    runs (main thread only), SIGINT sets :attr:`seen` and then calls the previous handler (by default
+    the one raising KeyboardInterrupt); the loop checks :attr:`seen` after each decision and after
+    each step and raises KeyboardInterrupt itself, before the decision of an interrupted solve is
+    applied. A SIGINT that is ignored or handled by the caller's own non-raising handler is left alone.
+    """
+
+    def __init__(self) -> None:
+        self.seen = False
+        self._previous = None
+        self._installed = False
+
+    def install(self) -> _InterruptFlag:
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.getsignal(signal.SIGINT)
+            if callable(previous):
+                self._previous = previous
+                signal.signal(signal.SIGINT, self._handle)
+                self._installed = True
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.seen = True
+        self._previous(signum, frame)
+
+    def check(self, where: str) -> None:
+        if self.seen:
+            self.seen = False
+            raise KeyboardInterrupt(f"Ctrl-C during {where}")
+
+    def restore(self) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous)
+
+
 def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, settings: MasterSettings,
         recorder=None, *, progress=None, start: Checkpoint | None = None) -> RunResult:
     """Run the closed loop from step 0 (or from ``start``) to ``settings.n_steps`` (or ``stop_after``).
@@ -366,6 +407,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     advancing = False       # between plant.step and the recorded row: the state is t_{k+1}'s
     perf = time.perf_counter
     t0, ts_f = settings.t0_s, ts
+    interrupt = _InterruptFlag().install()
     try:
         for k in range(k0, k_stop):
             tic = perf()
@@ -378,6 +420,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
             d0 = perf()
             decision: Decision = controller.decide(m, pv)
             d1 = perf()
+            interrupt.check("the controller's decision")  # its solver may have swallowed it
             u = np.asarray(decision.u, dtype=float).reshape(-1)
             if u.shape != (2,) or not (math.isfinite(u[0]) and math.isfinite(u[1])):
                 raise ControllerError(f"step {k} (t = {t_k:g} s): controller {controller.name!r} "
@@ -415,8 +458,10 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
             t_dec[i] = dt_dec
             t_pl[i] = (p1 - p0) + t_meas
             t_tot[i] = perf() - tic
+            interrupt.check(f"step {k}")
         k = k_stop
     except BaseException as exc:
+        interrupt.restore()
         reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         status_text = f"interrupted at step {k_done}: {reason}"
         # The plant is at t_{k_done} unless the exception came between its step and the row.
@@ -431,6 +476,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         where = f" in {recorder.run_dir}" if getattr(recorder, "run_dir", None) else ""
         exc.add_note(f"run {status_text.split(':')[0]}; steps {k0}…{k_done - 1} are recorded{where}")
         raise
+    interrupt.restore()
     status_text = "complete" if k_stop == n else f"paused at step {k_stop}"
     cp = _checkpoint(plant, controller, k_stop, settings.t_at(k_stop))
     recorder.finish(status_text, resume=cp)
