@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import ctypes
 import itertools
+import os
+import zipfile
 import math
 import re
 import shutil
@@ -46,6 +48,8 @@ import numpy as np
 from models.twosite.equations import NX, STATE_NAMES
 from models.twosite.params import TwoSiteParams, numeric_names
 from models.twosite.plant import StepClock
+
+from cosim.fmu_archive import FMUArchiveError, entry_problem, safe_extract, verify_checksums
 
 __all__ = [
     "FMUInterfaceError",
@@ -67,6 +71,9 @@ _PARAM_FIELDS = frozenset(numeric_names()[:-1]) | {"friction_law"}
 # Names a variable map may translate besides the required ones: the model's parameters.
 _MAPPABLE = frozenset(REQUIRED_NAMES) | frozenset(numeric_names()) | {SUBSTEP_NAME}
 
+
+# Log categories of FMU status messages, as the FMI standard names them (FMI 2.0 §2.2.4).
+_STATUS_CATEGORIES = ("logStatusWarning", "logStatusDiscard", "logStatusError", "logStatusFatal")
 
 # FMU log messages. The FMI logger is variadic, which ctypes cannot receive; fmpy's native proxy
 # (fmpy.logging.addLoggerProxy) formats the message and forwards it to ONE process-wide Python
@@ -104,6 +111,21 @@ def _add_proxy(callbacks) -> None:
     except Exception:  # no native proxy on this platform: messages arrive unformatted
         return
     addLoggerProxy(ctypes.byref(callbacks))
+
+
+def _load_problem(plant: "FMUPlant", exc: Exception) -> str:
+    """One line naming the binary, what went wrong loading it, and what to do."""
+    import fmpy
+    binary = (f"binaries/{fmpy.platform}/{plant.interface.model_identifier}"
+              f"{fmpy.sharedLibraryExtension}")
+    present = Path(plant._unzipdir or "", binary).is_file()
+    if not present:
+        found = sorted(p.name for p in Path(plant._unzipdir or "", "binaries").glob("*"))
+        return (f"no binary for this platform: {binary} is missing (binaries for: "
+                f"{', '.join(found) or 'none'}); build the FMU for {fmpy.platform} (fmpy compile, "
+                f"or cosim fmu build for the plant)")
+    return (f"the binary {binary} cannot be loaded ({exc}); it is corrupt, truncated or built "
+            f"for another platform: rebuild the FMU for {fmpy.platform}")
 
 
 class FMUInterfaceError(ValueError):
@@ -284,7 +306,7 @@ class FMUPlant:
     def __init__(self, path, *, params_overrides: Mapping[str, Any] | None = None,
                  variable_map: Mapping[str, str] | None = None, substep_s: float | None = None,
                  instance_name: str = "plant", x0=None, t0_s: float = 0.0) -> None:
-        from fmpy import extract, read_model_description
+        from fmpy import read_model_description
 
         self.path = Path(path)
         if not self.path.is_file():
@@ -299,6 +321,13 @@ class FMUPlant:
             else:
                 self._param_values[SUBSTEP_NAME] = float(substep_s)
         try:
+            with zipfile.ZipFile(self.path) as zf:
+                bad = [p for p in map(entry_problem, zf.infolist()) if p]
+        except (OSError, zipfile.BadZipFile) as exc:
+            raise FMUInterfaceError(str(self.path), [f"{self.path}: cannot read the FMU: not a readable zip archive ({exc})"]) from None
+        if bad:  # refused before fmpy reads anything from the archive
+            raise FMUInterfaceError(str(self.path), [f"{self.path}: {p}" for p in bad])
+        try:
             md = read_model_description(str(self.path))
         except Exception as exc:  # fmpy raises bare Exceptions for unreadable archives/XML
             raise FMUInterfaceError(str(self.path), [f"cannot read modelDescription.xml: {exc}"]) from None
@@ -310,11 +339,24 @@ class FMUPlant:
         if problems:
             raise FMUInterfaceError(str(self.path), problems)
         self.model_description = md
+        self._status_categories = [c.name for c in (md.logCategories or [])
+                                   if c.name in _STATUS_CATEGORIES]
         self.instance_name = instance_name
         self.log: list[str] = []
         self._warned: set[str] = set()   # kinds of FMU warning already shown (see _on_log)
-        self._unzipdir = extract(str(self.path))
+        # bounded, path-checked extraction and the recorded binary hashes, before any native code
+        # of the archive is loaded
+        self._unzipdir = None
         self._fmu = None
+        self._instantiated = self._initialized = False
+        try:
+            self._unzipdir = safe_extract(self.path)
+        except FMUArchiveError as exc:
+            raise FMUInterfaceError(str(self.path), [f"{self.path}: {p}" for p in exc.problems]) from None
+        broken = verify_checksums(self._unzipdir, str(self.path))
+        if broken:
+            self.close()
+            raise FMUInterfaceError(str(self.path), broken)
         self._callbacks = self._make_callbacks()
         # Value-reference and value buffers built once: every step reuses them (no per-step
         # ctypes array construction).
@@ -411,16 +453,34 @@ class FMUPlant:
                                  f"values (need initial='exact' or 'approx'), so x0 cannot be set")
         self._free_instance()
         if self._fmu is None:
-            self._fmu = FMU2Slave(guid=self.interface.guid, unzipDirectory=self._unzipdir,
-                                  modelIdentifier=self.interface.model_identifier,
-                                  instanceName=self.instance_name)
+            cwd = os.getcwd()
+            try:
+                self._fmu = FMU2Slave(guid=self.interface.guid, unzipDirectory=self._unzipdir,
+                                      modelIdentifier=self.interface.model_identifier,
+                                      instanceName=self.instance_name)
+            except Exception as exc:  # fmpy: bare Exception (no binary, or dlopen failed)
+                # fmpy changes into the binary's directory to load it and does not change back
+                # when loading fails; that directory is about to be deleted
+                os.chdir(cwd)
+                raise FMUInterfaceError(str(self.path), [f"{self.path}: {_load_problem(self, exc)}"]) from None
         fmu = self._fmu
         # the proxy's single target may have been re-pointed by other fmpy users since: point it
         # back at the process-wide router before this instance can log anything
         self._callbacks.logger = _dispatch_logger()
         _add_proxy(self._callbacks)
-        self._call("fmi2Instantiate", fmu.instantiate, False, self._callbacks, False)
+        try:
+            self._call("fmi2Instantiate", fmu.instantiate, False, self._callbacks, False)
+        except Exception as exc:  # fmpy: "Failed to instantiate model" (NULL instance)
+            recent = "; ".join(self.log[-3:]) or "the FMU logged no reason"
+            raise FMUInterfaceError(str(self.path), [
+                f"{self.path}: fmi2Instantiate returned no instance ({exc}; FMU log: {recent}); a GUID in "
+                f"modelDescription.xml that differs from the binary's means the archive mixes "
+                f"two builds: rebuild or re-export the FMU"]) from None
         self._instantiated = True
+        if self._status_categories:
+            # debug logging off except the status categories the FMU declares: its warnings (an
+            # input outside its range) reach the user, its per-call chatter does not
+            self._call("fmi2SetDebugLogging", fmu.setDebugLogging, True, self._status_categories)
         self._call("fmi2SetupExperiment", fmu.setupExperiment, None, float(t0_s))
         if self._param_values:
             names = list(self._param_values)

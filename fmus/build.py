@@ -90,6 +90,7 @@ _UNITS: dict[str, dict[str, float]] = {
     "kg/m3": {"kg": 1, "m": -3},
 }
 
+CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"  # cosim.fmu_archive.CHECKSUMS_PATH
 _GUID_PLACEHOLDER = "{00000000-0000-0000-0000-000000000000}"
 _HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
 _C_SOURCES = ("fmi2_twosite.c", "twosite_model.c")
@@ -121,6 +122,15 @@ def _model_functions():
     return [rhs_function(), rk4_step_function(), outputs_function(), jac_fun]
 
 
+def _hide_symbols(c_code: str) -> str:
+    """``c_code`` with its definitions (not its system headers) in hidden visibility (GCC, Clang)."""
+    lines = c_code.splitlines(keepends=True)
+    last_include = max(i for i, ln in enumerate(lines) if ln.startswith("#include"))
+    push = "#if defined(__GNUC__)\n#pragma GCC visibility push(hidden)\n#endif\n"
+    pop = "\n#if defined(__GNUC__)\n#pragma GCC visibility pop\n#endif\n"
+    return "".join(lines[:last_include + 1]) + push + "".join(lines[last_include + 1:]) + pop
+
+
 def _generate_model_code() -> tuple[str, str, dict[str, int]]:
     """(twosite_model.c, twosite_model.h, work sizes) from CasADi's CodeGenerator."""
     import casadi as ca
@@ -130,7 +140,10 @@ def _generate_model_code() -> tuple[str, str, dict[str, int]]:
         for f in funs:
             cg.add(f)
         cg.generate(tmp + os.sep)
-        c_code = Path(tmp, "twosite_model.c").read_text()
+        # Only the FMI functions may leave the shared library: generated model functions of two
+        # FMUs from this generator would otherwise clash when both load into one process. The
+        # pragma holds whatever the compiler flags (``fmpy compile`` builds with its own).
+        c_code = _hide_symbols(Path(tmp, "twosite_model.c").read_text())
         h_code = Path(tmp, "twosite_model.h").read_text()
     sizes = {"SZ_ARG": max(f.sz_arg() for f in funs), "SZ_RES": max(f.sz_res() for f in funs),
              "SZ_IW": max(f.sz_iw() for f in funs), "SZ_W": max(f.sz_w() for f in funs)}
@@ -474,16 +487,39 @@ def _read_guid(path: Path) -> str | None:
             xml = zf.read("modelDescription.xml").decode()
             if _platform_binary() not in zf.namelist():
                 return None
-    except (OSError, KeyError, zipfile.BadZipFile):
+    except (OSError, KeyError, zipfile.BadZipFile, UnicodeDecodeError):
         return None
     mt = re.search(r'\bguid="([^"]*)"', xml)
     return mt.group(1) if mt else None
 
 
+def _binary_problem(path: Path) -> str | None:
+    """Why the platform binary inside the archive cannot be trusted, or None (hash as recorded)."""
+    binary = _platform_binary()
+    try:
+        with zipfile.ZipFile(path) as zf:
+            lines = zf.read(CHECKSUMS_PATH).decode(errors="replace").splitlines()
+            recorded = {ln.split(None, 1)[1].strip(): ln.split(None, 1)[0]
+                        for ln in lines if len(ln.split(None, 1)) == 2}.get(binary)
+            h = hashlib.sha256()
+            with zf.open(binary) as f:
+                for chunk in iter(lambda: f.read(1 << 16), b""):
+                    h.update(chunk)
+    except KeyError:
+        return f"{path} has no recorded hash of {binary}"
+    except (OSError, zipfile.BadZipFile, EOFError) as exc:
+        return f"{path}: {binary} cannot be read ({exc})"
+    if recorded != h.hexdigest():
+        return f"{path}: {binary} does not match its recorded SHA-256 (corrupt or altered)"
+    return None
+
+
 def stale_reason(path: Path | str | None = None, *, guid: str | None = None) -> str | None:
     """Why the FMU at ``path`` must be rebuilt, or None if it is up to date.
 
-    Stale when missing, without a binary for this platform, older than any model source file
+    Stale when missing, without a binary for this platform, when that binary's SHA-256 differs
+    from the one recorded at build time (``extra/districtfr/SHA256SUMS``: a truncated or altered
+    binary), older than any model source file
     (``models/twosite/**/*.py``, this file, ``fmus/src/*``), or when its GUID differs from the GUID of the
     sources generated now (``guid``; computed if not given).
     """
@@ -493,6 +529,9 @@ def stale_reason(path: Path | str | None = None, *, guid: str | None = None) -> 
     stored = _read_guid(path)
     if stored is None:
         return f"{path} is not a readable FMU with a {_platform_binary()}"
+    broken = _binary_problem(path)
+    if broken:
+        return broken
     mtime = path.stat().st_mtime
     newer = [f for f in _model_source_files() if f.stat().st_mtime > mtime]
     if newer:
@@ -506,7 +545,7 @@ def stale_reason(path: Path | str | None = None, *, guid: str | None = None) -> 
 
 def _compile(src_dir: Path, out: Path, cc: str) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [cc, "-O2", "-fPIC", "-shared", "-I", str(src_dir)]
+    cmd = [cc, "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-I", str(src_dir)]
     cmd += [str(src_dir / f) for f in _C_SOURCES]
     cmd += ["-o", str(out), "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -539,11 +578,15 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
             p.write_bytes(data)
         binary = _platform_binary()
         _compile(root / "sources", root / binary, compiler)
+        # the binary's hash, checked by stale_reason and before loading (cosim.fmu_archive)
+        digest = hashlib.sha256((root / binary).read_bytes()).hexdigest()
+        (root / CHECKSUMS_PATH).parent.mkdir(parents=True, exist_ok=True)
+        (root / CHECKSUMS_PATH).write_text(f"{digest}  {binary}\n")
         fd, tmp_zip = tempfile.mkstemp(dir=output.parent, prefix=f".{output.name}.", suffix=".tmp")
         os.close(fd)
         try:
             with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_DEFLATED) as zf:
-                for name in sorted(files) + [binary]:
+                for name in sorted(files) + [binary, CHECKSUMS_PATH]:
                     zf.write(root / name, arcname=name)
             os.chmod(tmp_zip, 0o644)  # mkstemp creates 0600; the FMU is an ordinary shared artefact
             os.replace(tmp_zip, output)

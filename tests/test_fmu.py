@@ -484,11 +484,11 @@ def test_a_tampered_serialized_state_is_refused(md, unzipdir):
 
 
 def test_input_outside_range_is_logged_as_warning_and_applied(md, unzipdir):
-    """u1 = 1.2 > max = 1: fmi2SetReal returns fmi2Warning (fmpy does not raise), the logger gets a
-    warning naming u1, and the value is applied: the step equals the Python plant's with u1 = 1.2
+    """u1 = 1.2 > max = 1: fmi2SetReal returns fmi2Warning (fmpy does not raise), the logger (debug
+    logging on) gets a warning naming u1, and the value is applied: the step equals the Python plant's with u1 = 1.2
     (≤1e-10). Invalid parameters are refused: Q_L2 = −1 (must be > 0) is fmi2Error."""
     log = Log()
-    fmu = open_fmu(md, unzipdir, "range", log=log)
+    fmu = open_fmu(md, unzipdir, "range", log=log, logging_on=True)
     u = np.array([[1.2, 0.4]] * 3)
     try:
         x = cs_run(fmu, u)
@@ -525,6 +525,137 @@ def test_directional_derivative_matches_finite_differences(md, unzipdir):
     finally:
         me.terminate()
         me.freeInstance()
+
+
+# -- conformance: each call in the state the FMI 2.0.x standard names ------------------------------
+
+
+def test_do_step_past_the_stop_time_is_an_error(md, unzipdir):
+    """FMI 2.0 §4.2.2: with a stop time given to fmi2SetupExperiment, a doStep ending after it returns
+    fmi2Error. Steps up to t_stop = 10 s (reached as 4·2 + 2) are fine; the step 10 → 12 s is
+    refused with a message naming the stop time, and the state is that of t = 10 s."""
+    log = Log()
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=fb.MODEL_IDENTIFIER,
+                    instanceName="stop")
+    fmu.instantiate(callbacks=log.callbacks)
+    fmu.setupExperiment(startTime=0.0, stopTime=10.0)
+    fmu.enterInitializationMode()
+    fmu.exitInitializationMode()
+    try:
+        u = golden_inputs()[:5]
+        x = cs_run(fmu, u)
+        with pytest.raises(FMICallException) as exc:
+            fmu.doStep(10.0, DT_S)
+        assert exc.value.status == 3
+        assert fmu.getReal(VR_X) == list(x[-1])
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
+    assert any("stop time" in m for m in log.messages(3)), log.records
+    assert np.max(np.abs(x[-1] - python_run(u)[-1])) <= 1e-10
+
+
+def test_model_exchange_state_can_be_set_in_continuous_time_mode(md, unzipdir):
+    """FMI 2.0.1: fmi2SetReal on a continuous state is allowed in continuous-time mode. Setting
+    V1 (value reference 0) moves fmi2GetContinuousStates and the derivatives to those of the Python
+    rhs at the new state; in co-simulation the same call after initialization stays refused."""
+    x0, u0 = equilibrium()
+    me = open_fmu(md, unzipdir, "me_set", kind="me")
+    try:
+        me.enterContinuousTimeMode()
+        me.setReal([VR_X[3]], [float(x0[3]) + 0.02])
+        buf = (ctypes.c_double * NX)()
+        me.getContinuousStates(buf, NX)
+        x = x0.copy()
+        x[3] += 0.02
+        assert list(buf) == list(x)
+        ref = np.asarray(rhs_function()(x, u0, TwoSiteParams().vector())).ravel()
+        assert np.max(np.abs(me_derivatives(me) - ref)) <= 1e-12
+    finally:
+        me.terminate()
+        me.freeInstance()
+    cs = open_fmu(md, unzipdir, "cs_set")
+    try:
+        with pytest.raises(FMICallException):
+            cs.setReal([VR_X[3]], [0.5])
+    finally:
+        cs.terminate()
+        cs.freeInstance()
+
+
+def test_no_warning_reaches_the_logger_with_debug_logging_off(md, unzipdir):
+    """FMI 2.0 §2.1.5: with debug logging off (at instantiation, or switched off later) only errors
+    are logged. u1 = 1.2 is out of range (fmi2Warning): no warning record while logging is off, one
+    when the logStatusWarning category is switched on; errors are logged in every case."""
+    log = Log()
+    fmu = open_fmu(md, unzipdir, "quiet", log=log, logging_on=False)
+    try:
+        fmu.setReal(VR_U, [1.2, 0.4])
+        assert log.messages(1) == []
+        fmu.setDebugLogging(True, [])
+        fmu.setReal(VR_U, [1.21, 0.4])
+        assert len(log.messages(1)) == 1
+        fmu.setDebugLogging(False, [])
+        fmu.setReal(VR_U, [1.22, 0.4])
+        assert len(log.messages(1)) == 1
+        fmu.setDebugLogging(True, ["logStatusWarning"])
+        fmu.setReal(VR_U, [1.23, 0.4])
+        assert len(log.messages(1)) == 2
+        fmu.setDebugLogging(False, ["logStatusWarning"])
+        fmu.setReal(VR_U, [1.24, 0.4])
+        assert len(log.messages(1)) == 2
+        with pytest.raises(FMICallException):
+            fmu.setReal(VR_U, [math.nan, 0.4])
+        assert any("not finite" in m for m in log.messages(3))
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
+
+
+def test_derivatives_and_directional_derivatives_after_terminate(md, unzipdir):
+    """FMI 2.0 model-exchange state machine: fmi2GetDerivatives and fmi2GetDirectionalDerivative are
+    allowed in the terminated state and give the values of the last state."""
+    x0, u0 = equilibrium()
+    x = x0 + 0.01 * np.cos(np.arange(NX))
+    me = open_fmu(md, unzipdir, "term", kind="me", x0=x, u0=u0)
+    der_vrs = list(range(fb.VR_DER0, fb.VR_DER0 + NX))
+    try:
+        before = me_derivatives(me)
+        jac_before = me.getDirectionalDerivative(der_vrs, [VR_U[0]], [1.0])
+        me.terminate()
+        assert list(me_derivatives(me)) == list(before)
+        assert me.getDirectionalDerivative(der_vrs, [VR_U[0]], [1.0]) == jac_before
+    finally:
+        me.freeInstance()
+    ref = np.asarray(rhs_function()(x, u0, TwoSiteParams().vector())).ravel()
+    assert np.max(np.abs(before - ref)) <= 1e-12
+
+
+def test_fmu_state_can_be_got_in_the_error_state(md, unzipdir):
+    """FMI 2.0: fmi2GetFMUstate is allowed in the error state (to inspect or keep what the failed
+    instance holds). After the blow-up (substep_s = 1 s) the state is got, serialized, and restored
+    into a fresh instance, whose states are the last finite ones."""
+    fmu = open_fmu(md, unzipdir, "err_state")
+    fresh = open_fmu(md, unzipdir, "err_fresh")
+    try:
+        fmu.setReal([fb.VR_SUBSTEP], [1.0])
+        x0, u0 = equilibrium()
+        fmu.setReal(VR_U, [float(u0[0]) + 0.05, float(u0[1])])
+        with pytest.raises(FMICallException):
+            for k in range(200):
+                fmu.doStep(k * DT_S, DT_S)
+        last = fmu.getReal(VR_X)
+        st = fmu.getFMUstate()
+        blob = fmu.serializeFMUstate(st)
+        fmu.freeFMUstate(st)
+        st2 = fresh.deSerializeFMUstate(blob)
+        fresh.setFMUstate(st2)
+        fresh.freeFMUstate(st2)
+        assert fresh.getReal(VR_X) == last and np.all(np.isfinite(last))
+    finally:
+        for f in (fmu, fresh):
+            f.terminate()
+            f.freeInstance()
 
 
 @pytest.mark.skipif(shutil.which("cmake") is None, reason="fmpy compile needs cmake")
@@ -610,3 +741,18 @@ def test_fmu_info_lists_the_interface(fmu_path, capsys):
     assert "kPa" in text and "MJ/s" in text
     assert fb.main(["info", str(fmu_path)]) == 0
     assert "y1_mw" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(shutil.which("nm") is None, reason="needs nm (binutils)")
+def test_only_fmi_functions_are_exported(unzipdir):
+    """The shared library's dynamic symbol table holds the FMI 2.0 API and nothing else (CasADi's
+    generated functions are hidden), so two FMUs of this generator cannot clash in one process."""
+    import subprocess
+    so = Path(unzipdir) / fb._platform_binary()
+    out = subprocess.run(["nm", "-D", "--defined-only", str(so)], capture_output=True, text=True,
+                         check=True).stdout
+    names = {ln.split()[-1] for ln in out.splitlines() if ln.strip()}
+    header = (fb._fmpy_c_code_dir() / "fmi2Functions.h").read_text()
+    import re
+    api = set(re.findall(r"FMI2_Export\s+fmi2\w+TYPE\s+(fmi2\w+);", header))
+    assert len(api) == 44 and names == api, sorted(names ^ api)

@@ -21,16 +21,6 @@ from tests.data.renamed_fmu import RENAMES, make_renamed_fmu
 
 
 @pytest.fixture(scope="session")
-def fmu_path() -> Path:
-    from fmus.build import ensure_fmu
-
-    path = ensure_fmu()
-    if path is None:  # the documented fallback: no C compiler on this machine
-        pytest.skip("no C compiler: the plant FMU cannot be built here")
-    return Path(path)
-
-
-@pytest.fixture(scope="session")
 def renamed_fmu(fmu_path, tmp_path_factory) -> Path:
     return make_renamed_fmu(fmu_path, tmp_path_factory.mktemp("swapped") / "Renamed.fmu")
 

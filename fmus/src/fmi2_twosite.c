@@ -49,14 +49,16 @@ typedef struct {
     double substep_s;
     double phase;            /* a Phase, stored as double so the serialized form is all doubles */
     double continuous_mode;  /* ME: 1 in continuous-time mode, 0 in event mode */
+    double stop_time;        /* fmi2SetupExperiment's stop time, +inf when not defined */
 } TwoSiteData;
 
 #define TS_N_DATA_DOUBLES (sizeof(TwoSiteData) / sizeof(double))
 
 /* Log categories (modelDescription.xml <LogCategories>, same order). */
 enum { LOG_EVENTS = 1u, LOG_WARNING = 2u, LOG_ERROR = 4u, LOG_ALL = 8u };
-/* Categories on without debug logging: status messages a user must see. */
-#define DEFAULT_LOG_MASK (LOG_WARNING | LOG_ERROR)
+/* Errors are always reported (FMI 2.0 §2.1.5: the logger reports errors whatever the debug
+   logging); every other category only while debug logging is on for it. */
+#define DEFAULT_LOG_MASK LOG_ERROR
 static const char *const LOG_CATEGORY_NAMES[] = {"logEvents", "logStatusWarning", "logStatusError", "logAll"};
 
 typedef struct {
@@ -87,9 +89,9 @@ static void log_msg(Instance *c, fmi2Status status, unsigned category, const cha
     va_list ap;
     int idx = 0;
     if (c == NULL || c->cb.logger == NULL) return;
-    /* Errors are always reported. Warnings (e.g. an input outside its range) are reported unless
-       the host switched the logStatusWarning category off; lifecycle events only on request. */
-    if (status < fmi2Error && !(c->log_mask & (category | LOG_ALL))) return;
+    /* Errors are always reported. Warnings (e.g. an input outside its range) and lifecycle events
+       only while debug logging is on for their category (or logAll). */
+    if (status < fmi2Error && !(c->logging_on && (c->log_mask & (category | LOG_ALL)))) return;
     va_start(ap, fmt);
     vsnprintf(buf, sizeof buf, fmt, ap);
     va_end(ap);
@@ -187,11 +189,14 @@ fmi2Status fmi2SetDebugLogging(fmi2Component comp, fmi2Boolean loggingOn, size_t
     size_t i;
     int j;
     if (!check_phase(c, "fmi2SetDebugLogging", M_ANY)) return fmi2Error;
-    c->logging_on = loggingOn;
     if (nCategories == 0) {
+        /* all categories on, or debug logging off altogether */
+        c->logging_on = loggingOn;
         c->log_mask = loggingOn ? (LOG_EVENTS | LOG_WARNING | LOG_ERROR | LOG_ALL) : DEFAULT_LOG_MASK;
         return fmi2OK;
     }
+    /* the named categories on or off; debug logging is on while any category but the
+       always-reported errors is */
     for (i = 0; i < nCategories; ++i) {
         int found = 0;
         for (j = 0; j < 4; ++j) {
@@ -205,6 +210,8 @@ fmi2Status fmi2SetDebugLogging(fmi2Component comp, fmi2Boolean loggingOn, size_t
             return fmi2Error;
         }
     }
+    c->log_mask |= LOG_ERROR;
+    c->logging_on = (c->log_mask & ~(unsigned)LOG_ERROR) != 0;
     return fmi2OK;
 }
 
@@ -218,6 +225,7 @@ static void set_start_values(Instance *c) {
     c->d.time = 0.0;
     c->d.phase = PHASE_INSTANTIATED;
     c->d.continuous_mode = 0.0;
+    c->d.stop_time = INFINITY;
     invalidate(c);
 }
 
@@ -270,13 +278,18 @@ void fmi2FreeInstance(fmi2Component comp) {
 fmi2Status fmi2SetupExperiment(fmi2Component comp, fmi2Boolean toleranceDefined, fmi2Real tolerance,
                                fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
     Instance *c = (Instance *)comp;
-    (void)toleranceDefined; (void)tolerance; (void)stopTimeDefined; (void)stopTime;
+    (void)toleranceDefined; (void)tolerance;
     if (!check_phase(c, "fmi2SetupExperiment", M_INST)) return fmi2Error;
     if (!isfinite(startTime)) {
         LOG_ERR(c, "fmi2SetupExperiment: start time is not finite");
         return fmi2Error;
     }
+    if (stopTimeDefined && !(stopTime >= startTime)) {  /* NaN fails too */
+        LOG_ERR(c, "fmi2SetupExperiment: stop time %g is before the start time %g", stopTime, startTime);
+        return fmi2Error;
+    }
     c->d.time = startTime;
+    c->d.stop_time = stopTimeDefined ? stopTime : INFINITY;
     return fmi2OK;
 }
 
@@ -394,13 +407,16 @@ fmi2Status fmi2SetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
                 }
             } else if (is_state_vr(r)) {
                 int k = (int)(r - TS_VR_STATE0);
-                if (!before_init) {
+                /* FMI 2.0.1: in model exchange a continuous state may be set after initialization
+                   as through fmi2SetContinuousStates; in co-simulation only inputs and tunable
+                   parameters may change between steps. */
+                if (!before_init && c->type != fmi2ModelExchange) {
                     LOG_ERR(c, "fmi2SetReal: state %s can be set only before fmi2ExitInitializationMode "
-                               "(use fmi2SetFMUstate, or fmi2SetContinuousStates in model exchange)", TS_STATE_NAMES[k]);
+                               "in co-simulation (use fmi2SetFMUstate)", TS_STATE_NAMES[k]);
                     return fmi2Error;
                 }
                 if (!isfinite(v)) {
-                    LOG_ERR(c, "fmi2SetReal: start value of state %s = %g is not finite", TS_STATE_NAMES[k], v);
+                    LOG_ERR(c, "fmi2SetReal: value of state %s = %g is not finite", TS_STATE_NAMES[k], v);
                     return fmi2Error;
                 }
                 if (apply) c->d.x[k] = v;
@@ -457,7 +473,7 @@ fmi2Status fmi2SetString(fmi2Component comp, const fmi2ValueReference vr[], size
 /* ---------------------------------------------------------------------------------------------- */
 /* FMU state: get, set, free, serialize                                                            */
 
-#define TS_STATE_MAGIC 0x5453444843463201ULL  /* "TSDHCF2" + format version 1 */
+#define TS_STATE_MAGIC 0x5453444843463202ULL  /* "TSDHCF2" + format version 2 */
 
 typedef struct {
     unsigned long long magic;
@@ -467,7 +483,7 @@ typedef struct {
 fmi2Status fmi2GetFMUstate(fmi2Component comp, fmi2FMUstate *state) {
     Instance *c = (Instance *)comp;
     SavedState *s;
-    if (!check_phase(c, "fmi2GetFMUstate", M_INST | M_INIT | M_STEP | M_TERM)) return fmi2Error;
+    if (!check_phase(c, "fmi2GetFMUstate", M_INST | M_INIT | M_STEP | M_TERM | M_ERR)) return fmi2Error;
     if (state == NULL) return fmi2Error;
     s = (SavedState *)*state;
     if (s == NULL) {  /* a non-NULL *state is a previous snapshot to overwrite (FMI 2.0 §2.1.8) */
@@ -554,7 +570,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component comp, const fmi2Byte serialized
         if (!(d.phase >= 0.0 && d.phase <= (double)PHASE_ERROR && d.phase == floor(d.phase))) {
             LOG_ERR(c, "fmi2DeSerializeFMUstate: invalid phase %g", d.phase); return fmi2Error;
         }
-        if (!(isfinite(d.substep_s) && d.substep_s > 0.0) || !isfinite(d.time)
+        if (!(isfinite(d.substep_s) && d.substep_s > 0.0) || !isfinite(d.time) || isnan(d.stop_time)
             || !all_finite(d.x, TS_NX) || !all_finite(d.u, TS_NU)) {
             LOG_ERR(c, "fmi2DeSerializeFMUstate: non-finite time, sub-step, state or input"); return fmi2Error;
         }
@@ -599,7 +615,7 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component comp, const fmi2ValueRefer
     Instance *c = (Instance *)comp;
     double jac[TS_JAC_ROWS * TS_JAC_COLS]; /* column-major, as CasADi stores dense matrices */
     size_t i, j;
-    if (!check_phase(c, "fmi2GetDirectionalDerivative", M_INIT | M_STEP)) return fmi2Error;
+    if (!check_phase(c, "fmi2GetDirectionalDerivative", M_INIT | M_STEP | M_TERM | M_ERR)) return fmi2Error;
     for (j = 0; j < nKnown; ++j) {
         if (jac_col(vKnown_ref[j]) < 0) {
             LOG_ERR(c, "fmi2GetDirectionalDerivative: value reference %u is not a state or an input", (unsigned)vKnown_ref[j]);
@@ -661,6 +677,14 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint, fm
     if (c->type != fmi2CoSimulation) { LOG_ERR(c, "fmi2DoStep: instance was created for model exchange"); return fmi2Error; }
     if (!(isfinite(dt) && dt > 0.0) || !isfinite(currentCommunicationPoint)) {
         LOG_ERR(c, "fmi2DoStep: communication step size %g must be a positive number of seconds", dt);
+        return fmi2Error;
+    }
+    /* FMI 2.0 §4.2.2: stepping beyond the stop time given to fmi2SetupExperiment is an error
+       (tolerance: a few ulps of the end point, so t_stop reached as t0 + k·dt is accepted) */
+    if (currentCommunicationPoint + dt > c->d.stop_time + 1e-12 * fmax(1.0, fabs(c->d.stop_time))) {
+        LOG_ERR(c, "fmi2DoStep: the step from t=%.17g s by %g s ends after the stop time %.17g s",
+                currentCommunicationPoint, dt, c->d.stop_time);
+        c->d.phase = PHASE_ERROR;
         return fmi2Error;
     }
     if (!all_finite(c->d.u, TS_NU)) {  /* cannot happen through fmi2SetReal; guards restored states */
@@ -820,7 +844,7 @@ fmi2Status fmi2SetContinuousStates(fmi2Component comp, const fmi2Real x[], size_
 fmi2Status fmi2GetDerivatives(fmi2Component comp, fmi2Real derivatives[], size_t nx) {
     Instance *c = (Instance *)comp;
     char names[512];
-    if (!check_phase(c, "fmi2GetDerivatives", M_INIT | M_STEP) || !check_me(c, "fmi2GetDerivatives")) return fmi2Error;
+    if (!check_phase(c, "fmi2GetDerivatives", M_INIT | M_STEP | M_TERM | M_ERR) || !check_me(c, "fmi2GetDerivatives")) return fmi2Error;
     if (nx != TS_NX) { LOG_ERR(c, "fmi2GetDerivatives: nx=%u, expected %d", (unsigned)nx, TS_NX); return fmi2Error; }
     if (eval_xdot(c)) { LOG_ERR(c, "fmi2GetDerivatives: evaluation failed"); return fmi2Error; }
     if (!all_finite(c->xdot, TS_NX)) {
@@ -835,14 +859,14 @@ fmi2Status fmi2GetDerivatives(fmi2Component comp, fmi2Real derivatives[], size_t
 fmi2Status fmi2GetEventIndicators(fmi2Component comp, fmi2Real eventIndicators[], size_t ni) {
     Instance *c = (Instance *)comp;
     (void)eventIndicators;
-    if (!check_phase(c, "fmi2GetEventIndicators", M_INIT | M_STEP) || !check_me(c, "fmi2GetEventIndicators")) return fmi2Error;
+    if (!check_phase(c, "fmi2GetEventIndicators", M_INIT | M_STEP | M_TERM | M_ERR) || !check_me(c, "fmi2GetEventIndicators")) return fmi2Error;
     if (ni != 0) { LOG_ERR(c, "fmi2GetEventIndicators: the model has no event indicators (ni=%u)", (unsigned)ni); return fmi2Error; }
     return fmi2OK;
 }
 
 fmi2Status fmi2GetContinuousStates(fmi2Component comp, fmi2Real x[], size_t nx) {
     Instance *c = (Instance *)comp;
-    if (!check_phase(c, "fmi2GetContinuousStates", M_INIT | M_STEP | M_TERM) || !check_me(c, "fmi2GetContinuousStates")) return fmi2Error;
+    if (!check_phase(c, "fmi2GetContinuousStates", M_INIT | M_STEP | M_TERM | M_ERR) || !check_me(c, "fmi2GetContinuousStates")) return fmi2Error;
     if (nx != TS_NX) { LOG_ERR(c, "fmi2GetContinuousStates: nx=%u, expected %d", (unsigned)nx, TS_NX); return fmi2Error; }
     memcpy(x, c->d.x, sizeof c->d.x);
     return fmi2OK;

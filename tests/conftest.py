@@ -1,0 +1,17 @@
+"""Session fixtures shared by the FMU tests: each FMU is compiled at most once per test session."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def fmu_path() -> Path:
+    """The plant FMU at its default place (``fmus/TwoSiteDHC.fmu``), built if missing or stale."""
+    from fmus.build import ensure_fmu
+
+    path = ensure_fmu()
+    if path is None:  # the documented fallback: no C compiler on this machine
+        pytest.skip("no C compiler: the plant FMU cannot be built here")
+    return Path(path)

@@ -1,0 +1,129 @@
+"""Broken and hostile plant FMUs: each is refused with a message naming the FMU and what to do,
+before any of its native code runs where that is possible; at the command line, exit code 2.
+
+The FMUs are made from the real plant FMU by rewriting one part of the archive (the binary, an
+entry name, the GUID) — the faults a user meets with a half-copied, foreign or tampered file.
+"""
+from __future__ import annotations
+
+import re
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from cosim import fmu_archive
+from cosim.fmu_archive import FMUArchiveError, safe_extract
+from cosim.fmu_plant import FMUInterfaceError, FMUPlant
+from fmus import build as fb
+
+BINARY = fb._platform_binary()
+
+
+def rewrite(src: Path, dst: Path, *, replace: dict[str, bytes | None] | None = None,
+            add: dict[str, bytes] | None = None) -> Path:
+    """Copy the archive ``src`` to ``dst``, replacing (or with None dropping) entries, adding others."""
+    replace = replace or {}
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+        for item in zin.infolist():
+            if item.filename in replace:
+                if replace[item.filename] is not None:
+                    zout.writestr(item, replace[item.filename])
+            else:
+                zout.writestr(item, zin.read(item))
+        for name, data in (add or {}).items():
+            zout.writestr(name, data)
+    return dst
+
+
+def _read(path: Path, name: str) -> bytes:
+    with zipfile.ZipFile(path) as zf:
+        return zf.read(name)
+
+
+def test_a_truncated_binary_inside_a_valid_zip_is_stale_and_refused(fmu_path, tmp_path):
+    """The zip's own CRCs match (it was rewritten with the truncated file), so only the recorded
+    SHA-256 can tell: stale_reason names it and FMUPlant refuses before dlopen (a truncated ELF
+    can SIGBUS the process)."""
+    half = _read(fmu_path, BINARY)[:20_000]
+    bad = rewrite(fmu_path, tmp_path / "Trunc.fmu", replace={BINARY: half})
+    assert "SHA-256" in fb.stale_reason(bad)
+    with pytest.raises(FMUInterfaceError, match="SHA-256") as exc:
+        FMUPlant(bad)
+    assert str(bad) in str(exc.value) and "rebuild" in str(exc.value)
+    assert fb.stale_reason(fmu_path) is None
+
+
+def test_garbage_missing_and_foreign_binaries_are_named(fmu_path, tmp_path):
+    """Without a recorded hash (a third-party FMU), the loader's failure is wrapped: garbage bytes
+    → "cannot be loaded … rebuild"; no binary → "no binary for this platform" and which platforms
+    the FMU has; a Windows-only FMU → the same, naming win64."""
+    no_sums = {fb.CHECKSUMS_PATH: None}
+    garbage = rewrite(fmu_path, tmp_path / "Garbage.fmu", replace={**no_sums, BINARY: b"\x7fELF" + b"x" * 4000})
+    with pytest.raises(FMUInterfaceError, match="cannot be loaded") as exc:
+        FMUPlant(garbage)
+    assert str(garbage) in str(exc.value) and BINARY in str(exc.value)
+    missing = rewrite(fmu_path, tmp_path / "NoBin.fmu", replace={**no_sums, BINARY: None})
+    with pytest.raises(FMUInterfaceError, match="no binary for this platform"):
+        FMUPlant(missing)
+    foreign = rewrite(fmu_path, tmp_path / "Win.fmu", replace={**no_sums, BINARY: None},
+                      add={"binaries/win64/TwoSiteDHC.dll": b"MZ" + b"\0" * 100})
+    with pytest.raises(FMUInterfaceError, match="win64"):
+        FMUPlant(foreign)
+
+
+def test_a_guid_mismatch_is_named(fmu_path, tmp_path):
+    xml = _read(fmu_path, "modelDescription.xml").decode()
+    other = re.sub(r'guid="\{[^}]*\}"', 'guid="{11111111-2222-3333-4444-555555555555}"', xml, count=1)
+    bad = rewrite(fmu_path, tmp_path / "Guid.fmu", replace={"modelDescription.xml": other.encode()})
+    with pytest.raises(FMUInterfaceError, match="GUID") as exc:
+        FMUPlant(bad)
+    assert "does not match this binary" in str(exc.value)  # the FMU's own log line is included
+
+
+def test_unsafe_entry_names_are_refused_before_extraction(fmu_path, tmp_path):
+    for name in ("/tmp/evil.txt", "../evil.txt", "resources/../../evil.txt"):
+        bad = rewrite(fmu_path, tmp_path / "Evil.fmu", add={name: b"x"})
+        with pytest.raises(FMUInterfaceError, match="absolute path|leaves") as exc:
+            FMUPlant(bad)
+        assert name in str(exc.value)
+    assert not (tmp_path.parent / "evil.txt").exists()
+
+
+def test_zip_bomb_is_refused_by_declared_and_by_counted_size(fmu_path, tmp_path, monkeypatch):
+    """Limits scaled down (1 MB) so the test stays small: an archive declaring more is refused before
+    writing; one whose header understates the size is stopped while writing, and the partial
+    extraction is removed. Too many entries are refused too."""
+    bomb = rewrite(fmu_path, tmp_path / "Bomb.fmu", add={"resources/zeros.bin": b"\0" * 2_000_000})
+    with pytest.raises(FMUArchiveError, match="zip bomb"):
+        safe_extract(bomb, max_total_bytes=1_000_000)
+    monkeypatch.setattr(fmu_archive, "MAX_TOTAL_BYTES", 1_000_000)
+    with pytest.raises(FMUInterfaceError, match="zip bomb"):
+        FMUPlant(bomb)
+    monkeypatch.undo()
+    # a lying header: declared sizes patched down after writing
+    raw = bytearray(bomb.read_bytes())
+    size = (2_000_000).to_bytes(4, "little")
+    fake = (10).to_bytes(4, "little")
+    assert raw.count(size) == 2  # local header and central directory
+    liar = tmp_path / "Liar.fmu"
+    liar.write_bytes(bytes(raw).replace(size, fake))
+    dest = tmp_path / "out"
+    dest.mkdir()
+    with pytest.raises(FMUArchiveError):
+        safe_extract(liar, dest, max_total_bytes=1_000_000)
+    many = rewrite(fmu_path, tmp_path / "Many.fmu", add={f"resources/{i}": b"" for i in range(50)})
+    with pytest.raises(FMUArchiveError, match="entries"):
+        safe_extract(many, max_entries=40)
+    assert Path(safe_extract(fmu_path)).joinpath(BINARY).is_file()
+
+
+def test_a_broken_fmu_in_a_scenario_is_exit_2_with_the_path(fmu_path, tmp_path, capsys):
+    from cosim.cli import main
+    from cosim.scenario import REPO
+    bad = rewrite(fmu_path, tmp_path / "Trunc.fmu", replace={BINARY: _read(fmu_path, BINARY)[:5000]})
+    rc = main(["run", str(REPO / "scenarios" / "open_loop.toml"), "--set", f"plant.fmu={bad}",
+               "--set", "run.duration_s=10", "--quiet", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert str(bad) in err and "SHA-256" in err and "Traceback" not in err
