@@ -253,13 +253,7 @@ def _cmd_fmu(args) -> int:
     from fmus import build
 
     if args.fmu_cmd == "build":
-        try:
-            path = build.build_fmu(Path(args.output) if args.output else None, force=args.force)
-        except RuntimeError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        print(path)
-        return 0
+        return build.run_build(args)
     p = Path(args.path)
     if not p.is_file():
         print(f"error: {p}: FMU file not found", file=sys.stderr)
@@ -336,9 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     f = sub.add_parser("fmu", help="build or inspect FMUs")
     fsub = f.add_subparsers(dest="fmu_cmd", required=True)
-    fb = fsub.add_parser("build", help="build fmus/TwoSiteDHC.fmu (if missing or stale)")
-    fb.add_argument("--force", action="store_true", help="rebuild even if up to date")
-    fb.add_argument("--output", metavar="PATH", help="where to write the FMU")
+    fb = fsub.add_parser("build", help="build the plant FMU, or any CasADi model's (if missing or stale)")
+    from fmus.build import add_build_arguments
+    add_build_arguments(fb)
     fi = fsub.add_parser("info", help="print an FMU's interface")
     fi.add_argument("path")
     f.set_defaults(func=_cmd_fmu)

@@ -1,38 +1,40 @@
-"""Build the two-site plant as an FMI 2.0 FMU (Co-Simulation and Model Exchange in one archive).
+"""Build any CasADi model as an FMU (FMI 2.0 or 3.0; Co-Simulation and Model Exchange in one archive).
 
-The FMU is made from the model's one symbolic definition (``models.twosite.equations``): CasADi's
-code generator writes the right-hand side, one RK4 sub-step, the outputs and the Jacobian as C
-(``sources/twosite_model.c``), a hand-written FMI shell (``fmus/src/fmi2_twosite.c``) wraps them, and
-``modelDescription.xml`` is generated from the parameter dataclass (``models.twosite.params``), so a
-changed equation or parameter changes the FMU and its GUID at the next build.
+The model is a :class:`fmus.model.ModelSpec` (named states, inputs, outputs and parameters with
+units; CasADi functions for the right-hand side, the outputs and the co-simulation sub-step). The
+two-site plant (``fmus.twosite``) is the default; ``--model fmus.vanderpol:model`` builds another
+model with the same command. The FMU is layered as the Modelica Reference FMUs are:
+
+* generic, hand-written and model-independent: ``fmus/src/fmi_core.c`` (state machine, value
+  access, fixed-step integration, Jacobian) and the API layers ``fmus/src/fmi2Functions.c`` and
+  ``fmus/src/fmi3Functions.c``;
+* per model, generated here: ``model_functions.c`` (CasADi's code generator: ``model_rhs``,
+  ``model_step``, ``model_outputs``, ``model_jac`` = d(xdot, y)/d(x, u)) and ``model_config.h``
+  (sizes, value references, names, start values, parameter bounds, the GUID / instantiation token).
+
+``modelDescription.xml`` is generated from the spec, so a changed equation or parameter changes the
+FMU and its GUID at the next build. Only the FMI functions are exported from the binary.
 
 Archive layout::
 
     modelDescription.xml
-    binaries/<platform>/TwoSiteDHC<ext>     compiled with ``cc -O2 -fPIC -shared`` (linux64: .so)
-    sources/                                the C sources and FMI headers; modelDescription.xml lists
-                                            them in <SourceFiles> so ``fmpy compile`` can rebuild,
-                                            and sources/buildDescription.xml does for FMI 2.0.4 tools
-    documentation/index.html                the variables and equations in brief
+    binaries/<platform>/<id><ext>     cc -O2 -fPIC -shared -fvisibility=hidden (linux: .so;
+                                      FMI 3.0 platform tuple x86_64-linux)
+    sources/                          the C sources and FMI headers, listed in <SourceFiles> (FMI 2)
+                                      and sources/buildDescription.xml, so ``fmpy compile`` rebuilds
+    documentation/index.html
+    extra/districtfr/SHA256SUMS       the binary's SHA-256, checked before it is loaded
 
-Variables (value references in brackets; states in normalized units, ``STATE_DESCRIPTIONS``):
-
-* ``V1 … U`` [0–12]: the 13 states, causality output, ``initial="exact"``: their start values are the
-  nominal equilibrium computed by the Python model at build time, and a host sets other initial
-  states (e.g. the equilibrium for a changed parameter) with ``fmi2SetReal`` before
-  ``fmi2ExitInitializationMode``. In Model Exchange they are the continuous states.
-* ``der(V1) … der(U)`` [13–25]: their derivatives (locals).
-* ``u1``, ``u2`` [26, 27]: inputs in [0, 1], start = nominal equilibrium inputs.
-* ``y1_mw`` [MW], ``y2_mjps`` [MJ/s], ``pressure_kpa`` [kPa] [28–30]: outputs (spec y1, y2, y3).
-* ``y1_pu``, ``y2_scaled``, ``y3_scaled`` [31–33]: the same outputs in the model's scaled units.
-* every entry of ``models.twosite.params.numeric_names()`` [100 + i], causality parameter, with the
-  unit, default and description of ``describe()``; scaling references are ``fixed``, the rest
-  ``tunable``. ``substep_s`` [200]: the RK4 sub-step of ``fmi2DoStep`` (default 0.01 s).
+Value references: states 0…nx−1, their derivatives, inputs, computed variables (outputs and
+locals, in declaration order) in consecutive blocks; parameters from the next multiple of 100;
+``substep_s`` (the co-simulation sub-step [s]) at the multiple of 100 after them. FMI 3.0 adds
+``time`` (the independent variable) at the last value reference of the 32-bit range.
 
 Fallback: :func:`ensure_fmu` returns ``None`` with a warning when the FMU must be (re)built and no C
 compiler exists; callers then use ``models.twosite.plant.PythonPlant``, the same model in Python.
 
-Usage: ``python -m fmus.build build [--force] [-o PATH]`` or ``python -m fmus.build info PATH``.
+Usage: ``python -m fmus.build build [--model MODULE:FUNCTION] [--fmi-version 2|3] [--measured-only]
+[--force] [-o PATH]`` or ``python -m fmus.build info PATH``.
 """
 from __future__ import annotations
 
@@ -47,13 +49,13 @@ import tempfile
 import uuid
 import warnings
 import zipfile
-from dataclasses import fields
 from pathlib import Path
-from xml.sax.saxutils import escape, quoteattr
+from xml.sax.saxutils import quoteattr
 
-__all__ = ["MODEL_IDENTIFIER", "DEFAULT_FMU_PATH", "build_fmu", "ensure_fmu", "fmu_info",
-           "find_compiler", "stale_reason", "generate_sources", "main",
-           "VR_STATE0", "VR_DER0", "VR_U0", "VR_YPHYS0", "VR_YSCALED0", "VR_P0", "VR_SUBSTEP"]
+__all__ = ["MODEL_IDENTIFIER", "DEFAULT_FMU_PATH", "DEFAULT_FMU3_PATH", "build_fmu", "ensure_fmu",
+           "fmu_info", "find_compiler", "stale_reason", "generate_sources", "default_path", "main",
+           "layout", "UNITS", "VR_STATE0", "VR_DER0", "VR_U0", "VR_YPHYS0", "VR_YSCALED0", "VR_P0",
+           "VR_SUBSTEP", "VR_TIME3"]
 
 MODEL_IDENTIFIER = "TwoSiteDHC"
 FMUS_DIR = Path(__file__).resolve().parent
@@ -61,19 +63,12 @@ REPO_DIR = FMUS_DIR.parent
 SRC_DIR = FMUS_DIR / "src"
 BUILD_DIR = FMUS_DIR / "build"
 DEFAULT_FMU_PATH = FMUS_DIR / f"{MODEL_IDENTIFIER}.fmu"
-SHELL_SOURCE = SRC_DIR / "fmi2_twosite.c"
+DEFAULT_FMU3_PATH = FMUS_DIR / f"{MODEL_IDENTIFIER}-fmi3.fmu"
+CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"  # cosim.fmu_archive.CHECKSUMS_PATH
+VR_TIME3 = 0xFFFFFFFF  # FMI 3.0 'time': a value reference no block of the layout can reach
 
-# Value-reference layout (mirrored in the generated twosite_config.h; the shell dispatches on it).
-VR_STATE0, VR_DER0, VR_U0, VR_YPHYS0, VR_YSCALED0 = 0, 13, 26, 28, 31
-VR_P0 = 100
-VR_SUBSTEP = 200
-
-# Scaling references change the units the states are expressed in, not the physics: a change during
-# a run would silently reinterpret the state, so they are fixed after initialization.
-FIXED_PARAMETERS = frozenset({"p_origin", "Q_r", "rho_r", "h_r", "P_base"})
-
-# Unit definitions (FMI 2.0 §2.2.2): SI exponents and factor of each unit string that occurs.
-_UNITS: dict[str, dict[str, float]] = {
+# Unit definitions (FMI 2.0 §2.2.2, FMI 3.0 §2.4.3): SI exponents and factor of each unit string.
+UNITS: dict[str, dict[str, float]] = {
     "1": {},
     "s": {"s": 1},
     "1/s": {"s": -1},
@@ -90,10 +85,42 @@ _UNITS: dict[str, dict[str, float]] = {
     "kg/m3": {"kg": 1, "m": -3},
 }
 
-CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"  # cosim.fmu_archive.CHECKSUMS_PATH
 _GUID_PLACEHOLDER = "{00000000-0000-0000-0000-000000000000}"
-_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
-_C_SOURCES = ("fmi2_twosite.c", "twosite_model.c")
+_HEADERS = {2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
+            3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")}
+_SHELL = ("fmi_core.h", "fmi_core.c")
+_C_SOURCES = {2: ("fmi2Functions.c", "fmi_core.c", "model_functions.c"),
+              3: ("fmi3Functions.c", "fmi_core.c", "model_functions.c")}
+
+
+def layout(nx: int, nu: int, ny: int, n_p: int) -> dict[str, int]:
+    """Value-reference layout of a model with nx states, nu inputs, ny computed variables, n_p parameters."""
+    d = {"STATE0": 0, "DER0": nx, "U0": 2 * nx, "Y0": 2 * nx + nu}
+    d["P0"] = 100 * ((2 * nx + nu + ny) // 100 + 1)
+    d["SUBSTEP"] = d["P0"] + 100 * (n_p // 100 + 1)
+    return d
+
+
+def _twosite_layout() -> dict[str, int]:
+    from models.twosite.equations import NU, NX
+    from models.twosite.params import numeric_names
+    from fmus.twosite import OUTPUTS, SCALED
+    return layout(NX, NU, len(OUTPUTS) + len(SCALED), len(numeric_names()))
+
+
+_L = _twosite_layout()
+VR_STATE0, VR_DER0, VR_U0, VR_YPHYS0 = _L["STATE0"], _L["DER0"], _L["U0"], _L["Y0"]
+VR_YSCALED0 = VR_YPHYS0 + 3
+VR_P0, VR_SUBSTEP = _L["P0"], _L["SUBSTEP"]
+
+
+def default_spec(measured_only: bool = False):
+    from fmus.twosite import model
+    return model(measured_only=measured_only)
+
+
+def default_path(fmi_version: int = 2) -> Path:
+    return DEFAULT_FMU_PATH if fmi_version == 2 else DEFAULT_FMU3_PATH
 
 
 # ------------------------------------------------------------------------------------------------
@@ -101,29 +128,17 @@ _C_SOURCES = ("fmi2_twosite.c", "twosite_model.c")
 
 
 def _fmpy_c_code_dir() -> Path:
-    """The FMI 2.0 headers shipped inside the fmpy wheel."""
+    """The FMI 2.0 and 3.0 headers shipped inside the fmpy wheel."""
     import fmpy
     return Path(os.path.dirname(fmpy.__file__)) / "c-code"
 
 
-def _model_functions():
-    """The CasADi functions compiled into the FMU (all from ``models.twosite.equations``).
-
-    ``twosite_jac(x, u, p) -> J`` (19 × 15, dense) is d(xdot, y_phys, y)/d(x, u), built here from
-    the same symbolic expressions for ``fmi2GetDirectionalDerivative``.
-    """
-    import casadi as ca
-    from models.twosite.equations import (outputs_function, rhs_function, rk4_step_function,
-                                          symbolic_model)
-    m = symbolic_model()
-    z = ca.vertcat(m.xdot, m.y_phys, m.h)
-    jac = ca.densify(ca.jacobian(z, ca.vertcat(m.x, m.u)))
-    jac_fun = ca.Function("twosite_jac", [m.x, m.u, m.p], [jac], ["x", "u", "p"], ["jac"])
-    return [rhs_function(), rk4_step_function(), outputs_function(), jac_fun]
-
-
 def _hide_symbols(c_code: str) -> str:
-    """``c_code`` with its definitions (not its system headers) in hidden visibility (GCC, Clang)."""
+    """``c_code`` with its definitions (not its system headers) in hidden visibility (GCC, Clang).
+
+    Only the FMI functions may leave the shared library: generated model functions of two FMUs
+    from this generator would otherwise clash when both load into one process. The pragma holds
+    whatever the compiler flags (``fmpy compile`` builds with its own)."""
     lines = c_code.splitlines(keepends=True)
     last_include = max(i for i, ln in enumerate(lines) if ln.startswith("#include"))
     push = "#if defined(__GNUC__)\n#pragma GCC visibility push(hidden)\n#endif\n"
@@ -131,55 +146,47 @@ def _hide_symbols(c_code: str) -> str:
     return "".join(lines[:last_include + 1]) + push + "".join(lines[last_include + 1:]) + pop
 
 
-def _generate_model_code() -> tuple[str, str, dict[str, int]]:
-    """(twosite_model.c, twosite_model.h, work sizes) from CasADi's CodeGenerator."""
+def _model_functions(spec):
+    """The four CasADi functions compiled into the FMU, under the names the core calls.
+
+    The spec's functions are wrapped (MX calls, not re-expanded), so the generated arithmetic is
+    exactly theirs; the Jacobian is built from the spec's rhs and outputs."""
     import casadi as ca
-    funs = _model_functions()
+    from fmus.model import rk4_step
+    nx, nu, n_p = spec.nx, spec.nu, spec.np
+    x, u, p, h = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("p", n_p), ca.MX.sym("h")
+    step = spec.step if spec.step is not None else rk4_step(spec.rhs)
+    xs, us, ps = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", n_p)
+    z = ca.vertcat(spec.rhs(xs, us, ps), spec.outputs_fn(xs, us, ps))
+    jac = ca.Function("model_jac", [xs, us, ps], [ca.densify(ca.jacobian(z, ca.vertcat(xs, us)))])
+    return [ca.Function("model_rhs", [x, u, p], [spec.rhs(x, u, p)]),
+            ca.Function("model_step", [x, u, p, h], [step(x, u, p, h)]),
+            ca.Function("model_outputs", [x, u, p], [spec.outputs_fn(x, u, p)]),
+            jac]
+
+
+def _generate_model_code(spec) -> tuple[str, str, dict[str, int]]:
+    """(model_functions.c, model_functions.h, work sizes) from CasADi's CodeGenerator."""
+    import casadi as ca
+    funs = _model_functions(spec)
     with tempfile.TemporaryDirectory() as tmp:
-        cg = ca.CodeGenerator("twosite_model.c", {"with_header": True, "with_export": False})
+        cg = ca.CodeGenerator("model_functions.c", {"with_header": True, "with_export": False})
         for f in funs:
             cg.add(f)
         cg.generate(tmp + os.sep)
-        # Only the FMI functions may leave the shared library: generated model functions of two
-        # FMUs from this generator would otherwise clash when both load into one process. The
-        # pragma holds whatever the compiler flags (``fmpy compile`` builds with its own).
-        c_code = _hide_symbols(Path(tmp, "twosite_model.c").read_text())
-        h_code = Path(tmp, "twosite_model.h").read_text()
+        c_code = _hide_symbols(Path(tmp, "model_functions.c").read_text())
+        h_code = Path(tmp, "model_functions.h").read_text()
     sizes = {"SZ_ARG": max(f.sz_arg() for f in funs), "SZ_RES": max(f.sz_res() for f in funs),
              "SZ_IW": max(f.sz_iw() for f in funs), "SZ_W": max(f.sz_w() for f in funs)}
-    jac = funs[3]
-    sizes["JAC_ROWS"], sizes["JAC_COLS"] = jac.size1_out(0), jac.size2_out(0)
     return c_code, h_code, sizes
 
 
-def _state_unit(description: str) -> str:
-    return "rad" if "[rad]" in description else "1"
-
-
-def _parameter_table():
-    """Rows (name, unit, start, description, positive, below_one, unit_interval, tunable) of ``p``."""
-    from models.twosite.params import TwoSiteParams, describe
-    meta = {f.name: f.metadata for f in fields(TwoSiteParams)}
-    rows = []
-    for d in describe():
-        name = d["name"]
-        positive = bool(meta[name]["positive"]) if name in meta else False
-        rows.append({
-            "name": name, "unit": d["unit"], "start": float(d["start"]),
-            "description": d["description"], "positive": positive,
-            # TwoSiteParams.__post_init__ also requires alpha < 1 (P_m divides by 1 − α)
-            "below_one": name in ("alpha1", "alpha2"),
-            # friction_abs blends the two friction laws: only 0 … 1 is meaningful
-            "unit_interval": name == "friction_abs",
-            "tunable": name not in FIXED_PARAMETERS,
-        })
-    return rows
-
-
 def _c_double(v: float) -> str:
-    """An exact C99 literal of a double (hexadecimal floating constant)."""
+    """An exact C99 literal of a double (hexadecimal floating constant; INFINITY for ±inf)."""
+    if math.isinf(v):
+        return "INFINITY" if v > 0 else "(-INFINITY)"
     if not math.isfinite(v):
-        raise ValueError(f"start value {v!r} is not finite")
+        raise ValueError(f"value {v!r} is not finite")
     return float(v).hex()
 
 
@@ -187,77 +194,94 @@ def _c_str(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def _nominal():
-    """Nominal equilibrium (x0 (13,), u0 (2,)) and default parameters: the FMU's start values."""
-    from models.twosite.equilibrium import equilibrium
-    from models.twosite.params import TwoSiteParams
-    x0, u0 = equilibrium(P=TwoSiteParams())
-    return [float(v) for v in x0], [float(v) for v in u0]
+def _config_header(spec, guid: str, sizes: dict[str, int]) -> str:
+    L = layout(spec.nx, spec.nu, spec.ny, spec.np)
 
+    def arr(ctype, name, values):
+        values = list(values) or ["0"]  # C has no empty arrays; the sizes say how many are used
+        return f"static const {ctype} {name}[{len(values)}] = {{\n    " + ",\n    ".join(values) + "\n};\n"
 
-def _config_header(guid: str, sizes: dict[str, int]) -> str:
-    from models.twosite.equations import INPUT_NAMES, NU, NX, NY, STATE_NAMES
-    from models.twosite.plant import DEFAULT_SUBSTEP_S, MAX_SUBSTEPS
-    x0, u0 = _nominal()
-    params = _parameter_table()
+    def dbl(v, note=""):
+        return _c_double(v) + (f" /* {note} */" if note else "")
 
-    def arr(ctype, name, values, n):
-        return f"static const {ctype} {name}[{n}] = {{\n    " + ",\n    ".join(values) + "\n};\n"
-
+    P = spec.parameters
     lines = [
-        "/* Generated by fmus/build.py from models/twosite: do not edit. */",
-        "#ifndef TWOSITE_CONFIG_H", "#define TWOSITE_CONFIG_H", "",
-        f"#define TS_GUID {_c_str(guid)}",
-        f"#define TS_NX {NX}", f"#define TS_NU {NU}", f"#define TS_NY {NY}", f"#define TS_NP {len(params)}",
-        f"#define TS_VR_STATE0 {VR_STATE0}u", f"#define TS_VR_DER0 {VR_DER0}u", f"#define TS_VR_U0 {VR_U0}u",
-        f"#define TS_VR_YPHYS0 {VR_YPHYS0}u", f"#define TS_VR_YSCALED0 {VR_YSCALED0}u",
-        f"#define TS_VR_P0 {VR_P0}u", f"#define TS_VR_SUBSTEP {VR_SUBSTEP}u",
-        f"#define TS_DEFAULT_SUBSTEP_S {_c_double(DEFAULT_SUBSTEP_S)} /* {DEFAULT_SUBSTEP_S!r} s */",
-        f"#define TS_MAX_SUBSTEPS {float(MAX_SUBSTEPS)!r} /* models.twosite.plant.MAX_SUBSTEPS */",
-        f"#define TS_SZ_ARG {sizes['SZ_ARG']}", f"#define TS_SZ_RES {sizes['SZ_RES']}",
-        f"#define TS_SZ_IW {sizes['SZ_IW']}", f"#define TS_SZ_W {sizes['SZ_W']}",
-        f"#define TS_JAC_ROWS {sizes['JAC_ROWS']}", f"#define TS_JAC_COLS {sizes['JAC_COLS']}", "",
-        "/* nominal equilibrium (models.twosite.equilibrium.equilibrium() at the default parameters) */",
-        arr("double", "TS_X_START", [f"{_c_double(v)} /* {n} = {v!r} */" for n, v in zip(STATE_NAMES, x0)], NX),
-        arr("double", "TS_X_NOMINAL", ["1.0"] * NX, NX),
-        arr("double", "TS_U_START", [f"{_c_double(v)} /* {v!r} */" for v in u0], NU),
-        arr("double", "TS_U_MIN", ["0.0"] * NU, NU),
-        arr("double", "TS_U_MAX", ["1.0"] * NU, NU),
-        arr("char* const", "TS_STATE_NAMES", [_c_str(n) for n in STATE_NAMES], NX),
-        arr("char* const", "TS_DER_NAMES", [_c_str(f"der({n})") for n in STATE_NAMES], NX),
-        arr("char* const", "TS_INPUT_NAMES", [_c_str(n) for n in INPUT_NAMES], NU),
-        "/* parameter vector p in models.twosite.params.numeric_names() order */",
-        arr("double", "TS_P_START", [f"{_c_double(r['start'])} /* {r['name']} = {r['start']!r} */"
-                                     for r in params], len(params)),
-        arr("char* const", "TS_P_NAMES", [_c_str(r["name"]) for r in params], len(params)),
-        arr("char", "TS_P_POSITIVE", [str(int(r["positive"])) for r in params], len(params)),
-        arr("char", "TS_P_BELOW_ONE", [str(int(r["below_one"])) for r in params], len(params)),
-        arr("char", "TS_P_UNIT_INTERVAL", [str(int(r["unit_interval"])) for r in params], len(params)),
-        arr("char", "TS_P_TUNABLE", [str(int(r["tunable"])) for r in params], len(params)),
+        f"/* Generated by fmus/build.py from the model spec {spec.identifier}: do not edit. */",
+        "#ifndef MODEL_CONFIG_H", "#define MODEL_CONFIG_H", "", "#include <math.h>", "",
+        f"#define M_TOKEN {_c_str(guid)}",
+        f"#define M_NX {spec.nx}", f"#define M_NU {spec.nu}", f"#define M_NY {spec.ny}",
+        f"#define M_NP {spec.np}",
+        f"#define M_VR_STATE0 {L['STATE0']}u", f"#define M_VR_DER0 {L['DER0']}u",
+        f"#define M_VR_U0 {L['U0']}u", f"#define M_VR_Y0 {L['Y0']}u",
+        f"#define M_VR_P0 {L['P0']}u", f"#define M_VR_SUBSTEP {L['SUBSTEP']}u",
+        f"#define M_VR_TIME {VR_TIME3}u",
+        f"#define M_DEFAULT_SUBSTEP_S {dbl(spec.default_substep_s, repr(spec.default_substep_s) + ' s')}",
+        f"#define M_MAX_SUBSTEPS {float(spec.max_substeps)!r}",
+        f"#define M_SZ_ARG {sizes['SZ_ARG']}", f"#define M_SZ_RES {sizes['SZ_RES']}",
+        f"#define M_SZ_IW {sizes['SZ_IW']}", f"#define M_SZ_W {sizes['SZ_W']}",
+        f"#define M_JAC_ROWS {spec.nx + spec.ny}", f"#define M_JAC_COLS {spec.nx + spec.nu}", "",
+        arr("double", "M_X_START", [dbl(v.start, f"{v.name} = {v.start!r}") for v in spec.states]),
+        arr("double", "M_X_NOMINAL", [dbl(v.nominal if v.nominal is not None else 1.0) for v in spec.states]),
+        arr("double", "M_U_START", [dbl(v.start, f"{v.name} = {v.start!r}") for v in spec.inputs]),
+        arr("double", "M_U_MIN", [dbl(v.min if v.min is not None else -math.inf) for v in spec.inputs]),
+        arr("double", "M_U_MAX", [dbl(v.max if v.max is not None else math.inf) for v in spec.inputs]),
+        arr("char *const", "M_STATE_NAMES", [_c_str(v.name) for v in spec.states]),
+        arr("char *const", "M_DER_NAMES", [_c_str(f"der({v.name})") for v in spec.states]),
+        arr("char *const", "M_INPUT_NAMES", [_c_str(v.name) for v in spec.inputs]),
+        arr("char *const", "M_OUTPUT_NAMES", [_c_str(v.name) for v in spec.outputs]),
+        "/* parameters in the spec's order */",
+        arr("double", "M_P_START", [dbl(q.start, f"{q.name} = {q.start!r}") for q in P]),
+        arr("char *const", "M_P_NAMES", [_c_str(q.name) for q in P]),
+        arr("double", "M_P_LO", [dbl(q.lo if q.lo is not None else -math.inf) for q in P]),
+        arr("double", "M_P_HI", [dbl(q.hi if q.hi is not None else math.inf) for q in P]),
+        arr("char", "M_P_LO_STRICT", [str(int(q.lo_strict)) for q in P]),
+        arr("char", "M_P_HI_STRICT", [str(int(q.hi_strict)) for q in P]),
+        arr("char", "M_P_TUNABLE", [str(int(q.tunable)) for q in P]),
         "#endif", "",
     ]
-    return "\n".join(lines).replace("static const char* const", "static const char *const")
+    return "\n".join(lines).replace("static const char *const", "static const char *const")
 
 
-def _dependencies(expr, wrt_indices) -> list[list[int]]:
-    """Structural dependencies: for each row of ``expr``, the model-variable indices it depends on."""
+def _dependencies(spec) -> tuple[list[list[int]], list[list[int]]]:
+    """Structural dependencies of (xdot rows, y rows) on (x, u) columns, as column indices."""
     import casadi as ca
-    sp = ca.jacobian(expr[0], expr[1]).sparsity()
-    rows = [[] for _ in range(sp.size1())]
-    for r, c in zip(*sp.get_triplet()):
-        rows[r].append(wrt_indices[c])
-    return [sorted(r) for r in rows]
+    xs, us, ps = ca.SX.sym("x", spec.nx), ca.SX.sym("u", spec.nu), ca.SX.sym("p", spec.np)
+    out = []
+    for expr in (spec.rhs(xs, us, ps), spec.outputs_fn(xs, us, ps)):
+        sp = ca.jacobian(expr, ca.vertcat(xs, us)).sparsity()
+        rows = [[] for _ in range(sp.size1())]
+        for r, c in zip(*sp.get_triplet()):
+            rows[r].append(c)
+        out.append([sorted(r) for r in rows])
+    return out[0], out[1]
 
 
-def _model_description(guid: str) -> str:
-    """modelDescription.xml (FMI 2.0) generated from the parameter object and the model's names."""
-    import casadi as ca
-    from models.twosite.equations import STATE_DESCRIPTIONS, STATE_NAMES, symbolic_model
-    from models.twosite.plant import DEFAULT_SUBSTEP_S
-    x0, u0 = _nominal()
-    params = _parameter_table()
-    m = symbolic_model()
+def _unit_definitions(used: set[str], indent: str = "    ") -> str:
+    unknown = sorted(used - set(UNITS))
+    if unknown:
+        raise ValueError(f"units {unknown} are not in fmus.build.UNITS: add their SI definition there")
+    xml = []
+    for u in sorted(used):
+        exps = " ".join(f'{k}="{v:g}"' for k, v in UNITS[u].items())
+        xml.append(f"{indent}<Unit name={quoteattr(u)}>\n{indent}  <BaseUnit {exps}/>\n{indent}</Unit>"
+                   if exps else f"{indent}<Unit name={quoteattr(u)}/>")
+    return "\n".join(xml)
 
+
+_LOG_CATEGORIES = (("logEvents", "lifecycle events"),
+                   ("logStatusWarning", "warnings, e.g. inputs outside [min, max]"),
+                   ("logStatusError", "errors (always logged)"),
+                   ("logAll", "all messages"))
+
+
+def _generation_tool() -> str:
+    import casadi
+    return f"districtfr fmus/build.py (CasADi {casadi.__version__} code generation)"
+
+
+def _model_description2(spec, guid: str) -> str:
+    """modelDescription.xml (FMI 2.0)."""
+    L = layout(spec.nx, spec.nu, spec.ny, spec.np)
     used_units: set[str] = set()
     variables: list[str] = []
 
@@ -268,113 +292,88 @@ def _model_description(guid: str) -> str:
         a += [f'causality="{causality}"', f'variability="{variability}"']
         if initial:
             a.append(f'initial="{initial}"')
-        if "unit" in real_attrs:
+        if real_attrs.get("unit"):
             used_units.add(real_attrs["unit"])
-        ra = " ".join(f"{k}={quoteattr(str(v))}" for k, v in real_attrs.items())
+        ra = " ".join(f"{k}={quoteattr(str(v))}" for k, v in real_attrs.items() if v is not None and v != "")
         index = len(variables) + 1
         variables.append(f"    <!-- {index} --><ScalarVariable {' '.join(a)}>\n"
                          f"      <Real {ra}/>\n    </ScalarVariable>")
         return index
 
-    state_idx = []
-    for i, (n, desc) in enumerate(zip(STATE_NAMES, STATE_DESCRIPTIONS)):
-        state_idx.append(var(n, VR_STATE0 + i, desc, "output", "continuous",
-                             {"unit": _state_unit(desc), "start": repr(x0[i]), "nominal": "1.0"},
-                             initial="exact"))
-    der_idx = []
-    for i, (n, desc) in enumerate(zip(STATE_NAMES, STATE_DESCRIPTIONS)):
-        der_idx.append(var(f"der({n})", VR_DER0 + i, f"time derivative of {n}", "local", "continuous",
-                           {"unit": _state_unit(desc) + "/s", "derivative": str(state_idx[i])},
-                           initial="calculated"))
-    u_idx = [var(f"u{i + 1}", VR_U0 + i,
-                 f"normalized fuel reference of GT{i + 1}; valve command alpha{i + 1} + (1 - alpha{i + 1})*u{i + 1}",
-                 "input", "continuous", {"unit": "1", "min": "0.0", "max": "1.0", "start": repr(u0[i])})
-             for i in range(2)]
-    out_specs = [("y1_mw", "MW", "active power into the infinite bus (spec y1)"),
-                 ("y2_mjps", "MJ/s", "heat transfer rate site 1 -> site 2 through the pipe (spec y2)"),
-                 ("pressure_kpa", "kPa", "mean steam pressure (p1 + p2)/2 (spec y3)")]
-    y_idx = [var(n, VR_YPHYS0 + i, d, "output", "continuous", {"unit": u}, initial="calculated")
-             for i, (n, u, d) in enumerate(out_specs)]
-    for i, (n, d) in enumerate([("y1_pu", "y1 in p.u. of P_base"),
-                                ("y2_scaled", "y2 in units of Q_r"),
-                                ("y3_scaled", "mean pressure, scaled (p - p_origin)/p_r")]):
-        var(n, VR_YSCALED0 + i, d, "local", "continuous", {"unit": "1"}, initial="calculated")
-    for i, r in enumerate(params):
-        attrs = {}
-        if r["unit"]:
-            attrs["unit"] = r["unit"]
-        attrs["start"] = repr(r["start"])
-        if r["unit_interval"]:
-            attrs["min"], attrs["max"] = "0.0", "1.0"
-        var(r["name"], VR_P0 + i, r["description"], "parameter",
-            "tunable" if r["tunable"] else "fixed", attrs)
-    var("substep_s", VR_SUBSTEP, "RK4 sub-step of fmi2DoStep (co-simulation); n = ceil(dt/substep_s)",
-        "parameter", "tunable", {"unit": "s", "start": repr(DEFAULT_SUBSTEP_S)})
+    state_cause = "output" if spec.states_exposed else "local"
+    state_idx = [var(v.name, L["STATE0"] + i, v.description, state_cause, "continuous",
+                     {"unit": v.unit, "start": repr(v.start),
+                      "nominal": repr(v.nominal) if v.nominal is not None else None},
+                     initial="exact")
+                 for i, v in enumerate(spec.states)]
+    der_idx = [var(f"der({v.name})", L["DER0"] + i, f"time derivative of {v.name}", "local",
+                   "continuous", {"unit": f"{v.unit}/s" if f"{v.unit}/s" in UNITS else None,
+                                  "derivative": str(state_idx[i])}, initial="calculated")
+               for i, v in enumerate(spec.states)]
+    u_idx = [var(v.name, L["U0"] + i, v.description, "input", "continuous",
+                 {"unit": v.unit, "min": None if v.min is None else repr(v.min),
+                  "max": None if v.max is None else repr(v.max), "start": repr(v.start)})
+             for i, v in enumerate(spec.inputs)]
+    y_idx = [var(v.name, L["Y0"] + i, v.description, v.causality, "continuous", {"unit": v.unit},
+                 initial="calculated")
+             for i, v in enumerate(spec.outputs)]
+    for i, q in enumerate(spec.parameters):
+        var(q.name, L["P0"] + i, q.description, "parameter", "tunable" if q.tunable else "fixed",
+            {"unit": q.unit or None, "start": repr(q.start),
+             "min": repr(q.lo) if q.lo is not None and not q.lo_strict else None,
+             "max": repr(q.hi) if q.hi is not None and not q.hi_strict else None})
+    var("substep_s", L["SUBSTEP"], "integrator sub-step of the co-simulation step; n = ceil(dt/substep_s)",
+        "parameter", "tunable", {"unit": "s", "start": repr(spec.default_substep_s)})
 
     known = state_idx + u_idx
-    xu = ca.vertcat(m.x, m.u)
-    der_deps = _dependencies((m.xdot, xu), known)
-    y_deps = _dependencies((m.y_phys, xu), known)
+    der_deps, y_deps = _dependencies(spec)
 
     def unknown(index, deps=None):
-        d = "" if deps is None else f' dependencies="{" ".join(map(str, deps))}"'
+        d = "" if deps is None else f' dependencies="{" ".join(str(known[c]) for c in deps)}"'
         return f'      <Unknown index="{index}"{d}/>'
 
-    # Outputs: the states depend on nothing but themselves (a state is a known in ME).
-    outputs = [unknown(i, [i]) for i in state_idx] + [unknown(i, d) for i, d in zip(y_idx, y_deps)]
+    outputs = [unknown(i, [j]) for j, i in enumerate(state_idx)] if spec.states_exposed else []
+    outputs += [unknown(i, d) for i, d, v in zip(y_idx, y_deps, spec.outputs) if v.causality == "output"]
     derivatives = [unknown(i, d) for i, d in zip(der_idx, der_deps)]
-    # Initial unknowns (FMI 2.0 §2.2.8): outputs and derivatives with initial="calculated".
-    initial_unknowns = [unknown(i) for i in sorted(y_idx + der_idx)]
+    out_y = [i for i, v in zip(y_idx, spec.outputs) if v.causality == "output"]
+    initial_unknowns = [unknown(i) for i in sorted(out_y + der_idx)]
 
-    unit_xml = []
-    for u in sorted(used_units):
-        base = _UNITS[u]
-        exps = " ".join(f'{k}="{v:g}"' for k, v in base.items())
-        inner = f"      <BaseUnit {exps}/>\n" if exps else ""
-        unit_xml.append(f"    <Unit name={quoteattr(u)}>\n{inner}    </Unit>"
-                        if inner else f"    <Unit name={quoteattr(u)}/>")
-
-    source_files = "\n".join(f'        <File name="{f}"/>' for f in _C_SOURCES)
+    source_files = "\n".join(f'        <File name="{f}"/>' for f in _C_SOURCES[2])
     caps = ('canHandleVariableCommunicationStepSize="true" canGetAndSetFMUstate="true" '
             'canSerializeFMUstate="true" providesDirectionalDerivative="true"')
-    import casadi
+    cats = "\n".join(f'    <Category name="{n}" description={quoteattr(d)}/>' for n, d in _LOG_CATEGORIES)
+    t0, t1, dt = spec.default_experiment
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription
   fmiVersion="2.0"
-  modelName="{MODEL_IDENTIFIER}"
+  modelName="{spec.identifier}"
   guid="{guid}"
-  description={quoteattr("Two-site district-energy plant (two CHP sites, distribution line, steam pipe, infinite bus); "
-                         "13 states, 2 inputs; equations: shared/spec/plant-model.md")}
-  generationTool={quoteattr(f"districtfr fmus/build.py (CasADi {casadi.__version__} code generation)")}
+  description={quoteattr(spec.description)}
+  generationTool={quoteattr(_generation_tool())}
   variableNamingConvention="structured"
   numberOfEventIndicators="0">
-  <ModelExchange modelIdentifier="{MODEL_IDENTIFIER}" completedIntegratorStepNotNeeded="true" {caps.replace('canHandleVariableCommunicationStepSize="true" ', '')}>
+  <ModelExchange modelIdentifier="{spec.identifier}" completedIntegratorStepNotNeeded="true" {caps.replace('canHandleVariableCommunicationStepSize="true" ', '')}>
     <SourceFiles>
 {source_files}
     </SourceFiles>
   </ModelExchange>
-  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" {caps}>
+  <CoSimulation modelIdentifier="{spec.identifier}" {caps}>
     <SourceFiles>
 {source_files}
     </SourceFiles>
   </CoSimulation>
   <UnitDefinitions>
-{chr(10).join(unit_xml)}
+{_unit_definitions(used_units)}
   </UnitDefinitions>
   <LogCategories>
-    <Category name="logEvents" description="lifecycle events"/>
-    <Category name="logStatusWarning" description="warnings, e.g. inputs outside [min, max]"/>
-    <Category name="logStatusError" description="errors (always logged)"/>
-    <Category name="logAll" description="all messages"/>
+{cats}
   </LogCategories>
-  <DefaultExperiment startTime="0.0" stopTime="2580.0" stepSize="2.0"/>
+  <DefaultExperiment startTime="{t0!r}" stopTime="{t1!r}" stepSize="{dt!r}"/>
   <ModelVariables>
 {chr(10).join(variables)}
   </ModelVariables>
   <ModelStructure>
-    <Outputs>
-{chr(10).join(outputs)}
-    </Outputs>
+{('    <Outputs>' + chr(10) + chr(10).join(outputs) + chr(10) + '    </Outputs>') if outputs else ''}
     <Derivatives>
 {chr(10).join(derivatives)}
     </Derivatives>
@@ -386,11 +385,102 @@ def _model_description(guid: str) -> str:
 """
 
 
-def _build_description() -> str:
-    files = "\n".join(f'      <SourceFile name="{f}"/>' for f in _C_SOURCES)
+def _model_description3(spec, token: str) -> str:
+    """modelDescription.xml (FMI 3.0): Float64 variables, structure by value reference."""
+    L = layout(spec.nx, spec.nu, spec.ny, spec.np)
+    used_units: set[str] = set()
+    variables: list[str] = []
+
+    def var(name, vr, description, causality, variability, attrs, initial=None, extra=""):
+        a = [f"name={quoteattr(name)}", f'valueReference="{vr}"']
+        if description:
+            a.append(f"description={quoteattr(description)}")
+        a += [f'causality="{causality}"', f'variability="{variability}"']
+        if initial:
+            a.append(f'initial="{initial}"')
+        if attrs.get("unit"):
+            used_units.add(attrs["unit"])
+        a += [f"{k}={quoteattr(str(v))}" for k, v in attrs.items() if v is not None and v != ""]
+        variables.append(f"    <Float64 {' '.join(a)}/>")
+        return vr
+
+    var("time", VR_TIME3, "simulation time", "independent", "continuous", {"unit": "s"})
+    state_cause = "output" if spec.states_exposed else "local"
+    for i, v in enumerate(spec.states):
+        var(v.name, L["STATE0"] + i, v.description, state_cause, "continuous",
+            {"unit": v.unit, "start": repr(v.start),
+             "nominal": repr(v.nominal) if v.nominal is not None else None}, initial="exact")
+    for i, v in enumerate(spec.states):
+        var(f"der({v.name})", L["DER0"] + i, f"time derivative of {v.name}", "local", "continuous",
+            {"unit": f"{v.unit}/s" if f"{v.unit}/s" in UNITS else None, "derivative": str(L["STATE0"] + i)},
+            initial="calculated")
+    for i, v in enumerate(spec.inputs):
+        var(v.name, L["U0"] + i, v.description, "input", "continuous",
+            {"unit": v.unit, "min": None if v.min is None else repr(v.min),
+             "max": None if v.max is None else repr(v.max), "start": repr(v.start)})
+    for i, v in enumerate(spec.outputs):
+        var(v.name, L["Y0"] + i, v.description, v.causality, "continuous", {"unit": v.unit},
+            initial="calculated")
+    for i, q in enumerate(spec.parameters):
+        var(q.name, L["P0"] + i, q.description, "parameter", "tunable" if q.tunable else "fixed",
+            {"unit": q.unit or None, "start": repr(q.start),
+             "min": repr(q.lo) if q.lo is not None and not q.lo_strict else None,
+             "max": repr(q.hi) if q.hi is not None and not q.hi_strict else None})
+    var("substep_s", L["SUBSTEP"], "integrator sub-step of the co-simulation step; n = ceil(dt/substep_s)",
+        "parameter", "tunable", {"unit": "s", "start": repr(spec.default_substep_s)})
+
+    known_vr = [L["STATE0"] + i for i in range(spec.nx)] + [L["U0"] + i for i in range(spec.nu)]
+    der_deps, y_deps = _dependencies(spec)
+
+    def unknown(tag, vr, deps=None):
+        d = "" if deps is None else f' dependencies="{" ".join(str(known_vr[c]) for c in deps)}"'
+        return f'    <{tag} valueReference="{vr}"{d}/>'
+
+    structure = []
+    if spec.states_exposed:
+        structure += [unknown("Output", L["STATE0"] + i, [i]) for i in range(spec.nx)]
+    structure += [unknown("Output", L["Y0"] + i, d) for i, (d, v) in enumerate(zip(y_deps, spec.outputs))
+                  if v.causality == "output"]
+    structure += [unknown("ContinuousStateDerivative", L["DER0"] + i, d) for i, d in enumerate(der_deps)]
+    init = sorted([L["Y0"] + i for i, v in enumerate(spec.outputs) if v.causality == "output"]
+                  + [L["DER0"] + i for i in range(spec.nx)])
+    structure += [unknown("InitialUnknown", vr) for vr in init]
+    caps = ('canGetAndSetFMUState="true" canSerializeFMUState="true" '
+            'providesDirectionalDerivatives="true"')
+    cats = "\n".join(f'    <Category name="{n}" description={quoteattr(d)}/>' for n, d in _LOG_CATEGORIES)
+    t0, t1, dt = spec.default_experiment
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription
+  fmiVersion="3.0"
+  modelName="{spec.identifier}"
+  instantiationToken="{token}"
+  description={quoteattr(spec.description)}
+  generationTool={quoteattr(_generation_tool())}
+  variableNamingConvention="structured">
+  <ModelExchange modelIdentifier="{spec.identifier}" needsCompletedIntegratorStep="false" {caps}/>
+  <CoSimulation modelIdentifier="{spec.identifier}" canHandleVariableCommunicationStepSize="true" {caps}/>
+  <UnitDefinitions>
+{_unit_definitions(used_units | {"s"})}
+  </UnitDefinitions>
+  <LogCategories>
+{cats}
+  </LogCategories>
+  <DefaultExperiment startTime="{t0!r}" stopTime="{t1!r}" stepSize="{dt!r}"/>
+  <ModelVariables>
+{chr(10).join(variables)}
+  </ModelVariables>
+  <ModelStructure>
+{chr(10).join(structure)}
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def _build_description(spec, fmi_version: int) -> str:
+    files = "\n".join(f'      <SourceFile name="{f}"/>' for f in _C_SOURCES[fmi_version])
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiBuildDescription fmiVersion="3.0">
-  <BuildConfiguration modelIdentifier="{MODEL_IDENTIFIER}">
+  <BuildConfiguration modelIdentifier="{spec.identifier}">
     <SourceFileSet language="C99">
 {files}
     </SourceFileSet>
@@ -400,24 +490,15 @@ def _build_description() -> str:
 """
 
 
-def _documentation() -> str:
-    from models.twosite.equations import STATE_DESCRIPTIONS, STATE_NAMES
-    rows = "\n".join(f"<tr><td>{escape(n)}</td><td>{escape(d)}</td></tr>"
-                     for n, d in zip(STATE_NAMES, STATE_DESCRIPTIONS))
-    return f"""<!DOCTYPE html>
-<html><head><meta charset="utf-8"><title>{MODEL_IDENTIFIER}</title></head><body>
-<h1>{MODEL_IDENTIFIER}: two-site district-energy plant</h1>
-<p>Two CHP sites (gas turbine, synchronous generator, heat-recovery boiler) tied by a distribution
-line and a steam pipe, both tied to an infinite bus. Equations: shared/spec/plant-model.md; C code
-generated with CasADi from models/twosite/equations.py.</p>
-<p>Co-simulation: fixed-step classical RK4 inside fmi2DoStep, n = ceil(dt/substep_s) sub-steps of
-dt/n, inputs held. Model exchange: 13 continuous states, no events.</p>
-<p>Start values: the nominal equilibrium (5.0 MW, 1.687 MJ/s, 780 kPa). After changing a parameter,
-set the states' start values to the equilibrium of the changed model before initialization.</p>
-<table><tr><th>state</th><th>meaning</th></tr>
-{rows}
-</table></body></html>
-"""
+def _documentation(spec) -> str:
+    from xml.sax.saxutils import escape
+    if spec.documentation:
+        return spec.documentation
+    rows = "\n".join(f"<tr><td>{escape(v.name)}</td><td>{escape(v.unit)}</td><td>{escape(v.description)}</td></tr>"
+                     for v in spec.states + spec.inputs + spec.outputs)
+    return (f'<!DOCTYPE html>\n<html><head><meta charset="utf-8"><title>{spec.identifier}</title></head>'
+            f"<body>\n<h1>{escape(spec.identifier)}</h1>\n<p>{escape(spec.description)}</p>\n"
+            f"<table><tr><th>variable</th><th>unit</th><th>meaning</th></tr>\n{rows}\n</table></body></html>\n")
 
 
 def _guid_of(files: dict[str, bytes]) -> str:
@@ -428,25 +509,32 @@ def _guid_of(files: dict[str, bytes]) -> str:
     return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}"
 
 
-def generate_sources() -> tuple[str, dict[str, bytes]]:
+def generate_sources(spec=None, fmi_version: int = 2) -> tuple[str, dict[str, bytes]]:
     """(guid, files): every text file of the FMU by its archive path (binaries excluded).
 
-    The GUID is a hash of all these files with the GUID replaced by a placeholder, so it changes
-    exactly when the model description, the generated model code or the shell changes.
+    ``spec`` defaults to the two-site plant. The GUID (FMI 3.0: instantiation token) is a hash of
+    all these files with the GUID replaced by a placeholder, so it changes exactly when the model
+    description, the generated model code or the shell changes.
     """
-    c_code, h_code, sizes = _generate_model_code()
-    headers = {f"sources/{h}": (_fmpy_c_code_dir() / h).read_bytes() for h in _HEADERS}
+    if fmi_version not in (2, 3):
+        raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    spec = spec if spec is not None else default_spec()
+    c_code, h_code, sizes = _generate_model_code(spec)
+    headers = {f"sources/{h}": (_fmpy_c_code_dir() / h).read_bytes() for h in _HEADERS[fmi_version]}
+    api = f"fmi{fmi_version}Functions.c"
+    describe = _model_description2 if fmi_version == 2 else _model_description3
 
     def assemble(guid: str) -> dict[str, bytes]:
         files = {
-            "modelDescription.xml": _model_description(guid).encode(),
-            "sources/fmi2_twosite.c": SHELL_SOURCE.read_bytes(),
-            "sources/twosite_model.c": c_code.encode(),
-            "sources/twosite_model.h": h_code.encode(),
-            "sources/twosite_config.h": _config_header(guid, sizes).encode(),
-            "sources/buildDescription.xml": _build_description().encode(),
-            "documentation/index.html": _documentation().encode(),
+            "modelDescription.xml": describe(spec, guid).encode(),
+            f"sources/{api}": (SRC_DIR / api).read_bytes(),
+            "sources/model_functions.c": c_code.encode(),
+            "sources/model_functions.h": h_code.encode(),
+            "sources/model_config.h": _config_header(spec, guid, sizes).encode(),
+            "sources/buildDescription.xml": _build_description(spec, fmi_version).encode(),
+            "documentation/index.html": _documentation(spec).encode(),
         }
+        files.update({f"sources/{f}": (SRC_DIR / f).read_bytes() for f in _SHELL})
         files.update(headers)
         return files
 
@@ -468,36 +556,42 @@ def find_compiler(cc: str | None = None) -> str | None:
     return None
 
 
-def _platform_binary() -> str:
+def _platform_binary(identifier: str = MODEL_IDENTIFIER, fmi_version: int = 2) -> str:
     import fmpy
-    return f"binaries/{fmpy.platform}/{MODEL_IDENTIFIER}{fmpy.sharedLibraryExtension}"
+    if fmi_version == 3:
+        return f"binaries/{fmpy.platform_tuple}/{identifier}{fmpy.sharedLibraryExtension}"
+    return f"binaries/{fmpy.platform}/{identifier}{fmpy.sharedLibraryExtension}"
 
 
-def _model_source_files() -> list[Path]:
-    """Files whose change must rebuild the FMU: the plant model package, this builder and the shell."""
-    files = sorted((REPO_DIR / "models" / "twosite").rglob("*.py")) + [Path(__file__).resolve()]
+def _model_source_files(spec=None) -> list[Path]:
+    """Files whose change must rebuild the FMU: the model's own files, this builder and the shell."""
+    spec = spec if spec is not None else default_spec()
+    files = list(spec.source_files) + [Path(__file__).resolve(), FMUS_DIR / "model.py"]
     files += sorted(SRC_DIR.glob("*"))
     return [f for f in files if f.is_file()]
 
 
-def _read_guid(path: Path) -> str | None:
+def _read_identity(path: Path) -> tuple[str | None, str | None, int | None]:
+    """(GUID or instantiation token, model identifier, FMI major version) of an archive, or Nones."""
     import re
     try:
         with zipfile.ZipFile(path) as zf:
             xml = zf.read("modelDescription.xml").decode()
-            if _platform_binary() not in zf.namelist():
-                return None
     except (OSError, KeyError, zipfile.BadZipFile, UnicodeDecodeError):
-        return None
-    mt = re.search(r'\bguid="([^"]*)"', xml)
-    return mt.group(1) if mt else None
+        return None, None, None
+    ver = re.search(r'\bfmiVersion="(\d)', xml)
+    tok = re.search(r'\b(?:guid|instantiationToken)="([^"]*)"', xml)
+    ident = re.search(r'\bmodelIdentifier="([^"]*)"', xml)
+    return (tok.group(1) if tok else None, ident.group(1) if ident else None,
+            int(ver.group(1)) if ver else None)
 
 
-def _binary_problem(path: Path) -> str | None:
+def _binary_problem(path: Path, binary: str) -> str | None:
     """Why the platform binary inside the archive cannot be trusted, or None (hash as recorded)."""
-    binary = _platform_binary()
     try:
         with zipfile.ZipFile(path) as zf:
+            if binary not in zf.namelist():
+                return f"{path} has no {binary}"
             lines = zf.read(CHECKSUMS_PATH).decode(errors="replace").splitlines()
             recorded = {ln.split(None, 1)[1].strip(): ln.split(None, 1)[0]
                         for ln in lines if len(ln.split(None, 1)) == 2}.get(binary)
@@ -514,56 +608,67 @@ def _binary_problem(path: Path) -> str | None:
     return None
 
 
-def stale_reason(path: Path | str | None = None, *, guid: str | None = None) -> str | None:
+def stale_reason(path: Path | str | None = None, *, guid: str | None = None, spec=None,
+                 fmi_version: int = 2) -> str | None:
     """Why the FMU at ``path`` must be rebuilt, or None if it is up to date.
 
     Stale when missing, without a binary for this platform, when that binary's SHA-256 differs
     from the one recorded at build time (``extra/districtfr/SHA256SUMS``: a truncated or altered
-    binary), older than any model source file
-    (``models/twosite/**/*.py``, this file, ``fmus/src/*``), or when its GUID differs from the GUID of the
-    sources generated now (``guid``; computed if not given).
+    binary), when it is of another FMI version, older than any source file of the model, this
+    builder or the shell, or when its GUID differs from the GUID of the sources generated now
+    (``guid``; computed if not given).
     """
-    path = Path(path) if path is not None else DEFAULT_FMU_PATH
+    spec = spec if spec is not None else default_spec()
+    path = Path(path) if path is not None else default_path(fmi_version)
     if not path.is_file():
         return f"{path} does not exist"
-    stored = _read_guid(path)
+    stored, ident, version = _read_identity(path)
     if stored is None:
-        return f"{path} is not a readable FMU with a {_platform_binary()}"
-    broken = _binary_problem(path)
+        return f"{path} is not a readable FMU"
+    if version != fmi_version or ident != spec.identifier:
+        return f"{path} is an FMI {version} FMU of {ident}, not FMI {fmi_version} of {spec.identifier}"
+    broken = _binary_problem(path, _platform_binary(spec.identifier, fmi_version))
     if broken:
         return broken
     mtime = path.stat().st_mtime
-    newer = [f for f in _model_source_files() if f.stat().st_mtime > mtime]
+    newer = [f for f in _model_source_files(spec) if f.stat().st_mtime > mtime]
     if newer:
-        return f"{path} is older than {newer[0].relative_to(REPO_DIR)}"
+        f = newer[0]
+        return f"{path} is older than {f.relative_to(REPO_DIR) if REPO_DIR in f.parents else f}"
     if guid is None:
-        guid = generate_sources()[0]
+        guid = generate_sources(spec, fmi_version)[0]
     if stored != guid:
         return f"{path} was built from a different model (guid {stored}, sources now {guid})"
     return None
 
 
-def _compile(src_dir: Path, out: Path, cc: str) -> None:
+def _compile(src_dir: Path, out: Path, cc: str, fmi_version: int) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     cmd = [cc, "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-I", str(src_dir)]
-    cmd += [str(src_dir / f) for f in _C_SOURCES]
+    cmd += [str(src_dir / f) for f in _C_SOURCES[fmi_version]]
     cmd += ["-o", str(out), "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(f"compiling the FMU failed ({' '.join(cmd)}):\n{proc.stderr}")
 
 
-def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None = None) -> Path:
-    """Build the FMU at ``output`` (default ``fmus/TwoSiteDHC.fmu``) if missing or stale; return its path.
+def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None = None,
+              spec=None, fmi_version: int = 2) -> Path:
+    """Build the FMU of ``spec`` (default: the two-site plant) at ``output`` if missing or stale.
 
-    ``force`` rebuilds unconditionally; ``cc`` names the C compiler (default: see
-    :func:`find_compiler`). Compiles with ``cc -O2 -fPIC -shared … -lm``. The archive is written to
-    a temporary file and moved into place, so concurrent builds and readers never see half an FMU.
-    Raises ``RuntimeError`` if no compiler is found or compilation fails.
+    ``output`` defaults to ``fmus/TwoSiteDHC.fmu`` (FMI 2) / ``fmus/TwoSiteDHC-fmi3.fmu`` (FMI 3)
+    for the plant and to ``fmus/<identifier>[-fmi3].fmu`` for other models. ``force`` rebuilds
+    unconditionally; ``cc`` names the C compiler (default: see :func:`find_compiler`). The archive
+    is written to a temporary file and moved into place, so concurrent builds and readers never see
+    half an FMU. Raises ``RuntimeError`` if no compiler is found or compilation fails.
     """
-    output = Path(output) if output is not None else DEFAULT_FMU_PATH
-    guid, files = generate_sources()
-    if not force and stale_reason(output, guid=guid) is None:
+    spec = spec if spec is not None else default_spec()
+    if output is None:
+        output = (default_path(fmi_version) if spec.identifier == MODEL_IDENTIFIER else
+                  FMUS_DIR / f"{spec.identifier}{'-fmi3' if fmi_version == 3 else ''}.fmu")
+    output = Path(output)
+    guid, files = generate_sources(spec, fmi_version)
+    if not force and stale_reason(output, guid=guid, spec=spec, fmi_version=fmi_version) is None:
         return output
     compiler = find_compiler(cc)
     if compiler is None:
@@ -576,8 +681,8 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
             p = root / name
             p.parent.mkdir(parents=True, exist_ok=True)
             p.write_bytes(data)
-        binary = _platform_binary()
-        _compile(root / "sources", root / binary, compiler)
+        binary = _platform_binary(spec.identifier, fmi_version)
+        _compile(root / "sources", root / binary, compiler, fmi_version)
         # the binary's hash, checked by stale_reason and before loading (cosim.fmu_archive)
         digest = hashlib.sha256((root / binary).read_bytes()).hexdigest()
         (root / CHECKSUMS_PATH).parent.mkdir(parents=True, exist_ok=True)
@@ -594,38 +699,39 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
             Path(tmp_zip).unlink(missing_ok=True)
             raise
         # keep the last build's sources next to the archive for inspection (git-ignored)
-        last = BUILD_DIR / "sources"
+        last = BUILD_DIR / f"sources-{spec.identifier}-fmi{fmi_version}"
         shutil.rmtree(last, ignore_errors=True)
         shutil.copytree(root / "sources", last, dirs_exist_ok=True)
     return output
 
 
-def ensure_fmu(path: Path | str | None = None) -> Path | None:
-    """The FMU at ``path`` (default ``fmus/TwoSiteDHC.fmu``), built first if missing or stale.
+def ensure_fmu(path: Path | str | None = None, fmi_version: int = 2) -> Path | None:
+    """The plant FMU at ``path`` (default ``fmus/TwoSiteDHC.fmu``, or the FMI 3 one), built first if
+    missing or stale.
 
     Fallback: if it must be built and no C compiler exists, warn ("no C compiler found: falling
     back to the Python plant") and return None; the caller then runs
     ``models.twosite.plant.PythonPlant``, which integrates the same equations with the same RK4.
     An up-to-date FMU is returned without needing a compiler.
     """
-    path = Path(path) if path is not None else DEFAULT_FMU_PATH
+    path = Path(path) if path is not None else default_path(fmi_version)
     if find_compiler() is None:
-        if stale_reason(path) is None:
+        if stale_reason(path, fmi_version=fmi_version) is None:
             return path
         warnings.warn("no C compiler found: falling back to the Python plant", RuntimeWarning,
                       stacklevel=2)
         return None
-    return build_fmu(path)
+    return build_fmu(path, fmi_version=fmi_version)
 
 
 # ------------------------------------------------------------------------------------------------
-# Interface listing (any FMI 2.0 FMU)
+# Interface listing (any FMU)
 
 
 def fmu_info(path: Path | str) -> str:
     """A text listing of an FMU's interface: identity, capabilities and every variable.
 
-    Works for any FMU fmpy can read (written for FMI 2.0): variables with causality, variability,
+    Works for any FMU fmpy can read (FMI 1.0, 2.0, 3.0): variables with causality, variability,
     initial, type, unit, start and description, grouped by causality.
     """
     from fmpy import read_model_description
@@ -673,30 +779,56 @@ def fmu_info(path: Path | str) -> str:
 # ------------------------------------------------------------------------------------------------
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m fmus.build build [--force] [-o PATH] [--cc CC]`` | ``info PATH``."""
-    ap = argparse.ArgumentParser(prog="python -m fmus.build", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-    b = sub.add_parser("build", help="build (or refresh) the plant FMU")
-    b.add_argument("-o", "--output", type=Path, default=None, help=f"default {DEFAULT_FMU_PATH}")
+def add_build_arguments(b: argparse.ArgumentParser) -> None:
+    """The build options, shared by ``python -m fmus.build build`` and ``cosim fmu build``."""
+    b.add_argument("-o", "--output", type=Path, default=None,
+                   help=f"where to write the FMU (default {DEFAULT_FMU_PATH.name} / "
+                        f"{DEFAULT_FMU3_PATH.name} in fmus/ for the plant, fmus/<identifier>.fmu otherwise)")
     b.add_argument("--force", action="store_true", help="rebuild even if up to date")
     b.add_argument("--cc", default=None, help="C compiler (default: $CC, gcc, cc, clang)")
+    b.add_argument("--fmi-version", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
+    b.add_argument("--model", default="fmus.twosite:model", metavar="MODULE:FUNCTION",
+                   help="the model spec to export (default: the two-site plant, fmus.twosite:model)")
+    b.add_argument("--measured-only", action="store_true",
+                   help="declare the states as locals: the FMU's interface is inputs and measured outputs")
+
+
+def run_build(args) -> int:
+    """Build from parsed :func:`add_build_arguments` options; print what happened; exit code."""
+    from fmus.model import load_spec
+    try:
+        kw = {"measured_only": True} if args.measured_only else {}
+        spec = load_spec(args.model, **kw)
+    except (ValueError, TypeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = args.output
+    if out is None:
+        out = (default_path(args.fmi_version) if spec.identifier == MODEL_IDENTIFIER else
+               FMUS_DIR / f"{spec.identifier}{'-fmi3' if args.fmi_version == 3 else ''}.fmu")
+    try:
+        reason = None if args.force else stale_reason(out, spec=spec, fmi_version=args.fmi_version)
+        if not args.force and reason is None:
+            print(f"{out}: up to date")
+            return 0
+        path = build_fmu(out, force=True, cc=args.cc, spec=spec, fmi_version=args.fmi_version)
+    except (RuntimeError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"built {path} (FMI {args.fmi_version}.0)" + (f" ({reason})" if reason else ""))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m fmus.build build [options]`` | ``info PATH``."""
+    ap = argparse.ArgumentParser(prog="python -m fmus.build", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    add_build_arguments(sub.add_parser("build", help="build (or refresh) an FMU"))
     i = sub.add_parser("info", help="print an FMU's interface")
     i.add_argument("path", type=Path)
     args = ap.parse_args(argv)
     if args.command == "build":
-        out = args.output if args.output is not None else DEFAULT_FMU_PATH
-        reason = None if args.force else stale_reason(out)
-        if not args.force and reason is None:
-            print(f"{out}: up to date")
-            return 0
-        try:
-            path = build_fmu(out, force=True, cc=args.cc)
-        except RuntimeError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 1
-        print(f"built {path}" + (f" ({reason})" if reason else ""))
-        return 0
+        return run_build(args)
     print(fmu_info(args.path))
     return 0
 

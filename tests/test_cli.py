@@ -133,7 +133,7 @@ def test_fmu_info_and_build(capsys, tmp_path):
     if path is None:
         pytest.skip("no C compiler: no FMU")
     assert main(["fmu", "build"]) == 0  # up to date: returns the path without rebuilding
-    assert capsys.readouterr().out.strip().endswith("TwoSiteDHC.fmu")
+    assert capsys.readouterr().out.strip() == f"{path}: up to date"
     assert main(["fmu", "info", str(path)]) == 0
     text = capsys.readouterr().out
     assert "u1" in text and "pressure_kpa" in text and "canGetAndSetFMUstate" in text

@@ -163,7 +163,8 @@ def test_model_description_is_generated_from_the_parameter_object(md, fmu_path):
     assert md.modelExchange is not None and md.numberOfContinuousStates == NX
     names = zipfile.ZipFile(fmu_path).namelist()
     assert "binaries/linux64/TwoSiteDHC.so" in names
-    assert {"sources/fmi2_twosite.c", "sources/twosite_model.c", "sources/buildDescription.xml"} <= set(names)
+    assert {"sources/fmi2Functions.c", "sources/fmi_core.c", "sources/model_functions.c",
+            "sources/model_config.h", "sources/buildDescription.xml"} <= set(names)
 
 
 def test_cosimulation_matches_python_plant_on_golden_inputs(md, unzipdir):
@@ -726,7 +727,7 @@ def test_guid_is_deterministic_and_tracks_content():
     assert files["modelDescription.xml"].decode().count(g1) == 1
     base = {k: v.replace(g1.encode(), fb._GUID_PLACEHOLDER.encode()) for k, v in files.items()}
     assert fb._guid_of(base) == g1
-    changed = dict(base, **{"sources/twosite_model.c": base["sources/twosite_model.c"] + b"\n"})
+    changed = dict(base, **{"sources/model_functions.c": base["sources/model_functions.c"] + b"\n"})
     assert fb._guid_of(changed) != g1
 
 
