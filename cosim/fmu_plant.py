@@ -45,8 +45,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from models.twosite.equations import NX, STATE_NAMES
-from models.twosite.params import TwoSiteParams, numeric_names
+from models.twosite.equations import NX, STATE_DESCRIPTIONS, STATE_NAMES
+from models.twosite.params import TwoSiteParams, describe, numeric_names
 from models.twosite.plant import StepClock
 
 from cosim.fmu_archive import FMUArchiveError, entry_problem, safe_extract, verify_checksums
@@ -160,6 +160,70 @@ class FMUInterface:
     can_serialize_state: bool
     model_identifier: str
     guid: str
+    fmi_version: int = 2
+    #: interface value = FMU value × scale (unit conversion, e.g. 1e-3 for an output in W read as
+    #: kW), in the order of ``inputs``, ``outputs``, ``states`` and by parameter name
+    input_scales: tuple[float, ...] = (1.0, 1.0)
+    output_scales: tuple[float, ...] = (1.0, 1.0, 1.0)
+    state_scales: tuple[float, ...] = (1.0,) * NX
+    parameter_scales: Mapping[str, float] = field(default_factory=dict)
+
+
+# The unit each interface name is in (the plant model's units; states normalized, angles in rad).
+EXPECTED_UNITS: dict[str, str] = {
+    **{n: "1" for n in INPUT_NAMES},
+    "y1_mw": "MW", "y2_mjps": "MJ/s", "pressure_kpa": "kPa",
+    **{n: ("rad" if "[rad]" in d else "1") for n, d in zip(STATE_NAMES, STATE_DESCRIPTIONS)},
+    **{d["name"]: d["unit"] for d in describe() if d["unit"]},
+    SUBSTEP_NAME: "s",
+}
+_SI = ("kg", "m", "s", "A", "K", "mol", "cd")  # rad is dimensionless in SI: not compared
+
+
+def _unit_table(model_description) -> dict[str, tuple[tuple[float, ...], float, float]]:
+    """unit name → (SI exponents, factor, offset) from the FMU's <UnitDefinitions>."""
+    out = {}
+    for u in getattr(model_description, "unitDefinitions", None) or []:
+        b = u.baseUnit
+        if b is not None:
+            out[u.name] = (tuple(float(getattr(b, k, 0) or 0) for k in _SI),
+                           float(b.factor if b.factor is not None else 1.0),
+                           float(b.offset if b.offset is not None else 0.0))
+    return out
+
+
+def _known_unit(name: str | None, fmu_units) -> tuple[tuple[float, ...], float, float] | None:
+    from fmus.build import UNITS
+    if name is None or name == "":
+        return None
+    if name in fmu_units:
+        return fmu_units[name]
+    if name in UNITS:
+        d = UNITS[name]
+        return tuple(float(d.get(k, 0)) for k in _SI), float(d.get("factor", 1.0)), 0.0
+    return None
+
+
+def _unit_scale(unit: str | None, expected: str | None, fmu_units) -> tuple[float, str | None]:
+    """(scale, problem): interface value = FMU value × scale; problem None when compatible."""
+    if expected is None:
+        return 1.0, None
+    exp = _known_unit(expected, {})
+    dimensionless = exp is not None and not any(exp[0])
+    if not unit:
+        if dimensionless:
+            return 1.0, None
+        return 1.0, f"declares no unit; need {expected}"
+    got = _known_unit(unit, fmu_units)
+    if got is None or exp is None:
+        if unit == expected:
+            return 1.0, None
+        return 1.0, f"unit {unit!r} has no definition this check knows; need {expected}"
+    if got[0] != exp[0]:
+        return 1.0, f"unit {unit!r} is not compatible with {expected} (a different quantity)"
+    if got[2] != exp[2]:
+        return 1.0, f"unit {unit!r} has an offset against {expected}; affine units are not converted"
+    return got[1] / exp[1], None
 
 
 def _by_name(model_description) -> dict[str, Any]:
@@ -192,8 +256,12 @@ def check_interface(model_description, variable_map: Mapping[str, str] | None = 
     """
     vmap = dict(variable_map or {})
     problems: list[str] = []
-    if str(model_description.fmiVersion) != "2.0":
-        problems.append(f"fmiVersion is {model_description.fmiVersion!r}; need '2.0'")
+    version = str(model_description.fmiVersion)
+    if version not in ("2.0", "3.0"):
+        problems.append(f"fmiVersion is {model_description.fmiVersion!r}; need '2.0' or '3.0'")
+    real = "Float64" if version == "3.0" else "Real"
+    units = _unit_table(model_description)
+    scales: dict[str, float] = {}
     cs = model_description.coSimulation
     if cs is None:
         problems.append("no <CoSimulation> element: the FMU does not support co-simulation")
@@ -213,13 +281,19 @@ def check_interface(model_description, variable_map: Mapping[str, str] | None = 
             problems.append(f"{what} {shown}: missing (no variable named {fmu_name!r})")
             return None
         ok = True
-        if v.type != "Real":
-            problems.append(f"{what} {shown}: type is {v.type}, need Real")
+        if v.type != real:
+            problems.append(f"{what} {shown}: type is {v.type}, need {real}")
             ok = False
         if v.causality not in allowed:
             problems.append(f"{what} {shown}: causality is {v.causality!r}, need "
                             + " or ".join(repr(a) for a in allowed))
             ok = False
+        unit = v.unit or (v.declaredType.unit if getattr(v, "declaredType", None) is not None else None)
+        scale, why = _unit_scale(unit, EXPECTED_UNITS.get(name), units)
+        if why:
+            problems.append(f"{what} {shown}: {why}")
+            ok = False
+        scales[name] = scale
         return (fmu_name, int(v.valueReference)) if ok else None
 
     inputs = [resolve(n, ("input",), "input") for n in INPUT_NAMES]
@@ -240,6 +314,11 @@ def check_interface(model_description, variable_map: Mapping[str, str] | None = 
         can_get_set_state=bool(cs.canGetAndSetFMUstate),
         can_serialize_state=bool(cs.canSerializeFMUstate),
         model_identifier=cs.modelIdentifier, guid=model_description.guid,
+        fmi_version=3 if version == "3.0" else 2,
+        input_scales=tuple(scales[n] for n in INPUT_NAMES),
+        output_scales=tuple(scales[n] for n in OUTPUT_NAMES),
+        state_scales=tuple(scales[n] for n in STATE_NAMES),
+        parameter_scales={n: scales[n] for n in parameters},
     )
 
 
@@ -278,7 +357,7 @@ def _split_overrides(overrides: Mapping[str, Any]) -> tuple[TwoSiteParams, dict[
 
 
 class FMUPlant:
-    """An FMI 2.0 co-simulation FMU behind the ``models.contract.Plant`` protocol.
+    """An FMI 2.0 or 3.0 co-simulation FMU behind the ``models.contract.Plant`` protocol.
 
     Parameters
     ----------
@@ -287,7 +366,7 @@ class FMUPlant:
         Parameter values set before initialization. Fields of
         :class:`~models.twosite.params.TwoSiteParams` (``friction_law`` becomes ``friction_abs``)
         also define :attr:`params`, whose nominal equilibrium is the default initial state; any
-        other name must be a Real parameter of the FMU (through ``variable_map``).
+        other name must be a real (FMI 3: Float64) parameter of the FMU (through ``variable_map``).
     variable_map : mapping interface name → FMU variable name, optional (see module docstring).
     substep_s : float, optional
         Internal integrator sub-step [s], set through the FMU's ``substep_s`` parameter; ``None``
@@ -295,23 +374,31 @@ class FMUPlant:
     instance_name : FMI instance name (distinct names help reading FMU logs of several instances).
     x0, t0_s : initial state (13,) and time [s]; ``x0=None`` is the nominal equilibrium of
         :attr:`params` (as for ``PythonPlant``).
+    allow_invalid : bool
+        Load an FMU that ``fmpy``'s validation finds problems in (they are kept in
+        :attr:`validation_problems`); by default such an FMU is refused with the problems listed.
 
     Attributes
     ----------
     params : TwoSiteParams the model parameters the FMU was given (for controllers' prediction model).
-    interface : FMUInterface the resolved value references.
+    interface : FMUInterface the resolved value references, FMI version and unit scales.
     log : list[str] messages the FMU logged (most recent last; at most 1000 kept).
+    validation_problems : list[str] what ``fmpy.validation.validate_fmu`` reported (empty if valid).
     """
 
     def __init__(self, path, *, params_overrides: Mapping[str, Any] | None = None,
                  variable_map: Mapping[str, str] | None = None, substep_s: float | None = None,
-                 instance_name: str = "plant", x0=None, t0_s: float = 0.0) -> None:
+                 instance_name: str = "plant", x0=None, t0_s: float = 0.0,
+                 allow_invalid: bool = False) -> None:
         from fmpy import read_model_description
 
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: FMU file not found")
         self.name = f"fmu:{self.path.name}"
+        self._unzipdir = None
+        self._fmu = None
+        self._instantiated = self._initialized = False
         overrides = dict(params_overrides or {})
         self.params, self._param_values, problems = _split_overrides(overrides)
         if substep_s is not None:
@@ -331,6 +418,11 @@ class FMUPlant:
             md = read_model_description(str(self.path))
         except Exception as exc:  # fmpy raises bare Exceptions for unreadable archives/XML
             raise FMUInterfaceError(str(self.path), [f"cannot read modelDescription.xml: {exc}"]) from None
+        self.validation_problems = _validation_problems(self.path)
+        if self.validation_problems and not allow_invalid:
+            problems += [f"fmpy validation: {p}" for p in self.validation_problems]
+            problems.append("the FMU is not valid; fix or re-export it, or load it anyway with "
+                            "plant.allow_invalid_fmu = true")
         try:
             self.interface = check_interface(md, variable_map, parameters=tuple(self._param_values),
                                              path=str(self.path))
@@ -339,16 +431,14 @@ class FMUPlant:
         if problems:
             raise FMUInterfaceError(str(self.path), problems)
         self.model_description = md
-        self._status_categories = [c.name for c in (md.logCategories or [])
-                                   if c.name in _STATUS_CATEGORIES]
         self.instance_name = instance_name
         self.log: list[str] = []
         self._warned: set[str] = set()   # kinds of FMU warning already shown (see _on_log)
+        self._status_categories = [c.name for c in (md.logCategories or [])
+                                   if c.name in _STATUS_CATEGORIES]
+        self._v3 = self.interface.fmi_version == 3
         # bounded, path-checked extraction and the recorded binary hashes, before any native code
         # of the archive is loaded
-        self._unzipdir = None
-        self._fmu = None
-        self._instantiated = self._initialized = False
         try:
             self._unzipdir = safe_extract(self.path)
         except FMUArchiveError as exc:
@@ -357,20 +447,28 @@ class FMUPlant:
         if broken:
             self.close()
             raise FMUInterfaceError(str(self.path), broken)
-        self._callbacks = self._make_callbacks()
+        self._callbacks = None if self._v3 else self._make_callbacks()
+        if self._v3:
+            self._env_id = next(_ENV_IDS)
+            _PLANTS[self._env_id] = weakref.ref(self)
+            self._log3 = _logger3(self._env_id)
         # Value-reference and value buffers built once: every step reuses them (no per-step
         # ctypes array construction).
-        fmi2VR, fmi2Real = ctypes.c_uint, ctypes.c_double
-        self._vr_in = (fmi2VR * 2)(*[vr for _, vr in self.interface.inputs])
-        self._buf_in = (fmi2Real * 2)()
+        vr_t, real_t = ctypes.c_uint, ctypes.c_double
+        self._vr_in = (vr_t * 2)(*[vr for _, vr in self.interface.inputs])
+        self._buf_in = (real_t * 2)()
         read = [vr for _, vr in self.interface.states] + [vr for _, vr in self.interface.outputs]
-        self._vr_read = (fmi2VR * len(read))(*read)
-        self._buf_read = (fmi2Real * len(read))()
-        self._vr_states = (fmi2VR * NX)(*[vr for _, vr in self.interface.states])
+        self._vr_read = (vr_t * len(read))(*read)
+        self._buf_read = (real_t * len(read))()
+        self._vr_states = (vr_t * NX)(*[vr for _, vr in self.interface.states])
+        self._in_scale = np.array(self.interface.input_scales)
+        self._read_scale = np.array(self.interface.state_scales + self.interface.output_scales)
+        self._unit_free = bool(np.all(self._in_scale == 1.0) and np.all(self._read_scale == 1.0))
+        if self._v3:  # fmi3DoStep's four output arguments, passed by reference every step
+            self._ds_out = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double())
+            self._ds_refs = tuple(ctypes.byref(o) for o in self._ds_out)
         self._x = np.zeros(NX)
         self._y = np.zeros(3)
-        self._instantiated = False
-        self._initialized = False
         try:
             self.reset(x0, t0_s)
         except BaseException:
@@ -426,10 +524,28 @@ class FMUPlant:
                 fmu.terminate()
             except Exception:
                 pass  # an instance in error state may refuse to terminate; it is freed regardless
-        # fmi2FreeInstance directly: fmpy's freeInstance() also unloads the library, and reset()
-        # instantiates again from the same loaded library.
-        fmu.fmi2FreeInstance(fmu.component)
+        # the FMI free-instance call directly: fmpy's freeInstance() also unloads the library, and
+        # reset() instantiates again from the same loaded library.
+        if self._v3:
+            fmu.fmi3FreeInstance(fmu.component)
+        else:
+            fmu.fmi2FreeInstance(fmu.component)
         self._instantiated = self._initialized = False
+
+    def _load(self):
+        """The fmpy object of the FMU's binary (loaded once; errors named with what to do)."""
+        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi3 import FMU3Slave
+        cls = FMU3Slave if self._v3 else FMU2Slave
+        cwd = os.getcwd()
+        try:
+            return cls(guid=self.interface.guid, unzipDirectory=self._unzipdir,
+                       modelIdentifier=self.interface.model_identifier, instanceName=self.instance_name)
+        except Exception as exc:  # fmpy: bare Exception (no binary, or dlopen failed)
+            # fmpy changes into the binary's directory to load it and does not change back when
+            # loading fails; that directory is about to be deleted
+            os.chdir(cwd)
+            raise FMUInterfaceError(str(self.path), [f"{self.path}: {_load_problem(self, exc)}"]) from None
 
     def reset(self, x0=None, t0_s: float = 0.0) -> None:
         """Start a fresh instance at state ``x0`` (13,) and time ``t0_s`` [s].
@@ -437,7 +553,6 @@ class FMUPlant:
         ``x0=None``: the nominal equilibrium of :attr:`params`. Raises ``ValueError`` if ``x0`` is
         given (or needed) but the FMU's state variables accept no start values.
         """
-        from fmpy.fmi2 import FMU2Slave
         from models.twosite.equilibrium import equilibrium
 
         if not (isinstance(t0_s, (int, float)) and math.isfinite(t0_s)):
@@ -453,45 +568,47 @@ class FMUPlant:
                                  f"values (need initial='exact' or 'approx'), so x0 cannot be set")
         self._free_instance()
         if self._fmu is None:
-            cwd = os.getcwd()
-            try:
-                self._fmu = FMU2Slave(guid=self.interface.guid, unzipDirectory=self._unzipdir,
-                                      modelIdentifier=self.interface.model_identifier,
-                                      instanceName=self.instance_name)
-            except Exception as exc:  # fmpy: bare Exception (no binary, or dlopen failed)
-                # fmpy changes into the binary's directory to load it and does not change back
-                # when loading fails; that directory is about to be deleted
-                os.chdir(cwd)
-                raise FMUInterfaceError(str(self.path), [f"{self.path}: {_load_problem(self, exc)}"]) from None
+            self._fmu = self._load()
         fmu = self._fmu
-        # the proxy's single target may have been re-pointed by other fmpy users since: point it
-        # back at the process-wide router before this instance can log anything
-        self._callbacks.logger = _dispatch_logger()
-        _add_proxy(self._callbacks)
+        prefix = "fmi3" if self._v3 else "fmi2"
         try:
-            self._call("fmi2Instantiate", fmu.instantiate, False, self._callbacks, False)
-        except Exception as exc:  # fmpy: "Failed to instantiate model" (NULL instance)
+            if self._v3:
+                self._call("fmi3InstantiateCoSimulation", fmu.instantiate, False, False, False, False,
+                           self._log3)
+            else:
+                # the proxy's single target may have been re-pointed by other fmpy users since:
+                # point it back at the process-wide router before this instance can log anything
+                self._callbacks.logger = _dispatch_logger()
+                _add_proxy(self._callbacks)
+                self._call("fmi2Instantiate", fmu.instantiate, False, self._callbacks, False)
+        except Exception as exc:  # fmpy: "Failed to instantiate ..." (NULL instance)
             recent = "; ".join(self.log[-3:]) or "the FMU logged no reason"
             raise FMUInterfaceError(str(self.path), [
-                f"{self.path}: fmi2Instantiate returned no instance ({exc}; FMU log: {recent}); a GUID in "
-                f"modelDescription.xml that differs from the binary's means the archive mixes "
-                f"two builds: rebuild or re-export the FMU"]) from None
+                f"{self.path}: {prefix} instantiate returned no instance ({exc}; FMU log: {recent}); "
+                f"a GUID (instantiation token) in modelDescription.xml that differs from the "
+                f"binary's means the archive mixes two builds: rebuild or re-export the FMU"]) from None
         self._instantiated = True
         if self._status_categories:
             # debug logging off except the status categories the FMU declares: its warnings (an
             # input outside its range) reach the user, its per-call chatter does not
-            self._call("fmi2SetDebugLogging", fmu.setDebugLogging, True, self._status_categories)
-        self._call("fmi2SetupExperiment", fmu.setupExperiment, None, float(t0_s))
+            self._call(f"{prefix}SetDebugLogging", fmu.setDebugLogging, True, self._status_categories)
+        set_real = fmu.setFloat64 if self._v3 else fmu.setReal
+        if not self._v3:
+            self._call("fmi2SetupExperiment", fmu.setupExperiment, None, float(t0_s))
         if self._param_values:
             names = list(self._param_values)
-            self._call("fmi2SetReal(parameters)", fmu.setReal,
+            scale = self.interface.parameter_scales
+            self._call(f"{prefix}Set(parameters)", set_real,
                        [self.interface.parameters[n][1] for n in names],
-                       [self._param_values[n] for n in names])
+                       [self._param_values[n] / scale.get(n, 1.0) for n in names])
         if x is not None:
-            self._call("fmi2SetReal(state start values)", fmu.setReal,
-                       list(self._vr_states), list(x))
-        self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
-        self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
+            self._call(f"{prefix}Set(state start values)", set_real, list(self._vr_states),
+                       list(x / np.array(self.interface.state_scales)))
+        if self._v3:
+            self._call("fmi3EnterInitializationMode", fmu.enterInitializationMode, None, float(t0_s))
+        else:
+            self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+        self._call(f"{prefix}ExitInitializationMode", fmu.exitInitializationMode)
         self._initialized = True
         self._clock = StepClock(t0_s)
         self._read()
@@ -525,9 +642,15 @@ class FMUPlant:
 
     def _read(self) -> None:
         fmu = self._fmu
-        self._call("fmi2GetReal", fmu.fmi2GetReal, fmu.component, self._vr_read,
-                   len(self._buf_read), self._buf_read)
+        n = len(self._buf_read)
+        if self._v3:
+            self._call("fmi3GetFloat64", fmu.fmi3GetFloat64, fmu.component, self._vr_read, n,
+                       self._buf_read, n)
+        else:
+            self._call("fmi2GetReal", fmu.fmi2GetReal, fmu.component, self._vr_read, n, self._buf_read)
         vals = np.frombuffer(self._buf_read, dtype=np.float64)
+        if not self._unit_free:
+            vals = vals * self._read_scale
         self._x = vals[:NX].copy()
         self._y = vals[NX:].copy()
 
@@ -545,10 +668,19 @@ class FMUPlant:
         fmu = self._fmu
         if fmu is None:
             raise RuntimeError(f"{self.path.name}: the plant is closed")
-        self._buf_in[0], self._buf_in[1] = u[0], u[1]
-        self._call("fmi2SetReal(inputs)", fmu.fmi2SetReal, fmu.component, self._vr_in, 2, self._buf_in)
+        if self._unit_free:
+            self._buf_in[0], self._buf_in[1] = u[0], u[1]
+        else:
+            self._buf_in[0], self._buf_in[1] = u[0] / self._in_scale[0], u[1] / self._in_scale[1]
         t_now = self._clock.t_s
-        self._call(f"fmi2DoStep at t={t_now:g} s", fmu.fmi2DoStep, fmu.component, t_now, float(dt_s), 1)
+        if self._v3:
+            self._call("fmi3SetFloat64(inputs)", fmu.fmi3SetFloat64, fmu.component, self._vr_in, 2,
+                       self._buf_in, 2)
+            self._call(f"fmi3DoStep at t={t_now:g} s", fmu.fmi3DoStep, fmu.component, t_now,
+                       float(dt_s), True, *self._ds_refs)
+        else:
+            self._call("fmi2SetReal(inputs)", fmu.fmi2SetReal, fmu.component, self._vr_in, 2, self._buf_in)
+            self._call(f"fmi2DoStep at t={t_now:g} s", fmu.fmi2DoStep, fmu.component, t_now, float(dt_s), 1)
         self._clock.advance(float(dt_s))
         self._read()
         # one reduction instead of an element-wise test: the sum is finite iff every state is
@@ -575,33 +707,68 @@ class FMUPlant:
 
     # -- pause / resume ---------------------------------------------------------------------------
 
+    def _state_api(self):
+        fmu = self._fmu
+        if self._v3:
+            return (fmu.getFMUState, fmu.setFMUState, fmu.freeFMUState, fmu.serializeFMUState,
+                    fmu.deserializeFMUState, "fmi3")
+        return (fmu.getFMUstate, fmu.setFMUstate, fmu.freeFMUstate, fmu.serializeFMUstate,
+                fmu.deSerializeFMUstate, "fmi2")
+
     def get_state(self) -> FMUPlantState:
         """Snapshot of time, states and (if the FMU can serialize it) the complete FMU state."""
         blob = None
-        fmu = self._fmu
         if self.interface.can_get_set_state and self.interface.can_serialize_state:
-            st = self._call("fmi2GetFMUstate", fmu.getFMUstate)
+            get, _, free, ser, _, p = self._state_api()
+            st = self._call(f"{p}GetFMUState", get)
             try:
-                blob = self._call("fmi2SerializeFMUstate", fmu.serializeFMUstate, st)
+                blob = self._call(f"{p}SerializeFMUState", ser, st)
             finally:
-                fmu.freeFMUstate(st)
+                free(st)
         return FMUPlantState(self._clock.t_s, self._x.copy(), blob)
 
     def set_state(self, state) -> None:
         """Restore a snapshot from :meth:`get_state` (or any object with ``t_s`` and ``x``).
 
-        With a serialized FMU state this is ``fmi2DeSerializeFMUstate`` + ``fmi2SetFMUstate``;
-        otherwise the instance is re-initialized with the states as start values.
+        With a serialized FMU state this is deserialize + set-FMU-state; otherwise the instance is
+        re-initialized with the states as start values.
         """
         blob = getattr(state, "serialized", None)
         if blob is not None and self.interface.can_get_set_state and self.interface.can_serialize_state:
-            fmu = self._fmu
-            st = self._call("fmi2DeSerializeFMUstate", fmu.deSerializeFMUstate, blob)
+            _, set_, free, _, deser, p = self._state_api()
+            st = self._call(f"{p}DeserializeFMUState", deser, blob)
             try:
-                self._call("fmi2SetFMUstate", fmu.setFMUstate, st)
+                self._call(f"{p}SetFMUState", set_, st)
             finally:
-                fmu.freeFMUstate(st)
+                free(st)
             self._clock.reset(state.t_s)
             self._read()
         else:
             self.reset(np.asarray(state.x, dtype=float), float(state.t_s))
+
+
+# fmpy's FMI 3.0 logger is not variadic: each plant gets its own callback, routed by id so a
+# callback outliving its plant (fmpy keeps a reference) does not keep the plant alive.
+def _logger3(env_id: int):
+    def log(env, status, category, message):
+        ref = _PLANTS.get(env_id)
+        plant = ref() if ref is not None else None
+        if plant is not None:
+            plant._on_log(status, category, message)
+    return log
+
+
+_VALIDATED: dict[tuple[str, int, int], list[str]] = {}
+
+
+def _validation_problems(path: Path) -> list[str]:
+    """``fmpy.validation.validate_fmu``'s problems (cached per file and modification time)."""
+    from fmpy.validation import validate_fmu
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    if key not in _VALIDATED:
+        try:
+            _VALIDATED[key] = [str(p) for p in validate_fmu(str(path))]
+        except Exception as exc:  # fmpy raises for archives it cannot read at all
+            _VALIDATED[key] = [f"cannot be validated: {exc}"]
+    return list(_VALIDATED[key])

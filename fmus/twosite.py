@@ -74,9 +74,19 @@ set the states' start values to the equilibrium of the changed model before init
 """
 
 
+def _sensors():
+    """(signals, CasADi (x, p) -> y) of ``models.twosite.sensors`` where that module exists."""
+    try:
+        from models.twosite.sensors import MEASURED_SIGNALS, measured_signals_function
+    except ImportError:
+        return None
+    return MEASURED_SIGNALS, measured_signals_function()
+
+
 def model(measured_only: bool = False) -> ModelSpec:
-    """The two-site plant's spec; ``measured_only`` declares the states as locals (not outputs),
-    so the FMU's interface is the inputs and the measured outputs only."""
+    """The two-site plant's spec; ``measured_only`` declares the states as locals (not outputs) and
+    the outputs as the measured signals of ``models.twosite.sensors`` (where it exists; else
+    y1_mw, y2_mjps, pressure_kpa), so the FMU's interface is the inputs and measured outputs only."""
     import casadi as ca
     from models.twosite.equations import (INPUT_NAMES, STATE_DESCRIPTIONS, STATE_NAMES,
                                           rhs_function, rk4_step_function, symbolic_model)
@@ -95,6 +105,11 @@ def model(measured_only: bool = False) -> ModelSpec:
     outputs = tuple(Var(n, u, d) for n, u, d in OUTPUTS) + \
         tuple(Var(n, "1", d, causality="local") for n, d in SCALED)
     y = ca.Function("twosite_y", [m.x, m.u, m.p], [ca.vertcat(m.y_phys, m.h)])
+    sensors = _sensors() if measured_only else None
+    if sensors is not None:  # the instrument set of a real site (models.twosite.sensors)
+        signals, fun = sensors
+        outputs = tuple(Var(sg.name, sg.unit, sg.description) for sg in signals)
+        y = ca.Function("twosite_measured", [m.x, m.u, m.p], [fun(m.x, m.p)])
     return ModelSpec(
         identifier=MODEL_IDENTIFIER + ("Measured" if measured_only else ""),
         description=("Two-site district-energy plant (two CHP sites, distribution line, steam pipe, "

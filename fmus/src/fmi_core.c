@@ -207,6 +207,8 @@ CoreStatus core_get_real(Instance *c, const unsigned vr[], size_t n, double valu
             value[i] = c->d.p[r - M_VR_P0];
         } else if (r == M_VR_SUBSTEP) {
             value[i] = c->d.substep_s;
+        } else if (r == M_VR_TIME) {  /* FMI 3.0 declares time as a variable */
+            value[i] = c->d.time;
         } else {
             LOG_ERR(c, "%s: unknown value reference %u", fn, r);
             return CORE_ERROR;
@@ -281,6 +283,9 @@ CoreStatus core_set_real(Instance *c, const unsigned vr[], size_t n, const doubl
                     return CORE_ERROR;
                 }
                 if (apply) c->d.substep_s = v;
+            } else if (r == M_VR_TIME) {
+                LOG_ERR(c, "%s: time is the independent variable; it cannot be set", fn);
+                return CORE_ERROR;
             } else if (core_is_der_vr(r) || core_is_output_vr(r)) {
                 LOG_ERR(c, "%s: value reference %u is a calculated variable and cannot be set", fn, r);
                 return CORE_ERROR;
