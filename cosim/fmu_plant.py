@@ -415,7 +415,8 @@ class FMUPlant:
         if bad:  # refused before fmpy reads anything from the archive
             raise FMUInterfaceError(str(self.path), [f"{self.path}: {p}" for p in bad])
         try:
-            md = read_model_description(str(self.path))
+            # validated below, so that allow_invalid can load an FMU with problems
+            md = read_model_description(str(self.path), validate=False)
         except Exception as exc:  # fmpy raises bare Exceptions for unreadable archives/XML
             raise FMUInterfaceError(str(self.path), [f"cannot read modelDescription.xml: {exc}"]) from None
         self.validation_problems = _validation_problems(self.path)

@@ -10,6 +10,7 @@ Schema (every key optional unless marked; units in the names)::
     fmu = "fmus/TwoSiteDHC.fmu"        # relative to the scenario file, else to the repository
     fallback = true                    # no C compiler to build the default FMU → Python plant + warning
     substep_s = 0.01                   # integrator sub-step [s]; default: the plant's own (0.01 s)
+    allow_invalid_fmu = false          # load an FMU that fmpy's validation finds problems in
     initial_state = "nominal"          # or 13 numbers (normalized states, model order)
     [plant.params]                     # overrides of TwoSiteParams fields (physical units),
     Q_L2 = 5.5                         #   for an FMU also any other Real parameter of it
@@ -103,6 +104,7 @@ class PlantSpec:
     fallback: bool = True
     substep_s: float | None = None
     initial_state: Any = "nominal"
+    allow_invalid_fmu: bool = False
     params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     variables: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
 
@@ -301,7 +303,7 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     # [plant]
     pl = chk.table(raw, "", "plant")
     chk.unknown(pl, "plant.", {"kind", "fmu", "fallback", "substep_s", "initial_state", "params",
-                               "variables"})
+                               "variables", "allow_invalid_fmu"})
     kind = chk.string(pl, "plant.", "kind", "fmu", ("fmu", "python"))
     fmu = None
     if "fmu" in pl:
@@ -317,6 +319,7 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
             elif kind == "fmu":
                 chk.bad("plant.fmu", f"FMU {v!r} not found (looked in {', '.join(map(str, cands))})")
     fallback = chk.boolean(pl, "plant.", "fallback", True)
+    allow_invalid = chk.boolean(pl, "plant.", "allow_invalid_fmu", False)
     substep = chk.num(pl, "plant.", "substep_s", None, positive=True)
     init = pl.get("initial_state", "nominal")
     if init != "nominal" and not (isinstance(init, list) and len(init) == NX and all(_is_num(a) for a in init)):
@@ -351,6 +354,7 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
             chk.bad(f"plant.variables.{k}", "not a plant interface name (u1, u2, y1_mw, y2_mjps, "
                                             "pressure_kpa, a state name, or a parameter)")
     plant = PlantSpec(kind=kind, fmu=fmu, fallback=fallback, substep_s=substep, initial_state=init,
+                      allow_invalid_fmu=allow_invalid,
                       params=MappingProxyType(dict(params)), variables=MappingProxyType(dict(variables)))
 
     # [signal]
@@ -545,6 +549,7 @@ def resolve(scenario: Scenario) -> dict:
         "plant": {"kind": scenario.plant.kind,
                   "fmu": str(scenario.plant.fmu or DEFAULT_FMU),
                   "fallback": scenario.plant.fallback, "substep_s": scenario.plant.substep_s,
+                  "allow_invalid_fmu": scenario.plant.allow_invalid_fmu,
                   "initial_state": (scenario.plant.initial_state if isinstance(scenario.plant.initial_state, str)
                                     else list(scenario.plant.initial_state)),
                   "params": dict(scenario.plant.params), "variables": dict(scenario.plant.variables)},
@@ -629,7 +634,8 @@ def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str])
             import hashlib
             try:
                 plant = FMUPlant(path, params_overrides=dict(sc.plant.params),
-                                 variable_map=dict(sc.plant.variables), substep_s=sc.plant.substep_s)
+                                 variable_map=dict(sc.plant.variables), substep_s=sc.plant.substep_s,
+                                 allow_invalid=sc.plant.allow_invalid_fmu)
             except FMUInterfaceError as exc:
                 problems.extend(f"plant: {p}" for p in exc.problems)
                 return None, info

@@ -15,3 +15,14 @@ def fmu_path() -> Path:
     if path is None:  # the documented fallback: no C compiler on this machine
         pytest.skip("no C compiler: the plant FMU cannot be built here")
     return Path(path)
+
+
+@pytest.fixture(scope="session")
+def fmu3_path() -> Path:
+    """The plant as an FMI 3.0 FMU (``fmus/TwoSiteDHC-fmi3.fmu``), built if missing or stale."""
+    from fmus.build import ensure_fmu
+
+    path = ensure_fmu(fmi_version=3)
+    if path is None:
+        pytest.skip("no C compiler: the plant FMU cannot be built here")
+    return Path(path)

@@ -27,6 +27,7 @@ LAYERS = (
     ("controllers", 2),
     ("fmus", 2),                        # builds the plant FMU from the physics
     ("cosim.fmu_plant", 2),            # a plant
+    ("cosim.fmu_archive", 2),          # what the FMU plant reads its archive with
     ("cosim.interfaces", 1),           # re-export of the contract
     ("cosim.master", 3),                # the loop
     ("cosim", 4),                       # the application: scenarios, runs, recording, figures, CLI

@@ -1,0 +1,147 @@
+"""The FMU adapter against FMUs it did not make: the Modelica Reference FMUs (FMI 2.0 and 3.0, written
+by the FMI project for testing importers) and variants of the plant FMU with changed declarations.
+
+What is checked where it is meaningful for a plant adapter: every Reference FMU is read, extracted
+and validated like a plant, and refused with *every* missing interface variable listed; a mapping
+onto variables of the wrong quantity or without units is refused by unit; compatible units (W for
+MW, Pa for kPa) are converted exactly; an invalid FMU is refused with fmpy's problems unless the
+scenario allows it.
+"""
+from __future__ import annotations
+
+import re
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim.fmu_archive import safe_extract, verify_checksums
+from cosim.fmu_plant import (EXPECTED_UNITS, INPUT_NAMES, OUTPUT_NAMES, REQUIRED_NAMES, FMUInterfaceError,
+                             FMUPlant)
+from models.twosite.equations import STATE_NAMES
+
+REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"
+REFERENCE_FMUS = sorted(REF.glob("fmi*/*.fmu")) if REF.is_dir() else []
+needs_ref = pytest.mark.skipif(not REFERENCE_FMUS, reason=f"Reference FMUs not found in {REF}")
+
+
+def _variant(src: Path, dst: Path, edit) -> Path:
+    """``src`` with its modelDescription.xml passed through ``edit`` (everything else unchanged)."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+        for item in zin.infolist():
+            data = zin.read(item)
+            if item.filename == "modelDescription.xml":
+                data = edit(data.decode()).encode()
+            zout.writestr(item, data)
+    return dst
+
+
+@needs_ref
+@pytest.mark.parametrize("path", REFERENCE_FMUS, ids=lambda p: f"{p.parent.name}-{p.stem}")
+def test_a_reference_fmu_is_refused_with_every_missing_variable_listed(path, tmp_path):
+    """Each Reference FMU (2.0 and 3.0) extracts within the limits, has no recorded hashes (nothing
+    to verify), and as a plant is refused naming all 18 interface variables it lacks (2 inputs,
+    3 outputs, 13 states) in one error, together with whatever fmpy's validation reports (fmpy
+    0.3.32 finds two problems in the FMI 2.0 Feedthrough: dependencies and dependenciesKind of
+    different lengths; none in the others)."""
+    from fmpy.validation import validate_fmu
+    assert verify_checksums(safe_extract(path, tmp_path / "x")) == []
+    with pytest.raises(FMUInterfaceError) as exc:
+        FMUPlant(path)
+    text = str(exc.value)
+    for p in validate_fmu(str(path)):
+        assert f"fmpy validation: {p}" in text
+    missing = [n for n in REQUIRED_NAMES if re.search(rf"\b{re.escape(n)}: missing", text)]
+    assert missing == list(REQUIRED_NAMES), text
+
+
+@needs_ref
+@pytest.mark.parametrize("version", ["fmi2", "fmi3"])
+def test_mapping_every_output_onto_one_unitless_variable_is_refused_by_unit(version):
+    """Feedthrough mapped completely (inputs onto its continuous input and a parameter, every output
+    and state onto its one unitless continuous output): before unit checks this ran to completion.
+    Now the three outputs are refused for their units (MW, MJ/s, kPa needed), the input mapped onto
+    a parameter for its causality; the dimensionless states pass the unit check. (Loaded with
+    allow_invalid: fmpy's validation objects to the FMI 2.0 Feedthrough's dependency lists.)"""
+    path = REF / version / "Feedthrough.fmu"
+    out = "Float64_continuous_output"
+    vmap = {"u1": "Float64_continuous_input", "u2": "Float64_tunable_parameter",
+            **{n: out for n in OUTPUT_NAMES + tuple(STATE_NAMES)}}
+    with pytest.raises(FMUInterfaceError) as exc:
+        FMUPlant(path, variable_map=vmap, allow_invalid=True)
+    problems = exc.value.problems
+    for n in OUTPUT_NAMES:
+        assert any(p.startswith(f"output {n}") and f"need {EXPECTED_UNITS[n]}" in p for p in problems), problems
+    assert any(p.startswith("input u2") and "causality" in p for p in problems)
+    assert len(problems) == 4, problems
+
+
+@needs_ref
+def test_an_output_of_another_quantity_is_refused(tmp_path):
+    """BouncingBall's height h is in m (declared type Position): mapped onto y1_mw [MW] it is
+    refused as a different quantity, not converted."""
+    path = REF / "fmi2" / "BouncingBall.fmu"
+    with pytest.raises(FMUInterfaceError) as exc:
+        FMUPlant(path, variable_map={"y1_mw": "h", "pressure_kpa": "v"})
+    text = str(exc.value)
+    assert "output y1_mw (mapped to 'h'): unit 'm' is not compatible with MW" in text
+    assert "output pressure_kpa (mapped to 'v'): unit 'm/s' is not compatible with kPa" in text
+
+
+def _with_units(fmu_path, tmp_path, **units):
+    """The plant FMU with the declared unit of some variables replaced (their values unchanged)."""
+    defs = {"W": '<Unit name="W">\n      <BaseUnit kg="1" m="2" s="-3"/>\n    </Unit>',
+            "Pa": '<Unit name="Pa">\n      <BaseUnit kg="1" m="-1" s="-2"/>\n    </Unit>'}
+
+    def edit(xml: str) -> str:
+        for name, unit in units.items():
+            xml, n = re.subn(rf'(name="{name}"[^>]*>\s*<Real unit=")[^"]*"', rf'\g<1>{unit}"', xml)
+            assert n == 1, name
+        extra = "\n    ".join(d for u, d in defs.items() if u in units.values())
+        return xml.replace("<UnitDefinitions>", "<UnitDefinitions>\n    " + extra, 1)
+    return _variant(fmu_path, tmp_path / "Units.fmu", edit)
+
+
+def test_compatible_units_are_converted(fmu_path, tmp_path):
+    """The same binary declaring y1 in W and the pressure in Pa: the adapter reads the values as
+    W and Pa and converts (× 1e-6, × 1e-3), so its MW and kPa are the original numbers scaled,
+    exactly as declared; the dimensionless states and inputs are untouched."""
+    conv = _with_units(fmu_path, tmp_path, y1_mw="W", pressure_kpa="Pa")
+    with FMUPlant(fmu_path) as ref, FMUPlant(conv) as p:
+        assert p.interface.output_scales == (1e-6, 1.0, 1e-3)
+        x_ref, x = ref.step([0.6, 0.45], 2.0), p.step([0.6, 0.45], 2.0)
+        np.testing.assert_array_equal(x, x_ref)
+        o_ref, o = ref.outputs(), p.outputs()
+    assert o["y1_mw"] == o_ref["y1_mw"] * 1e-6 and o["pressure_kpa"] == o_ref["pressure_kpa"] * 1e-3
+    assert o["y2_mjps"] == o_ref["y2_mjps"]
+
+
+def test_an_incompatible_unit_on_the_plant_fmu_is_refused(fmu_path, tmp_path):
+    bad = _with_units(fmu_path, tmp_path, y2_mjps="kPa", u1="MW")
+    with pytest.raises(FMUInterfaceError) as exc:
+        FMUPlant(bad)
+    text = str(exc.value)
+    assert "output y2_mjps: unit 'kPa' is not compatible with MJ/s" in text
+    assert "input u1: unit 'MW' is not compatible with 1" in text
+
+
+def test_an_invalid_fmu_is_refused_unless_allowed(fmu_path, tmp_path, capsys):
+    """A model description whose unit MW is used but not defined: fmpy's validation reports it and
+    the plant is refused with that problem and the way out; plant.allow_invalid_fmu = true loads it
+    (the unit is still known by name) and keeps the problems on the plant; the scenario key works."""
+    from cosim.cli import main
+    from cosim.scenario import REPO
+    bad = _variant(fmu_path, tmp_path / "Invalid.fmu",
+                   lambda x: re.sub(r'\s*<Unit name="MW">\s*<BaseUnit[^>]*/>\s*</Unit>', "", x))
+    with pytest.raises(FMUInterfaceError) as exc:
+        FMUPlant(bad)
+    assert 'The unit "MW" of variable "y1_mw"' in str(exc.value) and "allow_invalid_fmu" in str(exc.value)
+    with FMUPlant(bad, allow_invalid=True) as p:
+        assert p.validation_problems and p.step([0.6, 0.45], 2.0).shape == (13,)
+    scen = str(REPO / "scenarios" / "open_loop.toml")
+    common = ["--set", f"plant.fmu={bad}", "--set", "run.duration_s=10", "--quiet", "--no-figures"]
+    assert main(["run", scen, *common, "--out", str(tmp_path / "r1")]) == 2
+    assert "fmpy validation" in capsys.readouterr().err
+    assert main(["run", scen, *common, "--set", "plant.allow_invalid_fmu=true",
+                 "--out", str(tmp_path / "r2")]) == 0
