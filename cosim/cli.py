@@ -111,6 +111,11 @@ def _cmd_run(args) -> int:
               f"controller {scenario.controller.type}")
         return 0
     progress = None if args.quiet else ProgressBar(sys.stderr)
+    note = os.environ.get(_RUN_NOTE)
+    if note:  # tell the guarding parent where the steps go, in case native code kills this process
+        from cosim.recording import default_run_dir
+        args.out = args.out or str(default_run_dir(scenario))
+        Path(note).write_text(str(Path(args.out).resolve()) + "\n")
     with warnings.catch_warnings():
         # the fallback warning is shown once, in the summary style, not as a Python warning line
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -344,7 +349,95 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+# ------------------------------------------------------------------------------------ crash guard
+
+_CHILD = "COSIM_GUARDED_CHILD"
+_RUN_NOTE = "COSIM_RUN_NOTE"
+
+
+def _guarded_run(argv: list[str]) -> int:
+    """``cosim run`` in a child process, so that a crash in native code (an FMU's binary, a compiled
+    controller) ends with a message saying so and where the completed steps are, instead of the
+    shell's bare "Segmentation fault". The child's exit code is returned as it is, or 128 + the
+    signal that killed it. The child runs in its own process group and SIGINT (Ctrl-C), SIGTERM and
+    SIGHUP sent to this process are passed on to it once, so it handles them as without the guard.
+    ``COSIM_NO_GUARD=1`` runs in this process instead."""
+    import signal
+    import subprocess
+    import tempfile
+
+    fd, note = tempfile.mkstemp(prefix="cosim-run-", suffix=".txt")
+    os.close(fd)
+    crash = note + ".crash"
+    env = dict(os.environ, **{_CHILD: "1", _RUN_NOTE: note, "COSIM_CRASH_LOG": crash})
+    proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", *argv], env=env, process_group=0)
+    forwarded = {}
+
+    def forward(signum, _frame):
+        proc.send_signal(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        forwarded[sig] = signal.signal(sig, forward)
+    try:
+        while True:
+            try:
+                rc = proc.wait()
+                break
+            except InterruptedError:  # pragma: no cover (PEP 475 retries; kept for clarity)
+                continue
+    finally:
+        for sig, handler in forwarded.items():
+            signal.signal(sig, handler)
+    try:
+        if rc < 0:
+            _report_crash(-rc, Path(note).read_text().strip(), crash)
+            return 128 - rc
+        return rc
+    finally:
+        Path(note).unlink(missing_ok=True)
+        Path(crash).unlink(missing_ok=True)
+
+
+def _report_crash(signum: int, run_dir: str, crash_log: str) -> None:
+    import signal
+    try:
+        name = signal.Signals(signum).name
+    except ValueError:
+        name = f"signal {signum}"
+    import re
+    where = ""
+    try:  # the frames faulthandler wrote, innermost first: which call was in native code
+        frames = re.findall(r'File "([^"]+)", line (\d+) in (\S+)',
+                            Path(crash_log).read_text(errors="replace"))
+    except OSError:
+        frames = []
+    if frames:
+        def show(f):
+            return f"{Path(f[0]).name}:{f[1]} in {f[2]}"
+        ours = next((f for f in frames if "site-packages" not in f[0]), None)
+        where = f" (in {show(frames[0])}" + (f", called from {show(ours)}" if ours and ours != frames[0] else "") + ")"
+    print(f"error: the run was killed by {name} inside native code{where}: the plant FMU's binary "
+          f"or compiled controller code crashed the process.", file=sys.stderr)
+    if run_dir and Path(run_dir, "trajectory.csv").is_file():
+        with open(Path(run_dir, "trajectory.csv"), "rb") as f:
+            steps = max(0, sum(1 for _ in f) - 1)
+        print(f"  {steps} completed step(s) are kept in {Path(run_dir, 'trajectory.csv')} "
+              f"(its metadata.json still says the run is running; load_run reads the CSV).",
+              file=sys.stderr)
+    elif run_dir:
+        print(f"  no step was completed; the run directory was {run_dir}", file=sys.stderr)
+    print("  If the FMU is not one of this project's, check it with `fmpy validate` and its "
+          "vendor; for this project's FMU, rebuild it with `cosim fmu build --force`.", file=sys.stderr)
+
+
 def main(argv=None) -> int:
+    if argv is None and sys.argv[1:2] == ["run"] and not os.environ.get(_CHILD) \
+            and not os.environ.get("COSIM_NO_GUARD"):
+        return _guarded_run(sys.argv[1:])
+    if os.environ.get("COSIM_CRASH_LOG"):
+        import faulthandler
+        # the guarding parent reads the innermost frame from this file after a crash
+        faulthandler.enable(open(os.environ["COSIM_CRASH_LOG"], "w"))  # noqa: SIM115 (kept open)
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -127,3 +127,39 @@ def test_a_broken_fmu_in_a_scenario_is_exit_2_with_the_path(fmu_path, tmp_path, 
     err = capsys.readouterr().err
     assert rc == 2, err
     assert str(bad) in err and "SHA-256" in err and "Traceback" not in err
+
+
+@pytest.mark.skipif(fb.find_compiler() is None, reason="needs a C compiler")
+def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_path, tmp_path):
+    """An FMU whose binary dereferences NULL in its 10th fmi2DoStep (the plant FMU rebuilt from its
+    own sources with that one line added): `cosim run` ends with exit code 139 (128 + SIGSEGV), a
+    last message naming the signal, native code and the Python call it happened in, and the 9
+    completed steps kept in trajectory.csv."""
+    import subprocess
+    import sys
+
+    src = tmp_path / "src"
+    with zipfile.ZipFile(fmu_path) as zf:
+        zf.extractall(src)
+    c = src / "sources" / "fmi2Functions.c"
+    code = c.read_text()
+    anchor = '    INST("fmi2DoStep", M_STEP);\n'
+    assert code.count(anchor) == 1
+    c.write_text(code.replace(anchor, anchor + "    { static int n = 0; if (++n == 10) { volatile int *p = 0; *p = 1; } }\n"))
+    fb._compile(src / "sources", src / BINARY, fb.find_compiler(), 2)
+    crash = rewrite(fmu_path, tmp_path / "Crash.fmu", replace={BINARY: (src / BINARY).read_bytes(),
+                                                               fb.CHECKSUMS_PATH: None})
+    out = tmp_path / "run"
+    from cosim.scenario import REPO
+    proc = subprocess.run([sys.executable, "-m", "cosim.cli", "run", str(REPO / "scenarios" / "open_loop.toml"),
+                           "--set", f"plant.fmu={crash}", "--set", "run.duration_s=60", "--quiet",
+                           "--no-figures", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300, cwd=str(REPO),
+                          env={k: v for k, v in __import__("os").environ.items() if k != "COSIM_NO_GUARD"})
+    assert proc.returncode == 139, proc.stderr[-3000:]
+    err = proc.stderr
+    assert "killed by SIGSEGV inside native code" in err and "fmu_plant.py" in err, err
+    assert "Traceback" not in err
+    rows = (out / "trajectory.csv").read_text().splitlines()
+    assert len(rows) - 1 == 9
+    assert "9 completed step(s) are kept" in err
