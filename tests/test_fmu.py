@@ -1,6 +1,6 @@
 """The plant FMU (fmus/build.py + fmus/src/fmi2_twosite.c) against the Python plant and the golden run.
 
-The FMU is built once per test session into a temporary directory and driven through fmpy: the
+The FMU is built once per test session (tests/conftest.py) and driven through fmpy: the
 low-level ``FMU2Slave`` / ``FMU2Model`` API for co-simulation and the FMI calls themselves, and
 ``fmpy.simulate_fmu`` with CVode for model exchange. The references are
 ``models.twosite.plant.PythonPlant`` (same equations, same RK4: agreement to round-off), the authors'
@@ -36,11 +36,6 @@ VR_U = [fb.VR_U0, fb.VR_U0 + 1]
 VR_Y = [fb.VR_YPHYS0, fb.VR_YPHYS0 + 1, fb.VR_YPHYS0 + 2]
 VR_YS = [fb.VR_YSCALED0, fb.VR_YSCALED0 + 1, fb.VR_YSCALED0 + 2]
 VR_P = {n: fb.VR_P0 + i for i, n in enumerate(numeric_names())}
-
-
-@pytest.fixture(scope="module")
-def fmu_path(tmp_path_factory) -> Path:
-    return fb.build_fmu(tmp_path_factory.mktemp("fmu") / "TwoSiteDHC.fmu", force=True)
 
 
 @pytest.fixture(scope="module")

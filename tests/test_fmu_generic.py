@@ -98,3 +98,13 @@ def test_measured_only_variant_exposes_inputs_and_measured_outputs(tmp_path):
 def test_a_bad_model_reference_is_exit_2(capsys):
     assert main(["fmu", "build", "--model", "fmus.nothing:model"]) == 2
     assert "fmus.nothing" in capsys.readouterr().err
+
+
+def test_second_model_as_fmi3_validates_and_equals_its_fmi2_build(vdp_fmu, tmp_path):
+    out = tmp_path / "VanDerPolCasADi-fmi3.fmu"
+    assert main(["fmu", "build", "--model", "fmus.vanderpol:model", "--fmi-version", "3",
+                 "--output", str(out)]) == 0
+    assert validate_fmu(str(out)) == []
+    a = simulate_fmu(str(vdp_fmu), fmi_type="CoSimulation", stop_time=5.0, output_interval=0.1, output=["y"])
+    b = simulate_fmu(str(out), fmi_type="CoSimulation", stop_time=5.0, output_interval=0.1, output=["y"])
+    np.testing.assert_array_equal(a["y"], b["y"])
