@@ -18,6 +18,7 @@ from scipy.integrate import solve_ivp
 
 from cosim.cli import main
 from fmus import build as fb
+from models.twosite.equations import STATE_NAMES
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"
 
@@ -87,7 +88,13 @@ def test_measured_only_variant_exposes_inputs_and_measured_outputs(tmp_path):
     md = read_model_description(str(out))
     outputs = [v.name for v in md.modelVariables if v.causality == "output"]
     inputs = [v.name for v in md.modelVariables if v.causality == "input"]
-    assert inputs == ["u1", "u2"] and outputs == ["y1_mw", "y2_mjps", "pressure_kpa"]
+    try:  # the instrument set of a real site, where the model defines it
+        from models.twosite.sensors import SIGNAL_NAMES
+        expected = list(SIGNAL_NAMES)
+    except ImportError:
+        expected = ["y1_mw", "y2_mjps", "pressure_kpa"]
+    assert inputs == ["u1", "u2"] and outputs == expected
+    assert not set(STATE_NAMES) & set(outputs)
     assert len(md.derivatives) == 13  # still a model-exchange FMU with its 13 (local) states
     res = simulate_fmu(str(out), fmi_type="CoSimulation", stop_time=20.0, output_interval=2.0,
                        output=["pressure_kpa"])
