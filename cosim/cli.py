@@ -31,7 +31,7 @@ from pathlib import Path
 
 __all__ = ["main"]
 
-BENCH_NAMES = ("plant", "fmu", "master", "controller", "compare", "sweep")
+BENCH_NAMES = ("plant", "fmu", "master", "controller", "compare", "sweep", "day")
 
 # metrics shown in the summary and the report table: (key, label, format)
 _TABLE = (

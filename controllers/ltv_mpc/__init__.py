@@ -13,6 +13,7 @@ Scenario factory :func:`from_settings` (registry name ``ltv_mpc``). Settings (al
 ``Q_z``, ``R``                         diagonal weights on z = ξ (9) and on v (2, or one number)
 ``poles_e``, ``poles_h``               inner-loop poles [1/s] (5 × −5, 4 × −1)
 ``substep_s``                          RK4 step of the prediction [s] (0.05)
+``sens_substep_s``                     RK4 step of its sensitivities [s] (default: ``substep_s``)
 ``pressure_band_kpa``                  [lo, hi], or false for none (default: the context's band)
 ``backoff_kpa``                        tightening of the band on the prediction [kPa] (0)
 ``penalty_per_kpa``                    ρ of the soft band (10·max diag Q_z)
@@ -47,7 +48,8 @@ _AUTHORS_KEYS = {"authors_input_weight_sign": "input_weight_sign",
                  "authors_open_chain_sensitivities": "open_chain_sensitivities",
                  "authors_hard_constraints": "hard_constraints",
                  "authors_upper_limits_only": "upper_limits_only"}
-_KNOWN = {"horizon", "Q_z", "R", "poles_e", "poles_h", "substep_s", "pressure_band_kpa",
+_KNOWN = {"horizon", "Q_z", "R", "poles_e", "poles_h", "substep_s", "sens_substep_s",
+          "pressure_band_kpa",
           "backoff_kpa", "penalty_per_kpa", "u_min", "u_max", "authors_all", "y2_min_mjps",
           "det_min", "osqp", "compiled", "qp_path", "applied_input", *_AUTHORS_KEYS}
 
@@ -93,12 +95,13 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
                 kw[key] = vals[0] if key == "R" and len(vals) == 1 else vals
     if "R" in kw and isinstance(kw["R"], list) and len(kw["R"]) not in (1, 2):
         problems.append(f"R needs 1 or 2 numbers (one weight per set-point), got {len(kw['R'])}")
-    for key in ("substep_s", "backoff_kpa", "penalty_per_kpa", "det_min", "y2_min_mjps"):
+    for key in ("substep_s", "sens_substep_s", "backoff_kpa", "penalty_per_kpa", "det_min",
+                "y2_min_mjps"):
         if key in settings:
             v = settings[key]
             if not isinstance(v, (int, float)) or isinstance(v, bool):
                 problems.append(f"{key} must be a number, got {v!r}")
-            elif key in ("substep_s", "penalty_per_kpa") and v <= 0:
+            elif key in ("substep_s", "sens_substep_s", "penalty_per_kpa") and v <= 0:
                 problems.append(f"{key} must be > 0, got {v!r}")
             elif key in ("backoff_kpa", "det_min") and v < 0:
                 problems.append(f"{key} must be >= 0, got {v!r}")
@@ -131,7 +134,7 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
     kw.setdefault("u_max", list(ctx.constraints.u_max))
     kw.setdefault("Q_z", list(DEFAULT_Q_Z))
     kw.setdefault("R", list(DEFAULT_R))
-    for key in ("substep_s", "backoff_kpa", "penalty_per_kpa", "det_min"):
+    for key in ("substep_s", "sens_substep_s", "backoff_kpa", "penalty_per_kpa", "det_min"):
         if key in settings:
             kw[key] = float(settings[key])
     return LTVMPC(ctx.params, ts_s=ctx.ts_s, pressure_band_kpa=band, replication=rep,

@@ -13,7 +13,9 @@ Each decision at t_k:
 """
 from __future__ import annotations
 
+import functools
 import gc
+import math
 import time
 from dataclasses import dataclass
 
@@ -23,14 +25,33 @@ from models.contract import Decision, Measurement, Preview, SolveStatus
 from models.twosite.equilibrium import equilibrium, input_limit_halfplanes
 from models.twosite.params import TwoSiteParams, derived
 
-from controllers.tracking import (DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa,  # noqa: F401
-                                  reference_trajectory)
+from controllers.tracking import (DEFAULT_Q_Z, DEFAULT_R, _difference_operator,  # noqa: F401
+                                  default_penalty_per_kpa, reference_trajectory)
 
-from .linearize import DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
+from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
 from .problem import MPCProblem, QPSettings, StageData, Units
 from .transform import (APPLIED_INPUTS, DEFAULT_POLES_E, DEFAULT_POLES_H, NV, NZ, dare,
                         inner_law_function, stage_average_law_function,
                         outer_model)
+
+
+@functools.lru_cache(maxsize=None)
+def _reference_maps(n_stages: int, ts_s: float, r: tuple[int, int], n_preview: int):
+    """(M1, M2) with z_d = (M1 @ y1 + M2 @ y2).reshape(N+1, 9) for previews of ``n_preview``
+    samples: :func:`reference_trajectory` (padding with the last sample, forward differences) is
+    linear in the previews, so one product each gives it (read-only arrays)."""
+    n = max(2 * n_stages + 1, n_stages + max(r))
+    pad = np.zeros((n, n_preview))           # s = pad @ preview: the samples, then the last held
+    for i in range(n):
+        pad[i, min(i, n_preview - 1)] = 1.0
+    D1 = _difference_operator(n_stages, ts_s, r[0], n)
+    D2 = _difference_operator(n_stages, ts_s, r[1], n)
+    M = np.zeros((2, n_stages + 1, r[0] + r[1], n_preview))
+    M[0, :, :r[0]] = D1 @ pad
+    M[1, :, r[0]:] = D2 @ pad
+    M = M.reshape(2, -1, n_preview)
+    M.setflags(write=False)
+    return M[0], M[1]
 
 
 @dataclass(frozen=True)
@@ -81,11 +102,11 @@ class LTVMPC:
     z = ξ and v; ``poles_e`` (5), ``poles_h`` (4) inner-loop poles [1/s]; ``pressure_band_kpa`` (lo, hi)
     or None; ``backoff_kpa`` tightens the band on the prediction (a margin for the plant's ZOH input);
     ``penalty_per_kpa`` ρ of the soft band (default 10·max diag Q_z per kPa); ``u_min``, ``u_max``;
-    ``replication`` (:class:`ReplicationOptions`); ``extra_cost``, ``extra_constraints`` (hook
-    callables or :class:`~controllers.terms.Term` objects) and ``terms`` (user terms, e.g.
-    ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), see :mod:`controllers.terms` and
-    :mod:`controllers.ltv_mpc.problem`; ``parametric_limits`` makes the input-limit half-planes
-    Parameters (``qp.set_parameter("input_limits.coef"/".rhs", …)`` per step); ``substep_s`` the prediction's RK4 step;
+from controllers.tracking import (DEFAULT_Q_Z, DEFAULT_R, _difference_operator,  # noqa: F401
+                                  default_penalty_per_kpa, reference_trajectory)
+
+from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
+from .problem import MPCProblem, QPSettings, StageData, Units
     ``det_min`` the regularity threshold on |det A| (default 1 % of its value at the nominal point);
     ``qp_path`` how the QP is solved, ``"direct"`` (OSQP driven directly on CVXPY's tabulated data
     map, the default) or ``"cvxpy"`` (``problem.solve``), see :mod:`controllers.ltv_mpc.problem`;
@@ -104,6 +125,7 @@ class LTVMPC:
                  penalty_per_kpa: float | None = None, u_min=(0.0, 0.0), u_max=(1.0, 1.0),
                  replication: ReplicationOptions = ReplicationOptions(), extra_cost=(),
                  extra_constraints=(), substep_s: float = DEFAULT_SUBSTEP_S,
+                 sens_substep_s: float | None = DEFAULT_SENS_SUBSTEP_S,
                  det_min: float | None = None, osqp: dict | None = None, compiled: bool = True,
                  base_mw: float | None = None, qp_path: str = "direct",
                  applied_input: str = "sampled", terms=(), parametric_limits: bool = False) -> None:
@@ -117,6 +139,7 @@ class LTVMPC:
             raise ValueError("Q_z needs 9 non-negative entries and R 2 positive entries")
         self.replication = replication
         self.u_min, self.u_max = np.asarray(u_min, float), np.asarray(u_max, float)
+        self._u_lo, self._u_hi = self.u_min.tolist(), self.u_max.tolist()   # (the step's clip)
         self.band_kpa = None if pressure_band_kpa is None else tuple(map(float, pressure_band_kpa))
         self.backoff_kpa = float(backoff_kpa)
         if self.band_kpa is not None and self.band_kpa[1] - self.band_kpa[0] < 2 * self.backoff_kpa:
@@ -135,10 +158,11 @@ class LTVMPC:
             hps = [h for h in hps if h.upper_limit]
         self.halfplanes = hps
         self._p = np.asarray(self.params.vector(), dtype=float)
+        # (reused buffers: a step is done with its linearization before the next one is computed)
         self.lin = HorizonLinearizer(self.N, self.ts_s, self._p, self.outer.gains,
-                                     substep_s=substep_s,
+                                     substep_s=substep_s, sens_substep_s=sens_substep_s,
                                      authors_open_chain=replication.open_chain_sensitivities,
-                                     compiled=compiled)
+                                     compiled=compiled, reuse_buffers=True)
         qs = QPSettings(Q_z=self.Q_z, R=self.R, P_z=self.P_z, halfplanes=hps,
                         pressure_band=self.band_kpa is not None,
                         soft_band=not replication.hard_constraints,
@@ -188,9 +212,20 @@ class LTVMPC:
         return band
 
     def references(self, preview: Preview) -> tuple[np.ndarray, np.ndarray]:
+        """(z_d (N+1, 9), v_d (N, 2)) of :func:`reference_trajectory` for this preview, as two
+        precomputed linear maps of it (10 µs less a step than padding and differencing)."""
         y1 = np.asarray(preview.y1_mw, float) / self.units.base_mw
         y2 = np.asarray(preview.y2_mjps, float) / self.units.q_unit_mjps
-        return reference_trajectory(y1, y2, self.N, self.ts_s, self.outer.r)
+        L, N = len(y1), self.N
+        if L < 1 or len(y2) != L:
+            return reference_trajectory(y1, y2, N, self.ts_s, self.outer.r)
+        M1, M2 = _reference_maps(N, self.ts_s, self.outer.r, L)
+        zd = (M1 @ y1 + M2 @ y2).reshape(N + 1, NZ)
+        vd = np.empty((N, NV))
+        m = min(N, L)
+        vd[:m, 0], vd[:m, 1] = y1[:m], y2[:m]
+        vd[m:, 0], vd[m:, 1] = y1[-1], y2[-1]
+        return zd, vd
 
     def inner_law(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         """u = A(x)⁻¹(−b(x) + s(z(x), v)) at the sampled state, unsaturated (2,)."""
@@ -204,7 +239,10 @@ class LTVMPC:
         return self._stage_average(x, v)
 
     def _nominal_ok(self, lin) -> bool:
-        return lin.finite and lin.min_abs_det_A >= self.det_min and np.max(np.abs(lin.X)) < 1e6
+        if not (lin.finite and lin.min_abs_det_A >= self.det_min):
+            return False
+        X = lin.X
+        return max(X.max(), -X.min()) < 1e6
 
     # ----------------------------------------------------------------- protocol
     #: decision-info keys, in the order the master records them as columns
@@ -250,22 +288,26 @@ class LTVMPC:
             gc.freeze()
 
     def decide(self, measurement: Measurement, preview: Preview) -> Decision:
-        t_start = time.perf_counter()
+        perf = time.perf_counter
+        t_start = perf()
         x = np.asarray(measurement.x, dtype=float)
         zd, vd = self.references(preview)
-        shifted = vd.copy() if self._plan is None else np.vstack([self._plan[1:], self._plan[-1:]])
-        t0 = time.perf_counter()
+        if self._plan is None:
+            shifted = vd.copy()
+        else:
+            shifted = np.empty_like(self._plan)
+            shifted[:-1], shifted[-1] = self._plan[1:], self._plan[-1]
+        t0 = perf()
         nominal_plan = shifted
         lin = self.lin(x, shifted)
-        restarted = False
-        if not self._nominal_ok(lin):
-            restarted = True
+        restarted = not self._nominal_ok(lin)
+        if restarted:
             self.n_restarts += 1
             nominal_plan = vd
             lin = self.lin(x, vd)
-        t_lin = time.perf_counter() - t0
+        t_lin = perf() - t0
         info = {"nominal_restart": restarted, "nominal_restarts": self.n_restarts,
-                "min_abs_det_A": float(lin.min_abs_det_A)}
+                "min_abs_det_A": lin.min_abs_det_A}
 
         result = None
         t_upd = t_solve = 0.0
@@ -276,15 +318,19 @@ class LTVMPC:
             result = self.qp.solve()
             t_upd += result.t_update_s
             t_solve = result.t_solve_s
+        nan = float("nan")
         if result is not None and result.ok:
             plan = np.asarray(result.v)
             status = SolveStatus.FALLBACK_NOMINAL_RESTART if restarted else (
                 SolveStatus.OK if result.status == "solved" else SolveStatus.OK_INACCURATE)
-            w_pred = result.w[1:, 3]
-            info.update(slack_kpa=0.0 if result.slack_kpa is None else float(np.max(result.slack_kpa)),
-                        pred_pressure_kpa=float(self.units.kpa_of_w4(w_pred[0])),
-                        pred_pressure_min_kpa=float(self.units.kpa_of_w4(np.min(w_pred))),
-                        pred_pressure_max_kpa=float(self.units.kpa_of_w4(np.max(w_pred))),
+            w_pred = result.w[1:, 3].tolist()
+            # kPa of w4 (Units.kpa_of_w4) on plain floats
+            po, pr = self.units.p_origin_pa / 1e3, self.units.p_r_pa / 2e3
+            sl = result.slack_kpa
+            info.update(slack_kpa=0.0 if sl is None else float(np.max(sl)),
+                        pred_pressure_kpa=po + pr * w_pred[0],
+                        pred_pressure_min_kpa=po + pr * min(w_pred),
+                        pred_pressure_max_kpa=po + pr * max(w_pred),
                         objective=result.objective)
         else:
             # the plan the accepted nominal was computed for (after a restart: v_d, not the
@@ -294,26 +340,29 @@ class LTVMPC:
             status = (SolveStatus.FALLBACK_NOMINAL_IRREGULAR if result is None
                       else SolveStatus.FALLBACK_STALE if result.status == "stale"
                       else SolveStatus.FALLBACK_SOLVER_FAILED)
-            info.update(slack_kpa=float("nan"), pred_pressure_kpa=float("nan"),
-                        pred_pressure_min_kpa=float("nan"), pred_pressure_max_kpa=float("nan"),
-                        objective=float("nan"))
+            info.update(slack_kpa=nan, pred_pressure_kpa=nan, pred_pressure_min_kpa=nan,
+                        pred_pressure_max_kpa=nan, objective=nan)
         self._plan = plan
         u_raw = self.applied_law(x, plan[0])
-        if not np.all(np.isfinite(u_raw)):
+        r1, r2 = float(u_raw[0]), float(u_raw[1])
+        if not (math.isfinite(r1) and math.isfinite(r2)):
             self.n_fallbacks += 1
             status = SolveStatus.FALLBACK_INPUT_NONFINITE
             u_raw = self._u_prev if self._u_prev is not None else 0.5 * (self.u_min + self.u_max)
-        u = np.clip(u_raw, self.u_min, self.u_max)
+            r1, r2 = float(u_raw[0]), float(u_raw[1])
+        lo, hi = self._u_lo, self._u_hi
+        a1, a2 = min(max(r1, lo[0]), hi[0]), min(max(r2, lo[1]), hi[1])
+        u = np.array((a1, a2))
         self._u_prev = u
-        t_total = time.perf_counter() - t_start
+        t_total = perf() - t_start
+        v0 = plan[0].tolist()
         info.update(qp_status="not solved" if result is None else result.status,
                     osqp_status="" if result is None else result.osqp_status,
                     qp_iter=0 if result is None else result.iterations,
-                    qp_residual=float("nan") if result is None else float(result.residual),
-                    fallbacks=self.n_fallbacks, v1_pu=float(plan[0, 0]),
-                    v2_mjps=float(plan[0, 1] * self.units.q_unit_mjps),
-                    u1_unsat=float(u_raw[0]), u2_unsat=float(u_raw[1]),
-                    saturated=bool(np.any(u != u_raw)),
+                    qp_residual=nan if result is None else float(result.residual),
+                    fallbacks=self.n_fallbacks, v1_pu=v0[0],
+                    v2_mjps=v0[1] * self.units.q_unit_mjps,
+                    u1_unsat=r1, u2_unsat=r2, saturated=(a1 != r1 or a2 != r2),
                     t_lin_s=t_lin, t_qp_update_s=t_upd, t_solve_s=t_solve,
                     t_overhead_s=max(0.0, t_total - t_lin - t_upd - t_solve))
         return Decision(u=u, status=status, solve_time_s=t_total, info=info)

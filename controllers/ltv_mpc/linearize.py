@@ -79,6 +79,15 @@ NX = 13
 #: RK4 sub-step of the prediction [s]: the 0.95-Hz zero-dynamics mode and the −20 1/s lags need
 #: h ≲ 0.1 s; 0.05 s gives ≈ 3e-5 error per 2-s stage (spec)
 DEFAULT_SUBSTEP_S = 0.05
+#: RK4 sub-step of the controller's sensitivities [s] (the nominal keeps DEFAULT_SUBSTEP_S; a
+#: :class:`HorizonLinearizer` differentiates its own RK4 map exactly unless given one). Measured
+#: in closed loop through the FMU, against exact sensitivities (0.05 s): the Fig. 6 and Figs. 8–9
+#: (u1 ≤ 0.6) runs' metrics (y1 RMS, y2 RMS, PJM, band excursion and time outside) equal to 5
+#: digits, y1 within 1.5e-5 MW and u within 2.1e-6 at 0.1 s (4.7e-5 MW, 1.4e-5 at 2/15 s); the
+#: linearization 0.33 → 0.22 ms (0.20 ms at 2/15 s). 0.1 s keeps a margin to RK4's stability
+#: limit for the −20 1/s modes (2.785/20 = 0.139 s); the sensitivities move by ≈ 1e-2 of their
+#: largest entry (16× the exact ones' own RK4 error: fourth order)
+DEFAULT_SENS_SUBSTEP_S = 0.1
 #: C compiler flags of the generated code: the host's vector instructions (FMA, AVX)
 NATIVE_FLAGS = ("-O2", "-march=native")
 PORTABLE_FLAGS = ("-O2",)
@@ -212,8 +221,22 @@ def _adjoint_combine(h: float, J_sp: ca.Sparsity, B_sp: ca.Sparsity) -> ca.Funct
                        ca.cse([ca.densify(ca.vertcat(ca.vec(lam_prev), ca.vec(vbar_prev)))]))
 
 
+def substep_counts(ts_s: float, substep_s: float, sens_substep_s: float | None) -> tuple[int, int]:
+    """(nominal sub-steps, sensitivity sub-steps) per stage of ``ts_s``.
+
+    The sensitivity sub-steps start at nominal sub-step starts, so their number must divide the
+    nominal's: the nominal gets the smallest multiple of it not coarser than ``substep_s``.
+    """
+    n_sub = max(1, math.ceil(ts_s / substep_s - 1e-9))
+    if sens_substep_s is None:
+        return n_sub, n_sub
+    n_sens = max(1, math.ceil(ts_s / sens_substep_s - 1e-9))
+    return n_sens * math.ceil(n_sub / n_sens - 1e-9), n_sens
+
+
 def build_horizon_function(n_stages: int, ts_s: float, substep_s: float = DEFAULT_SUBSTEP_S,
-                           authors_open_chain: bool = False) -> ca.Function:
+                           authors_open_chain: bool = False,
+                           sens_substep_s: float | None = None) -> ca.Function:
     """``ltv_horizon(x0[13], V[2×N], p, c[9]) -> (X[13×(N+1)], FzFwT[13×4N], GwT[2×4N],
     w_tilde[4×N], min_det, Z[9×(N+1)], W[4×(N+1)])``.
 
@@ -223,29 +246,38 @@ def build_horizon_function(n_stages: int, ts_s: float, substep_s: float = DEFAUL
     |det A(x)| over all sub-step starts (the regularity of Φ along the nominal); Z, W are Φ(X) = (z, w)
     at the stage boundaries (node l in column l). All in one compiled call: CasADi's virtual machine
     took 60 µs for Φ, numpy 27 µs for the solves and remainders.
+
+    ``sens_substep_s`` (default: ``substep_s``) is the RK4 step of the sensitivities: a coarser one
+    differentiates RK4 steps of that length started at every r-th nominal sub-step start (r the
+    ratio), i.e. the derivatives of a coarser integration of the same field along the same nominal
+    (O(h_s⁴) from the exact ones; the nominal, the remainders w̃ and so the prediction at the
+    nominal plan are unchanged). The nominal's sub-step is refined if needed so that r is an
+    integer (:func:`substep_counts`).
     """
-    n_sub = max(1, math.ceil(ts_s / substep_s - 1e-9))
-    h = ts_s / n_sub
+    n_sub, n_sens = substep_counts(ts_s, substep_s, sens_substep_s)
+    h, r = ts_s / n_sub, n_sub // n_sens
+    hs = ts_s / n_sens
     s = inner_loop_symbols()
     nom, nom_prep = hoist_invariants(_nominal_substep(h), 2, "ltv_nominal_rk4")
     fjb, fjb_prep = hoist_invariants(_field_jacobians(authors_open_chain), 2, "ltv_field_jac")
-    comb = _adjoint_combine(h, fjb.sparsity_out(1), fjb.sparsity_out(2))
+    comb = _adjoint_combine(hs, fjb.sparsity_out(1), fjb.sparsity_out(2))
 
     # one backward sub-step: (f, J, B) at the four stage points from the sub-step start x
     acc, x = ca.MX.sym("acc", _NADJ), ca.MX.sym("x", NX)
     v, K = ca.MX.sym("v", NV), ca.MX.sym("K", fjb.nnz_in(2))
     f1, J1, B1 = fjb(x, v, K)
-    f2, J2, B2 = fjb(x + h / 2 * f1, v, K)
-    f3, J3, B3 = fjb(x + h / 2 * f2, v, K)
-    _, J4, B4 = fjb(x + h * f3, v, K)
+    f2, J2, B2 = fjb(x + hs / 2 * f1, v, K)
+    f3, J3, B3 = fjb(x + hs / 2 * f2, v, K)
+    _, J4, B4 = fjb(x + hs * f3, v, K)
     back = ca.Function("ltv_adjoint_substep", [acc, x, v, K],
                        [comb(acc, J1, J2, J3, J4, B1, B2, B3, B4)])
-    # one stage's sweep, from its n_sub sub-step starts (last first); λ = S at the stage end
+    # one stage's sweep, from its n_sens sensitivity sub-step starts (last first) among its n_sub
+    # nominal ones; λ = S at the stage end
     Xst, vst, Kst = ca.MX.sym("Xst", NX, n_sub), ca.MX.sym("v", NV), ca.MX.sym("K", fjb.nnz_in(2))
     S = selection_matrix()
     seed = np.concatenate([S.ravel(order="F"), np.zeros(NW * NV)])
-    sweep = back.mapaccum("ltv_adjoint_sweep", n_sub)(seed, Xst[:, list(range(n_sub - 1, -1, -1))],
-                                                        vst, Kst)
+    sweep = back.mapaccum("ltv_adjoint_sweep", n_sens)(
+        seed, Xst[:, list(range(r * (n_sens - 1), -1, -r))], vst, Kst)
     stage = ca.Function("ltv_adjoint_stage", [Xst, vst, Kst], [sweep[:, -1]])
 
     x0 = ca.MX.sym("x0", NX)
@@ -271,6 +303,8 @@ def build_horizon_function(n_stages: int, ts_s: float, substep_s: float = DEFAUL
         w_tilde.append(W[:, l + 1] - ca.mtimes(FT.T, ca.vertcat(Z[:, l], W[:, l]))
                        - ca.mtimes(SMv, V[:, l]))
     name = "ltv_horizon_adj_open" if authors_open_chain else "ltv_horizon_adj"
+    if n_sens != n_sub:
+        name += f"_s{n_sens}"
     # dense outputs: the buffer interface below writes an output's stored entries only
     outs = [ca.densify(o) for o in (Xs, ca.horzcat(*FzFwT), ca.horzcat(*GwT), ca.horzcat(*w_tilde),
                                     mind, Z, W)]
@@ -301,9 +335,10 @@ def compile_function(fun: ca.Function, *, flags=None) -> ca.Function:
 
 @functools.lru_cache(maxsize=None)
 def horizon_function(n_stages: int, ts_s: float, substep_s: float = DEFAULT_SUBSTEP_S,
-                     authors_open_chain: bool = False, compiled: bool = True) -> ca.Function:
+                     authors_open_chain: bool = False, compiled: bool = True,
+                     sens_substep_s: float | None = None) -> ca.Function:
     """The (cached, by default compiled) horizon function of :func:`build_horizon_function`."""
-    f = build_horizon_function(n_stages, ts_s, substep_s, authors_open_chain)
+    f = build_horizon_function(n_stages, ts_s, substep_s, authors_open_chain, sens_substep_s)
     return compile_function(f) if compiled else f
 
 
@@ -333,14 +368,20 @@ class HorizonLinearizer:
     """Evaluates the nominal and its sensitivities: ``lin = HorizonLinearizer(...)(x0, V)``.
 
     ``params_vector`` is the prediction model's parameter vector, ``gains`` (9,) the inner-loop gains.
+    ``reuse_buffers=True`` writes every call's results into the same preallocated memory (the
+    arrays of a returned :class:`Linearization` are overwritten by the next call: for a caller that
+    is done with a linearization before asking for the next, as the controller's step is); by
+    default each call returns fresh arrays.
     """
 
     def __init__(self, n_stages: int, ts_s: float, params_vector, gains, *,
                  substep_s: float = DEFAULT_SUBSTEP_S, authors_open_chain: bool = False,
-                 compiled: bool = True) -> None:
-        self.n_stages = int(n_stages)
+                 compiled: bool = True, sens_substep_s: float | None = None,
+                 reuse_buffers: bool = False) -> None:
+        self.n_stages = N = int(n_stages)
         self.fun = horizon_function(self.n_stages, float(ts_s), float(substep_s),
-                                    bool(authors_open_chain), bool(compiled))
+                                    bool(authors_open_chain), bool(compiled),
+                                    None if sens_substep_s is None else float(sens_substep_s))
         self.p = np.ascontiguousarray(params_vector, dtype=float)
         self.c = np.ascontiguousarray(gains, dtype=float)
         self.S = selection_matrix()
@@ -354,28 +395,36 @@ class HorizonLinearizer:
         self._V = np.zeros((self.n_stages, NV))
         for i, a in enumerate((self._x0, self._V, self.p, self.c)):
             self._buf.set_arg(i, memoryview(a))
+        # all outputs in one block of memory, in output order: X (N+1, 13), [F_z F_w] (N, 4, 13),
+        # G_w (N, 4, 2), w̃ (N, 4), min_det (1,), z (N+1, 9), w (N+1, 4) — each the C-order view of
+        # the function's column-major output; X … w̃ are contiguous, so one isfinite covers them
+        self._shapes = ((N + 1, NX), (N, NW, NX), (N, NW, NV), (N, NW), (1,), (N + 1, NZ), (N + 1, NW))
+        self._offsets = np.cumsum([0] + [math.prod(sh) for sh in self._shapes]).tolist()
+        self._reuse = bool(reuse_buffers)
+        self._out = self._new_outputs() if self._reuse else None
+
+    def _new_outputs(self):
+        flat = np.empty(self._offsets[-1])
+        views = tuple(flat[a:b].reshape(sh) for a, b, sh in
+                      zip(self._offsets, self._offsets[1:], self._shapes))
+        for i, a in enumerate(views):
+            self._buf.set_res(i, memoryview(a))
+        return flat, views
 
     def _call(self, x0, V):
-        """The compiled function's outputs as numpy arrays, read through its column-major memory
-        (fresh arrays): X (N+1, 13), [F_z F_w] (N, 4, 13), G_w (N, 4, 2), w̃ (N, 4), min_det (1,),
-        z (N+1, 9), w (N+1, 4)."""
-        N = self.n_stages
+        """(flat block, the outputs as arrays viewing it) after one evaluation at (x0, V)."""
         self._x0[:] = x0
         self._V[:] = V            # (N, 2) in C order = V[2×N] column-major
-        out = (np.empty((N + 1, NX)), np.empty((N, NW, NX)), np.empty((N, NW, NV)), np.empty((N, NW)),
-               np.empty(1), np.empty((N + 1, NZ)), np.empty((N + 1, NW)))
-        for i, a in enumerate(out):
-            self._buf.set_res(i, memoryview(a))
+        out = self._out if self._reuse else self._new_outputs()
         self._eval()
         return out
 
     def __call__(self, x0, V) -> Linearization:
         N = self.n_stages
         V = np.asarray(V, dtype=float).reshape(N, NV)
-        X, FzFw, Gw, w_tilde, mind, z, w = self._call(np.asarray(x0, dtype=float), V)
+        flat, (X, FzFw, Gw, w_tilde, mind, z, w) = self._call(x0, V)
         mind = float(mind[0])
-        finite = bool(np.isfinite(X).all() and np.isfinite(FzFw).all() and np.isfinite(Gw).all()
-                      and np.isfinite(w_tilde).all())
+        finite = bool(np.isfinite(flat[:self._offsets[4]]).all())
         if not finite:
             nan = np.full
             return Linearization(X, nan((N + 1, NZ), np.nan), nan((N + 1, NW), np.nan), V,

@@ -1,0 +1,102 @@
+"""The controller's per-step shortcuts compute what the plain computations do.
+
+Oracles: RK4's fourth order (the coarse sensitivities against exact ones of a finer map),
+:func:`reference_trajectory` (padding and forward differences), fresh output arrays.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.ltv_mpc.controller import LTVMPC, _reference_maps, reference_trajectory
+from controllers.ltv_mpc.linearize import (
+    DEFAULT_SENS_SUBSTEP_S,
+    HorizonLinearizer,
+    substep_counts,
+)
+from controllers.ltv_mpc.transform import outer_model
+from models.twosite.equilibrium import equilibrium
+from models.twosite.params import TwoSiteParams
+
+TS = 2.0
+PV = np.asarray(TwoSiteParams().vector())
+GAINS = outer_model(TS).gains
+
+
+def _point(seed=5):
+    rng = np.random.default_rng(seed)
+    x0 = equilibrium()[0] * (1 + 0.02 * rng.standard_normal(13)) + 0.01 * rng.standard_normal(13)
+    V = np.array([1.0, 1.68]) + np.array([0.1, 0.08]) * rng.standard_normal((5, 2))
+    return x0, V
+
+
+def _rel(a, b):
+    return float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(b)))
+
+
+def test_substep_counts():
+    assert substep_counts(2.0, 0.05, None) == (40, 40)
+    assert substep_counts(2.0, 0.05, 0.1) == (40, 20)
+    assert substep_counts(2.0, 0.05, 2 / 15) == (45, 15)   # the nominal refined to a multiple
+    assert substep_counts(2.0, 0.05, 0.125) == (48, 16)
+
+
+def test_coarse_sensitivities_converge_with_fourth_order_and_leave_the_nominal_alone():
+    """Sensitivity RK4 steps of 0.1 and 0.05 s along a nominal at 0.025 s, against the exact
+    derivatives of the 0.025-s map: errors in the ratio 2⁴ = 16 (measured 15–17; bounds 10–24),
+    the 0.1-s one below 3e-2 of the largest entry (measured ≈ 1e-2); nominal, z, w identical."""
+    x0, V = _point()
+    exact = HorizonLinearizer(5, TS, PV, GAINS, substep_s=0.025, compiled=False)(x0, V)
+    a = HorizonLinearizer(5, TS, PV, GAINS, substep_s=0.025, sens_substep_s=0.1, compiled=False)(x0, V)
+    b = HorizonLinearizer(5, TS, PV, GAINS, substep_s=0.025, sens_substep_s=0.05, compiled=False)(x0, V)
+    for c in (a, b):
+        for k in ("X", "z", "w"):
+            assert _rel(getattr(c, k), getattr(exact, k)) < 1e-14, k
+    for k in ("Fz", "Fw", "Gw"):
+        ea, eb = _rel(getattr(a, k), getattr(exact, k)), _rel(getattr(b, k), getattr(exact, k))
+        assert ea < 3e-2, (k, ea)
+        assert 10 < ea / eb < 24, (k, ea, eb)
+    # the remainder keeps the LTV prediction exact at the nominal plan whatever the sensitivities
+    for l in range(5):
+        w_next = a.Fz[l] @ a.z[l] + a.Fw[l] @ a.w[l] + a.Gw[l] @ V[l] + a.w_tilde[l]
+        np.testing.assert_allclose(w_next, a.w[l + 1], atol=1e-12)
+
+
+def test_reused_buffers_give_the_fresh_arrays_values():
+    x0, V = _point()
+    fresh = HorizonLinearizer(5, TS, PV, GAINS)
+    reused = HorizonLinearizer(5, TS, PV, GAINS, reuse_buffers=True)
+    first = reused(x0, V)
+    X_first = first.X.copy()
+    for x, v in ((x0, V), (x0 * 1.001, V + 0.01)):
+        r, f = reused(x, v), fresh(x, v)
+        for k in ("X", "z", "w", "Fz", "Fw", "Gw", "w_tilde"):
+            np.testing.assert_array_equal(getattr(r, k), getattr(f, k))
+        assert r.min_abs_det_A == f.min_abs_det_A and r.finite and f.finite
+    assert not np.array_equal(first.X, X_first)   # documented: overwritten by the next call
+    bad = reused(np.full(13, np.nan), V)
+    assert not bad.finite
+
+
+@pytest.mark.parametrize("L", [1, 3, 6, 12])
+def test_reference_maps_equal_padding_and_differences(L):
+    rng = np.random.default_rng(L)
+    y1, y2 = 1.0 + 0.3 * rng.standard_normal(L), 1.7 + 0.1 * rng.standard_normal(L)
+    M1, M2 = _reference_maps(5, TS, (5, 4), L)
+    zd, _ = reference_trajectory(y1, y2, 5, TS, (5, 4))
+    np.testing.assert_allclose((M1 @ y1 + M2 @ y2).reshape(6, 9), zd, rtol=1e-12, atol=1e-12)
+
+
+def test_controller_uses_coarse_sensitivities_and_its_references_equal_the_plain_ones():
+    from cosim.interfaces import Preview
+    c = LTVMPC(compiled=False)
+    assert DEFAULT_SENS_SUBSTEP_S is not None and c.lin.fun.name().endswith("_s20")
+    rng = np.random.default_rng(1)
+    for L in (6, 2):
+        pv = Preview(t_s=0.0, dt_s=TS, y1_mw=5 + rng.standard_normal(L), y2_mjps=1.68 + 0 * np.ones(L),
+                     regd=np.zeros(L))
+        zd, vd = c.references(pv)
+        zr, vr = reference_trajectory(np.asarray(pv.y1_mw) / c.units.base_mw,
+                                      np.asarray(pv.y2_mjps) / c.units.q_unit_mjps, 5, TS, c.outer.r)
+        np.testing.assert_allclose(zd, zr, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(vd, vr)
