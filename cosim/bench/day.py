@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 
 from cosim.bench import stats
-from cosim.master import run, score
+from cosim.master import run
+from cosim.runs import score
 from cosim.recording import RunRecorder
 from cosim.scenario import REPO, load_scenario, prepare
 
