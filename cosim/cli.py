@@ -5,6 +5,8 @@
     cosim run [SCENARIO] [--set KEY=VALUE …] [--plant python|fmu] [--out DIR] [--quiet] [--no-figures]
               [--check] [--main-only]
     cosim report RUN_DIR [RUN_DIR …] [--out DIR] [--no-figures]
+    cosim report SWEEP_DIR [--metric NAME …] [--x AXIS] [--y AXIS] [--out DIR]
+    cosim capacity CAPACITY.toml [--workers N | --scheduler ADDRESS] [--prices CSV] [--score S]
     cosim fmu build [--force] [--output PATH]
     cosim fmu info PATH
     cosim sweep STUDY.toml [--workers N | --scheduler ADDRESS] [--out DIR] [--set KEY=VALUE …]
@@ -188,7 +190,10 @@ def _cmd_report(args) -> int:
     from cosim.plots import plot_comparison, save_figure
     from cosim.recording import load_run
     from cosim.runs import draw_figures, portrait, score, settings_from_metadata
+    from cosim.sweep import is_sweep_dir
 
+    if any(is_sweep_dir(d) for d in args.run_dirs):
+        return _sweep_report(args)
     runs = {}
     for d in args.run_dirs:
         traj, meta = load_run(d)
@@ -249,6 +254,77 @@ def _cmd_sweep(args) -> int:
     for _, row in res.results[res.results["status"] == "failed"].iterrows():
         print(f"  case {row['case_index']} {row['overrides']}: {row['error']}", file=sys.stderr)
     return 1 if res.failed else 0
+
+
+def _sweep_report(args) -> int:
+    """``cosim report SWEEP_DIR``: the results table, a heat map of the metric over two axes and the
+    metric against each varying axis (one curve per value of the other)."""
+    from cosim.plots import save_figure
+    from cosim.studyplots import plot_heatmap, plot_metric_curves, varying_axes
+    from cosim.sweep import AXIS_COLUMNS_KEY, read_results, summary_table
+
+    if len(args.run_dirs) != 1:
+        print("error: give one sweep directory (results of several sweeps are not merged)", file=sys.stderr)
+        return 2
+    d = Path(args.run_dirs[0])
+    df = read_results(d)
+    if df.empty:
+        print(f"error: {d}: no finished case yet", file=sys.stderr)
+        return 2
+    axes = [a for a in (df.attrs.get(AXIS_COLUMNS_KEY) or []) if a in df.columns]
+    metrics = args.metric or ["pjm_composite"]
+    unknown = [m for m in metrics if m not in df.columns]
+    bad_axes = [a for a in (args.x, args.y) if a is not None and a not in df.columns]
+    if unknown or bad_axes:
+        print(f"error: {d}: unknown metric(s) {unknown + bad_axes}; axes: {', '.join(axes) or 'none'}; "
+              f"metrics: {', '.join(c for c in df.columns if c not in axes)}", file=sys.stderr)
+        return 2
+    print(summary_table(df, axes, metrics=[m for m in metrics if m != "status"]))
+    if args.no_figures:
+        return 0
+    vary = varying_axes(df, axes)
+    x = args.x or (vary[0] if vary else None)
+    y = args.y or next((a for a in vary if a != x), None)
+    out = Path(args.out) if args.out else d / "figures"
+    written = []
+    for m in metrics:
+        slug = m.replace("/", "_")
+        if x is not None and y is not None:
+            written.append(save_figure(plot_heatmap(df, m, x, y), out / f"heatmap_{slug}")[0])
+        for a in ([x] if args.x else vary):
+            if a is None:
+                continue
+            other = y if a == x and y is not None else next((b for b in vary if b != a), None)
+            written.append(save_figure(plot_metric_curves(df, m, a, other),
+                                       out / f"curves_{slug}_vs_{a.replace('.', '_')}")[0])
+    for p in written:
+        print(f"figure: {p} (and .pdf)")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------ capacity
+
+
+def _cmd_capacity(args) -> int:
+    from cosim.capacity import capacity_table, load_capacity_study, run_capacity
+    from cosim.sweep import SweepProgress
+
+    study = load_capacity_study(args.study, min_score=args.score, prices=args.prices,
+                                overrides=list(args.set or []))
+    out = Path(args.out) if args.out else Path("sweeps") / f"capacity-{study.name}"
+    progress = SweepProgress(None if args.quiet else sys.stderr)
+    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
+    try:
+        res = run_capacity(study, out, workers=args.workers, scheduler=args.scheduler, progress=progress,
+                           log=log)
+    except KeyboardInterrupt:
+        print(f"interrupted: finished runs are kept in {out}/sweep/; rerun the same command to continue",
+              file=sys.stderr)
+        return 130
+    print(capacity_table(res.table))
+    print(f"table: {out / 'capacity.csv'}; runs: {out / 'runs.parquet'}"
+          + (f"; figure: {res.figure} (and .pdf)" if res.figure else ""))
+    return 0
 
 
 # ---------------------------------------------------------------------------------------------- fmu
@@ -315,7 +391,25 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     rp.add_argument("--out", metavar="DIR", help="where comparison figures go (default: current directory)")
     rp.add_argument("--no-figures", action="store_true")
+    rp.add_argument("--metric", action="append", metavar="NAME",
+                    help="sweep directory: the metric to map (repeatable; default pjm_composite)")
+    rp.add_argument("--x", metavar="AXIS", help="sweep directory: the heat map's x axis (default: the first varying axis)")
+    rp.add_argument("--y", metavar="AXIS", help="sweep directory: the heat map's y axis (default: the next one)")
     rp.set_defaults(func=_cmd_report)
+
+    cp = sub.add_parser("capacity", help="largest regulation capacity per heat demand and formulation",
+                        description="Bisect signal.amplitude_mw per heat-demand level and formulation so that "
+                                    "every day keeps each site's band, no y2 reversal and the PJM score.")
+    cp.add_argument("study", metavar="CAPACITY.toml")
+    cp.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: the CPU count)")
+    cp.add_argument("--scheduler", metavar="ADDRESS", help="use a running Dask scheduler")
+    cp.add_argument("--out", metavar="DIR", help="output directory (default: sweeps/capacity-<name>)")
+    cp.add_argument("--score", type=float, metavar="S", help="required PJM composite (default: the file's, else 0.75)")
+    cp.add_argument("--prices", metavar="CSV", help="hourly prices: hour, capability_usd_per_mwh, "
+                                                  "performance_usd_per_mwh, mileage_ratio")
+    cp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override for every formulation")
+    cp.add_argument("--quiet", action="store_true")
+    cp.set_defaults(func=_cmd_capacity)
 
     sw = sub.add_parser("sweep", help="run a study: many closed-loop runs on Dask",
                         description="Run every case of a study file (a base scenario and axes to vary) "

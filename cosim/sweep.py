@@ -70,7 +70,7 @@ from cosim.scenario import REPO, Scenario, ScenarioError, apply_overrides, parse
 
 __all__ = ["StudyError", "Study", "Case", "load_study", "parse_study", "expand_cases", "case_id",
            "run_case", "run_sweep", "SweepResult", "SweepProgress", "case_metrics", "read_results", "set_path",
-           "prebuild", "summary_table",
+           "prebuild", "summary_table", "open_client", "is_sweep_dir", "AXIS_COLUMNS_KEY",
            "flatten"]
 
 CASES_DIR = "cases"
@@ -368,6 +368,19 @@ def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
                 m[key] = int(v[-1])
     if "n_status_not_ok" in m:
         m["n_fallback_steps"] = m["n_status_not_ok"]
+    if m.get("pjm_n_windows"):
+        # hourly performance scores (PJM settles credits per hour), as JSON lists
+        from cosim.metrics import pjm_performance_score
+        nominal, amp = scenario.signal.nominal_mw, scenario.signal.amplitude_mw
+        t = sel["t_s"].to_numpy(dtype=float)
+        try:
+            s = pjm_performance_score(sel["regd"].to_numpy(dtype=float),
+                                      (sel["y1_mw"].to_numpy(dtype=float) - nominal) / amp,
+                                      float(t[1] - t[0]), t0_s=float(t[0]))
+            m["pjm_hour_start_s"] = json.dumps([float(v) for v in s["hour_start_s"]])
+            m["pjm_hourly_composite"] = json.dumps([float(v) for v in s["hourly_composite"]])
+        except ValueError:
+            pass
     return {k: v for k, v in m.items() if isinstance(v, (int, float, str, bool)) or v is None}
 
 
@@ -463,8 +476,18 @@ def _cell(v):
     return json.dumps(v, default=str)
 
 
+#: ``DataFrame.attrs`` key of :func:`read_results` naming the axis columns
+AXIS_COLUMNS_KEY = "axes"
+
+
+def is_sweep_dir(path) -> bool:
+    """Whether ``path`` is a sweep's output directory (it has a ``cases/`` journal)."""
+    return (Path(path) / CASES_DIR).is_dir()
+
+
 def read_results(out_dir, case_ids: Iterable[str] | None = None) -> pd.DataFrame:
-    """The journal rows of ``out_dir`` (those of ``case_ids`` if given), one per case, by case index."""
+    """The journal rows of ``out_dir`` (those of ``case_ids`` if given), one per case, by case index;
+    ``df.attrs["axes"]`` lists the axis columns (the keys of the cases' overrides)."""
     out_dir = Path(out_dir)
     files = sorted((out_dir / CASES_DIR).glob("*.parquet"))
     if case_ids is not None:
@@ -474,7 +497,12 @@ def read_results(out_dir, case_ids: Iterable[str] | None = None) -> pd.DataFrame
         return pd.DataFrame()
     frames = [pd.read_parquet(f) for f in files]
     df = pd.concat(frames, ignore_index=True, sort=False)
-    return df.sort_values("case_index", kind="stable").reset_index(drop=True)
+    df = df.sort_values("case_index", kind="stable").reset_index(drop=True)
+    axes: dict[str, None] = {}
+    for text in df["overrides"].dropna():
+        axes.update(dict.fromkeys(json.loads(text)))
+    df.attrs[AXIS_COLUMNS_KEY] = list(axes)
+    return df
 
 
 def _finished(out_dir: Path, cases, retry_failed: bool) -> set[str]:
@@ -566,14 +594,15 @@ class SweepProgress:
 
 def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: str | None = None,
               retry_failed: bool = False, progress: SweepProgress | None = None,
-              cluster_kwargs: dict | None = None) -> SweepResult:
+              cluster_kwargs: dict | None = None, client=None) -> SweepResult:
     """Run every unfinished case of ``study`` into ``out_dir`` on Dask; see the module docstring.
 
     ``workers`` local worker processes (default: the CPU count; ignored with ``scheduler``);
     ``scheduler`` the address of a running Dask scheduler (e.g. ``tcp://10.0.0.5:8786``).
+    ``client`` an open ``distributed.Client`` to use (and leave open) instead of either.
     On KeyboardInterrupt the rows written so far stay; rerunning continues from them.
     """
-    from distributed import Client, LocalCluster, wait
+    from distributed import wait
 
     out_dir = Path(out_dir)
     progress = progress or SweepProgress(None)
@@ -589,15 +618,10 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
     if study.source is not None and study.source.is_file():
         shutil.copyfile(study.source, out_dir / "study.toml")
     if todo:
-        cluster = None
-        if scheduler is None:
-            n = int(workers or os.cpu_count() or 1)
-            # processes, one thread each: the controllers hold the GIL and keep solver state
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, **(cluster_kwargs or {}))
-            client = Client(cluster)
+        if client is None:
+            client, closer = open_client(workers=workers, scheduler=scheduler, cluster_kwargs=cluster_kwargs)
         else:
-            client = Client(scheduler, timeout=30)
+            closer = lambda: None   # noqa: E731 — the caller's client stays open
         try:
             n_workers = max(1, len(client.scheduler_info().get("workers", {})))
             result.workers = n_workers
@@ -640,9 +664,7 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
                 progress.update(n_done, running, n_failed, walls, force=bool(finished))
             result.dispatch_s = time.perf_counter() - t_dispatch
         finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            closer()
     df = read_results(out_dir, [c.id for c in study.cases])
     if len(df):
         df.to_parquet(out_dir / RESULTS_NAME, index=False)
@@ -650,6 +672,27 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
     result.results = df
     result.wall_s = time.perf_counter() - t_start
     return result
+
+
+def open_client(*, workers: int | None = None, scheduler: str | None = None, cluster_kwargs=None):
+    """(client, close): a client of the running scheduler at ``scheduler``, or of a new local
+    cluster of ``workers`` processes (default: the CPU count) with one thread each."""
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        client = Client(scheduler, timeout=30)
+        return client, client.close
+    n = int(workers or os.cpu_count() or 1)
+    # processes, one thread each: the controllers hold the GIL and keep solver state
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           **(cluster_kwargs or {}))
+    client = Client(cluster)
+
+    def close():
+        client.close()
+        cluster.close()
+
+    return client, close
 
 
 def _n_running(client, keys: set) -> int:

@@ -1,0 +1,449 @@
+"""Regulation capacity: the largest ``signal.amplitude_mw`` a district can sell, by bisection on sweeps.
+
+A **capacity study** (TOML)::
+
+    name = "capability"
+    days = ["regd_pjm_2020-07-16_2s.csv", "regd_pjm_2020-07-17_2s.csv"]   # signal.file of each day
+    heat_levels = [0.7, 0.85, 1.0, 1.15, 1.3]   # Q_L1 and Q_L2 scaled together (1.0: the scenario's)
+    amplitude_mw = [0.5, 4.0]     # the bracket searched [MW]
+    tolerance_mw = 0.1            # bisection stops when the bracket is this narrow
+    min_score = 0.75              # PJM composite required on every day (PJM's qualification: 0.75)
+    band_tolerance_kpa = 0.5      # largest excursion of either site's pressure beyond the band
+    set = ["run.duration_s=86400"]   # overrides for every formulation
+    prices = "prices.csv"         # optional: hourly regulation prices → revenue
+
+    [[formulations]]
+    label = "paper"
+    scenario = "../scenarios/regulation_paper.toml"   # relative to this file, or scenarios/
+    [[formulations]]
+    label = "heat shifting"
+    scenario = "../scenarios/regulation_day.toml"
+    set = ["controller.horizon=5"]
+
+**Feasible** at amplitude A: on every day the run completes, each site's pressure stays within
+``band_tolerance_kpa`` of the scored band (``site_pressure_max_excursion_kpa``), the inter-site
+heat flow never reverses (``y2_reversal_time_s`` = 0, y2 > 0 throughout) and the PJM composite is
+≥ ``min_score``. The **capacity** of a (formulation, heat level) is the largest feasible A found by
+bisection on the bracket (assumed monotone: feasible up to the capacity, infeasible above); if even
+the bracket's low end is infeasible the capacity is reported as 0, if its high end is feasible as
+the high end (flagged ``at_bracket_top``).
+
+All (formulation, heat level) pairs bisect together: each round evaluates one amplitude per pair on
+every day as one sweep (:mod:`cosim.sweep`), so the cluster stays busy, and every run is journalled
+under the study's output directory — a restarted study reuses every run already finished.
+
+**Revenue** (PJM Manual 28, regulation market settlement): for each hour h of a day,
+capability credit = A · s_h · RMCCP_h and performance credit = A · s_h · mileage_h · RMPCP_h,
+A the capacity [MW], s_h the hour's performance score (composite of its 5-min windows), RMCCP and
+RMPCP the capability and performance clearing prices [$/MW-h] and mileage_h the mileage ratio
+(RegD mileage / RegA mileage) of the price file. The price CSV has columns ``hour`` (0–23, hour
+from the signal's start), ``capability_usd_per_mwh``, ``performance_usd_per_mwh``,
+``mileage_ratio``; the same hours apply to each chosen day.
+"""
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Hashable, Iterable
+
+import numpy as np
+import pandas as pd
+
+from cosim.scenario import REPO, ScenarioError
+from cosim.sweep import Case, Study, StudyError, parse_study, run_sweep
+
+__all__ = ["CapacityStudy", "Formulation", "load_capacity_study", "bisect_many", "feasible",
+           "revenue", "load_prices", "run_capacity", "CapacityResult", "capacity_table"]
+
+_KEYS = {"name", "description", "days", "heat_levels", "amplitude_mw", "tolerance_mw", "min_score",
+         "band_tolerance_kpa", "set", "prices", "formulations"}
+PRICE_COLUMNS = ("hour", "capability_usd_per_mwh", "performance_usd_per_mwh", "mileage_ratio")
+
+
+@dataclass(frozen=True)
+class Formulation:
+    label: str
+    scenario: Path
+    sets: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class CapacityStudy:
+    name: str
+    days: tuple[str, ...]
+    heat_levels: tuple[float, ...]
+    bracket_mw: tuple[float, float]
+    tolerance_mw: float
+    min_score: float
+    band_tolerance_kpa: float
+    sets: tuple[str, ...]
+    formulations: tuple[Formulation, ...]
+    prices: Path | None = None
+    source: Path | None = None
+
+
+# --------------------------------------------------------------------------------------------------
+# the study file
+# --------------------------------------------------------------------------------------------------
+
+
+def _num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def load_capacity_study(path, *, min_score: float | None = None, prices=None,
+                        overrides: Iterable[str] = ()) -> CapacityStudy:
+    """Read and validate a capacity study; ``min_score``/``prices`` override the file's, ``overrides``
+    ("key=value") apply to every formulation's scenario. Raises :class:`StudyError` (all problems)."""
+    path = Path(path)
+    if not path.is_file():
+        raise StudyError(str(path), ["capacity study file not found"])
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(str(path), [f"not valid TOML: {exc}"]) from None
+    if min_score is not None:
+        raw["min_score"] = min_score
+    if prices is not None:
+        raw["prices"] = str(Path(prices).resolve())
+    return parse_capacity_study(raw, source=path.resolve(), overrides=overrides)
+
+
+def parse_capacity_study(raw: dict, *, source: Path | None = None, overrides=()) -> CapacityStudy:
+    where = str(source) if source else "capacity study"
+    base = source.parent if source else Path.cwd()
+    bad: list[str] = [f"{k}: unknown key (known: {', '.join(sorted(_KEYS))})" for k in raw if k not in _KEYS]
+
+    def numbers(key, default, *, n=None, positive=False):
+        v = raw.get(key, default)
+        vals = v if isinstance(v, list) else [v]
+        if not vals or not all(_num(a) for a in vals) or (n is not None and len(vals) != n) or (
+                positive and any(a <= 0 for a in vals)):
+            need = f"{n} " if n else ""
+            bad.append(f"{key}: must be {'a list of ' + need if isinstance(default, list) else 'a '}"
+                       f"{'positive ' if positive else ''}finite number{'s' if isinstance(default, list) else ''}, "
+                       f"got {v!r}")
+            return default
+        return [float(a) for a in vals] if isinstance(default, list) else float(vals[0])
+
+    name = raw.get("name", source.stem if source else "capacity")
+    days = raw.get("days", [])
+    if not (isinstance(days, list) and days and all(isinstance(d, str) for d in days)):
+        bad.append(f"days: must be a non-empty list of signal files, got {days!r}")
+        days = []
+    levels = numbers("heat_levels", [1.0], positive=True)
+    bracket = numbers("amplitude_mw", [0.5, 4.0], n=2, positive=True)
+    if len(bracket) == 2 and not bracket[0] < bracket[1]:
+        bad.append(f"amplitude_mw: needs low < high, got {bracket}")
+    tol = numbers("tolerance_mw", 0.1, positive=True)
+    score = numbers("min_score", 0.75)
+    if not 0 <= score <= 1:
+        bad.append(f"min_score: must be in [0, 1], got {score}")
+    band_tol = numbers("band_tolerance_kpa", 0.5)
+    sets = raw.get("set", [])
+    if not (isinstance(sets, list) and all(isinstance(s, str) and "=" in s for s in sets)):
+        bad.append(f"set: must be a list of \"key=value\" strings, got {sets!r}")
+        sets = []
+    sets = [*sets, *overrides]
+    prices = None
+    if raw.get("prices") is not None:
+        p = Path(str(raw["prices"])).expanduser()
+        p = p if p.is_absolute() else base / p
+        if not p.is_file():
+            bad.append(f"prices: file {str(p)!r} not found")
+        else:
+            prices = p
+    forms = []
+    entries = raw.get("formulations", [])
+    if not (isinstance(entries, list) and entries and all(isinstance(e, dict) for e in entries)):
+        bad.append("formulations: must be a non-empty array of tables ([[formulations]])")
+        entries = []
+    for i, e in enumerate(entries):
+        for k in e:
+            if k not in ("label", "scenario", "set"):
+                bad.append(f"formulations[{i}].{k}: unknown key (known: label, scenario, set)")
+        label, sc = e.get("label"), e.get("scenario")
+        if not isinstance(label, str) or not label:
+            bad.append(f"formulations[{i}].label: missing (the curve's legend text)")
+            label = f"formulation {i + 1}"
+        fsets = e.get("set", [])
+        if not (isinstance(fsets, list) and all(isinstance(s, str) and "=" in s for s in fsets)):
+            bad.append(f"formulations[{i}].set: must be a list of \"key=value\" strings")
+            fsets = []
+        path = None
+        if not isinstance(sc, str):
+            bad.append(f"formulations[{i}].scenario: missing (a scenario file)")
+        else:
+            for d in (base, REPO, REPO / "scenarios"):
+                if (d / sc).is_file():
+                    path = (d / sc).resolve()
+                    break
+            if path is None:
+                bad.append(f"formulations[{i}].scenario: {sc!r} not found")
+        if path is not None:
+            forms.append(Formulation(label=label, scenario=path, sets=tuple(fsets)))
+    labels = [f.label for f in forms]
+    if len(set(labels)) != len(labels):
+        bad.append(f"formulations: labels must differ, got {labels}")
+    study = CapacityStudy(name=str(name), days=tuple(days), heat_levels=tuple(levels),
+                          bracket_mw=tuple(bracket), tolerance_mw=tol, min_score=score,
+                          band_tolerance_kpa=band_tol, sets=tuple(sets), formulations=tuple(forms),
+                          prices=prices, source=source)
+    if not bad:
+        # every (formulation, day, heat level) at both ends of the bracket must be a valid scenario
+        try:
+            _cases(study, [(f.label, lv, a) for f in forms for lv in levels for a in bracket])
+        except ScenarioError as exc:
+            bad += exc.problems
+    if prices is not None and not bad:
+        try:
+            load_prices(prices)
+        except ValueError as exc:
+            bad.append(f"prices: {exc}")
+    if bad:
+        raise StudyError(where, bad)
+    return study
+
+
+# --------------------------------------------------------------------------------------------------
+# bisection
+# --------------------------------------------------------------------------------------------------
+
+
+def bisect_many(keys: Iterable[Hashable], lo: float, hi: float, tol: float,
+                evaluate: Callable[[list[tuple[Hashable, float]]], dict]) -> dict:
+    """Largest feasible x in [lo, hi] for each key, all keys bisected in lockstep.
+
+    ``evaluate(points)`` gets a batch of (key, x) and returns {(key, x): bool feasible}; each round
+    asks one batch (round 0: both ends of the bracket). Feasibility is assumed monotone in x (true
+    up to the capacity, false above). Returns key → {"capacity": largest feasible x (0.0 if lo is
+    infeasible), "lo", "hi" (final bracket), "at_bracket_top": hi feasible, "evaluations": [(x, ok)…]}.
+    Stops when hi − lo ≤ tol.
+    """
+    keys = list(keys)
+    state = {k: {"lo": lo, "hi": hi, "evaluations": [], "capacity": 0.0, "at_bracket_top": False}
+             for k in keys}
+    res = evaluate([(k, x) for k in keys for x in (lo, hi)])
+    active = []
+    for k in keys:
+        ok_lo, ok_hi = bool(res[(k, lo)]), bool(res[(k, hi)])
+        state[k]["evaluations"] += [(lo, ok_lo), (hi, ok_hi)]
+        if ok_hi:
+            state[k].update(capacity=hi, at_bracket_top=True)
+        elif ok_lo:
+            state[k]["capacity"] = lo
+            active.append(k)
+    while True:
+        active = [k for k in active if state[k]["hi"] - state[k]["lo"] > tol]
+        if not active:
+            break
+        mids = {k: 0.5 * (state[k]["lo"] + state[k]["hi"]) for k in active}
+        res = evaluate([(k, mids[k]) for k in active])
+        for k in active:
+            ok = bool(res[(k, mids[k])])
+            state[k]["evaluations"].append((mids[k], ok))
+            if ok:
+                state[k]["lo"] = state[k]["capacity"] = mids[k]
+            else:
+                state[k]["hi"] = mids[k]
+    return state
+
+
+def feasible(row, *, min_score: float, band_tolerance_kpa: float) -> tuple[bool, str]:
+    """(ok, reason) of one day's run: complete, each site within the band tolerance, no reversal,
+    PJM composite ≥ ``min_score``."""
+    if row.get("status") != "complete":
+        return False, f"status {row.get('status')}: {row.get('error')}"
+    exc = row.get("site_pressure_max_excursion_kpa")
+    if exc is None or not exc <= band_tolerance_kpa:
+        return False, f"site pressure {exc:.3f} kPa beyond the band" if exc is not None else "no site pressure"
+    rev = row.get("y2_reversal_time_s")
+    if rev is None or rev > 0:
+        return False, f"y2 reversed for {rev:g} s"
+    score = row.get("pjm_composite")
+    if score is None or not score >= min_score:
+        return False, f"PJM composite {score}"
+    return True, "ok"
+
+
+# --------------------------------------------------------------------------------------------------
+# revenue
+# --------------------------------------------------------------------------------------------------
+
+
+def load_prices(path) -> pd.DataFrame:
+    """The hourly price table (columns :data:`PRICE_COLUMNS`), indexed by hour; ValueError if unusable."""
+    try:
+        df = pd.read_csv(path)
+    except Exception as exc:   # noqa: BLE001 — any unreadable file is the same user error
+        raise ValueError(f"{path}: cannot read ({exc})") from None
+    missing = [c for c in PRICE_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing} (need {', '.join(PRICE_COLUMNS)})")
+    vals = df[list(PRICE_COLUMNS)].apply(pd.to_numeric, errors="coerce")
+    bad = vals.index[vals.isna().any(axis=1)].tolist()
+    if bad:
+        raise ValueError(f"{path}: non-numeric or empty values on line(s) {[i + 2 for i in bad]}")
+    if vals["hour"].duplicated().any():
+        raise ValueError(f"{path}: an hour appears twice")
+    return vals.set_index(vals["hour"].astype(int))
+
+
+def revenue(capacity_mw: float, hourly_score, prices: pd.DataFrame, hours=None) -> dict:
+    """PJM regulation credits of one day [$]: capability = Σ_h A·s_h·RMCCP_h, performance =
+    Σ_h A·s_h·mileage_h·RMPCP_h, over the hours with a score (``hours``: their hour numbers,
+    default 0, 1, …). An hour without a price row earns nothing and is counted in ``unpriced_hours``."""
+    s = np.asarray(hourly_score, dtype=float)
+    hrs = np.arange(s.size) if hours is None else np.asarray(hours, dtype=int)
+    cap = perf = 0.0
+    unpriced = 0
+    for h, sh in zip(hrs, s):
+        if h not in prices.index or not math.isfinite(sh):
+            unpriced += 1
+            continue
+        p = prices.loc[h]
+        cap += capacity_mw * sh * float(p["capability_usd_per_mwh"])
+        perf += capacity_mw * sh * float(p["mileage_ratio"]) * float(p["performance_usd_per_mwh"])
+    return {"capability_usd": cap, "performance_usd": perf, "total_usd": cap + perf,
+            "unpriced_hours": unpriced}
+
+
+# --------------------------------------------------------------------------------------------------
+# the study on sweeps
+# --------------------------------------------------------------------------------------------------
+
+
+def _level_overrides(form: Formulation, level: float, sets) -> dict:
+    """Q_L1, Q_L2 of the formulation's scenario scaled by ``level``."""
+    from cosim.scenario import load_scenario
+    sc = load_scenario(form.scenario, [*sets, *form.sets])
+    P = sc.model_params()
+    return {"plant.params.Q_L1": round(level * P.Q_L1, 9), "plant.params.Q_L2": round(level * P.Q_L2, 9)}
+
+
+def _cases(study: CapacityStudy, points) -> tuple[list[Case], dict]:
+    """The sweep cases of (formulation label, heat level, amplitude) points on every day (each
+    distinct run once), and point → [(case id, day), …]. Raises StudyError on bad cases."""
+    forms = {f.label: f for f in study.formulations}
+    cases: dict[str, Case] = {}
+    per_point: dict[tuple, list] = {}
+    for label, level, amp in points:
+        f = forms[label]
+        q = _level_overrides(f, level, study.sets)
+        entries = [{"signal.file": d, "signal.amplitude_mw": float(amp), **q} for d in study.days]
+        sub = parse_study({"name": study.name, "base": str(f.scenario), "set": [*study.sets, *f.sets],
+                           "cases": entries}, source=study.source)
+        per_point[(label, level, float(amp))] = [(c.id, c.overrides["signal.file"]) for c in sub.cases]
+        for c in sub.cases:
+            cases.setdefault(c.id, c)
+    return list(cases.values()), per_point
+
+
+@dataclass
+class CapacityResult:
+    table: pd.DataFrame            # one row per (formulation, heat level)
+    runs: pd.DataFrame             # every run of the study, with its point
+    out_dir: Path
+    figure: Path | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None, progress=None,
+                 log=print) -> CapacityResult:
+    """Bisect every (formulation, heat level) on the sweep machinery; write ``capacity.csv``,
+    ``runs.parquet`` and the capability figure into ``out_dir`` (runs journalled in ``sweep/``)."""
+    out_dir = Path(out_dir)
+    sweep_dir = out_dir / "sweep"
+    rows_by_point: dict[tuple, list[dict]] = {}
+    round_no = [0]
+
+    def evaluate(points):
+        pts = [(k[0], k[1], x) for k, x in points]
+        cases, per_point = _cases(study, pts)
+        round_no[0] += 1
+        log(f"capacity round {round_no[0]}: {len(pts)} amplitude(s) × {len(study.days)} day(s) = {len(cases)} run(s)")
+        st = Study(name=f"{study.name}-round{round_no[0]}", description="", source=None,
+                   base=study.formulations[0].scenario, sets=(), axes=("signal.file", "signal.amplitude_mw"),
+                   cases=tuple(Case(index=i, overrides=c.overrides, scenario=c.scenario, raw=c.raw, id=c.id)
+                               for i, c in enumerate(cases)))
+        res = run_sweep(st, sweep_dir, client=client, progress=progress)
+        df = res.results.set_index("case_id")
+        out = {}
+        for (key, x), (lab, lv, amp) in zip(points, pts):
+            day_rows = [df.loc[cid].to_dict() | {"case_id": cid, "day": day}
+                        for cid, day in per_point[(lab, lv, float(amp))]]
+            oks = [feasible(r, min_score=study.min_score, band_tolerance_kpa=study.band_tolerance_kpa)
+                   for r in day_rows]
+            for r, (ok, why) in zip(day_rows, oks):
+                r.update(formulation=lab, heat_level=lv, amplitude_mw=float(amp), feasible=ok, reason=why)
+            rows_by_point[(lab, lv, float(amp))] = day_rows
+            out[(key, x)] = all(ok for ok, _ in oks)
+        return out
+
+    keys = [(f.label, lv) for f in study.formulations for lv in study.heat_levels]
+    lo, hi = study.bracket_mw
+    from cosim.sweep import open_client
+    client, closer = open_client(workers=workers, scheduler=scheduler)
+    try:
+        state = bisect_many(keys, lo, hi, study.tolerance_mw, evaluate)
+    finally:
+        closer()
+    prices = load_prices(study.prices) if study.prices is not None else None
+    rows = []
+    for (lab, lv), s in state.items():
+        cap = s["capacity"]
+        day_rows = rows_by_point.get((lab, lv, float(cap)), []) if cap > 0 else []
+        row = {"formulation": lab, "heat_level": lv, "capacity_mw": cap, "bracket_lo_mw": s["lo"],
+               "bracket_hi_mw": s["hi"], "at_bracket_top": s["at_bracket_top"],
+               "n_evaluations": len(s["evaluations"])}
+        # what stopped it: the reason of the smallest infeasible amplitude tried
+        bad = sorted(x for x, ok in s["evaluations"] if not ok)
+        if bad:
+            why = [r["reason"] for r in rows_by_point.get((lab, lv, bad[0]), []) if not r["feasible"]]
+            row["limited_by"] = "; ".join(sorted(set(why)))
+        for r in day_rows:
+            tag = Path(r["day"]).stem
+            row[f"pjm_composite[{tag}]"] = r.get("pjm_composite")
+            row[f"site_exc_kpa[{tag}]"] = r.get("site_pressure_max_excursion_kpa")
+        if prices is not None and day_rows:
+            tot = {"capability_usd": 0.0, "performance_usd": 0.0, "total_usd": 0.0}
+            for r in day_rows:
+                sc = json.loads(r.get("pjm_hourly_composite") or "[]")
+                hrs = [int(h // 3600) for h in json.loads(r.get("pjm_hour_start_s") or "[]")]
+                rv = revenue(cap, sc, prices, hours=hrs or None)
+                for k in tot:
+                    tot[k] += rv[k]
+            n = len(day_rows)
+            row.update({f"{k.removesuffix('_usd')}_usd_per_day": v / n for k, v in tot.items()})
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    runs = pd.DataFrame([r for rs in rows_by_point.values() for r in rs])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out_dir / "capacity.csv", index=False)
+    if len(runs):
+        runs.astype({c: str for c in runs.columns if runs[c].dtype == object}).to_parquet(
+            out_dir / "runs.parquet", index=False)
+    fig = None
+    try:
+        from cosim.studyplots import plot_capability
+        from cosim.plots import save_figure
+        fig, _ = save_figure(plot_capability(table, title=f"{study.name}: regulation capacity "
+                                             f"(PJM composite >= {study.min_score:g} on every day)"),
+                             out_dir / "capability")
+    except Exception as exc:   # the table stands without the figure
+        log(f"capability figure not drawn: {type(exc).__name__}: {exc}")
+    return CapacityResult(table=table, runs=runs, out_dir=out_dir, figure=fig)
+
+
+def capacity_table(table: pd.DataFrame) -> str:
+    """A text table of :func:`run_capacity`'s result."""
+    if table.empty:
+        return "no result"
+    view = table.copy()
+    for c in view.columns:
+        if pd.api.types.is_float_dtype(view[c]):
+            view[c] = view[c].map(lambda v: "-" if pd.isna(v) else f"{v:.3f}")
+    return view.to_string(index=False)

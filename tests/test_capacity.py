@@ -1,0 +1,149 @@
+"""Capacity study: bisection on a monotone toy, PJM settlement on a hand-computed case, feasibility,
+study validation, the sweep report's figures, and one real (tiny) capacity run end to end."""
+from __future__ import annotations
+
+import json
+import math
+
+import pandas as pd
+import pytest
+
+from cosim.capacity import (bisect_many, feasible, load_capacity_study, load_prices, parse_capacity_study,
+                            revenue, run_capacity)
+from cosim.scenario import REPO
+from cosim.sweep import StudyError
+
+
+def test_bisection_finds_each_threshold_of_a_monotone_toy_in_lockstep():
+    truth = {"a": 1.37, "b": 2.905, "low": 0.2, "top": 9.0}
+    batches = []
+
+    def evaluate(points):
+        batches.append(len(points))
+        return {(k, x): x <= truth[k] for k, x in points}
+
+    tol = 1e-3
+    res = bisect_many(truth, 0.5, 4.0, tol, evaluate)
+    for k in ("a", "b"):
+        r = res[k]
+        assert r["capacity"] <= truth[k] < r["capacity"] + tol      # the largest feasible point, within tol
+        assert r["hi"] - r["lo"] <= tol and not r["at_bracket_top"]
+        # every evaluation agrees with the oracle
+        assert all(ok == (x <= truth[k]) for x, ok in r["evaluations"])
+    assert res["low"]["capacity"] == 0.0 and len(res["low"]["evaluations"]) == 2   # infeasible at lo
+    assert res["top"]["capacity"] == 4.0 and res["top"]["at_bracket_top"]          # feasible at hi
+    # round 0 asks both ends for all keys at once, then one midpoint per active key per round
+    n_rounds = math.ceil(math.log2(3.5 / tol))
+    assert batches[0] == 8 and batches[1:] == [2] * n_rounds
+
+
+def test_revenue_by_pjm_settlement_on_a_hand_computed_case(tmp_path):
+    p = tmp_path / "prices.csv"
+    p.write_text("hour,capability_usd_per_mwh,performance_usd_per_mwh,mileage_ratio\n"
+                 "0,10,2,3\n1,20,3,4\n")
+    prices = load_prices(p)
+    # A = 2 MW; hour 0: 2·0.9·10 = 18 and 2·0.9·3·2 = 10.8; hour 1: 2·0.8·20 = 32 and 2·0.8·4·3 = 19.2
+    r = revenue(2.0, [0.9, 0.8], prices)
+    assert r["capability_usd"] == pytest.approx(50.0)
+    assert r["performance_usd"] == pytest.approx(30.0)
+    assert r["total_usd"] == pytest.approx(80.0) and r["unpriced_hours"] == 0
+    # an hour without a price earns nothing and is counted
+    r = revenue(2.0, [0.9, 0.8, 1.0], prices, hours=[0, 1, 2])
+    assert r["total_usd"] == pytest.approx(80.0) and r["unpriced_hours"] == 1
+    bad = tmp_path / "bad.csv"
+    bad.write_text("hour,capability_usd_per_mwh\n0,1\n")
+    with pytest.raises(ValueError, match="missing column"):
+        load_prices(bad)
+
+
+def test_feasibility_rules():
+    ok = {"status": "complete", "site_pressure_max_excursion_kpa": 0.4, "y2_reversal_time_s": 0.0,
+          "pjm_composite": 0.8}
+    assert feasible(ok, min_score=0.75, band_tolerance_kpa=0.5) == (True, "ok")
+    for change, word in (({"site_pressure_max_excursion_kpa": 0.6}, "site pressure"),
+                         ({"y2_reversal_time_s": 2.0}, "reversed"), ({"pjm_composite": 0.74}, "PJM"),
+                         ({"status": "failed", "error": "boom"}, "boom")):
+        flag, why = feasible(ok | change, min_score=0.75, band_tolerance_kpa=0.5)
+        assert not flag and word in why
+
+
+def test_capacity_study_validation_lists_every_problem(tmp_path):
+    with pytest.raises(StudyError) as ei:
+        parse_capacity_study({"days": [], "amplitude_mw": [3.0, 1.0], "min_score": 2, "colour": 1,
+                              "formulations": [{"label": "x", "scenario": "nope.toml", "bad": 1}]},
+                             source=tmp_path / "c.toml")
+    text = "\n".join(ei.value.problems)
+    for part in ("colour: unknown key", "days: must be a non-empty list", "amplitude_mw: needs low < high",
+                 "min_score: must be in [0, 1]", "formulations[0].bad: unknown key",
+                 "formulations[0].scenario: 'nope.toml' not found"):
+        assert part in text, text
+    # a bad day is found through the scenario validation, with its path
+    with pytest.raises(StudyError, match="signal.file"):
+        parse_capacity_study({"days": ["no_such_day.csv"], "formulations": [
+            {"label": "paper", "scenario": "fig6.toml"}]}, source=tmp_path / "c.toml")
+
+
+def test_capacity_end_to_end_on_a_tiny_study(tmp_path):
+    """Two 6-min slices of the paper's signal, two heat levels, the Fig. 6 formulation, a score
+    threshold that binds: the capacity found is feasible on both days and the next bracket end is
+    not; the table, the runs and the figure are written; the revenue follows the hourly scores."""
+    (tmp_path / "prices.csv").write_text(
+        "hour,capability_usd_per_mwh,performance_usd_per_mwh,mileage_ratio\n0,10,2,3\n")
+    study = tmp_path / "cap.toml"
+    sig = "regd_paper_40min_2s.csv"
+    study.write_text(f"""
+days = ["{sig}", "regd_alt_40min_2s.csv"]
+heat_levels = [0.9, 1.1]
+amplitude_mw = [1.0, 5.0]
+tolerance_mw = 2.0
+min_score = 0.5
+set = ["run.t_start_s=0", "run.duration_s=360"]
+prices = "prices.csv"
+[[formulations]]
+label = "paper"
+scenario = "fig6.toml"
+""")
+    st = load_capacity_study(study)
+    res = run_capacity(st, tmp_path / "out", workers=2, log=lambda s: None)
+    t = res.table
+    assert len(t) == 2 and set(t["heat_level"]) == {0.9, 1.1}
+    runs = res.runs
+    for _, row in t.iterrows():
+        cap = row["capacity_mw"]
+        at = runs[(runs["heat_level"] == row["heat_level"]) & (runs["amplitude_mw"] == cap)]
+        assert len(at) == 2 and at["feasible"].all()         # feasible on both days at the capacity
+        if not row["at_bracket_top"]:
+            above = runs[(runs["heat_level"] == row["heat_level"]) & (runs["amplitude_mw"] > cap)]
+            assert (~above.groupby("amplitude_mw")["feasible"].all()).all()
+        # revenue: A · s_0 · (10 + 3·2) per day, averaged over the days
+        s0 = [json.loads(v)[0] for v in at["pjm_hourly_composite"]]
+        assert row["total_usd_per_day"] == pytest.approx(cap * 16.0 * sum(s0) / 2)
+    # heat demand scaled together at each level
+    q = runs.groupby("heat_level")[["plant.params.Q_L1", "plant.params.Q_L2"]].first()
+    from models.twosite.params import TwoSiteParams
+    P = TwoSiteParams()
+    assert q.loc[1.1, "plant.params.Q_L1"] == pytest.approx(1.1 * P.Q_L1)
+    assert q.loc[0.9, "plant.params.Q_L2"] == pytest.approx(0.9 * P.Q_L2)
+    assert (tmp_path / "out" / "capacity.csv").is_file() and res.figure.is_file()
+    assert not pd.read_parquet(tmp_path / "out" / "runs.parquet").empty
+
+
+def test_sweep_report_draws_heat_map_and_curves(tmp_path, capsys):
+    from cosim.cli import main
+    from cosim.sweep import CASES_DIR
+    d = tmp_path / "sw"
+    (d / CASES_DIR).mkdir(parents=True)
+    i = 0
+    for a in (1.0, 2.0, 3.0):
+        for q in (5.0, 5.5):
+            row = {"signal.amplitude_mw": a, "plant.params.Q_L2": q, "case_id": f"{i:016x}", "case_index": i,
+                   "overrides": json.dumps({"signal.amplitude_mw": a, "plant.params.Q_L2": q}),
+                   "status": "complete", "pjm_composite": 0.9 - 0.05 * a + 0.01 * q}
+            pd.DataFrame([row]).to_parquet(d / CASES_DIR / f"{i:016x}.parquet")
+            i += 1
+    assert main(["report", str(d), "--out", str(tmp_path / "fig")]) == 0
+    out = capsys.readouterr().out
+    assert "heatmap_pjm_composite.png" in out
+    assert (tmp_path / "fig" / "heatmap_pjm_composite.png").is_file()
+    assert (tmp_path / "fig" / "curves_pjm_composite_vs_signal_amplitude_mw.png").is_file()
+    assert main(["report", str(d), "--metric", "no_such_metric"]) == 2
