@@ -684,7 +684,7 @@ def open_client(*, workers: int | None = None, scheduler: str | None = None, clu
         return client, client.close
     n = int(workers or os.cpu_count() or 1)
     # processes, one thread each: the controllers hold the GIL and keep solver state
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                            **(cluster_kwargs or {}))
     client = Client(cluster)
 
