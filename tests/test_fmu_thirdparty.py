@@ -145,3 +145,40 @@ def test_an_invalid_fmu_is_refused_unless_allowed(fmu_path, tmp_path, capsys):
     assert "fmpy validation" in capsys.readouterr().err
     assert main(["run", scen, *common, "--set", "plant.allow_invalid_fmu=true",
                  "--out", str(tmp_path / "r2")]) == 0
+
+
+def _ecospy():
+    try:
+        import ecospy
+        return ecospy
+    except (ImportError, OSError) as exc:  # OSError: its native library needs the TBB runtime
+        pytest.skip(f"ecospy (libecos, an independent FMI importer) not usable here: {exc}")
+
+
+def test_an_independent_importer_reproduces_the_golden_run_with_both_fmus(fmu_path, fmu3_path):
+    """libecos (C++, through ecospy; its FMI layer is fmi4c, not fmpy) runs our FMI 2.0 and FMI 3.0
+    plant FMUs on the authors' golden inputs: outputs at the 1,291 grid points within 1e-5 of the
+    Simulink run. libecos starts the run at t = 0; the model is time-invariant, so the inputs of
+    the golden run's t = −180 s + 2k s are applied at 2k s."""
+    ecospy = _ecospy()
+    from tests.golden import DT_S, T0_S, golden, golden_inputs
+    u = golden_inputs()
+    t_grid = T0_S + DT_S * np.arange(len(u) + 1)
+    ref = golden().set_index("t_s").loc[t_grid][["y1_pu", "y2_MJps", "y3_scaled"]].to_numpy()
+    names = ("plant::y1_mw", "plant::y2_mjps", "plant::pressure_kpa")
+    for path in (fmu_path, fmu3_path):
+        structure = ecospy.EcosSimulationStructure()
+        structure.add_model("plant", str(path))
+        with ecospy.EcosSimulation(structure=structure, step_size=DT_S) as sim:
+            sim.init(start_time=0)
+            ys = [[sim.get_real(n) for n in names]]
+            for uk in u:
+                sim.set_real("plant::u1", float(uk[0]))
+                sim.set_real("plant::u2", float(uk[1]))
+                sim.step()
+                ys.append([sim.get_real(n) for n in names])
+            assert sim.get_time() == pytest.approx(DT_S * len(u))
+        ys = np.array(ys)
+        got = np.column_stack([ys[:, 0] / 5.0, ys[:, 1], (ys[:, 2] - 780.0) / 4.0625])
+        err = np.max(np.abs(got - ref), axis=0)
+        assert np.all(err <= 1e-5), (path.name, err)
