@@ -7,7 +7,8 @@ Schema (every key optional unless marked; units in the names)::
 
     [plant]
     kind = "fmu"                       # "fmu" | "python"
-    fmu = "fmus/TwoSiteDHC.fmu"        # relative to the scenario file, else to the repository
+    fmu = "fmus/TwoSiteDHC.fmu"        # relative to the scenario file, else to the repository;
+                                       #   "fmus/TwoSiteDHC-fmi3.fmu": the plant as FMI 3.0 (built too)
     fallback = true                    # no C compiler to build the default FMU → Python plant + warning
     substep_s = 0.01                   # integrator sub-step [s]; default: the plant's own (0.01 s)
     allow_invalid_fmu = false          # load an FMU that fmpy's validation finds problems in
@@ -82,6 +83,7 @@ __all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", 
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_FMU = REPO / "fmus" / "TwoSiteDHC.fmu"
+DEFAULT_FMU3 = REPO / "fmus" / "TwoSiteDHC-fmi3.fmu"  # the same plant as an FMI 3.0 FMU
 _NOTHING = object()
 
 
@@ -314,8 +316,8 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
             found = next((c for c in cands if c.is_file()), None)
             if found is not None:
                 fmu = found.resolve()
-            elif not p.is_absolute() and (REPO / p).resolve() == DEFAULT_FMU:
-                fmu = DEFAULT_FMU  # the repository's own FMU: built on demand
+            elif not p.is_absolute() and (REPO / p).resolve() in (DEFAULT_FMU, DEFAULT_FMU3):
+                fmu = (REPO / p).resolve()  # the repository's own FMUs: built on demand
             elif kind == "fmu":
                 chk.bad("plant.fmu", f"FMU {v!r} not found (looked in {', '.join(map(str, cands))})")
     fallback = chk.boolean(pl, "plant.", "fallback", True)
@@ -604,7 +606,7 @@ def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str])
     info: dict[str, Any] = {"kind": kind}
     if kind == "fmu":
         path = sc.plant.fmu or DEFAULT_FMU
-        if path == DEFAULT_FMU:
+        if path in (DEFAULT_FMU, DEFAULT_FMU3):
             try:
                 from fmus.build import ensure_fmu
             except ImportError:
@@ -613,7 +615,9 @@ def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str])
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 try:
-                    built = ensure_fmu(path) if ensure_fmu is not None else (path if path.is_file() else None)
+                    version = {"fmi_version": 3} if path == DEFAULT_FMU3 else {}
+                    built = (ensure_fmu(path, **version)
+                             if ensure_fmu is not None else (path if path.is_file() else None))
                 except RuntimeError as exc:  # compilation failed
                     built, reason = None, str(exc)
             notes.extend(str(w.message) for w in caught)

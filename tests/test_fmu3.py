@@ -158,3 +158,15 @@ def test_fmi3_conformance_stop_time_logging_and_error_state(fmu3_path, tmp_path)
     assert fmu.getFloat64([0xFFFFFFFF]) == [4.0]  # time, the independent variable
     fmu.terminate()
     fmu.freeInstance()
+
+
+def test_a_scenario_can_name_the_fmi3_plant_fmu_by_its_repository_path(fmu3_path):
+    sc = load_scenario(REPO / "scenarios" / "open_loop.toml",
+                       ["run.duration_s=20", "plant.fmu=fmus/TwoSiteDHC-fmi3.fmu"])
+    prep = prepare(sc)
+    try:
+        assert prep.plant.interface.fmi_version == 3
+        res = run(prep.plant, prep.controller, prep.reference, prep.settings)
+    finally:
+        prep.plant.close()
+    assert res.complete
