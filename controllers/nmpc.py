@@ -520,12 +520,24 @@ class NMPC:
 
 
 def from_settings(settings: dict, ctx: ControllerContext) -> NMPC:
-    """Scenario factory (``[controller] type = "nmpc"``); keys: the fields of :class:`NMPCSettings`.
+    """Scenario factory (``[controller] type = "nmpc"``); keys: the fields of :class:`NMPCSettings`,
+    and ``terms`` (``[[controller.terms]]``, as for the LTV-MPC: terms with an NMPC form only).
 
     Unknown keys and wrong values raise one ValueError listing them all. The input box and the
     pressure band come from ``ctx.constraints``, the model from ``ctx.params``.
     """
-    st = parse_settings(dict(settings))
+    settings = dict(settings)
+    entries = settings.pop("terms", None)
     params = ctx.params if ctx.params is not None else TwoSiteParams()
+    terms = ()
+    if entries is not None:
+        from controllers.regulation import scenario_terms
+        made, problems = scenario_terms(entries, params=params, band_kpa=ctx.constraints.pressure_band_kpa)
+        made_names = [t.name for t in made if t.nlp is None]
+        problems += [f"term {n!r} has no NMPC form" for n in made_names]
+        if problems:
+            raise ValueError("invalid nmpc settings: " + "; ".join(problems))
+        terms = tuple(made)
+    st = parse_settings(settings)
     return NMPC(settings=st, params=params, ts_s=float(ctx.ts_s), constraints=ctx.constraints,
-                base_mw=float(ctx.base_mw))
+                base_mw=float(ctx.base_mw), terms=terms)

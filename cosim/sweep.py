@@ -564,9 +564,11 @@ def _fmt_s(s: float) -> str:
 class SweepProgress:
     """Progress lines: ``sweep NAME: 3/8 done, 2 running, 1 failed; 1m02s elapsed, ETA 0m40s``."""
 
-    def __init__(self, stream=None, *, interval_s: float = 10.0) -> None:
+    def __init__(self, stream=None, *, interval_s: float | None = None) -> None:
         self.stream = stream
-        self.interval_s = interval_s
+        # a terminal gets a line every 10 s; a log file one a minute (and one per finished case)
+        tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.interval_s = float(interval_s if interval_s is not None else (10.0 if tty else 60.0))
         self._last = -math.inf
 
     def start(self, name: str, total: int, skipped: int, workers: int) -> None:
@@ -641,7 +643,8 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
             n_done = n_failed = 0
             while pending:
                 try:
-                    finished, pending = wait(pending, timeout=progress.interval_s, return_when="FIRST_COMPLETED")
+                    finished, pending = wait(pending, timeout=min(progress.interval_s, 10.0),
+                                             return_when="FIRST_COMPLETED")
                 except TimeoutError:
                     finished = set()
                 for fut in finished:

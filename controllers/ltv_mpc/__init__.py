@@ -29,6 +29,10 @@ Scenario factory :func:`from_settings` (registry name ``ltv_mpc``). Settings (al
 ``compiled``                           compile the linearization to C (true)
 ``applied_input``                      "sampled" (the inner law at t_k, the paper's) or "stage_average"
                                        (its mean over the step along the predicted closed loop)
+``terms``                              formulation terms, ``[[controller.terms]]`` tables: ``name`` (a
+                                       registered term, :func:`controllers.terms.term_names`) or
+                                       ``import`` ("module:factory", a user's own) + its settings;
+                                       see :func:`controllers.regulation.scenario_terms`
 ``qp_path``                            "direct" (OSQP on the tabulated DPP data map, default) or
                                        "cvxpy" (``problem.solve``); see :mod:`.problem`
 =====================================  ============================================================
@@ -51,7 +55,7 @@ _AUTHORS_KEYS = {"authors_input_weight_sign": "input_weight_sign",
 _KNOWN = {"horizon", "Q_z", "R", "poles_e", "poles_h", "substep_s", "sens_substep_s",
           "pressure_band_kpa",
           "backoff_kpa", "penalty_per_kpa", "u_min", "u_max", "authors_all", "y2_min_mjps",
-          "det_min", "osqp", "compiled", "qp_path", "applied_input", *_AUTHORS_KEYS}
+          "det_min", "osqp", "compiled", "qp_path", "applied_input", "terms", *_AUTHORS_KEYS}
 
 
 def _numbers(value, n: int | None, key: str, problems: list[str]):
@@ -120,6 +124,13 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
                         f"got {settings['applied_input']!r}")
     if "osqp" in settings and not isinstance(settings["osqp"], dict):
         problems.append(f"osqp must be a table of OSQP settings, got {settings['osqp']!r}")
+    named_terms = []
+    if "terms" in settings:
+        from controllers.regulation import scenario_terms
+        named_terms, term_problems = scenario_terms(
+            settings["terms"], params=ctx.params,
+            band_kpa=band if band is not None else ctx.constraints.pressure_band_kpa)
+        problems += term_problems
     if problems:
         raise ValueError("invalid ltv_mpc settings: " + "; ".join(problems))
 
@@ -130,6 +141,7 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
     extra = []
     if "y2_min_mjps" in settings:
         extra.append(min_heat_flow(float(settings["y2_min_mjps"])))
+    extra += named_terms
     kw.setdefault("u_min", list(ctx.constraints.u_min))
     kw.setdefault("u_max", list(ctx.constraints.u_max))
     kw.setdefault("Q_z", list(DEFAULT_Q_Z))
