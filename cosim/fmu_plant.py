@@ -1,6 +1,6 @@
-"""The plant as an FMI 2.0 co-simulation FMU driven through fmpy (``models.contract.Plant``).
+"""The plant as an FMI 2.0 or 3.0 co-simulation FMU driven through fmpy (``models.contract.Plant``).
 
-Any FMI 2.0 CS FMU whose variables can be mapped onto the plant interface works:
+Any FMI 2.0 or 3.0 CS FMU whose variables can be mapped onto the plant interface works:
 
 =====================  ===========  =========================================================
 interface name         causality    meaning
@@ -14,10 +14,16 @@ interface name         causality    meaning
 
 ``variable_map`` maps interface names (and parameter names) to the FMU's own variable names, e.g.
 ``{"u1": "fuel_ref_gt1", "y1_mw": "P_grid"}``; names not in the map are looked up as they are.
-:func:`check_interface` verifies every required variable at load time and raises one
-:class:`FMUInterfaceError` that lists *all* missing or mis-declared variables.
+:func:`check_interface` verifies every required variable at load time — name, type (Real /
+Float64), causality and unit (:data:`EXPECTED_UNITS`; a compatible unit is converted, e.g. W read
+as MW × 1e-6, another quantity or a missing unit is refused) — and raises one
+:class:`FMUInterfaceError` that lists *all* problems. Before that, the archive's entry names are
+checked and fmpy's validation runs (an invalid FMU is refused unless ``allow_invalid``); before any
+native code is loaded, it is extracted within limits and its recorded binary hash verified
+(:mod:`cosim.fmu_archive`).
 
-Lifecycle, always in this order (FMI 2.0 §4.2.4)::
+The FMI calls themselves are :class:`FMUInstance` (any CS FMU, FMI 2.0 or 3.0). Lifecycle, always
+in this order (FMI 2.0 §4.2.4; FMI 3.0 has no setupExperiment and enters initialization with t0)::
 
     instantiate → setupExperiment(t0) → set parameters and state start values
     → enterInitializationMode → exitInitializationMode → (set inputs → doStep)… → terminate → freeInstance
@@ -55,9 +61,11 @@ __all__ = [
     "FMUInterfaceError",
     "FMUStepError",
     "FMUInterface",
+    "FMUInstance",
     "FMUPlant",
     "FMUPlantState",
     "check_interface",
+    "EXPECTED_UNITS",
     "INPUT_NAMES",
     "OUTPUT_NAMES",
     "REQUIRED_NAMES",
@@ -113,19 +121,19 @@ def _add_proxy(callbacks) -> None:
     addLoggerProxy(ctypes.byref(callbacks))
 
 
-def _load_problem(plant: "FMUPlant", exc: Exception) -> str:
+def _load_problem(inst: "FMUInstance", exc: Exception) -> str:
     """One line naming the binary, what went wrong loading it, and what to do."""
     import fmpy
-    binary = (f"binaries/{fmpy.platform}/{plant.interface.model_identifier}"
-              f"{fmpy.sharedLibraryExtension}")
-    present = Path(plant._unzipdir or "", binary).is_file()
+    platform = fmpy.platform_tuple if inst.fmi_version == 3 else fmpy.platform
+    binary = f"binaries/{platform}/{inst.model_identifier}{fmpy.sharedLibraryExtension}"
+    present = Path(inst.unzipdir or "", binary).is_file()
     if not present:
-        found = sorted(p.name for p in Path(plant._unzipdir or "", "binaries").glob("*"))
+        found = sorted(p.name for p in Path(inst.unzipdir or "", "binaries").glob("*"))
         return (f"no binary for this platform: {binary} is missing (binaries for: "
-                f"{', '.join(found) or 'none'}); build the FMU for {fmpy.platform} (fmpy compile, "
+                f"{', '.join(found) or 'none'}); build the FMU for {platform} (fmpy compile, "
                 f"or cosim fmu build for the plant)")
     return (f"the binary {binary} cannot be loaded ({exc}); it is corrupt, truncated or built "
-            f"for another platform: rebuild the FMU for {fmpy.platform}")
+            f"for another platform: rebuild the FMU for {platform}")
 
 
 class FMUInterfaceError(ValueError):
@@ -356,6 +364,283 @@ def _split_overrides(overrides: Mapping[str, Any]) -> tuple[TwoSiteParams, dict[
     return params, {k: float(v) for k, v in to_set.items()}, problems
 
 
+class FMUInstance:
+    """One co-simulation instance of any FMI 2.0 or 3.0 FMU, through fmpy: what the plant adapter
+    needs of an FMU that is not about the plant — loading, lifecycle, logging, real values, steps,
+    state save and restore — so that it can be exercised with any FMU (e.g. the Reference FMUs).
+
+    ``open(path)`` checks and extracts the archive (:mod:`cosim.fmu_archive`) and reads its model
+    description; :meth:`start` instantiates and initializes (parameters and start values set in
+    between), :meth:`set_real`/:meth:`get_real`/:meth:`do_step` are the per-step calls (ctypes
+    arrays, no per-call allocation), :meth:`get_state`/:meth:`set_state` save and restore the
+    complete FMU state (serialized bytes). A failing FMI call raises :class:`FMUStepError` with the
+    FMU's last log messages; loading and instantiation failures raise :class:`FMUInterfaceError`
+    naming the FMU and what to do. Messages the FMU logs are in :attr:`log`; its warnings are
+    shown once per kind as ``RuntimeWarning``.
+    """
+
+    def __init__(self, path, model_description, unzipdir: str, *, instance_name: str = "instance") -> None:
+        self.path = Path(path)
+        self.model_description = md = model_description
+        self.fmi_version = 3 if str(md.fmiVersion) == "3.0" else 2
+        self._v3 = self.fmi_version == 3
+        self.unzipdir = unzipdir
+        self.instance_name = instance_name
+        cs = md.coSimulation
+        self.model_identifier = cs.modelIdentifier
+        self.guid = md.guid
+        self.can_get_set_state = bool(cs.canGetAndSetFMUstate)
+        self.can_serialize_state = bool(cs.canSerializeFMUstate)
+        self.log: list[str] = []
+        self._n_logged = 0               # messages ever logged (the list keeps the last 1000)
+        self._warned: set[str] = set()   # kinds of FMU warning already shown (see _on_log)
+        self._status_categories = [c.name for c in (md.logCategories or []) if c.name in _STATUS_CATEGORIES]
+        self._fmu = None
+        self._instantiated = self._initialized = False
+        self._env_id = next(_ENV_IDS)
+        _PLANTS[self._env_id] = weakref.ref(self)
+        if self._v3:
+            self._log3 = _logger3(self._env_id)
+            # fmi3DoStep's four output arguments, passed by reference every step
+            self._ds_out = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double())
+            self._ds_refs = tuple(ctypes.byref(o) for o in self._ds_out)
+        else:
+            self._callbacks = self._make_callbacks()
+
+    @classmethod
+    def open(cls, path, *, instance_name: str = "instance", allow_invalid: bool = True) -> "FMUInstance":
+        """Check, validate (refused with the problems unless ``allow_invalid``) and extract the FMU."""
+        path = Path(path)
+        md, problems = read_checked(path)
+        if problems and not allow_invalid:
+            raise FMUInterfaceError(str(path), problems)
+        if md.coSimulation is None:
+            raise FMUInterfaceError(str(path), [f"{path}: no <CoSimulation> element"])
+        return cls(path, md, extract_checked(path), instance_name=instance_name)
+
+    # -- logging and calls ------------------------------------------------------------------------
+
+    def _make_callbacks(self):
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions)
+        cb = fmi2CallbackFunctions()
+        cb.logger = _dispatch_logger()
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        cb.componentEnvironment = ctypes.c_void_p(self._env_id)
+        _add_proxy(cb)
+        return cb
+
+    def _on_log(self, status: int, category: bytes | None, message: bytes | None) -> None:
+        labels = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
+        label = labels[status] if 0 <= status < len(labels) else str(status)
+        text = f"[{label}] {(category or b'').decode(errors='replace')}: " \
+               f"{(message or b'').decode(errors='replace')}"
+        self.log.append(text)
+        self._n_logged += 1
+        del self.log[:-1000]
+        if status == 1:  # warnings (e.g. an input outside its declared range) reach the user,
+            # once per kind: the message carries the value, so Python would repeat it every step
+            kind = re.sub(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", "#", text)
+            if kind not in self._warned:
+                self._warned.add(kind)
+                warnings.warn(f"{self.path.name}: {text} (further warnings like it are only logged)",
+                              RuntimeWarning, stacklevel=2)
+
+    def _call(self, what: str, fn, *args):
+        from fmpy.fmi1 import FMICallException
+        before = self._n_logged
+        try:
+            return fn(*args)
+        except FMICallException as exc:
+            new = min(self._n_logged - before, 5)  # what the FMU said during this call
+            recent = "; ".join(self.log[-new:]) if new else "no message logged during the call"
+            raise FMUStepError(f"{self.path.name}: {what} failed ({exc}); FMU log: {recent}") from None
+
+    # -- lifecycle --------------------------------------------------------------------------------
+
+    def _load(self):
+        """The fmpy object of the FMU's binary (loaded once; errors named with what to do)."""
+        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi3 import FMU3Slave
+        cls = FMU3Slave if self._v3 else FMU2Slave
+        cwd = os.getcwd()
+        try:
+            return cls(guid=self.guid, unzipDirectory=self.unzipdir,
+                       modelIdentifier=self.model_identifier, instanceName=self.instance_name)
+        except Exception as exc:  # fmpy: bare Exception (no binary, or dlopen failed)
+            # fmpy changes into the binary's directory to load it and does not change back when
+            # loading fails; that directory is about to be deleted
+            os.chdir(cwd)
+            raise FMUInterfaceError(str(self.path), [f"{self.path}: {_load_problem(self, exc)}"]) from None
+
+    def start(self, t0_s: float = 0.0, values: Mapping[int, float] | None = None,
+              stop_s: float | None = None) -> None:
+        """A fresh instance: (free the old one,) instantiate, set ``values`` (value reference →
+        value: parameters, start values) before initialization, initialize at ``t0_s`` (with the
+        stop time ``stop_s`` if given)."""
+        self.free_instance()
+        if self._fmu is None:
+            self._fmu = self._load()
+        fmu = self._fmu
+        p = "fmi3" if self._v3 else "fmi2"
+        try:
+            if self._v3:
+                self._call("fmi3InstantiateCoSimulation", fmu.instantiate, False, False, False, False,
+                           self._log3)
+            else:
+                # the proxy's single target may have been re-pointed by other fmpy users since:
+                # point it back at the process-wide router before this instance can log anything
+                self._callbacks.logger = _dispatch_logger()
+                _add_proxy(self._callbacks)
+                self._call("fmi2Instantiate", fmu.instantiate, False, self._callbacks, False)
+        except Exception as exc:  # fmpy: "Failed to instantiate ..." (NULL instance)
+            recent = "; ".join(self.log[-3:]) or "the FMU logged no reason"
+            raise FMUInterfaceError(str(self.path), [
+                f"{self.path}: {p} instantiate returned no instance ({exc}; FMU log: {recent}); "
+                f"a GUID (instantiation token) in modelDescription.xml that differs from the "
+                f"binary's means the archive mixes two builds: rebuild or re-export the FMU"]) from None
+        self._instantiated = True
+        if self._status_categories:
+            # debug logging off except the status categories the FMU declares: its warnings (an
+            # input outside its range) reach the user, its per-call chatter does not
+            self._call(f"{p}SetDebugLogging", fmu.setDebugLogging, True, self._status_categories)
+        if not self._v3:
+            self._call("fmi2SetupExperiment", fmu.setupExperiment, None, float(t0_s), stop_s)
+        if values:
+            set_real = fmu.setFloat64 if self._v3 else fmu.setReal
+            self._call(f"{p}Set(parameters and start values)", set_real, list(values), list(values.values()))
+        if self._v3:
+            self._call("fmi3EnterInitializationMode", fmu.enterInitializationMode, None, float(t0_s), stop_s)
+        else:
+            self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+        self._call(f"{p}ExitInitializationMode", fmu.exitInitializationMode)
+        self._initialized = True
+
+    def free_instance(self) -> None:
+        fmu = self._fmu
+        if fmu is None or not self._instantiated:
+            return
+        if self._initialized:
+            try:
+                fmu.terminate()
+            except Exception:
+                pass  # an instance in error state may refuse to terminate; it is freed regardless
+        # the FMI free-instance call directly: fmpy's freeInstance() also unloads the library, and
+        # start() instantiates again from the same loaded library.
+        if self._v3:
+            fmu.fmi3FreeInstance(fmu.component)
+        else:
+            fmu.fmi2FreeInstance(fmu.component)
+        self._instantiated = self._initialized = False
+
+    def close(self) -> None:
+        """Free the instance, unload the library and delete the extracted files."""
+        try:
+            self.free_instance()
+            if self._fmu is not None:
+                self._fmu.freeLibrary()
+        finally:
+            self._fmu = None
+            _PLANTS.pop(self._env_id, None)
+            if self.unzipdir:
+                shutil.rmtree(self.unzipdir, ignore_errors=True)
+                self.unzipdir = None
+
+    @property
+    def closed(self) -> bool:
+        return self._fmu is None
+
+    # -- values and steps -------------------------------------------------------------------------
+
+    def set_real(self, vrs, buf, what: str = "inputs") -> None:
+        """Set the reals ``buf`` (ctypes double array) at ``vrs`` (ctypes uint array of the same length)."""
+        fmu, n = self._fmu, len(vrs)
+        if self._v3:
+            self._call(f"fmi3SetFloat64({what})", fmu.fmi3SetFloat64, fmu.component, vrs, n, buf, n)
+        else:
+            self._call(f"fmi2SetReal({what})", fmu.fmi2SetReal, fmu.component, vrs, n, buf)
+
+    def get_real(self, vrs, buf) -> None:
+        """Read the reals at ``vrs`` into ``buf`` (ctypes arrays of one length)."""
+        fmu, n = self._fmu, len(vrs)
+        if self._v3:
+            self._call("fmi3GetFloat64", fmu.fmi3GetFloat64, fmu.component, vrs, n, buf, n)
+        else:
+            self._call("fmi2GetReal", fmu.fmi2GetReal, fmu.component, vrs, n, buf)
+
+    def do_step(self, t_s: float, dt_s: float) -> None:
+        fmu = self._fmu
+        if self._v3:
+            self._call(f"fmi3DoStep at t={t_s:g} s", fmu.fmi3DoStep, fmu.component, t_s, dt_s, True,
+                       *self._ds_refs)
+        else:
+            self._call(f"fmi2DoStep at t={t_s:g} s", fmu.fmi2DoStep, fmu.component, t_s, dt_s, 1)
+
+    def get_state(self) -> bytes | None:
+        """The serialized FMU state, or None if the FMU cannot get and serialize its state."""
+        if not (self.can_get_set_state and self.can_serialize_state):
+            return None
+        fmu, p = self._fmu, "fmi3" if self._v3 else "fmi2"
+        get, free, ser = ((fmu.getFMUState, fmu.freeFMUState, fmu.serializeFMUState) if self._v3 else
+                          (fmu.getFMUstate, fmu.freeFMUstate, fmu.serializeFMUstate))
+        st = self._call(f"{p}GetFMUState", get)
+        try:
+            return bytes(self._call(f"{p}SerializeFMUState", ser, st))
+        finally:
+            free(st)
+
+    def set_state(self, blob: bytes) -> None:
+        """Restore a state from :meth:`get_state` (deserialize, then set it)."""
+        fmu, p = self._fmu, "fmi3" if self._v3 else "fmi2"
+        set_, free, deser = ((fmu.setFMUState, fmu.freeFMUState, fmu.deserializeFMUState) if self._v3 else
+                             (fmu.setFMUstate, fmu.freeFMUstate, fmu.deSerializeFMUstate))
+        st = self._call(f"{p}DeserializeFMUState", deser, blob)
+        try:
+            self._call(f"{p}SetFMUState", set_, st)
+        finally:
+            free(st)
+
+
+def read_checked(path: Path):
+    """(model description, problems): the archive's entry names checked before fmpy reads it, then
+    fmpy's validation (problems prefixed "fmpy validation:", with the way out at the end)."""
+    from fmpy import read_model_description
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = [p for p in map(entry_problem, zf.infolist()) if p]
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise FMUInterfaceError(str(path), [f"{path}: cannot read the FMU: not a readable zip archive ({exc})"]) from None
+    if bad:  # refused before fmpy reads anything from the archive
+        raise FMUInterfaceError(str(path), [f"{path}: {p}" for p in bad])
+    try:
+        # validated below, so that an FMU with problems can still be loaded on request
+        md = read_model_description(str(path), validate=False)
+    except Exception as exc:  # fmpy raises bare Exceptions for unreadable archives/XML
+        raise FMUInterfaceError(str(path), [f"cannot read modelDescription.xml: {exc}"]) from None
+    found = _validation_problems(path)
+    problems = [f"fmpy validation: {p}" for p in found]
+    if found:
+        problems.append("the FMU is not valid; fix or re-export it, or load it anyway with "
+                        "plant.allow_invalid_fmu = true")
+    return md, problems
+
+
+def extract_checked(path: Path) -> str:
+    """Bounded, path-checked extraction, and the recorded binary hashes verified, before any native
+    code of the archive is loaded; the extraction directory."""
+    try:
+        unzipdir = safe_extract(path)
+    except FMUArchiveError as exc:
+        raise FMUInterfaceError(str(path), [f"{path}: {p}" for p in exc.problems]) from None
+    broken = verify_checksums(unzipdir, str(path))
+    if broken:
+        shutil.rmtree(unzipdir, ignore_errors=True)
+        raise FMUInterfaceError(str(path), broken)
+    return unzipdir
+
+
 class FMUPlant:
     """An FMI 2.0 or 3.0 co-simulation FMU behind the ``models.contract.Plant`` protocol.
 
@@ -384,21 +669,18 @@ class FMUPlant:
     interface : FMUInterface the resolved value references, FMI version and unit scales.
     log : list[str] messages the FMU logged (most recent last; at most 1000 kept).
     validation_problems : list[str] what ``fmpy.validation.validate_fmu`` reported (empty if valid).
+    instance : FMUInstance the FMI instance underneath.
     """
 
     def __init__(self, path, *, params_overrides: Mapping[str, Any] | None = None,
                  variable_map: Mapping[str, str] | None = None, substep_s: float | None = None,
                  instance_name: str = "plant", x0=None, t0_s: float = 0.0,
                  allow_invalid: bool = False) -> None:
-        from fmpy import read_model_description
-
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: FMU file not found")
         self.name = f"fmu:{self.path.name}"
-        self._unzipdir = None
-        self._fmu = None
-        self._instantiated = self._initialized = False
+        self.instance = None
         overrides = dict(params_overrides or {})
         self.params, self._param_values, problems = _split_overrides(overrides)
         if substep_s is not None:
@@ -407,23 +689,11 @@ class FMUPlant:
                 problems.append(f"substep_s={substep_s!r} must be a positive number of seconds")
             else:
                 self._param_values[SUBSTEP_NAME] = float(substep_s)
-        try:
-            with zipfile.ZipFile(self.path) as zf:
-                bad = [p for p in map(entry_problem, zf.infolist()) if p]
-        except (OSError, zipfile.BadZipFile) as exc:
-            raise FMUInterfaceError(str(self.path), [f"{self.path}: cannot read the FMU: not a readable zip archive ({exc})"]) from None
-        if bad:  # refused before fmpy reads anything from the archive
-            raise FMUInterfaceError(str(self.path), [f"{self.path}: {p}" for p in bad])
-        try:
-            # validated below, so that allow_invalid can load an FMU with problems
-            md = read_model_description(str(self.path), validate=False)
-        except Exception as exc:  # fmpy raises bare Exceptions for unreadable archives/XML
-            raise FMUInterfaceError(str(self.path), [f"cannot read modelDescription.xml: {exc}"]) from None
-        self.validation_problems = _validation_problems(self.path)
-        if self.validation_problems and not allow_invalid:
-            problems += [f"fmpy validation: {p}" for p in self.validation_problems]
-            problems.append("the FMU is not valid; fix or re-export it, or load it anyway with "
-                            "plant.allow_invalid_fmu = true")
+        md, invalid = read_checked(self.path)
+        self.validation_problems = [p.removeprefix("fmpy validation: ") for p in invalid
+                                    if p.startswith("fmpy validation: ")]
+        if invalid and not allow_invalid:
+            problems += invalid
         try:
             self.interface = check_interface(md, variable_map, parameters=tuple(self._param_values),
                                              path=str(self.path))
@@ -433,26 +703,7 @@ class FMUPlant:
             raise FMUInterfaceError(str(self.path), problems)
         self.model_description = md
         self.instance_name = instance_name
-        self.log: list[str] = []
-        self._warned: set[str] = set()   # kinds of FMU warning already shown (see _on_log)
-        self._status_categories = [c.name for c in (md.logCategories or [])
-                                   if c.name in _STATUS_CATEGORIES]
-        self._v3 = self.interface.fmi_version == 3
-        # bounded, path-checked extraction and the recorded binary hashes, before any native code
-        # of the archive is loaded
-        try:
-            self._unzipdir = safe_extract(self.path)
-        except FMUArchiveError as exc:
-            raise FMUInterfaceError(str(self.path), [f"{self.path}: {p}" for p in exc.problems]) from None
-        broken = verify_checksums(self._unzipdir, str(self.path))
-        if broken:
-            self.close()
-            raise FMUInterfaceError(str(self.path), broken)
-        self._callbacks = None if self._v3 else self._make_callbacks()
-        if self._v3:
-            self._env_id = next(_ENV_IDS)
-            _PLANTS[self._env_id] = weakref.ref(self)
-            self._log3 = _logger3(self._env_id)
+        self.instance = FMUInstance(self.path, md, extract_checked(self.path), instance_name=instance_name)
         # Value-reference and value buffers built once: every step reuses them (no per-step
         # ctypes array construction).
         vr_t, real_t = ctypes.c_uint, ctypes.c_double
@@ -461,13 +712,10 @@ class FMUPlant:
         read = [vr for _, vr in self.interface.states] + [vr for _, vr in self.interface.outputs]
         self._vr_read = (vr_t * len(read))(*read)
         self._buf_read = (real_t * len(read))()
-        self._vr_states = (vr_t * NX)(*[vr for _, vr in self.interface.states])
+        self._vr_states = [vr for _, vr in self.interface.states]
         self._in_scale = np.array(self.interface.input_scales)
         self._read_scale = np.array(self.interface.state_scales + self.interface.output_scales)
         self._unit_free = bool(np.all(self._in_scale == 1.0) and np.all(self._read_scale == 1.0))
-        if self._v3:  # fmi3DoStep's four output arguments, passed by reference every step
-            self._ds_out = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double())
-            self._ds_refs = tuple(ctypes.byref(o) for o in self._ds_out)
         self._x = np.zeros(NX)
         self._y = np.zeros(3)
         try:
@@ -476,77 +724,11 @@ class FMUPlant:
             self.close()
             raise
 
+    @property
+    def log(self) -> list[str]:
+        return self.instance.log if self.instance is not None else []
+
     # -- lifecycle --------------------------------------------------------------------------------
-
-    def _make_callbacks(self):
-        from fmpy import calloc, free
-        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                               fmi2CallbackFunctions)
-
-        self._env_id = next(_ENV_IDS)
-        _PLANTS[self._env_id] = weakref.ref(self)
-        cb = fmi2CallbackFunctions()
-        cb.logger = _dispatch_logger()
-        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        cb.componentEnvironment = ctypes.c_void_p(self._env_id)
-        _add_proxy(cb)
-        return cb
-
-    def _on_log(self, status: int, category: bytes | None, message: bytes | None) -> None:
-        labels = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
-        label = labels[status] if 0 <= status < len(labels) else str(status)
-        text = f"[{label}] {(category or b'').decode(errors='replace')}: " \
-               f"{(message or b'').decode(errors='replace')}"
-        self.log.append(text)
-        del self.log[:-1000]
-        if status == 1:  # warnings (e.g. an input outside its declared range) reach the user,
-            # once per kind: the message carries the value, so Python would repeat it every step
-            kind = re.sub(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", "#", text)
-            if kind not in self._warned:
-                self._warned.add(kind)
-                warnings.warn(f"{self.path.name}: {text} (further warnings like it are only logged)",
-                              RuntimeWarning, stacklevel=2)
-
-    def _call(self, what: str, fn, *args):
-        from fmpy.fmi1 import FMICallException
-        try:
-            return fn(*args)
-        except FMICallException as exc:
-            recent = "; ".join(self.log[-5:]) or "no message logged"
-            raise FMUStepError(f"{self.path.name}: {what} failed ({exc}); FMU log: {recent}") from None
-
-    def _free_instance(self) -> None:
-        fmu = self._fmu
-        if fmu is None or not self._instantiated:
-            return
-        if self._initialized:
-            try:
-                fmu.terminate()
-            except Exception:
-                pass  # an instance in error state may refuse to terminate; it is freed regardless
-        # the FMI free-instance call directly: fmpy's freeInstance() also unloads the library, and
-        # reset() instantiates again from the same loaded library.
-        if self._v3:
-            fmu.fmi3FreeInstance(fmu.component)
-        else:
-            fmu.fmi2FreeInstance(fmu.component)
-        self._instantiated = self._initialized = False
-
-    def _load(self):
-        """The fmpy object of the FMU's binary (loaded once; errors named with what to do)."""
-        from fmpy.fmi2 import FMU2Slave
-        from fmpy.fmi3 import FMU3Slave
-        cls = FMU3Slave if self._v3 else FMU2Slave
-        cwd = os.getcwd()
-        try:
-            return cls(guid=self.interface.guid, unzipDirectory=self._unzipdir,
-                       modelIdentifier=self.interface.model_identifier, instanceName=self.instance_name)
-        except Exception as exc:  # fmpy: bare Exception (no binary, or dlopen failed)
-            # fmpy changes into the binary's directory to load it and does not change back when
-            # loading fails; that directory is about to be deleted
-            os.chdir(cwd)
-            raise FMUInterfaceError(str(self.path), [f"{self.path}: {_load_problem(self, exc)}"]) from None
 
     def reset(self, x0=None, t0_s: float = 0.0) -> None:
         """Start a fresh instance at state ``x0`` (13,) and time ``t0_s`` [s].
@@ -567,65 +749,21 @@ class FMUPlant:
             if not self.interface.states_settable:
                 raise ValueError(f"{self.path.name}: the FMU's state variables accept no start "
                                  f"values (need initial='exact' or 'approx'), so x0 cannot be set")
-        self._free_instance()
-        if self._fmu is None:
-            self._fmu = self._load()
-        fmu = self._fmu
-        prefix = "fmi3" if self._v3 else "fmi2"
-        try:
-            if self._v3:
-                self._call("fmi3InstantiateCoSimulation", fmu.instantiate, False, False, False, False,
-                           self._log3)
-            else:
-                # the proxy's single target may have been re-pointed by other fmpy users since:
-                # point it back at the process-wide router before this instance can log anything
-                self._callbacks.logger = _dispatch_logger()
-                _add_proxy(self._callbacks)
-                self._call("fmi2Instantiate", fmu.instantiate, False, self._callbacks, False)
-        except Exception as exc:  # fmpy: "Failed to instantiate ..." (NULL instance)
-            recent = "; ".join(self.log[-3:]) or "the FMU logged no reason"
-            raise FMUInterfaceError(str(self.path), [
-                f"{self.path}: {prefix} instantiate returned no instance ({exc}; FMU log: {recent}); "
-                f"a GUID (instantiation token) in modelDescription.xml that differs from the "
-                f"binary's means the archive mixes two builds: rebuild or re-export the FMU"]) from None
-        self._instantiated = True
-        if self._status_categories:
-            # debug logging off except the status categories the FMU declares: its warnings (an
-            # input outside its range) reach the user, its per-call chatter does not
-            self._call(f"{prefix}SetDebugLogging", fmu.setDebugLogging, True, self._status_categories)
-        set_real = fmu.setFloat64 if self._v3 else fmu.setReal
-        if not self._v3:
-            self._call("fmi2SetupExperiment", fmu.setupExperiment, None, float(t0_s))
-        if self._param_values:
-            names = list(self._param_values)
-            scale = self.interface.parameter_scales
-            self._call(f"{prefix}Set(parameters)", set_real,
-                       [self.interface.parameters[n][1] for n in names],
-                       [self._param_values[n] / scale.get(n, 1.0) for n in names])
+        if self.instance is None or self.instance.closed and self.instance.unzipdir is None:
+            raise RuntimeError(f"{self.path.name}: the plant is closed")
+        scale = self.interface.parameter_scales
+        values = {self.interface.parameters[n][1]: v / scale.get(n, 1.0)
+                  for n, v in self._param_values.items()}
         if x is not None:
-            self._call(f"{prefix}Set(state start values)", set_real, list(self._vr_states),
-                       list(x / np.array(self.interface.state_scales)))
-        if self._v3:
-            self._call("fmi3EnterInitializationMode", fmu.enterInitializationMode, None, float(t0_s))
-        else:
-            self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
-        self._call(f"{prefix}ExitInitializationMode", fmu.exitInitializationMode)
-        self._initialized = True
+            values.update(zip(self._vr_states, (x / np.array(self.interface.state_scales)).tolist()))
+        self.instance.start(float(t0_s), values)
         self._clock = StepClock(t0_s)
         self._read()
 
     def close(self) -> None:
         """terminate → freeInstance, unload the library and delete the extracted files."""
-        try:
-            self._free_instance()
-            if self._fmu is not None:
-                self._fmu.freeLibrary()
-        finally:
-            self._fmu = None
-            _PLANTS.pop(getattr(self, "_env_id", 0), None)
-            if getattr(self, "_unzipdir", None):
-                shutil.rmtree(self._unzipdir, ignore_errors=True)
-                self._unzipdir = None
+        if self.instance is not None:
+            self.instance.close()
 
     def __enter__(self) -> "FMUPlant":
         return self
@@ -642,13 +780,7 @@ class FMUPlant:
     # -- stepping ---------------------------------------------------------------------------------
 
     def _read(self) -> None:
-        fmu = self._fmu
-        n = len(self._buf_read)
-        if self._v3:
-            self._call("fmi3GetFloat64", fmu.fmi3GetFloat64, fmu.component, self._vr_read, n,
-                       self._buf_read, n)
-        else:
-            self._call("fmi2GetReal", fmu.fmi2GetReal, fmu.component, self._vr_read, n, self._buf_read)
+        self.instance.get_real(self._vr_read, self._buf_read)
         vals = np.frombuffer(self._buf_read, dtype=np.float64)
         if not self._unit_free:
             vals = vals * self._read_scale
@@ -666,22 +798,15 @@ class FMUPlant:
         u = np.asarray(u, dtype=float).ravel()
         if u.shape != (2,):
             raise ValueError(f"input must have 2 entries, got {u!r}")
-        fmu = self._fmu
-        if fmu is None:
+        inst = self.instance
+        if inst is None or inst.closed:
             raise RuntimeError(f"{self.path.name}: the plant is closed")
         if self._unit_free:
             self._buf_in[0], self._buf_in[1] = u[0], u[1]
         else:
             self._buf_in[0], self._buf_in[1] = u[0] / self._in_scale[0], u[1] / self._in_scale[1]
-        t_now = self._clock.t_s
-        if self._v3:
-            self._call("fmi3SetFloat64(inputs)", fmu.fmi3SetFloat64, fmu.component, self._vr_in, 2,
-                       self._buf_in, 2)
-            self._call(f"fmi3DoStep at t={t_now:g} s", fmu.fmi3DoStep, fmu.component, t_now,
-                       float(dt_s), True, *self._ds_refs)
-        else:
-            self._call("fmi2SetReal(inputs)", fmu.fmi2SetReal, fmu.component, self._vr_in, 2, self._buf_in)
-            self._call(f"fmi2DoStep at t={t_now:g} s", fmu.fmi2DoStep, fmu.component, t_now, float(dt_s), 1)
+        inst.set_real(self._vr_in, self._buf_in)
+        inst.do_step(self._clock.t_s, float(dt_s))
         self._clock.advance(float(dt_s))
         self._read()
         # one reduction instead of an element-wise test: the sum is finite iff every state is
@@ -708,25 +833,9 @@ class FMUPlant:
 
     # -- pause / resume ---------------------------------------------------------------------------
 
-    def _state_api(self):
-        fmu = self._fmu
-        if self._v3:
-            return (fmu.getFMUState, fmu.setFMUState, fmu.freeFMUState, fmu.serializeFMUState,
-                    fmu.deserializeFMUState, "fmi3")
-        return (fmu.getFMUstate, fmu.setFMUstate, fmu.freeFMUstate, fmu.serializeFMUstate,
-                fmu.deSerializeFMUstate, "fmi2")
-
     def get_state(self) -> FMUPlantState:
         """Snapshot of time, states and (if the FMU can serialize it) the complete FMU state."""
-        blob = None
-        if self.interface.can_get_set_state and self.interface.can_serialize_state:
-            get, _, free, ser, _, p = self._state_api()
-            st = self._call(f"{p}GetFMUState", get)
-            try:
-                blob = self._call(f"{p}SerializeFMUState", ser, st)
-            finally:
-                free(st)
-        return FMUPlantState(self._clock.t_s, self._x.copy(), blob)
+        return FMUPlantState(self._clock.t_s, self._x.copy(), self.instance.get_state())
 
     def set_state(self, state) -> None:
         """Restore a snapshot from :meth:`get_state` (or any object with ``t_s`` and ``x``).
@@ -736,12 +845,7 @@ class FMUPlant:
         """
         blob = getattr(state, "serialized", None)
         if blob is not None and self.interface.can_get_set_state and self.interface.can_serialize_state:
-            _, set_, free, _, deser, p = self._state_api()
-            st = self._call(f"{p}DeserializeFMUState", deser, blob)
-            try:
-                self._call(f"{p}SetFMUState", set_, st)
-            finally:
-                free(st)
+            self.instance.set_state(blob)
             self._clock.reset(state.t_s)
             self._read()
         else:

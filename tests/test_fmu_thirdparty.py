@@ -182,3 +182,83 @@ def test_an_independent_importer_reproduces_the_golden_run_with_both_fmus(fmu_pa
         got = np.column_stack([ys[:, 0] / 5.0, ys[:, 1], (ys[:, 2] - 780.0) / 4.0625])
         err = np.max(np.abs(got - ref), axis=0)
         assert np.all(err <= 1e-5), (path.name, err)
+
+
+def _bouncing_ball(version: str):
+    import ctypes
+
+    from cosim.fmu_plant import FMUInstance
+    inst = FMUInstance.open(REF / version / "BouncingBall.fmu", instance_name=f"bb-{version}")
+    vr = {v.name: v.valueReference for v in inst.model_description.modelVariables}
+    vrs, buf = (ctypes.c_uint * 2)(vr["h"], vr["v"]), (ctypes.c_double * 2)()
+
+    def read():
+        inst.get_real(vrs, buf)
+        return list(buf)
+    return inst, read
+
+
+@needs_ref
+@pytest.mark.parametrize("version", ["fmi2", "fmi3"])
+def test_reference_fmu_state_is_saved_and_restored_through_the_adapter(version):
+    """The adapter's FMI layer (FMUInstance, under FMUPlant) on the Reference BouncingBall: a state
+    serialized at t = 0.5 s and restored (in the same instance after stepping on, and in a second
+    instance) continues exactly as the original run did, across a bounce."""
+    inst, read = _bouncing_ball(version)
+    other, read_other = _bouncing_ball(version)
+    try:
+        inst.start(0.0)
+        for k in range(5):
+            inst.do_step(k * 0.1, 0.1)
+        blob = inst.get_state()
+        assert blob
+        original = []
+        for k in range(5, 15):
+            inst.do_step(k * 0.1, 0.1)
+            original.append(read())
+        assert min(h for h, _ in original) < 0.2 and any(v > 0 for _, v in original)  # it bounced
+        inst.set_state(blob)
+        again = []
+        for k in range(5, 15):
+            inst.do_step(k * 0.1, 0.1)
+            again.append(read())
+        assert again == original
+        other.start(0.0)
+        other.set_state(blob)
+        elsewhere = []
+        for k in range(5, 15):
+            other.do_step(k * 0.1, 0.1)
+            elsewhere.append(read_other())
+        assert elsewhere == original
+    finally:
+        inst.close()
+        other.close()
+
+
+@needs_ref
+@pytest.mark.parametrize("version", ["fmi2", "fmi3"])
+def test_reference_fmu_errors_reach_the_adapter_with_the_fmus_own_message(version):
+    """A step past the stop time and an unknown value reference are errors of the Reference FMU:
+    the adapter raises FMUStepError carrying the message the FMU logged during that call (through
+    fmpy's FMI 2.0 logger proxy or the FMI 3.0 callback); from the error state a saved state is
+    restored and the run goes on."""
+    import ctypes
+
+    from cosim.fmu_plant import FMUStepError
+    inst, read = _bouncing_ball(version)
+    try:
+        inst.start(0.0, stop_s=1.0)
+        blob = inst.get_state()
+        for k in range(10):
+            inst.do_step(k * 0.1, 0.1)
+        with pytest.raises(FMUStepError, match="stop time is 1") as exc:
+            inst.do_step(1.0, 0.1)
+        assert f"{version}DoStep at t=1 s failed" in str(exc.value)
+        inst.set_state(blob)  # allowed in the error state
+        assert read()[0] == 1.0  # h(0) = 1 m
+        inst.do_step(0.0, 0.1)
+        with pytest.raises(FMUStepError, match="Unexpected value reference: 9999") as exc:
+            inst.set_real((ctypes.c_uint * 1)(9999), (ctypes.c_double * 1)(1.0), "a value")
+        assert "stop time" not in str(exc.value)  # only what the FMU said during this call
+    finally:
+        inst.close()
