@@ -15,6 +15,7 @@ REGISTRY = {
     "feedforward": "controllers.feedforward:from_settings",
     "ltv_mpc": "controllers.ltv_mpc:from_settings",
     "nmpc": "controllers.nmpc:from_settings",
+    "dompc": "controllers.peers.dompc:from_settings",   # optional extra [peers] (do-mpc)
 }
 
 

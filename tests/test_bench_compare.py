@@ -12,6 +12,8 @@ import json
 import numpy as np
 import pytest
 
+from controllers.ltv_mpc.problem import QP_PATHS
+from controllers.peers.dompc import dompc_available
 from cosim.bench.compare import TARGETS, latency_ms, verdicts
 from cosim.cli import main as cli_main
 
@@ -25,14 +27,17 @@ def report(tmp_path_factory):
     import io
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = cli_main(["bench", "compare", "--duration-s", str(DURATION_S), "--json", str(out)])
+        # (do-mpc with its defaults only: the tuned preset's collocation takes ≈ 0.25 s a step)
+        rc = cli_main(["bench", "compare", "--duration-s", str(DURATION_S), "--dompc-presets", "defaults",
+                       "--json", str(out)])
     return rc, buf.getvalue(), json.loads(out.read_text())
 
 
 def test_runs_every_controller_through_the_master(report):
     rc, text, data = report
     assert rc == 0
-    assert list(data["entries"]) == ["direct", "cvxpy", "direct_avg", "nmpc"]
+    assert list(data["entries"]) == [*QP_PATHS, "direct_avg", "nmpc"] + (
+        ["dompc_defaults"] if dompc_available() else [])
     n_steps = int(DURATION_S / 2.0)
     for key, e in data["entries"].items():
         assert e["complete"] and e["steps"] == n_steps, key
@@ -47,7 +52,9 @@ def test_runs_every_controller_through_the_master(report):
             assert np.isfinite(q[k]) and q[k] >= 0, (key, k)
     assert data["entries"]["nmpc"]["controller"] == "nmpc"
     assert "fig4_nmpc.toml" in data["entries"]["nmpc"]["scenario"]
-    assert not data["notes"]          # the NMPC's scenario matches fig5's plant, signal, run, limits
+    # the peers' scenarios match fig5's plant, signal, run, limits; do-mpc's absence is said plainly
+    assert data["notes"] == ([] if dompc_available() else
+                             ["do-mpc is not installed: its rows are left out (pip install -e '.[peers]')"])
 
 
 def test_breakdown_adds_up_for_the_proposed_controller(report):
@@ -64,9 +71,14 @@ def test_ratios_and_verdicts_follow_from_the_numbers(report):
     _, text, data = report
     E = data["entries"]
     r = data["verdicts"]["ratios"]
-    for key in ("direct", "cvxpy", "direct_avg"):
-        assert r[f"nmpc/{key}"]["median"] == pytest.approx(
-            E["nmpc"]["latency_ms"]["median"] / E[key]["latency_ms"]["median"])
+    peers = ["nmpc"] + (["dompc_defaults"] if dompc_available() else [])
+    for key in (*QP_PATHS, "direct_avg"):
+        for p in peers:
+            assert r[f"{p}/{key}"]["median"] == pytest.approx(
+                E[p]["latency_ms"]["median"] / E[key]["latency_ms"]["median"])
+    fastest = min(QP_PATHS, key=lambda k: E[k]["latency_ms"]["median"])
+    assert data["verdicts"]["fastest"] == fastest
+    assert V_(data, "fastest_p99_le_1ms") == (E[fastest]["latency_ms"]["p99"] <= 1.0)
     V = data["verdicts"]["targets"]
     assert V["direct_median_le_1ms"] == (E["direct"]["latency_ms"]["median"] <= 1.0)
     assert V["cvxpy_median_le_3ms"] == (E["cvxpy"]["latency_ms"]["median"] <= 3.0)
@@ -82,8 +94,13 @@ def test_ratios_and_verdicts_follow_from_the_numbers(report):
         E["cvxpy"]["quality"]["y1_err_rms_mw"], abs=1e-6)
     for word in ("median", "p95", "p99", "max", "NMPC/x", "y1 RMS", "PJM", "y2 RMS", "p exc",
                  "proposed (direct)", "proposed (cvxpy)", "proposed (avg u)", "NMPC (IPOPT)", "linearization",
-                 "QP update", "solve", "overhead", "Targets", "<= 1 ms", "<= 3 ms", ">= 10x"):
+                 "QP update", "solve", "overhead", "Targets", "<= 1 ms", "<= 3 ms", ">= 10x",
+                 "every path side by side", "fastest path", "<= 0.3 ms"):
         assert word in text, word
+
+
+def V_(data, key):
+    return data["verdicts"]["targets"][key]
 
 
 def test_verdicts_without_metrics_are_not_claimed():

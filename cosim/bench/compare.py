@@ -1,28 +1,35 @@
-"""Side-by-side benchmark: the proposed LTV-MPC on each QP path against the standard NMPC (issue 6).
+"""Side-by-side benchmark: the proposed LTV-MPC on each QP path against the standard NMPC and do-mpc.
 
-``cosim bench compare [--scenario FILE] [--nmpc-scenario FILE] [--duration-s S] [--paths LIST]
-[--set KEY=VALUE …] [--plant fmu|python] [--no-nmpc] [--json PATH]``
+``cosim bench compare [--scenario FILE] [--nmpc-scenario FILE] [--dompc-scenario FILE]
+[--duration-s S] [--paths LIST] [--dompc-presets LIST] [--set KEY=VALUE …] [--plant fmu|python]
+[--no-nmpc] [--no-dompc] [--json PATH]``
 
 In one process, on one scenario (default ``scenarios/fig5.toml``, the paper's Fig. 4/5 case without
 the pressure constraint), each controller runs the closed loop through the master with the scenario's
-plant (the FMU): the proposed controller once per QP path (``direct``, ``cvxpy``), and the NMPC from
-``scenarios/fig4_nmpc.toml`` (the same case; its plant, signal, run and constraints are checked to
-match). The proposed controller also runs on the direct path with the stage-average applied input
+plant (the FMU): the proposed controller once per QP path (every back-end of
+:data:`controllers.ltv_mpc.problem.QP_PATHS` by default: OSQP driven directly, CVXPY's
+``problem.solve``, and any other), the NMPC from ``scenarios/fig4_nmpc.toml``, and the same problem
+written as a do-mpc MPC (``scenarios/fig4_dompc.toml``, :mod:`controllers.peers.dompc`) once per
+preset (``defaults``: do-mpc's collocation and IPOPT defaults; ``tuned``: its documented settings
+for this plant) when do-mpc is installed (``pip install -e '.[peers]'``; said plainly when it is
+not). The peers' plant, signal, run and constraints are checked to match. The proposed controller also runs on the direct path with the stage-average applied input
 (``controller.applied_input = "stage_average"``, "avg u"; ``--no-stage-average`` leaves it out).
 Printed and written as JSON:
 
 * **per-step latency** from the decisions' own solve times (``Decision.solve_time_s``: the whole
   ``decide``, i.e. for the proposed controller reference + linearization + QP + verification + inner
-  law): median, p95, p99, max [ms], and the ratio NMPC / proposed of the medians (and means);
+  law): median, p95, p99, max [ms], and the ratios NMPC / proposed and do-mpc / proposed of the
+  medians (and means, p99s, maxima) for every proposed row;
 * **where the proposed controller's time goes**: linearization / QP update / solve / overhead
   (median and mean of each, from the decision info);
 * **closed-loop quality** over t ≥ 0: y1 RMS error [MW], PJM composite score, y2 RMS deviation
   [MJ/s], and the pressure band violation (largest excursion [kPa], time outside [s]) against the
   scenario's band, or the promised 730–830 kPa where the controller enforces none
   (:func:`cosim.runs.score`);
-* the **targets** beside the numbers: proposed (direct) median ≤ 1 ms, proposed (cvxpy) median ≤ 3 ms,
-  NMPC / proposed (direct) ≥ 10× at equal or better tracking (here: y1 RMS error at most 1 % above
-  the NMPC's and a PJM composite at most 0.01 below it).
+* the **targets** beside the numbers: the fastest proposed path median ≤ 0.3 ms, p99 ≤ 1 ms,
+  max ≤ 5 ms; proposed (direct) median ≤ 1 ms, proposed (cvxpy) median ≤ 3 ms, NMPC / proposed
+  (direct) ≥ 10× at equal or better tracking (here: y1 RMS error at most 1 % above the NMPC's and a
+  PJM composite at most 0.01 below it).
 
 Times are wall-clock on a possibly shared machine: ratios taken within one invocation are the
 meaningful numbers.
@@ -35,17 +42,24 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.ltv_mpc.problem import QP_PATHS
+from controllers.peers.dompc import PRESETS as DOMPC_PRESETS
+from controllers.peers.dompc import dompc_available
 from cosim.bench.controller import run_once
 from cosim.runs import score
 from cosim.scenario import REPO, load_scenario
 
 DEFAULT_SCENARIO = REPO / "scenarios" / "fig5.toml"
 DEFAULT_NMPC_SCENARIO = REPO / "scenarios" / "fig4_nmpc.toml"
+DEFAULT_DOMPC_SCENARIO = REPO / "scenarios" / "fig4_dompc.toml"
+#: the peers whose ratios to every proposed row are printed: entry key -> column title
+PEERS = {"nmpc": "NMPC", "dompc_defaults": "do-mpc dflt", "dompc_tuned": "do-mpc tuned"}
 BREAKDOWN = ("t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
 BREAKDOWN_NAMES = {"t_lin_s": "linearization", "t_qp_update_s": "QP update", "t_solve_s": "solve",
                    "t_overhead_s": "overhead"}
 TARGETS = {"direct_median_ms": 1.0, "cvxpy_median_ms": 3.0, "nmpc_ratio": 10.0,
-           "tracking_rms_rel_slack": 0.01, "tracking_pjm_slack": 0.01}
+           "tracking_rms_rel_slack": 0.01, "tracking_pjm_slack": 0.01,
+           "fastest_median_ms": 0.3, "fastest_p99_ms": 1.0, "fastest_max_ms": 5.0}
 #: (metric key, column title): y1 RMS error [MW], PJM composite [-], y2 RMS deviation [MJ/s],
 #: largest pressure excursion beyond the band [kPa], time outside the band [s]
 QUALITY = (("y1_err_rms_mw", "y1 RMS"), ("pjm_composite", "PJM"), ("y2_dev_rms_mjps", "y2 RMS"),
@@ -90,11 +104,32 @@ def run_entry(label: str, path: Path, overrides: tuple[str, ...], plant_kind: st
     return out
 
 
+def proposed_keys(entries: dict[str, dict]) -> list[str]:
+    """Entry keys of the proposed controller's rows (its QP paths and the stage-average input)."""
+    return [k for k in entries if k not in PEERS]
+
+
 def verdicts(entries: dict[str, dict]) -> dict:
-    """Ratios and target verdicts from the entries ``direct``, ``cvxpy``, ``nmpc`` (any may be absent)."""
+    """Ratios and target verdicts from the entries: the proposed controller's (``direct``,
+    ``cvxpy``, other paths, ``direct_avg``) and the peers' (``nmpc``, ``dompc_*``); any may be absent."""
     T = TARGETS
-    out: dict = {"ratios": {}, "targets": {}}
+    out: dict = {"ratios": {}, "targets": {}, "fastest": None}
     c, n = entries.get("cvxpy"), entries.get("nmpc")
+    mine = proposed_keys(entries)
+    for peer in (k for k in entries if k in PEERS):
+        for key in mine:
+            out["ratios"][f"{peer}/{key}"] = {
+                s: entries[peer]["latency_ms"][s] / entries[key]["latency_ms"][s]
+                for s in ("median", "mean", "p99", "max")}
+    # the fastest path with the paper's applied input (the QP paths, not the stage-average row)
+    paths = [k for k in mine if k != "direct_avg"]
+    if paths:
+        f = min(paths, key=lambda k: entries[k]["latency_ms"]["median"])
+        L = entries[f]["latency_ms"]
+        out["fastest"] = f
+        out["targets"]["fastest_median_le_0.3ms"] = L["median"] <= T["fastest_median_ms"]
+        out["targets"]["fastest_p99_le_1ms"] = L["p99"] <= T["fastest_p99_ms"]
+        out["targets"]["fastest_max_le_5ms"] = L["max"] <= T["fastest_max_ms"]
     if c:
         out["targets"]["cvxpy_median_le_3ms"] = c["latency_ms"]["median"] <= T["cvxpy_median_ms"]
     # the fast path with either applied input (suffix "" for the paper's sampled law)
@@ -103,11 +138,6 @@ def verdicts(entries: dict[str, dict]) -> dict:
         if d:
             out["targets"][f"direct_median_le_1ms{sfx}"] = d["latency_ms"]["median"] <= T["direct_median_ms"]
     if n:
-        for key in ("direct", "cvxpy", "direct_avg"):
-            e = entries.get(key)
-            if e:
-                out["ratios"][f"nmpc/{key}"] = {
-                    s: n["latency_ms"][s] / e["latency_ms"][s] for s in ("median", "mean", "p99", "max")}
         for key, sfx in (("direct", ""), ("direct_avg", "_avg")):
             d = entries.get(key)
             if not d:
@@ -134,19 +164,24 @@ def print_report(result: dict) -> None:
     print(f"Controller comparison on {Path(result['scenario']).name}"
           f"{'' if result['duration_s'] is None else ', ' + format(result['duration_s'], 'g') + ' s'}"
           f" (plant: {next(iter(entries.values()))['plant']}; one process, same machine)")
+    peers = [p for p in PEERS if p in entries]
     head = (f"{'controller':<20}{'median':>8}{'p95':>8}{'p99':>8}{'max':>8}{'mean':>8}"
-            f"{'NMPC/x':>8} |" + "".join(f"{name:>9}" for _, name in QUALITY))
+            + "".join(f"{PEERS[p][:12] + '/x':>15}" for p in peers) + " |"
+            + "".join(f"{name:>9}" for _, name in QUALITY))
     print(head)
-    print(f"{'':<20}{'per step [ms]':>40}{'median':>8} |{'[MW]':>9}{'[-]':>9}{'[MJ/s]':>9}"
-          f"{'[kPa]':>9}{'[s]':>9}")
+    print(f"{'':<20}{'per step [ms]':>40}" + "".join(f"{'median':>15}" for _ in peers)
+          + f" |{'[MW]':>9}{'[-]':>9}{'[MJ/s]':>9}{'[kPa]':>9}{'[s]':>9}")
     print("-" * len(head))
     ratios = result["verdicts"]["ratios"]
     for key, e in entries.items():
         L = e["latency_ms"]
-        r = ratios.get(f"nmpc/{key}", {}).get("median")
         q = e["quality"]
+        cells = ""
+        for p in peers:
+            r = ratios.get(f"{p}/{key}", {}).get("median")
+            cells += f"{r:14.1f}x" if r is not None else f"{'':>15}"
         print(f"{e['label']:<20}" + "".join(_fmt(L[s], 8, 3) for s in ("median", "p95", "p99", "max", "mean"))
-              + (f"{r:7.1f}x" if r is not None else f"{'':>8}") + " |"
+              + cells + " |"
               + "".join(_fmt(q.get(k), 9, {"pressure_outside_band_time_s": 0,
                                             "y2_dev_rms_mjps": 5}.get(k, 4)) for k, _ in QUALITY)
               + (f"   [{e['fallbacks']} fallback steps]" if e["fallbacks"] else ""))
@@ -157,12 +192,30 @@ def print_report(result: dict) -> None:
         b = e["breakdown_ms"]
         parts = "   ".join(f"{BREAKDOWN_NAMES[k]} {b[k]['median']:.3f} / {b[k]['mean']:.3f}" for k in BREAKDOWN)
         print(f"  {e['label']:<18} time per step, median / mean [ms]: {parts}")
+    mine = proposed_keys(entries)
+    if mine:
+        print("\n  proposed controller per step [ms], every path side by side:")
+        print(f"    {'':<16}" + "".join(f"{entries[k]['label'].removeprefix('proposed '):>18}" for k in mine))
+        for s in ("median", "p99", "max"):
+            print(f"    {s:<16}" + "".join(f"{entries[k]['latency_ms'][s]:18.3f}" for k in mine))
+        for p in peers:
+            print(f"    {PEERS[p] + '/x':<16}" + "".join(
+                f"{ratios[f'{p}/{k}']['median']:17.1f}x" for k in mine) + "   (ratio of medians)")
     T, V = TARGETS, result["verdicts"]["targets"]
-    print("\nTargets (issue 6):")
+    print("\nTargets:")
 
     def line(text, key):
         verdict = "n/a (no metrics on this run)" if key not in V else "met" if V[key] else "MISSED"
         print(f"  {text:<72} {verdict}")
+    f = result["verdicts"].get("fastest")
+    if f:
+        L = entries[f]["latency_ms"]
+        line(f"proposed, fastest path ({f}): median {L['median']:.3f} ms <= {T['fastest_median_ms']:g} ms",
+             "fastest_median_le_0.3ms")
+        line(f"proposed, fastest path ({f}): p99 {L['p99']:.3f} ms <= {T['fastest_p99_ms']:g} ms",
+             "fastest_p99_le_1ms")
+        line(f"proposed, fastest path ({f}): max {L['max']:.3f} ms <= {T['fastest_max_ms']:g} ms",
+             "fastest_max_le_5ms")
     if "direct" in entries:
         line(f"proposed, direct path: median {entries['direct']['latency_ms']['median']:.3f} ms "
              f"<= {T['direct_median_ms']:g} ms", "direct_median_le_1ms")
@@ -200,12 +253,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--nmpc-scenario", default=None,
                     help="scenario of the NMPC (default: scenarios/fig4_nmpc.toml)")
     ap.add_argument("--duration-s", type=float, default=None, help="override run.duration_s")
-    ap.add_argument("--paths", default="direct,cvxpy", help="QP paths of the proposed controller")
+    ap.add_argument("--dompc-scenario", default=None,
+                    help="scenario of the do-mpc peer (default: scenarios/fig4_dompc.toml)")
+    ap.add_argument("--paths", default=",".join(QP_PATHS),
+                    help=f"QP paths of the proposed controller (default: all, {','.join(QP_PATHS)})")
+    ap.add_argument("--dompc-presets", default=",".join(DOMPC_PRESETS),
+                    help="do-mpc presets to run (default: defaults,tuned)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override in the proposed controller's scenario, e.g. "
                          "controller.osqp.polishing=false (repeatable)")
     ap.add_argument("--plant", choices=("fmu", "python"), default=None, help="override plant.kind")
     ap.add_argument("--no-nmpc", action="store_true", help="leave the NMPC out")
+    ap.add_argument("--no-dompc", action="store_true", help="leave the do-mpc peer out")
     ap.add_argument("--no-stage-average", action="store_true",
                     help="leave out the proposed controller with the stage-average applied input")
     ap.add_argument("--json", default=None, metavar="PATH", help="write the result as JSON here")
@@ -233,6 +292,25 @@ def main(argv=None) -> dict:
                 notes.append(f"the NMPC scenario {npath.name} differs from {scen.name} in "
                              f"{', '.join(differ)}: the comparison is not like for like")
             entries["nmpc"] = run_entry("NMPC (IPOPT)", npath, base, args.plant)
+    if not args.no_dompc:
+        dpath = Path(args.dompc_scenario) if args.dompc_scenario else DEFAULT_DOMPC_SCENARIO
+        presets = [p.strip() for p in args.dompc_presets.split(",") if p.strip()]
+        bad = [p for p in presets if p not in DOMPC_PRESETS]
+        if bad:
+            ap.error(f"unknown do-mpc preset(s) {', '.join(bad)}; known: {', '.join(DOMPC_PRESETS)}")
+        if not dompc_available():
+            notes.append("do-mpc is not installed: its rows are left out (pip install -e '.[peers]')")
+        elif not dpath.is_file():
+            notes.append(f"no do-mpc scenario {dpath}: do-mpc left out")
+        else:
+            mine, theirs = _comparable(load_scenario(scen, base)), _comparable(load_scenario(dpath, base))
+            differ = [k for k in mine if mine[k] != theirs[k]]
+            if differ:
+                notes.append(f"the do-mpc scenario {dpath.name} differs from {scen.name} in "
+                             f"{', '.join(differ)}: the comparison is not like for like")
+            for p in presets:
+                entries[f"dompc_{p}"] = run_entry(f"do-mpc ({p})", dpath,
+                                                  base + (f'controller.preset="{p}"',), args.plant)
     result = {"scenario": str(scen), "duration_s": args.duration_s, "entries": entries,
               "verdicts": verdicts(entries), "targets": TARGETS, "notes": notes}
     print_report(result)

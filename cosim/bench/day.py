@@ -30,8 +30,8 @@ from pathlib import Path
 
 from cosim.bench import stats
 from cosim.master import run
-from cosim.runs import score
 from cosim.recording import RunRecorder
+from cosim.runs import score
 from cosim.scenario import REPO, load_scenario, prepare
 
 DEFAULT_SCENARIO = REPO / "scenarios" / "day.toml"
