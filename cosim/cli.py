@@ -33,7 +33,7 @@ from pathlib import Path
 
 __all__ = ["main"]
 
-BENCH_NAMES = ("plant", "fmu", "master", "controller", "compare", "sweep", "day")
+BENCH_NAMES = ("plant", "fmu", "master", "controller", "compare", "sweep", "day", "qp")
 
 # metrics shown in the summary and the report table: (key, label, format)
 _TABLE = (

@@ -366,8 +366,9 @@ def test_too_narrow_band_runs_with_slacks():
 def test_forced_solver_failure_and_stale_solution_take_the_fallback():
     """A solver stopped after one iteration, and a solve on the previous step's data (OSQP's
     stale-data failure, reproduced by skipping the update), must each apply the shifted previous plan
-    and be recorded in the decision."""
-    c = LTVMPC()
+    and be recorded in the decision. (On the direct path; the condensed path's failure is repeated
+    on the direct path first, tests/test_condensed.py.)"""
+    c = LTVMPC(qp_path="direct")
     x = equilibrium()[0]
     c.reset(measurement(x))
     d0 = c.decide(measurement(x), preview(5.0))

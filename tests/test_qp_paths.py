@@ -41,30 +41,36 @@ Y2 = 1.6866666666666668
 
 
 class Lockstep:
-    """Drives the plant with ``lead``'s decisions; ``follow`` decides on the same measurements
-    (and keeps its own plan), so a difference between them cannot compound."""
+    """Drives the plant with ``lead``'s decisions; ``follow`` (and each of ``others``) decides on the
+    same measurements (and keeps its own plan), so a difference between them cannot compound."""
 
-    def __init__(self, lead, follow) -> None:
-        self.lead, self.follow = lead, follow
+    def __init__(self, lead, follow, *others) -> None:
+        self.lead, self.follow, self.others = lead, follow, others
         self.preview_length = lead.preview_length
         self.info_keys = lead.info_keys
         self.pairs = []
+        self.other_pairs = [[] for _ in others]
+
+    def _all(self):
+        return (self.lead, self.follow, *self.others)
 
     def reset(self, m) -> None:
-        self.lead.reset(m)
-        self.follow.reset(m)
+        for c in self._all():
+            c.reset(m)
 
     def get_state(self):
         return self.lead.get_state()
 
     def set_state(self, state) -> None:
-        self.lead.set_state(state)
-        self.follow.set_state(state)
+        for c in self._all():
+            c.set_state(state)
 
     def decide(self, m, p):
         a = self.lead.decide(m, p)
         b = self.follow.decide(m, p)
         self.pairs.append((a, b, self.lead._plan.copy(), self.follow._plan.copy()))
+        for c, out in zip(self.others, self.other_pairs):
+            out.append((a, c.decide(m, p), self.lead._plan.copy(), c._plan.copy()))
         return a
 
 
@@ -75,23 +81,29 @@ def _prepared(path):
 
 
 @functools.lru_cache(maxsize=None)
-def _runs():
-    """(lockstep pairs, lockstep trajectory = the direct path's closed loop, the CVXPY path's own
-    closed loop from the same checkpoint)."""
+def _lockstep():
+    """(lockstep pairs direct/CVXPY, pairs direct/condensed, lockstep trajectory = the direct path's
+    closed loop, the CVXPY path's own closed loop from the same checkpoint)."""
     prep = _prepared("direct")
     try:
         first = run(prep.plant, prep.controller, prep.reference,
                     dataclasses.replace(prep.settings, stop_after=K_START))
         start = dataclasses.replace(first.checkpoint, plant_state=None)
-        cv = _prepared("cvxpy")
+        cv, cd = _prepared("cvxpy"), _prepared("condensed")
         cv.plant.close()
-        lock = Lockstep(prep.controller, cv.controller)
+        cd.plant.close()
+        lock = Lockstep(prep.controller, cv.controller, cd.controller)
         both = run(prep.plant, lock, prep.reference, prep.settings, start=start)
         alone = run(prep.plant, cv.controller, prep.reference, prep.settings, start=start)
     finally:
         prep.plant.close()
     assert both.complete and alone.complete
-    return lock.pairs, both.trajectory(), alone.trajectory()
+    return lock.pairs, lock.other_pairs[0], both.trajectory(), alone.trajectory()
+
+
+def _runs():
+    pairs, _, both, alone = _lockstep()
+    return pairs, both, alone
 
 
 def test_the_window_has_the_band_binding():
@@ -113,6 +125,22 @@ def test_direct_path_decides_as_the_cvxpy_path_in_lockstep():
         assert abs(b.info["objective"] - a.info["objective"]) <= 1e-6 * max(1.0, abs(a.info["objective"]))
         assert abs(b.info["pred_pressure_max_kpa"] - a.info["pred_pressure_max_kpa"]) <= 1e-4
         assert abs(b.info["slack_kpa"] - a.info["slack_kpa"]) <= 1e-4
+
+
+def test_condensed_path_decides_as_the_polished_direct_path_to_1e_8():
+    """The condensed QP (predicted states eliminated, DAQP with a warm active set) against the
+    polished OSQP path, step by step in lockstep over the band-binding window: plans and applied
+    inputs to 1e-8 (both return the exact solution of the same active set; measured ≈ 1e-13),
+    the same objective and band slack, and no fallback to OSQP."""
+    _, pairs, _, _ = _lockstep()
+    assert len(pairs) == N_WINDOW
+    for k, (a, b, plan_a, plan_b) in enumerate(pairs):
+        assert a.status is SolveStatus.OK and b.status is SolveStatus.OK, (k, a.status, b.status)
+        assert b.info["qp_backend"] == "condensed/daqp" and b.info["qp_backend_fallbacks"] == 0
+        np.testing.assert_allclose(plan_b, plan_a, atol=1e-8, rtol=0, err_msg=f"plan at step {k}")
+        np.testing.assert_allclose(b.u, a.u, atol=1e-8, rtol=0, err_msg=f"u at step {k}")
+        assert abs(b.info["objective"] - a.info["objective"]) <= 1e-8 * max(1.0, abs(a.info["objective"]))
+        assert abs(b.info["slack_kpa"] - a.info["slack_kpa"]) <= 1e-8
 
 
 def test_closed_loop_trajectories_agree():
@@ -140,7 +168,7 @@ def _preview(y1_mw, n=6, t=0.0):
 
 @pytest.fixture(scope="module")
 def solved_direct():
-    c = LTVMPC()
+    c = LTVMPC(qp_path="direct")
     x = equilibrium()[0]
     c.reset(_measurement(x))
     assert c.decide(_measurement(x), _preview(5.5)).status is SolveStatus.OK
@@ -170,7 +198,7 @@ def test_direct_path_detects_a_length_mismatch_before_updating(solved_direct, mo
 
 
 def test_length_check_also_guards_the_first_setup(monkeypatch):
-    c = LTVMPC(pressure_band_kpa=None)
+    c = LTVMPC(pressure_band_kpa=None, qp_path="direct")
     qp = c.qp.backend
     right = qp._data_now
     monkeypatch.setattr(qp, "_data_now", lambda: (lambda q, A, l, u: (q, A[:-3], l, u))(*right()))
@@ -206,6 +234,7 @@ def test_cvxpy_path_forced_failure_and_stale_solution_take_the_fallback():
 def test_qp_path_setting_is_validated():
     ctx = ControllerContext(params=TwoSiteParams())
     assert from_settings({"qp_path": "cvxpy"}, ctx).qp.qp_path == "cvxpy"
-    assert from_settings({}, ctx).qp.qp_path == "direct"
+    assert from_settings({}, ctx).qp.qp_path == "condensed"
+    assert from_settings({"qp_path": "direct"}, ctx).qp.qp_path == "direct"
     with pytest.raises(ValueError, match="qp_path"):
         from_settings({"qp_path": "fast"}, ctx)

@@ -66,7 +66,7 @@ def _data(s1):
                      w4_band=(-50.0, 50.0))
 
 
-@pytest.mark.parametrize("path", ["direct", "cvxpy"])
+@pytest.mark.parametrize("path", ["direct", "cvxpy", "condensed"])
 def test_parametric_input_limits_update_without_rebuild_equal_a_rebuilt_problem(path):
     """The half-planes as Parameters: switching u1 ≤ 1 to u1 ≤ 0.6 per step by set_parameter gives
     the plan of a problem built with the 0.6 limit (which binds: y1 reference 1.3 p.u. is above the

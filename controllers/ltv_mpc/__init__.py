@@ -33,8 +33,13 @@ Scenario factory :func:`from_settings` (registry name ``ltv_mpc``). Settings (al
                                        registered term, :func:`controllers.terms.term_names`) or
                                        ``import`` ("module:factory", a user's own) + its settings;
                                        see :func:`controllers.regulation.scenario_terms`
-``qp_path``                            "direct" (OSQP on the tabulated DPP data map, default) or
-                                       "cvxpy" (``problem.solve``); see :mod:`.problem`
+``qp_path``                            "condensed" (default: predicted states eliminated, a dense
+                                       solver), "direct" (OSQP on the tabulated DPP data map),
+                                       "cvxpy" (``problem.solve``) or "sparse" (the full QP, a sparse
+                                       solver); see :mod:`.problem`, :mod:`.condensed`, :mod:`.sparse`
+``qp_solver``                          the condensed path's solver: "daqp" (default), "proxsuite",
+                                       "piqp", "clarabel", "osqp"; the sparse path's (the full QP):
+                                       "clarabel" (default), "piqp", "qpalm", "proxsuite"
 =====================================  ============================================================
 """
 from __future__ import annotations
@@ -43,6 +48,8 @@ from typing import Any
 
 from .controller import DEFAULT_Q_Z, DEFAULT_R, LTVMPC, ReplicationOptions
 from .extensions import input_rate_penalty, min_heat_flow
+from .condensed import CONDENSED_SOLVERS
+from .sparse import SPARSE_SOLVERS
 from .problem import QP_PATHS
 from .transform import APPLIED_INPUTS
 
@@ -55,7 +62,8 @@ _AUTHORS_KEYS = {"authors_input_weight_sign": "input_weight_sign",
 _KNOWN = {"horizon", "Q_z", "R", "poles_e", "poles_h", "substep_s", "sens_substep_s",
           "pressure_band_kpa",
           "backoff_kpa", "penalty_per_kpa", "u_min", "u_max", "authors_all", "y2_min_mjps",
-          "det_min", "osqp", "compiled", "qp_path", "applied_input", "terms", *_AUTHORS_KEYS}
+          "det_min", "osqp", "compiled", "qp_path", "qp_solver", "applied_input", "terms",
+          *_AUTHORS_KEYS}
 
 
 def _numbers(value, n: int | None, key: str, problems: list[str]):
@@ -119,6 +127,10 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
     if "qp_path" in settings and settings["qp_path"] not in QP_PATHS:
         problems.append(f"qp_path must be one of {', '.join(map(repr, QP_PATHS))}, "
                         f"got {settings['qp_path']!r}")
+    if "qp_solver" in settings and settings["qp_solver"] not in (*CONDENSED_SOLVERS, *SPARSE_SOLVERS):
+        problems.append(f"qp_solver must be one of {', '.join(map(repr, CONDENSED_SOLVERS))} "
+                        f"(condensed) or {', '.join(map(repr, SPARSE_SOLVERS))} (sparse), "
+                        f"got {settings['qp_solver']!r}")
     if "applied_input" in settings and settings["applied_input"] not in APPLIED_INPUTS:
         problems.append(f"applied_input must be one of {', '.join(map(repr, APPLIED_INPUTS))}, "
                         f"got {settings['applied_input']!r}")
@@ -152,5 +164,6 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
     return LTVMPC(ctx.params, ts_s=ctx.ts_s, pressure_band_kpa=band, replication=rep,
                   terms=extra, osqp=settings.get("osqp"),
                   compiled=settings.get("compiled", True), base_mw=ctx.base_mw,
-                  qp_path=settings.get("qp_path", "direct"),
+                  qp_path=settings.get("qp_path", "condensed"),
+                  qp_solver=settings.get("qp_solver"),
                   applied_input=settings.get("applied_input", "sampled"), **kw)

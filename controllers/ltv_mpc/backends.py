@@ -66,12 +66,25 @@ class Backend:
     back-ends)."""
 
     name = "?"
+    #: a failed solve is repeated on the direct OSQP path (the fast paths; the two OSQP paths
+    #: report their failure to the controller, which applies its fallback plan)
+    retry_on_direct = False
 
     def __init__(self, problem: Any) -> None:
         self.problem = problem
 
     def solve(self, fault: str | None = None) -> RawSolution:   # pragma: no cover - interface
         raise NotImplementedError
+
+
+def require_solver(module: str, what: str) -> None:
+    """Import ``module`` or raise a ValueError saying how to install it (the ``[solvers]`` extra)."""
+    import importlib
+    try:
+        importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"{what} needs the Python package {module!r}, which is not installed "
+                         f"(pip install 'districtfr[solvers]'): {exc}") from None
 
 
 def _failed(status: str, iterations: int, t_update: float, t_solve: float, t_unpack: float = 0.0):

@@ -102,15 +102,19 @@ class LTVMPC:
     z = ξ and v; ``poles_e`` (5), ``poles_h`` (4) inner-loop poles [1/s]; ``pressure_band_kpa`` (lo, hi)
     or None; ``backoff_kpa`` tightens the band on the prediction (a margin for the plant's ZOH input);
     ``penalty_per_kpa`` ρ of the soft band (default 10·max diag Q_z per kPa); ``u_min``, ``u_max``;
-from controllers.tracking import (DEFAULT_Q_Z, DEFAULT_R, _difference_operator,  # noqa: F401
-                                  default_penalty_per_kpa, reference_trajectory)
-
-from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
-from .problem import MPCProblem, QPSettings, StageData, Units
+    ``replication`` (:class:`ReplicationOptions`); ``extra_cost``, ``extra_constraints`` (hook
+    callables or :class:`~controllers.terms.Term` objects) and ``terms`` (user terms, e.g.
+    ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), see :mod:`controllers.terms` and
+    :mod:`controllers.ltv_mpc.problem`; ``parametric_limits`` makes the input-limit half-planes
+    Parameters (``qp.set_parameter("input_limits.coef"/".rhs", …)`` per step); ``substep_s`` the
+    prediction's RK4 step; ``sens_substep_s`` the RK4 step of its sensitivities;
     ``det_min`` the regularity threshold on |det A| (default 1 % of its value at the nominal point);
-    ``qp_path`` how the QP is solved, ``"direct"`` (OSQP driven directly on CVXPY's tabulated data
-    map, the default) or ``"cvxpy"`` (``problem.solve``), see :mod:`controllers.ltv_mpc.problem`;
-    ``osqp`` OSQP settings (the same on both paths); ``applied_input`` how the held input is formed
+    ``qp_path`` how the QP is solved: ``"condensed"`` (the default: predicted states eliminated,
+    ``qp_solver`` = ``"daqp"`` with a warm active set, :mod:`controllers.ltv_mpc.condensed`; a
+    failed solve is repeated on the direct path), ``"direct"`` (OSQP driven directly on CVXPY's
+    tabulated data map), ``"cvxpy"`` (``problem.solve``) or ``"sparse"`` (the full QP on
+    ``qp_solver``), see :mod:`controllers.ltv_mpc.problem`; ``solver_settings`` the condensed /
+    sparse solver's options; ``osqp`` OSQP settings (the same on both OSQP paths); ``applied_input`` how the held input is formed
     from v[k|k]: ``"sampled"`` (default, as the paper's authors apply it: the inner law at the sampled
     state) or ``"stage_average"`` (its mean over the step along the predicted continuous inner loop,
     :func:`~controllers.ltv_mpc.transform.stage_average_law_function`, which the held input follows
@@ -127,8 +131,9 @@ from .problem import MPCProblem, QPSettings, StageData, Units
                  extra_constraints=(), substep_s: float = DEFAULT_SUBSTEP_S,
                  sens_substep_s: float | None = DEFAULT_SENS_SUBSTEP_S,
                  det_min: float | None = None, osqp: dict | None = None, compiled: bool = True,
-                 base_mw: float | None = None, qp_path: str = "direct",
-                 applied_input: str = "sampled", terms=(), parametric_limits: bool = False) -> None:
+                 base_mw: float | None = None, qp_path: str = "condensed",
+                 applied_input: str = "sampled", terms=(), parametric_limits: bool = False,
+                 qp_solver: str | None = None, solver_settings: dict | None = None) -> None:
         self.params = params if params is not None else TwoSiteParams()
         self.ts_s, self.N = float(ts_s), int(horizon)
         if self.N < 1:
@@ -169,7 +174,9 @@ from .problem import MPCProblem, QPSettings, StageData, Units
                         penalty_per_kpa=self.penalty_per_kpa,
                         authors_input_weight_sign=replication.input_weight_sign,
                         extra_cost=tuple(extra_cost), extra_constraints=tuple(extra_constraints),
-                        terms=tuple(terms), parametric_limits=parametric_limits, qp_path=qp_path)
+                        terms=tuple(terms), parametric_limits=parametric_limits, qp_path=qp_path,
+                        qp_solver=qp_solver, solver_settings=solver_settings,
+                        compiled_condensing=compiled)
         if osqp:
             qs.osqp.update(osqp)
         self.qp = MPCProblem(self.N, self.ts_s, self.outer.F, self.outer.G, self.units, qs)
@@ -250,7 +257,7 @@ from .problem import MPCProblem, QPSettings, StageData, Units
                  "pred_pressure_kpa", "pred_pressure_min_kpa", "pred_pressure_max_kpa",
                  "min_abs_det_A", "nominal_restart", "nominal_restarts", "fallbacks", "qp_status",
                  "osqp_status", "qp_iter", "qp_residual", "objective", "v1_pu", "v2_mjps",
-                 "u1_unsat", "u2_unsat", "saturated")
+                 "u1_unsat", "u2_unsat", "saturated", "qp_backend", "qp_backend_fallbacks")
 
     def get_state(self) -> dict:
         """What a resumed run needs to continue exactly: the plan, the last input, the counters."""
@@ -356,7 +363,10 @@ from .problem import MPCProblem, QPSettings, StageData, Units
         self._u_prev = u
         t_total = perf() - t_start
         v0 = plan[0].tolist()
-        info.update(qp_status="not solved" if result is None else result.status,
+        info.update(qp_backend="" if result is None else (
+                        result.backend + (f" (after {result.fallback_from})" if result.fallback_from else "")),
+                    qp_backend_fallbacks=self.qp.n_backend_fallbacks,
+                    qp_status="not solved" if result is None else result.status,
                     osqp_status="" if result is None else result.osqp_status,
                     qp_iter=0 if result is None else result.iterations,
                     qp_residual=nan if result is None else float(result.residual),

@@ -27,8 +27,10 @@ w4 units, ρ is the L1 exact-penalty weight per kPa. Costs are ``sum_squares`` o
 times affine expressions of Parameters (DPP fast path; ``quad_form`` with Parameters silently leaves it).
 
 Solving paths (``QPSettings.qp_path``): back-ends behind one interface (:mod:`.backends`), one
-formulation — ``"direct"`` (default: OSQP on the tabulated DPP data map, :mod:`.datamap`) and
-``"cvxpy"`` (``problem.solve``). On every path the returned plan is verified against this step's
+formulation — ``"condensed"`` (default: the predicted states eliminated, DAQP with a warm active
+set, :mod:`.condensed`; a failed solve is repeated on the direct path and recorded), ``"direct"``
+(OSQP on the tabulated DPP data map, :mod:`.datamap`), ``"cvxpy"`` (``problem.solve``) and
+``"sparse"`` (the full QP on a sparse solver, :mod:`.sparse`). On every path the returned plan is verified against this step's
 numbers (:mod:`.verify`) before it is used; a plan that fails is reported ``stale`` and the
 controller falls back.
 
@@ -51,7 +53,9 @@ import numpy as np
 from controllers.terms import Term, TermParts, as_terms, make_term
 from controllers.tracking import NV, NW, NZ, default_penalty_per_kpa  # noqa: F401  (re-export)
 
-from .backends import BACKENDS, QPDataLengthError  # noqa: F401  (re-export)
+from .backends import BACKENDS, OSQPDirect, QPDataLengthError  # noqa: F401  (re-export)
+from .condensed import CONDENSED_SOLVERS  # noqa: F401  (registers the "condensed" path)
+from .sparse import SPARSE_SOLVERS  # noqa: F401  (registers the "sparse" path)
 from .datamap import DataMap
 from .verify import Plan, PlanVerifier
 
@@ -153,7 +157,16 @@ class QPSettings:
     #: verification: a residual above verify_abs + verify_rel·|scale| rejects the plan
     verify_abs: float = 1e-4
     verify_rel: float = 1e-4
-    qp_path: str = "direct"
+    #: the solving path (:data:`QP_PATHS`); on ``"condensed"`` the dense solver ``qp_solver``
+    #: (:data:`~controllers.ltv_mpc.condensed.CONDENSED_SOLVERS`) with ``solver_settings`` (its own
+    #: options, None: the module's defaults), the condensing compiled to C (``compiled_condensing``)
+    qp_path: str = "condensed"
+    qp_solver: str | None = None          # None: the path's default (daqp / clarabel)
+    solver_settings: dict | None = None
+    compiled_condensing: bool = True
+    #: a failed solve on the condensed path is repeated on the direct OSQP path (recorded in
+    #: ``QPResult.fallback_from`` and ``MPCProblem.n_backend_fallbacks``)
+    fallback_to_direct: bool = True
 
 
 def builtin_terms(st: QPSettings) -> list[Term]:
@@ -206,6 +219,8 @@ class QPResult:
     t_solve_s: float
     t_unpack_s: float
     backend: str = ""
+    #: the failed path's status when this result comes from the direct-OSQP fallback, else ""
+    fallback_from: str = ""
 
 
 class MPCProblem:
@@ -291,6 +306,8 @@ class MPCProblem:
                              for name in ("v", "z", "w", "slack") if getattr(self._vars, name) is not None}
         self.verifier = PlanVerifier(N, self.F, self.G, settings.verify_abs, settings.verify_rel)
         self.backend = BACKENDS[self.qp_path](self)
+        self._fallback_backend = None
+        self.n_backend_fallbacks = 0
 
     # ------------------------------------------------------------------ terms
     def term(self, name: str) -> Term:
@@ -408,7 +425,19 @@ class MPCProblem:
         if self.data is None:
             raise RuntimeError("MPCProblem.solve before set_data")
         raw = self.backend.solve(fault)
-        return self._result(raw, self.backend.name)
+        if raw.usable or not (self.backend.retry_on_direct and self.settings.fallback_to_direct):
+            return self._result(raw, self.backend.name)
+        # the fast path failed: the same QP on the direct OSQP path, recorded
+        self.n_backend_fallbacks += 1
+        if self._fallback_backend is None:
+            self._fallback_backend = OSQPDirect(self)
+        raw2 = self.backend_fallback_raw = self._fallback_backend.solve(None)
+        raw2.t_update_s += raw.t_update_s
+        raw2.t_solve_s += raw.t_solve_s
+        raw2.t_unpack_s += raw.t_unpack_s
+        res = self._result(raw2, "direct")
+        res.fallback_from = f"{self.backend.name}: {raw.solver_status}"
+        return res
 
     def _result(self, raw, backend: str) -> QPResult:
         if not raw.usable:
