@@ -71,7 +71,7 @@ def test_forced_solver_failure_falls_back_to_osqp_and_is_recorded():
         ctrl.decide(_m(x), _pv(5.5))
     c.qp.inject_fault = "solver_failure"
     d = c.decide(_m(x, 1, 2.0), _pv(6.0))
-    r = ref.decide(_m(x, 1, 2.0), _pv(6.0))
+    ref.decide(_m(x, 1, 2.0), _pv(6.0))
     assert d.status is SolveStatus.OK                          # the OSQP fallback solved it
     assert d.info["qp_backend"].startswith("direct (after condensed/daqp: daqp exitflag")
     assert d.info["qp_backend_fallbacks"] == 1 and d.info["fallbacks"] == 0
