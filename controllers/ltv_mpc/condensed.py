@@ -362,7 +362,15 @@ class CondensedBackend(Backend):
         else:
             cd(p.datamap.fill(p.data))
         t1 = time.perf_counter()
-        y, accurate, status, iters = self.solver.solve(cd.H, cd.f, cd.C, cd.bC, fault)
+        if cd.m_in:
+            y, accurate, status, iters = self.solver.solve(cd.H, cd.f, cd.C, cd.bC, fault)
+        else:   # no inequality rows left (no band, no limits): H y = −f (H > 0 then: R > 0)
+            try:
+                y, accurate, status, iters = -np.linalg.solve(cd.H, cd.f), True, "unconstrained", 0
+            except np.linalg.LinAlgError as exc:
+                y, accurate, status, iters = None, False, f"unconstrained: {exc}", 0
+            if fault == "solver_failure":
+                y, status = None, "unconstrained: forced failure"
         t2 = time.perf_counter()
         self._solved_once = True
         if y is None or not np.all(np.isfinite(y)):
