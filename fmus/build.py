@@ -281,69 +281,98 @@ def _generation_tool() -> str:
     return f"districtfr fmus/build.py (CasADi {casadi.__version__} code generation)"
 
 
-def _model_description2(spec, guid: str) -> str:
-    """modelDescription.xml (FMI 2.0)."""
+def _variables(spec) -> list[dict]:
+    """Every variable of the FMU, in declaration order, independent of the FMI version: name, value
+    reference, description, causality, variability, initial, the numeric attributes (None: not
+    written), and for a derivative the value reference of its state."""
     L = layout(spec.nx, spec.nu, spec.ny, spec.np)
-    used_units: set[str] = set()
-    variables: list[str] = []
+    out = []
 
-    def var(name, vr, description, causality, variability, real_attrs, initial=None):
-        a = [f"name={quoteattr(name)}", f'valueReference="{vr}"']
-        if description:
-            a.append(f"description={quoteattr(description)}")
-        a += [f'causality="{causality}"', f'variability="{variability}"']
-        if initial:
-            a.append(f'initial="{initial}"')
-        if real_attrs.get("unit"):
-            used_units.add(real_attrs["unit"])
-        ra = " ".join(f"{k}={quoteattr(str(v))}" for k, v in real_attrs.items() if v is not None and v != "")
-        index = len(variables) + 1
-        variables.append(f"    <!-- {index} --><ScalarVariable {' '.join(a)}>\n"
-                         f"      <Real {ra}/>\n    </ScalarVariable>")
-        return index
+    def add(name, vr, description, causality, variability, attrs, initial=None, derivative_of=None):
+        out.append({"name": name, "vr": vr, "description": description, "causality": causality,
+                    "variability": variability, "initial": initial, "derivative_of": derivative_of,
+                    "attrs": {k: v for k, v in attrs.items() if v is not None and v != ""}})
+
+    def opt(v):
+        return None if v is None else repr(v)
 
     state_cause = "output" if spec.states_exposed else "local"
-    state_idx = [var(v.name, L["STATE0"] + i, v.description, state_cause, "continuous",
-                     {"unit": v.unit, "start": repr(v.start),
-                      "nominal": repr(v.nominal) if v.nominal is not None else None},
-                     initial="exact")
-                 for i, v in enumerate(spec.states)]
-    der_idx = [var(f"der({v.name})", L["DER0"] + i, f"time derivative of {v.name}", "local",
-                   "continuous", {"unit": f"{v.unit}/s" if f"{v.unit}/s" in UNITS else None,
-                                  "derivative": str(state_idx[i])}, initial="calculated")
-               for i, v in enumerate(spec.states)]
-    u_idx = [var(v.name, L["U0"] + i, v.description, "input", "continuous",
-                 {"unit": v.unit, "min": None if v.min is None else repr(v.min),
-                  "max": None if v.max is None else repr(v.max), "start": repr(v.start)})
-             for i, v in enumerate(spec.inputs)]
-    y_idx = [var(v.name, L["Y0"] + i, v.description, v.causality, "continuous", {"unit": v.unit},
-                 initial="calculated")
-             for i, v in enumerate(spec.outputs)]
+    for i, v in enumerate(spec.states):
+        add(v.name, L["STATE0"] + i, v.description, state_cause, "continuous",
+            {"unit": v.unit, "start": repr(v.start), "nominal": opt(v.nominal)}, initial="exact")
+    for i, v in enumerate(spec.states):
+        add(f"der({v.name})", L["DER0"] + i, f"time derivative of {v.name}", "local", "continuous",
+            {"unit": f"{v.unit}/s" if f"{v.unit}/s" in UNITS else None}, initial="calculated",
+            derivative_of=L["STATE0"] + i)
+    for i, v in enumerate(spec.inputs):
+        add(v.name, L["U0"] + i, v.description, "input", "continuous",
+            {"unit": v.unit, "min": opt(v.min), "max": opt(v.max), "start": repr(v.start)})
+    for i, v in enumerate(spec.outputs):
+        add(v.name, L["Y0"] + i, v.description, v.causality, "continuous", {"unit": v.unit},
+            initial="calculated")
     for i, q in enumerate(spec.parameters):
-        var(q.name, L["P0"] + i, q.description, "parameter", "tunable" if q.tunable else "fixed",
+        add(q.name, L["P0"] + i, q.description, "parameter", "tunable" if q.tunable else "fixed",
             {"unit": q.unit or None, "start": repr(q.start),
-             "min": repr(q.lo) if q.lo is not None and not q.lo_strict else None,
-             "max": repr(q.hi) if q.hi is not None and not q.hi_strict else None})
-    var("substep_s", L["SUBSTEP"], "integrator sub-step of the co-simulation step; n = ceil(dt/substep_s)",
+             "min": opt(q.lo) if not q.lo_strict else None, "max": opt(q.hi) if not q.hi_strict else None})
+    add("substep_s", L["SUBSTEP"], "integrator sub-step of the co-simulation step; n = ceil(dt/substep_s)",
         "parameter", "tunable", {"unit": "s", "start": repr(spec.default_substep_s)})
+    return out
 
-    known = state_idx + u_idx
+
+def _structure(spec) -> dict[str, list[tuple[int, list[int] | None]]]:
+    """The model structure by value reference: outputs, derivatives and initial unknowns as
+    (value reference, value references it depends on, or None for "all")."""
+    L = layout(spec.nx, spec.nu, spec.ny, spec.np)
+    known = [L["STATE0"] + i for i in range(spec.nx)] + [L["U0"] + i for i in range(spec.nu)]
     der_deps, y_deps = _dependencies(spec)
+    # a state, as an output, depends on nothing but itself (a state is a known in ME)
+    outputs = [(L["STATE0"] + i, [L["STATE0"] + i]) for i in range(spec.nx)] if spec.states_exposed else []
+    outputs += [(L["Y0"] + i, [known[c] for c in d]) for i, (d, v) in enumerate(zip(y_deps, spec.outputs))
+                if v.causality == "output"]
+    derivatives = [(L["DER0"] + i, [known[c] for c in d]) for i, d in enumerate(der_deps)]
+    # initial unknowns (FMI 2.0 §2.2.8, 3.0 §2.4.8): outputs and derivatives with initial="calculated"
+    initial = sorted([L["Y0"] + i for i, v in enumerate(spec.outputs) if v.causality == "output"]
+                     + [L["DER0"] + i for i in range(spec.nx)])
+    return {"outputs": outputs, "derivatives": derivatives, "initial": [(vr, None) for vr in initial]}
 
-    def unknown(index, deps=None):
-        d = "" if deps is None else f' dependencies="{" ".join(str(known[c]) for c in deps)}"'
-        return f'      <Unknown index="{index}"{d}/>'
 
-    outputs = [unknown(i, [j]) for j, i in enumerate(state_idx)] if spec.states_exposed else []
-    outputs += [unknown(i, d) for i, d, v in zip(y_idx, y_deps, spec.outputs) if v.causality == "output"]
-    derivatives = [unknown(i, d) for i, d in zip(der_idx, der_deps)]
-    out_y = [i for i, v in zip(y_idx, spec.outputs) if v.causality == "output"]
-    initial_unknowns = [unknown(i) for i in sorted(out_y + der_idx)]
+def _attrs(d: dict) -> str:
+    return " ".join(f"{k}={quoteattr(str(v))}" for k, v in d.items())
+
+
+def _head_attrs(var: dict) -> list[str]:
+    a = [f"name={quoteattr(var['name'])}", f'valueReference="{var["vr"]}"']
+    if var["description"]:
+        a.append(f"description={quoteattr(var['description'])}")
+    a += [f'causality="{var["causality"]}"', f'variability="{var["variability"]}"']
+    if var["initial"]:
+        a.append(f'initial="{var["initial"]}"')
+    return a
+
+
+def _model_description2(spec, guid: str) -> str:
+    """modelDescription.xml (FMI 2.0): ScalarVariables, structure by variable index."""
+    variables = _variables(spec)
+    index = {v["vr"]: n + 1 for n, v in enumerate(variables)}
+    xml = []
+    for n, v in enumerate(variables, start=1):
+        attrs = dict(v["attrs"])
+        if v["derivative_of"] is not None:
+            attrs["derivative"] = str(index[v["derivative_of"]])
+        xml.append(f"    <!-- {n} --><ScalarVariable {' '.join(_head_attrs(v))}>\n"
+                   f"      <Real {_attrs(attrs)}/>\n    </ScalarVariable>")
+    used_units = {v["attrs"]["unit"] for v in variables if "unit" in v["attrs"]}
+    st = _structure(spec)
+
+    def unknowns(rows):
+        return "\n".join(f'      <Unknown index="{index[vr]}"'
+                         + ("" if deps is None else f' dependencies="{" ".join(str(index[d]) for d in deps)}"')
+                         + "/>" for vr, deps in rows)
 
     source_files = "\n".join(f'        <File name="{f}"/>' for f in _C_SOURCES[2])
-    caps = ('canHandleVariableCommunicationStepSize="true" canGetAndSetFMUstate="true" '
-            'canSerializeFMUstate="true" providesDirectionalDerivative="true"')
+    caps = ('canGetAndSetFMUstate="true" canSerializeFMUstate="true" providesDirectionalDerivative="true"')
     cats = "\n".join(f'    <Category name="{n}" description={quoteattr(d)}/>' for n, d in _LOG_CATEGORIES)
+    outputs = f"    <Outputs>\n{unknowns(st['outputs'])}\n    </Outputs>\n" if st["outputs"] else ""
     t0, t1, dt = spec.default_experiment
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription
@@ -354,12 +383,12 @@ def _model_description2(spec, guid: str) -> str:
   generationTool={quoteattr(_generation_tool())}
   variableNamingConvention="structured"
   numberOfEventIndicators="0">
-  <ModelExchange modelIdentifier="{spec.identifier}" completedIntegratorStepNotNeeded="true" {caps.replace('canHandleVariableCommunicationStepSize="true" ', '')}>
+  <ModelExchange modelIdentifier="{spec.identifier}" completedIntegratorStepNotNeeded="true" {caps}>
     <SourceFiles>
 {source_files}
     </SourceFiles>
   </ModelExchange>
-  <CoSimulation modelIdentifier="{spec.identifier}" {caps}>
+  <CoSimulation modelIdentifier="{spec.identifier}" canHandleVariableCommunicationStepSize="true" {caps}>
     <SourceFiles>
 {source_files}
     </SourceFiles>
@@ -372,15 +401,14 @@ def _model_description2(spec, guid: str) -> str:
   </LogCategories>
   <DefaultExperiment startTime="{t0!r}" stopTime="{t1!r}" stepSize="{dt!r}"/>
   <ModelVariables>
-{chr(10).join(variables)}
+{chr(10).join(xml)}
   </ModelVariables>
   <ModelStructure>
-{('    <Outputs>' + chr(10) + chr(10).join(outputs) + chr(10) + '    </Outputs>') if outputs else ''}
-    <Derivatives>
-{chr(10).join(derivatives)}
+{outputs}    <Derivatives>
+{unknowns(st['derivatives'])}
     </Derivatives>
     <InitialUnknowns>
-{chr(10).join(initial_unknowns)}
+{unknowns(st['initial'])}
     </InitialUnknowns>
   </ModelStructure>
 </fmiModelDescription>
@@ -388,67 +416,28 @@ def _model_description2(spec, guid: str) -> str:
 
 
 def _model_description3(spec, token: str) -> str:
-    """modelDescription.xml (FMI 3.0): Float64 variables, structure by value reference."""
-    L = layout(spec.nx, spec.nu, spec.ny, spec.np)
-    used_units: set[str] = set()
-    variables: list[str] = []
+    """modelDescription.xml (FMI 3.0): Float64 variables with time as the independent variable,
+    structure by value reference."""
+    variables = [{"name": "time", "vr": VR_TIME3, "description": "simulation time",
+                  "causality": "independent", "variability": "continuous", "initial": None,
+                  "derivative_of": None, "attrs": {"unit": "s"}}] + _variables(spec)
+    xml = []
+    for v in variables:
+        attrs = dict(v["attrs"])
+        if v["derivative_of"] is not None:
+            attrs["derivative"] = str(v["derivative_of"])
+        xml.append(f"    <Float64 {' '.join(_head_attrs(v) + ([_attrs(attrs)] if attrs else []))}/>")
+    used_units = {v["attrs"]["unit"] for v in variables if "unit" in v["attrs"]}
+    st = _structure(spec)
 
-    def var(name, vr, description, causality, variability, attrs, initial=None, extra=""):
-        a = [f"name={quoteattr(name)}", f'valueReference="{vr}"']
-        if description:
-            a.append(f"description={quoteattr(description)}")
-        a += [f'causality="{causality}"', f'variability="{variability}"']
-        if initial:
-            a.append(f'initial="{initial}"')
-        if attrs.get("unit"):
-            used_units.add(attrs["unit"])
-        a += [f"{k}={quoteattr(str(v))}" for k, v in attrs.items() if v is not None and v != ""]
-        variables.append(f"    <Float64 {' '.join(a)}/>")
-        return vr
+    def unknowns(tag, rows):
+        return [f'    <{tag} valueReference="{vr}"'
+                + ("" if deps is None else f' dependencies="{" ".join(map(str, deps))}"') + "/>"
+                for vr, deps in rows]
 
-    var("time", VR_TIME3, "simulation time", "independent", "continuous", {"unit": "s"})
-    state_cause = "output" if spec.states_exposed else "local"
-    for i, v in enumerate(spec.states):
-        var(v.name, L["STATE0"] + i, v.description, state_cause, "continuous",
-            {"unit": v.unit, "start": repr(v.start),
-             "nominal": repr(v.nominal) if v.nominal is not None else None}, initial="exact")
-    for i, v in enumerate(spec.states):
-        var(f"der({v.name})", L["DER0"] + i, f"time derivative of {v.name}", "local", "continuous",
-            {"unit": f"{v.unit}/s" if f"{v.unit}/s" in UNITS else None, "derivative": str(L["STATE0"] + i)},
-            initial="calculated")
-    for i, v in enumerate(spec.inputs):
-        var(v.name, L["U0"] + i, v.description, "input", "continuous",
-            {"unit": v.unit, "min": None if v.min is None else repr(v.min),
-             "max": None if v.max is None else repr(v.max), "start": repr(v.start)})
-    for i, v in enumerate(spec.outputs):
-        var(v.name, L["Y0"] + i, v.description, v.causality, "continuous", {"unit": v.unit},
-            initial="calculated")
-    for i, q in enumerate(spec.parameters):
-        var(q.name, L["P0"] + i, q.description, "parameter", "tunable" if q.tunable else "fixed",
-            {"unit": q.unit or None, "start": repr(q.start),
-             "min": repr(q.lo) if q.lo is not None and not q.lo_strict else None,
-             "max": repr(q.hi) if q.hi is not None and not q.hi_strict else None})
-    var("substep_s", L["SUBSTEP"], "integrator sub-step of the co-simulation step; n = ceil(dt/substep_s)",
-        "parameter", "tunable", {"unit": "s", "start": repr(spec.default_substep_s)})
-
-    known_vr = [L["STATE0"] + i for i in range(spec.nx)] + [L["U0"] + i for i in range(spec.nu)]
-    der_deps, y_deps = _dependencies(spec)
-
-    def unknown(tag, vr, deps=None):
-        d = "" if deps is None else f' dependencies="{" ".join(str(known_vr[c]) for c in deps)}"'
-        return f'    <{tag} valueReference="{vr}"{d}/>'
-
-    structure = []
-    if spec.states_exposed:
-        structure += [unknown("Output", L["STATE0"] + i, [i]) for i in range(spec.nx)]
-    structure += [unknown("Output", L["Y0"] + i, d) for i, (d, v) in enumerate(zip(y_deps, spec.outputs))
-                  if v.causality == "output"]
-    structure += [unknown("ContinuousStateDerivative", L["DER0"] + i, d) for i, d in enumerate(der_deps)]
-    init = sorted([L["Y0"] + i for i, v in enumerate(spec.outputs) if v.causality == "output"]
-                  + [L["DER0"] + i for i in range(spec.nx)])
-    structure += [unknown("InitialUnknown", vr) for vr in init]
-    caps = ('canGetAndSetFMUState="true" canSerializeFMUState="true" '
-            'providesDirectionalDerivatives="true"')
+    structure = (unknowns("Output", st["outputs"]) + unknowns("ContinuousStateDerivative", st["derivatives"])
+                 + unknowns("InitialUnknown", st["initial"]))
+    caps = 'canGetAndSetFMUState="true" canSerializeFMUState="true" providesDirectionalDerivatives="true"'
     cats = "\n".join(f'    <Category name="{n}" description={quoteattr(d)}/>' for n, d in _LOG_CATEGORIES)
     t0, t1, dt = spec.default_experiment
     return f"""<?xml version="1.0" encoding="UTF-8"?>
@@ -462,14 +451,14 @@ def _model_description3(spec, token: str) -> str:
   <ModelExchange modelIdentifier="{spec.identifier}" needsCompletedIntegratorStep="false" {caps}/>
   <CoSimulation modelIdentifier="{spec.identifier}" canHandleVariableCommunicationStepSize="true" {caps}/>
   <UnitDefinitions>
-{_unit_definitions(used_units | {"s"})}
+{_unit_definitions(used_units)}
   </UnitDefinitions>
   <LogCategories>
 {cats}
   </LogCategories>
   <DefaultExperiment startTime="{t0!r}" stopTime="{t1!r}" stepSize="{dt!r}"/>
   <ModelVariables>
-{chr(10).join(variables)}
+{chr(10).join(xml)}
   </ModelVariables>
   <ModelStructure>
 {chr(10).join(structure)}
