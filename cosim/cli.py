@@ -108,8 +108,9 @@ def _cmd_run(args) -> int:
     if args.check:
         prep = prepare(scenario, plant_kind=args.plant)
         prep.plant.close()
-        print(f"{path}: valid; {prep.settings.n_steps} steps of {prep.settings.ts_s:g} s from "
-              f"t = {prep.settings.t0_s:g} s; plant {prep.plant_info.get('kind')}; "
+        st = prep.settings
+        print(f"{path}: valid; {st.n_steps} steps of {st.ts_s:g} s from t = {st.t0_s:g} s to "
+              f"t = {st.t_at(st.n_steps):g} s; plant {prep.plant_info.get('kind')}; "
               f"controller {scenario.controller.type}")
         return 0
     progress = None if args.quiet else ProgressBar(sys.stderr)
@@ -377,7 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scenario", nargs="?", help="scenario TOML (default: scenarios/fig6.toml if it exists, "
                                                "else scenarios/open_loop.toml)")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a scenario entry, e.g. --set run.duration_s=600 (repeatable)")
+                   help="override a scenario entry (repeatable), e.g. --set run.duration_s=600: the run "
+                        "ends at t = 600 s, after the lead-in from run.t_start_s (-180 s in the paper's "
+                        "scenarios)")
     r.add_argument("--plant", choices=("python", "fmu"), help="override plant.kind")
     r.add_argument("--out", metavar="DIR", help="run directory (default: <run.output_dir>/<name>-<time>)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -29,8 +29,10 @@ Schema (every key optional unless marked; units in the names)::
 
     [run]
     ts_s = 2.0                         # sampling period Ts [s]
-    t_start_s = -180.0                 # first step; reference held at nominal while t < 0
-    duration_s = 2580.0                # default: until the signal's last sample is used
+    t_start_s = -180.0                 # first step: a lead-in at the nominal reference while t < 0
+    duration_s = 2400.0                # the run ends at t = duration_s, counted from t = 0 (the
+                                       #   signal's start), the lead-in on top: (2400 + 180)/2 =
+                                       #   1,290 steps; default: until the signal's last sample
     deadline_s = 2.0                   # decision budget [s]; default Ts
     output_dir = "runs"                # run directories go here (relative to the working directory)
     clip_inputs = true                 # saturate the applied input to [u_min, u_max]
@@ -125,7 +127,10 @@ class SignalSpec:
 
 @dataclass(frozen=True)
 class RunSpec:
-    """Timing: ``duration_s`` None = until the signal's last sample; ``deadline_s`` None = Ts."""
+    """Timing. Steps at t_k = ``t_start_s`` + k·``ts_s`` [s]; the run ends at t = ``duration_s``,
+    counted from t = 0 (signal time ``start_offset_s``), so a negative ``t_start_s`` adds its lead-in
+    on top: (``duration_s`` − ``t_start_s``)/Ts steps. ``duration_s`` None = until the signal's last
+    sample; ``deadline_s`` None = Ts."""
 
     ts_s: float = 2.0
     t_start_s: float = -180.0
@@ -190,10 +195,11 @@ class Scenario:
         return equilibrium_heat_flow_mjps(self.signal.nominal_mw / P.base_mw, P)
 
     def n_steps(self, signal=None) -> int:
-        """Steps of the run: duration / Ts (must be whole), or up to the signal's last sample."""
+        """Steps of the run: from ``t_start_s`` to ``duration_s`` (a whole number of steps), or up to
+        the signal's last sample."""
         ts = self.run.ts_s
         if self.run.duration_s is not None:
-            return int(round(self.run.duration_s / ts))
+            return int(round((self.run.duration_s - self.run.t_start_s) / ts))
         if signal is None:
             raise ValueError("duration_s not given: the signal is needed to count the steps")
         # last run time whose sample exists: signal time t_last ↔ run time t_last − t_first − offset
@@ -382,10 +388,19 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     n_before = len(chk.problems)
     ts = chk.num(rn, "run.", "ts_s", 2.0, positive=True)
     ts_ok = len(chk.problems) == n_before  # no whole-steps check against a rejected ts_s
-    duration = chk.num(rn, "run.", "duration_s", None, positive=True)
-    if ts_ok and duration is not None and abs(duration / ts - round(duration / ts)) > 1e-9 * max(1.0, duration / ts):
-        chk.bad("run.duration_s", f"{duration:g} s is not a whole number of steps of ts_s = {ts:g} s")
-    run = RunSpec(ts_s=ts, t_start_s=chk.num(rn, "run.", "t_start_s", -180.0), duration_s=duration,
+    n_before = len(chk.problems)
+    t_start = chk.num(rn, "run.", "t_start_s", -180.0)
+    times_ok = ts_ok and len(chk.problems) == n_before  # no step-count check against rejected times
+    duration = chk.num(rn, "run.", "duration_s", None)
+    if duration is not None and times_ok:
+        span = (duration - t_start) / ts
+        if span < 1.0 - 1e-9:
+            chk.bad("run.duration_s", f"the run ends at t = duration_s = {duration:g} s, counted from t = 0; "
+                                      f"it must be at least one step after run.t_start_s = {t_start:g} s")
+        elif abs(span - round(span)) > 1e-9 * max(1.0, span):
+            chk.bad("run.duration_s", f"{duration:g} s − t_start_s ({t_start:g} s) is not a whole number of "
+                                      f"steps of ts_s = {ts:g} s")
+    run = RunSpec(ts_s=ts, t_start_s=t_start, duration_s=duration,
                   deadline_s=chk.num(rn, "run.", "deadline_s", None, positive=True),
                   output_dir=Path(chk.string(rn, "run.", "output_dir", "runs")).expanduser(),
                   clip_inputs=chk.boolean(rn, "run.", "clip_inputs", True))

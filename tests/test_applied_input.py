@@ -70,6 +70,6 @@ def test_stage_average_input_tracks_better_on_the_fig5_case():
     """Fig. 5 case, first 480 s (t = −180 … 300 s): holding the law's mean instead of its sampled
     value follows the prediction's continuous inner loop, so y1 tracks the RegD reference better.
     Measured on the full 40-min run: 0.102 → 0.022 MW; the test asks for a factor of 2 on this window."""
-    sampled, averaged = _fig5("sampled", 480.0), _fig5("stage_average", 480.0)
+    sampled, averaged = _fig5("sampled", 300.0), _fig5("stage_average", 300.0)
     assert averaged["y1_err_rms_mw"] < 0.5 * sampled["y1_err_rms_mw"]
     assert averaged["y2_dev_rms_mjps"] < 1e-6 and sampled["y2_dev_rms_mjps"] < 1e-6

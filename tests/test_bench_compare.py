@@ -17,7 +17,7 @@ from controllers.peers.dompc import dompc_available
 from cosim.bench.compare import TARGETS, latency_ms, verdicts
 from cosim.cli import main as cli_main
 
-DURATION_S = 200.0
+DURATION_S = 20.0   # t = −180 … 20 s
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def test_runs_every_controller_through_the_master(report):
     assert rc == 0
     assert list(data["entries"]) == [*QP_PATHS, "direct_avg", "nmpc"] + (
         ["dompc_defaults"] if dompc_available() else [])
-    n_steps = int(DURATION_S / 2.0)
+    n_steps = int((DURATION_S + 180.0) / 2.0)
     for key, e in data["entries"].items():
         assert e["complete"] and e["steps"] == n_steps, key
         assert e["plant"] == "fmu"

@@ -17,7 +17,7 @@ from cosim.scenario import REPO
 from models.contract import Decision
 
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
-SHORT = ["--set", "run.duration_s=600", "--quiet"]
+SHORT = ["--set", "run.duration_s=420", "--quiet"]  # t = −180 … 420 s
 
 
 def test_run_writes_a_run_directory_and_prints_a_summary(tmp_path, capsys):
@@ -31,12 +31,12 @@ def test_run_writes_a_run_directory_and_prints_a_summary(tmp_path, capsys):
         assert (out / name).is_file(), name
     traj, meta = load_run(out)
     assert len(traj) == 300 and meta["plant"]["kind"] == "fmu"
-    assert meta["scenario"]["run"]["duration_s"] == 600.0
+    assert meta["scenario"]["run"]["duration_s"] == 420.0
 
 
 def test_run_plant_override_and_progress_on_stderr(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["run", OPEN_LOOP, "--set", "run.duration_s=300", "--plant", "python",
+    assert main(["run", OPEN_LOOP, "--set", "run.duration_s=120", "--plant", "python",
                  "--out", str(out), "--no-figures"]) == 0
     err = capsys.readouterr().err
     assert "y1 RMS" in err and "kPa" in err and "100%" in err and "t = 120/120 s" in err

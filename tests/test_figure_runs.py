@@ -69,7 +69,7 @@ def test_cli_runs_the_figure_runs_and_draws_the_paper_figure(tmp_path, capsys):
     open-loop controller both trajectories must be identical — an oracle for the bookkeeping."""
     p = write(tmp_path, OPEN_LOOP + """
 [run]
-duration_s = 2580.0
+duration_s = 2400.0
 [figure]
 title = "test figure"
 [[figure.runs]]
@@ -79,7 +79,7 @@ set = ["constraints.pressure_band_kpa=false"]
 label = "with band"
 """)
     out = tmp_path / "run"
-    rc = main(["run", str(p), "--out", str(out), "--quiet", "--set", "run.duration_s=200",
+    rc = main(["run", str(p), "--out", str(out), "--quiet", "--set", "run.duration_s=20",
                "--set", "controller.gain=0.6"])
     assert rc == 0
     main_traj, _ = load_run(out)
@@ -98,6 +98,7 @@ label = "with band"
 def test_main_only_skips_the_figure_runs(tmp_path):
     p = write(tmp_path, OPEN_LOOP + """
 [run]
+t_start_s = 0.0
 duration_s = 20.0
 [[figure.runs]]
 label = "other"

@@ -114,11 +114,11 @@ def test_fmi3_model_exchange_with_cvode_matches_the_python_plant(fmu3_path):
 
 def test_fig6_through_the_master_fmi3_equals_fmi2(fmu3_path, fmu_path):
     """The paper's main case (Fig. 6, the proposed MPC with the band) through the master, shortened
-    to 120 s (60 steps: the controller warm-up and band activation are in it), with the FMI 3.0
+    to 60 steps (t = −180 … −60 s: the controller warm-up and band activation are in it), with the FMI 3.0
     plant and with the FMI 2.0 plant: identical trajectories."""
     runs = []
     for path in (fmu3_path, fmu_path):
-        sc = load_scenario(REPO / "scenarios" / "fig6.toml", ["run.duration_s=120", f"plant.fmu={path}"])
+        sc = load_scenario(REPO / "scenarios" / "fig6.toml", ["run.duration_s=-60", f"plant.fmu={path}"])
         prep = prepare(sc)
         try:
             res = run(prep.plant, prep.controller, prep.reference, prep.settings)
@@ -162,7 +162,7 @@ def test_fmi3_conformance_stop_time_logging_and_error_state(fmu3_path, tmp_path)
 
 def test_a_scenario_can_name_the_fmi3_plant_fmu_by_its_repository_path(fmu3_path):
     sc = load_scenario(REPO / "scenarios" / "open_loop.toml",
-                       ["run.duration_s=20", "plant.fmu=fmus/TwoSiteDHC-fmi3.fmu"])
+                       ["run.duration_s=-160", "plant.fmu=fmus/TwoSiteDHC-fmi3.fmu"])  # 10 steps
     prep = prepare(sc)
     try:
         assert prep.plant.interface.fmi_version == 3

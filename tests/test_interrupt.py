@@ -39,7 +39,7 @@ def _rows(path: Path) -> int:
 def test_ctrl_c_stops_an_nmpc_run_within_one_step(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-c", _CHILD, "run", str(ROOT / "scenarios" / "fig4_nmpc.toml"), "--plant",
-           "python", "--main-only", "--no-figures", "--quiet", "--set", "run.duration_s=600", "--out", str(out)]
+           "python", "--main-only", "--no-figures", "--quiet", "--set", "run.duration_s=420", "--out", str(out)]
     n_steps = 300
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "COSIM_TRACEBACK": ""})

@@ -89,7 +89,7 @@ def test_without_pressure_constraint_the_pressure_leaves_the_band():
     Shortened to t = 700 s: the claim is decided by then. With the correct cost y2 is regulated at the
     nominal 1.68667 MJ/s (tolerance 1e-4: the regulation error at constant reference is at
     round-off; the paper prints 1.6867)."""
-    t = trajectory("fig5", ("run.duration_s=880.0",))
+    t = trajectory("fig5", ("run.duration_s=700.0",))
     assert t["pressure_kpa"].max() > BAND[1] + 10.0
     y2_warm = t.loc[(t["t_s"] >= -40) & (t["t_s"] < 0), "y2_mjps"]
     assert abs(y2_warm.mean() - _nominal_y2()) < 1e-4
@@ -101,7 +101,7 @@ def test_authors_input_weight_sign_biases_y2():
     tolerance 1e-4, the printed precision). The bias is the QP's fixed point at constant reference,
     reached within the 180-s warm-up, so the run stops at t = 0 (the full 40-min run ends at the same
     value to 5 digits)."""
-    t = trajectory("fig5", ("run.duration_s=180.0", "controller.authors_input_weight_sign=true"))
+    t = trajectory("fig5", ("run.duration_s=0.0", "controller.authors_input_weight_sign=true"))
     tail = t.loc[t["t_s"] >= -40, "y2_mjps"]
     assert abs(tail.mean() - 1.6791) < 1e-4
     assert tail.max() - tail.min() < 1e-5      # settled
@@ -112,7 +112,7 @@ def test_all_replication_options_reproduce_the_published_flow_reversal_and_overs
     ≈ 26 s around 1,420 s in the published run) and the pressure overshoots the band by more than
     the 0.5-kPa tolerance (published 1.39 kPa). Shortened to t = 1,500 s, after both events.
     The default controller on the same run has neither (test above)."""
-    t = trajectory("fig8_u1limit", ("run.duration_s=1680.0", "controller.authors_all=true"))
+    t = trajectory("fig8_u1limit", ("run.duration_s=1500.0", "controller.authors_all=true"))
     rev = t["y2_mjps"] < 0
     assert 10 <= 2.0 * rev.sum() <= 60
     assert 1350 <= t.loc[rev, "t_s"].min() <= 1450
@@ -164,7 +164,7 @@ def test_pause_and_resume_continue_exactly():
     Tolerance 1e-6 in u: the only difference is OSQP's warm start (a new solver instance), which moves
     the solution within its 1e-7 tolerances (polished)."""
     import dataclasses
-    over = ("run.duration_s=240.0",)
+    over = ("run.duration_s=60.0",)
     whole = trajectory("fig6", over)
     sc = load_scenario(SCEN / "fig6.toml", over)
     prep = prepare(sc)
@@ -189,7 +189,7 @@ def test_backoff_margin_keeps_the_plant_inside_the_band():
     plant itself inside 730–830 kPa (no tolerance), where the plain Fig. 6 run crosses it by
     0.13 kPa (above). Shortened to t = 900 s: the upper band is active over ≈ 520–850 s; the margin,
     larger than the measured crossing, is what the claim rests on."""
-    t = trajectory("fig6", ("run.duration_s=1080.0", "controller.backoff_kpa=0.5"))
+    t = trajectory("fig6", ("run.duration_s=900.0", "controller.backoff_kpa=0.5"))
     plain = trajectory("fig6")
     assert plain.loc[plain["t_s"] <= 900, "pressure_kpa"].max() > BAND[1]
     assert t["pressure_kpa"].max() <= BAND[1]

@@ -76,7 +76,7 @@ class Lockstep:
 
 def _prepared(path):
     """The Fig. 6 scenario, long enough for the window, with the QP path ``path``."""
-    return prepare(load_scenario(SCEN, (f"run.duration_s={2.0 * (K_START + N_WINDOW)}",
+    return prepare(load_scenario(SCEN, (f"run.duration_s={2.0 * (K_START + N_WINDOW) - 180.0}",
                                         f"controller.qp_path={path}")))
 
 

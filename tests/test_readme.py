@@ -1,6 +1,8 @@
 """The README's Python snippets run as written (the second builds a run the first then loads)."""
 import re
 
+import pytest
+
 from cosim.scenario import REPO
 
 README = (REPO / "README.md").read_text(encoding="utf-8")
@@ -24,11 +26,17 @@ def test_readme_python_snippets_run(tmp_path, monkeypatch, capsys):
     exec(compile(formulation_snippet, "README.md[formulation]", "exec"), ns)
     result = ns["result"]
     assert result.status == "complete"
-    assert result.recorder.trajectory()["y2_mjps"].min() >= 1.65 - 1e-3  # the added constraint holds
+    traj = result.recorder.trajectory()
+    assert traj["t_s"].iloc[-1] == 1498.0
+    binding = traj[traj["t_s"].between(1300, 1500)]
+    # the floor acts (without it y2 falls to 1.617 MJ/s here) and holds to the measured 1.1e-5
+    assert binding["y2_mjps"].min() == pytest.approx(1.65, abs=2e-5)
+    printed = re.search(r"min y2 over t = 1300-1500 s: ([0-9.]+) MJ/s", capsys.readouterr().out)
+    assert printed and float(printed.group(1)) == pytest.approx(1.65, abs=2e-5)
     # the load snippet on a run directory written by the CLI
     from cosim.cli import main
     run_dir = tmp_path / "run"
-    assert main(["run", "scenarios/open_loop.toml", "--set", "run.duration_s=20", "--out", str(run_dir),
+    assert main(["run", "scenarios/open_loop.toml", "--set", "run.t_start_s=0", "--set", "run.duration_s=20", "--out", str(run_dir),
                  "--quiet", "--plant", "python"]) == 0
     ns = {"run_dir": run_dir}
     exec(compile(load_snippet, "README.md[load]", "exec"), ns)

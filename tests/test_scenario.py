@@ -134,6 +134,24 @@ def test_duration_must_be_whole_steps_and_controller_section_is_required(tmp_pat
     assert "controller: missing section" in msg
 
 
+def test_duration_counts_from_t0_and_the_lead_in_comes_on_top(tmp_path):
+    """``run.duration_s`` is where the run ends (t = 0 is the signal's start); the lead-in from
+    ``t_start_s`` < 0 is added: the paper's 40-min runs are 180 s + 2400 s = 1,290 steps."""
+    p = write(tmp_path, MINIMAL)
+    for over, n in ((["run.duration_s=600"], 390), (["run.duration_s=0"], 90),
+                    (["run.duration_s=600", "run.t_start_s=0"], 300),
+                    (["run.duration_s=600", "run.t_start_s=-20"], 310)):
+        assert load_scenario(p, over).n_steps() == n, over
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(p, ["run.duration_s=-180"])
+    assert "run.duration_s" in str(exc.value) and "at least one step after run.t_start_s" in str(exc.value)
+    # the paper scenarios keep their published 1,290 steps from t = −180 s
+    for f in sorted((REPO / "scenarios").glob("*.toml")):
+        if f.stem.startswith("fig") or f.stem in ("min_heat_flow", "open_loop"):
+            sc = load_scenario(f)
+            assert (sc.run.t_start_s, sc.run.duration_s, sc.n_steps()) == (-180.0, 2400.0, 1290), f.name
+
+
 def test_model_parameter_values_are_checked(tmp_path):
     with pytest.raises(ScenarioError, match="Q_L2=-1"):
         load_scenario(write(tmp_path, MINIMAL + "[plant.params]\nQ_L2 = -1.0\n"))
@@ -141,9 +159,9 @@ def test_model_parameter_values_are_checked(tmp_path):
 
 def test_overrides(tmp_path):
     p = write(tmp_path, MINIMAL)
-    sc = load_scenario(p, ["run.duration_s=600", "controller.gain=0.5", "plant.kind=python",
+    sc = load_scenario(p, ["run.duration_s=420", "controller.gain=0.5", "plant.kind=python",
                            "constraints.pressure_band_kpa=false", "plant.params.Q_L2=5.5"])
-    assert sc.run.duration_s == 600.0 and sc.n_steps() == 300
+    assert sc.run.duration_s == 420.0 and sc.n_steps() == 300  # t = −180 … 420 s
     assert sc.controller.settings["gain"] == 0.5
     assert sc.plant.kind == "python"  # a bare word is a string
     assert sc.constraints.pressure_band_kpa is None

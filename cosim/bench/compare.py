@@ -252,7 +252,8 @@ def main(argv=None) -> dict:
                     help="scenario of the proposed controller (default: scenarios/fig5.toml)")
     ap.add_argument("--nmpc-scenario", default=None,
                     help="scenario of the NMPC (default: scenarios/fig4_nmpc.toml)")
-    ap.add_argument("--duration-s", type=float, default=None, help="override run.duration_s")
+    ap.add_argument("--duration-s", type=float, default=None,
+                    help="override run.duration_s (where the run ends, counted from t = 0)")
     ap.add_argument("--dompc-scenario", default=None,
                     help="scenario of the do-mpc peer (default: scenarios/fig4_dompc.toml)")
     ap.add_argument("--paths", default=",".join(QP_PATHS),
