@@ -8,6 +8,7 @@ directory can be deleted at any time.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import platform
 import shutil
@@ -62,6 +63,9 @@ def build_shared(kind: str, name: str, src: str, flags: tuple[str, ...], *,
     if cc is None:
         return None
     out.parent.mkdir(parents=True, exist_ok=True)
+    # a cold start spends seconds here: say so (the `cosim` command shows the "districtfr" log)
+    logging.getLogger("districtfr.build").info(
+        "compiling %s code with %s (once: later runs load it from %s) …", name, Path(cc).name, out.parent)
     part = out.parent / f".{out.name}.{os.getpid()}"
     try:
         with tempfile.TemporaryDirectory() as tmp:

@@ -100,9 +100,9 @@ def metrics_table(columns: dict[str, dict]) -> str:
 def _cmd_run(args) -> int:
     from cosim.progress import ProgressBar
     from cosim.runs import run_scenario
-    from cosim.scenario import default_scenario_path, load_scenario, prepare
+    from cosim.scenario import default_scenario_path, find_scenario, load_scenario, prepare
 
-    path = Path(args.scenario) if args.scenario else default_scenario_path()
+    path = find_scenario(args.scenario) if args.scenario else default_scenario_path()
     overrides = list(args.set or [])
     scenario = load_scenario(path, overrides)
     if args.check:
@@ -113,7 +113,7 @@ def _cmd_run(args) -> int:
               f"t = {st.t_at(st.n_steps):g} s; plant {prep.plant_info.get('kind')}; "
               f"controller {scenario.controller.type}")
         return 0
-    progress = None if args.quiet else ProgressBar(sys.stderr)
+    progress = None if args.quiet else ProgressBar(sys.stderr, label=scenario.name)
     note = os.environ.get(_RUN_NOTE)
     if note:  # tell the guarding parent where the steps go, in case native code kills this process
         from cosim.recording import default_run_dir
@@ -142,15 +142,28 @@ def _paper_figure(args, scenario, result, overrides) -> None:
     others = [r.label for r in scenario.figure.runs if not r.is_main]
     print(f"\n{scenario.figure.title or scenario.name}: {len(others)} more run(s) for the figure: "
           + "; ".join(others))
-    factory = None if args.quiet else (lambda label: ProgressBar(sys.stderr))
+    factory = None if args.quiet else (lambda label: ProgressBar(sys.stderr, label=label))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         metrics = run_figure(scenario, result, overrides=overrides, progress_factory=factory,
                              plant_kind=args.plant)
     print(metrics_table(metrics))
+    for label, m in metrics.items():
+        _reversal_warning(label, m)
     fig_dir = result.run_dir / "figures"
     print(f"paper figure: {fig_dir / 'paper.png'} and {fig_dir / 'paper_portrait.png'} (and .pdf); "
           f"its other runs are in {result.run_dir / 'figure_runs'}/")
+
+
+def _reversal_warning(label: str, m: dict) -> None:
+    """A warning on stderr for a run whose steam flow reversed: with the authors' friction law the
+    model is wrong there (k_F·U·U has the wrong sign), so the run's numbers need a second look."""
+    t_rev = m.get("y2_reversal_time_s")
+    if isinstance(t_rev, (int, float)) and t_rev > 0:
+        print(f"warning: {label}: the steam flow between the sites reversed (y2 <= 0) for {t_rev:g} s "
+              f"(min y2 {m.get('y2_min_mjps', float('nan')):.4f} MJ/s); with the default "
+              f"plant.params.friction_law = \"authors\" the pipe friction has the wrong sign while it does",
+              file=sys.stderr)
 
 
 def _print_saved(exc: BaseException) -> None:
@@ -174,6 +187,7 @@ def _summary(result, scenario) -> None:
         print(f"  {m['note']}")
     else:
         print(metrics_table({scenario.name: m}))
+        _reversal_warning(scenario.name, m)
     d = result.run_dir
     print(f"files in {d}/:")
     for name in ("trajectory.csv", "trajectory.parquet", "metadata.json", "metrics.json"):
@@ -187,20 +201,55 @@ def _summary(result, scenario) -> None:
 # ------------------------------------------------------------------------------------------- report
 
 
+def _run_label(d: Path, meta: dict) -> str:
+    """How a recorded run is named in tables and legends: a figure run by its label in the main run's
+    ``[figure]``, any other run by its scenario's name."""
+    if d.parent.name == "figure_runs" and (d.parent.parent / "metadata.json").is_file():
+        from cosim.recording import load_run
+        from cosim.runs import figure_run_slug
+
+        main_meta = load_run(d.parent.parent)[1]
+        for fr in ((main_meta.get("scenario") or {}).get("figure") or {}).get("runs") or []:
+            if figure_run_slug(fr.get("label", "")) == d.name:
+                return fr["label"]
+    return (meta.get("scenario") or {}).get("name") or d.name
+
+
+def _comparison_dir(run_dirs: list[Path]) -> Path:
+    """Default place of ``report``'s comparison figures: ``comparison-<UTC time>`` beside the runs
+    (in their common parent directory), never the working directory."""
+    import datetime as _dt
+
+    parents = [d.resolve().parent for d in run_dirs]
+    common = Path(os.path.commonpath([str(p) for p in parents]))
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    out, i = common / f"comparison-{stamp}", 1
+    while out.exists():
+        i += 1
+        out = common / f"comparison-{stamp}-{i}"
+    return out
+
+
 def _cmd_report(args) -> int:
     from cosim.plots import plot_comparison, save_figure
     from cosim.recording import load_run
-    from cosim.runs import draw_figures, portrait, score, settings_from_metadata
+    from cosim.runs import (draw_figures, draw_paper_figure, figure_runs_on_disk, portrait, score,
+                            settings_from_metadata)
     from cosim.sweep import is_sweep_dir
 
     if any(is_sweep_dir(d) for d in args.run_dirs):
         return _sweep_report(args)
     runs = {}
-    for d in args.run_dirs:
+    for d in map(Path, args.run_dirs):
         traj, meta = load_run(d)
-        name = (meta.get("scenario") or {}).get("name") or Path(d).name
-        label = name if name not in runs else f"{name} ({Path(d).name})"
-        runs[label] = (Path(d), traj, meta)
+        name = _run_label(d, meta)
+        label, i = name, 1
+        while label in runs:   # the same scenario twice: tell them apart by their folders
+            i += 1
+            label = f"{name} ({d.name})"
+            if label in runs:
+                label = f"{name} ({d.name}, {i})"
+        runs[label] = (d, traj, meta)
     tables = {}
     for label, (d, traj, meta) in runs.items():
         kw = settings_from_metadata(meta)
@@ -211,14 +260,23 @@ def _cmd_report(args) -> int:
         print(f"{label}: {d}  [{status}; {len(traj)} steps]")
         if "note" in m:
             print(f"  {m['note']}")
+        else:
+            _reversal_warning(label, m)
         if not args.no_figures and len(traj):
             draw_figures(traj, d / "figures", title=label, band_kpa=kw["band_kpa"], u_min=kw["u_min"],
                          u_max=kw["u_max"], params=kw["params"])
             print(f"  figures redrawn in {d / 'figures'}")
+            # a main run whose [figure] runs are on disk: its paper figure too
+            members = figure_runs_on_disk(d, meta.get("scenario") or {})
+            if members:
+                trajs = {lab: (traj if md == d else load_run(md)[0]) for lab, md in members}
+                draw_paper_figure(trajs, meta.get("scenario") or {}, d / "figures")
+                print(f"  paper figure redrawn: {d / 'figures' / 'paper.png'}, paper_portrait.png "
+                      f"({len(members)} runs)")
     print(metrics_table({k: v for k, v in tables.items() if "note" not in v}) if any(
         "note" not in v for v in tables.values()) else "no run has metrics")
     if len(runs) > 1 and not args.no_figures:
-        out = Path(args.out) if args.out else Path.cwd()
+        out = Path(args.out) if args.out else _comparison_dir([d for d, _, _ in runs.values()])
         trajs = {label: traj for label, (_, traj, _) in runs.items() if len(traj)}
         first_meta = next(iter(runs.values()))[2]
         kw = settings_from_metadata(first_meta)
@@ -356,6 +414,24 @@ def available_benchmarks() -> list[str]:
     return [n for n in BENCH_NAMES if importlib.util.find_spec(f"cosim.bench.{n}") is not None]
 
 
+def _bench_list() -> str:
+    """The benchmarks and the first line of each one's docstring (read from its source, not imported:
+    building the parser must stay cheap)."""
+    import ast
+
+    lines = ["benchmarks:"]
+    for name in available_benchmarks():
+        spec = importlib.util.find_spec(f"cosim.bench.{name}")
+        try:
+            doc = ast.get_docstring(ast.parse(Path(spec.origin).read_text(encoding="utf-8"))) or ""
+        except (OSError, SyntaxError, TypeError):
+            doc = ""
+        first = doc.strip().splitlines()[0] if doc.strip() else ""
+        first = first.removeprefix("Benchmark: ").removeprefix("Benchmark of ")
+        lines.append(f"  {name:<11} {first}")
+    return "\n".join(lines)
+
+
 def _cmd_bench(args) -> int:
     names = available_benchmarks()
     if args.name not in names:
@@ -390,10 +466,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the other runs of the scenario's [figure] (the paper's overlay figure)")
     r.set_defaults(func=_cmd_run)
 
-    rp = sub.add_parser("report", help="redraw and tabulate saved runs")
-    rp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
-    rp.add_argument("--out", metavar="DIR", help="where comparison figures go (default: current directory)")
-    rp.add_argument("--no-figures", action="store_true")
+    rp = sub.add_parser(
+        "report", help="redraw and tabulate saved runs (or a sweep directory)",
+        description="Score saved runs again from their trajectories and resolved scenarios, print one "
+                    "table of their metrics, redraw each run's figures (and the paper figure of a run "
+                    "whose [figure] runs are in its figure_runs/), and, for several runs, draw them "
+                    "overlaid (comparison.png, comparison_portrait.png), labelled by scenario name. "
+                    "Given a sweep directory (cosim sweep), map its metrics over the study's axes.")
+    rp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
+                    help="run directories written by cosim run, or one sweep directory")
+    rp.add_argument("--out", metavar="DIR", help="where the comparison figures of several runs go (default: "
+                                                  "comparison-<UTC time> beside the runs)")
+    rp.add_argument("--no-figures", action="store_true", help="only the table: draw nothing")
     rp.add_argument("--metric", action="append", metavar="NAME",
                     help="sweep directory: the metric to map (repeatable; default pjm_composite)")
     rp.add_argument("--x", metavar="AXIS", help="sweep directory: the heat map's x axis (default: the first varying axis)")
@@ -439,8 +523,12 @@ def build_parser() -> argparse.ArgumentParser:
     fi.add_argument("path")
     f.set_defaults(func=_cmd_fmu)
 
-    b = sub.add_parser("bench", help="run a benchmark: " + ", ".join(BENCH_NAMES), add_help=True)
-    b.add_argument("name", help="benchmark name (cosim.bench.<name>)")
+    b = sub.add_parser("bench", help="run a benchmark: " + ", ".join(BENCH_NAMES), add_help=True,
+                       description="Speed benchmarks: median, p99 and max, with ratios against a baseline "
+                                   "measured in the same process. `cosim bench NAME --help` shows the "
+                                   "options of one.",
+                       epilog=_bench_list(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    b.add_argument("name", metavar="NAME", help="the benchmark (see the list below)")
     b.add_argument("args", nargs=argparse.REMAINDER, help="arguments passed to the benchmark")
     b.set_defaults(func=_cmd_bench)
     return ap
@@ -527,6 +615,19 @@ def _report_crash(signum: int, run_dir: str, crash_log: str) -> None:
           "vendor; for this project's FMU, rebuild it with `cosim fmu build --force`.", file=sys.stderr)
 
 
+def _show_build_messages() -> None:
+    """One-time build messages of the package ("compiling … once") on stderr, as plain lines."""
+    import logging
+
+    log = logging.getLogger("districtfr")
+    if not any(getattr(h, "_cosim", False) for h in log.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(message)s"))
+        h._cosim = True
+        log.addHandler(h)
+        log.setLevel(logging.INFO)
+
+
 def main(argv=None) -> int:
     if argv is None and sys.argv[1:2] == ["run"] and not os.environ.get(_CHILD) \
             and not os.environ.get("COSIM_NO_GUARD"):
@@ -536,6 +637,7 @@ def main(argv=None) -> int:
         # the guarding parent reads the innermost frame from this file after a crash
         faulthandler.enable(open(os.environ["COSIM_CRASH_LOG"], "w"))  # noqa: SIM115 (kept open)
     args = build_parser().parse_args(argv)
+    _show_build_messages()
     try:
         return args.func(args)
     except _user_errors() as exc:

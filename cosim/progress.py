@@ -1,9 +1,11 @@
 """A progress line on stderr for ``cosim run``: simulated time and live metrics.
 
-``[#########.........]  47%  t = 1032/2400 s | y1 RMS 0.153 MW | p 781.2 kPa | decide 0.02 ms (max 0.9) | 0 late | 3 s left``
+``fig6 [#########.........]  47%  t = 1032/2400 s | y1 RMS 0.153 MW | p 781.2 kPa | decide 0.02 ms (max 0.9) | 0 late | 3 s left``
 
-y1 RMS is the root-mean-square of y1 − y1_ref over the steps so far with t ≥ 0 (the warm-up is
-excluded, as in ``cosim.metrics``). On a terminal the line is redrawn at most every ``interval_s``;
+The line starts with the run's ``label`` (e.g. the scenario name, or a figure run's label), so
+that the progress of the several runs of a figure can be told apart. y1 RMS is the root-mean-square
+of y1 − y1_ref over the steps so far with t ≥ 0 (the warm-up is excluded, as in ``cosim.metrics``);
+during the lead-in (t < 0) the line says ``lead-in`` instead. On a terminal the line is redrawn at most every ``interval_s``;
 elsewhere (logs, CI) a line is printed at every 10 % of the run. The per-step cost is a few
 arithmetic operations, so the bar does not slow the run down.
 """
@@ -19,8 +21,9 @@ __all__ = ["ProgressBar"]
 class ProgressBar:
     """Implements the master's progress protocol: ``start(**info)``, ``update(...)``, ``finish(status)``."""
 
-    def __init__(self, stream=None, *, interval_s: float = 0.2, width: int = 20) -> None:
+    def __init__(self, stream=None, *, label: str | None = None, interval_s: float = 0.2, width: int = 20) -> None:
         self.stream = stream if stream is not None else sys.stderr
+        self.label = label
         self.interval_s = float(interval_s)
         self.width = int(width)
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
@@ -64,14 +67,16 @@ class ProgressBar:
         now = time.perf_counter() if now is None else now
         frac = self._k / max(1, self.n)
         fill = int(round(frac * self.width))
-        rms = math.sqrt(self.sq / self.cnt) if self.cnt else math.nan
+        rms = f"y1 RMS {math.sqrt(self.sq / self.cnt):.3f} MW" if self.cnt else "y1 RMS - (lead-in)"
         t_end = self.t0 + self.n * self.ts
         done = self._k - self.k0
         left = (now - self.wall0) / done * (self.k_stop - self._k) if done else math.nan
-        return (f"[{'#' * fill}{'.' * (self.width - fill)}] {frac * 100:3.0f}%  "
-                f"t = {self.t_last + self.ts:.0f}/{t_end:.0f} s | y1 RMS {rms:.3f} MW | "
+        left = f"{left:.0f} s left" if math.isfinite(left) else "- s left"
+        head = f"{self.label} " if self.label else ""
+        return (f"{head}[{'#' * fill}{'.' * (self.width - fill)}] {frac * 100:3.0f}%  "
+                f"t = {self.t_last + self.ts:.0f}/{t_end:.0f} s | {rms} | "
                 f"p {self.p_last:.1f} kPa | decide {self.dec_last * 1e3:.2f} ms (max {self.dec_max * 1e3:.2f}) | "
-                f"{self.late} late | {left:.0f} s left")
+                f"{self.late} late | {left}")
 
     def _draw(self, now: float, end: str) -> None:
         text = self.line(now)
@@ -88,5 +93,5 @@ class ProgressBar:
         elif not self._drawn or status != "complete":
             self._draw(time.perf_counter(), end="\n")
         if status != "complete":
-            self.stream.write(f"run {status}\n")
+            self.stream.write(f"{self.label + ': ' if self.label else ''}run {status}\n")
             self.stream.flush()

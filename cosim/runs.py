@@ -29,6 +29,7 @@ from models.twosite.equilibrium import (equilibrium, equilibrium_at_input, equil
 from models.twosite.params import TwoSiteParams
 
 __all__ = ["run_scenario", "score", "draw_figures", "portrait", "run_figure", "run_settings",
+           "figure_run_slug", "figure_runs_on_disk", "draw_paper_figure",
            "settings_from_metadata", "SCORED_BAND_KPA", "SHARED_OVERRIDE_PREFIXES"]
 
 
@@ -166,19 +167,45 @@ def run_figure(scenario, main: RunResult, *, overrides=(), progress_factory=None
         inherited = list(overrides) if fr.scenario is None else shared
         other = load_scenario(fr.scenario or scenario.source, [*inherited, *fr.overrides])
         other = dataclasses.replace(other, figure=None)
-        slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", fr.label).strip("_") or "run"
-        res = run_scenario(other, run_dir=main.run_dir / "figure_runs" / slug,
+        res = run_scenario(other, run_dir=main.run_dir / "figure_runs" / figure_run_slug(fr.label),
                            progress=progress_factory(fr.label) if progress_factory else None,
                            plant_kind=plant_kind, figures=False)
         trajs[fr.label] = load_run(res.run_dir)[0]
         metrics[fr.label] = res.metrics
-    kw = run_settings(main.metadata.get("scenario") or scenario)
-    title = spec.title or kw["name"]
-    fig_dir = main.run_dir / "figures"
-    save_figure(plot_comparison(trajs, title=title, band_kpa=kw["band_kpa"]), fig_dir / "paper")
-    save_figure(portrait(trajs, u_min=kw["u_min"], u_max=kw["u_max"], params=kw["params"], title=title),
-                fig_dir / "paper_portrait")
+    draw_paper_figure(trajs, main.metadata.get("scenario") or resolve(scenario), main.run_dir / "figures")
     return metrics
+
+
+def figure_run_slug(label: str) -> str:
+    """The directory name of a figure run under ``<main run>/figure_runs/``."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_") or "run"
+
+
+def figure_runs_on_disk(run_dir: Path, resolved: Mapping) -> list[tuple[str, Path]] | None:
+    """(label, run directory) of each run of the paper figure of a recorded main run, in colour
+    order, from its resolved scenario's ``figure`` section; ``None`` if it has no figure or one of
+    its other runs is not on disk (e.g. a ``--main-only`` run)."""
+    spec = (resolved or {}).get("figure") or {}
+    out = []
+    for fr in spec.get("runs") or []:
+        is_main = not fr.get("scenario") and not fr.get("set")
+        d = Path(run_dir) if is_main else Path(run_dir) / "figure_runs" / figure_run_slug(fr["label"])
+        if not (d / "metadata.json").is_file():
+            return None
+        out.append((fr["label"], d))
+    return out or None
+
+
+def draw_paper_figure(trajs: Mapping, resolved: Mapping, fig_dir: Path) -> list[Path]:
+    """The paper's overlay figure of a ``[figure]``: ``paper.*`` (outputs, band, inputs, solve
+    times) and ``paper_portrait.*`` in ``fig_dir``; ``trajs`` label → trajectory in colour order,
+    limits and model from the main run's ``resolved`` scenario."""
+    kw = run_settings(resolved)
+    title = ((resolved or {}).get("figure") or {}).get("title") or kw["name"]
+    written = list(save_figure(plot_comparison(trajs, title=title, band_kpa=kw["band_kpa"]), Path(fig_dir) / "paper"))
+    written += save_figure(portrait(trajs, u_min=kw["u_min"], u_max=kw["u_max"], params=kw["params"], title=title),
+                           Path(fig_dir) / "paper_portrait")
+    return written
 
 
 def run_settings(scenario) -> dict:

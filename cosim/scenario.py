@@ -72,7 +72,8 @@ from typing import Any, Mapping
 from controllers.registry import REGISTRY, make_controller
 from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
 from cosim.master import MasterSettings
-from cosim.signals import RegDReference, SignalError, load_regd, require_duration, shared_data_dir
+from cosim.signals import (SHARED_DATA_ENV, RegDReference, SignalError, load_regd, require_duration,
+                           shared_data_dir)
 from models.contract import Constraints, ControllerContext
 from models.twosite.equations import NX
 from models.twosite.equilibrium import equilibrium_heat_flow_mjps
@@ -81,7 +82,7 @@ from models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
 
 __all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", "SignalSpec", "RunSpec", "ControllerSpec",
            "load_scenario", "parse_scenario", "apply_overrides", "resolve", "prepare", "Prepared",
-           "REPO", "DEFAULT_FMU", "default_scenario_path"]
+           "REPO", "DEFAULT_FMU", "default_scenario_path", "scenarios_dir", "find_scenario"]
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_FMU = REPO / "fmus" / "TwoSiteDHC.fmu"
@@ -292,7 +293,11 @@ def _resolve_file(value: str, base: Path | None, extra: list[Path], what: str,
     for d in places:
         if (d / p).is_file():
             return (d / p).resolve()
-    chk.bad(path, f"{what} {value!r} not found in " + ", ".join(str(d) for d in places))
+    hint = ""
+    if shared_data_dir() in extra:
+        hint = (f" (the shared data directory is ${SHARED_DATA_ENV} if set, else ../shared/data beside "
+                f"the checkout: set {SHARED_DATA_ENV} to the folder holding the RegD CSV files)")
+    chk.bad(path, f"{what} {value!r} not found in " + ", ".join(str(d) for d in places) + hint)
     return None
 
 
@@ -478,7 +483,7 @@ def _parse_figure(raw: dict, chk: _Checker, base: Path | None) -> FigureSpec | N
         sc_path = None
         if "scenario" in e:
             if isinstance(e["scenario"], str):
-                sc_path = _resolve_file(e["scenario"], base, [REPO / "scenarios"], "scenario", chk,
+                sc_path = _resolve_file(e["scenario"], base, [scenarios_dir()], "scenario", chk,
                                         f"{path}scenario")
             else:
                 chk.bad(f"{path}scenario", f"must be a file name, got {e['scenario']!r}")
@@ -529,6 +534,24 @@ def apply_overrides(raw: dict, overrides) -> tuple[dict, list[str]]:
     return out, problems
 
 
+def scenarios_dir() -> Path:
+    """The directory of the scenario files that come with the package (``scenarios/``)."""
+    return REPO / "scenarios"
+
+
+def find_scenario(path) -> Path:
+    """``path`` if it is a file, else a bare name of a scenario that comes with the package
+    (``cosim run fig8_u1limit.toml`` finds ``scenarios/fig8_u1limit.toml``; the suffix may be left
+    out). Unchanged if neither exists (the caller reports it)."""
+    p = Path(path).expanduser()
+    if p.is_file() or p.is_absolute() or len(p.parts) != 1:
+        return p
+    for name in (p.name, p.name + ".toml"):
+        if (scenarios_dir() / name).is_file():
+            return scenarios_dir() / name
+    return p
+
+
 def load_scenario(path, overrides=()) -> Scenario:
     """Read a TOML scenario file, apply ``overrides`` ("section.key=value"), validate.
 
@@ -536,7 +559,10 @@ def load_scenario(path, overrides=()) -> Scenario:
     """
     path = Path(path)
     if not path.is_file():
-        raise ScenarioError(str(path), ["scenario file not found"])
+        shipped = sorted(q.name for q in scenarios_dir().glob("*.toml")) if scenarios_dir().is_dir() else []
+        hint = f" (the scenarios that come with the package, in {scenarios_dir()}: {', '.join(shipped)})" \
+            if shipped else ""
+        raise ScenarioError(str(path), ["scenario file not found" + hint])
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
@@ -553,8 +579,8 @@ def load_scenario(path, overrides=()) -> Scenario:
 
 def default_scenario_path() -> Path:
     """scenarios/fig6.toml (the paper's main case) if it exists, else scenarios/open_loop.toml."""
-    fig6 = REPO / "scenarios" / "fig6.toml"
-    return fig6 if fig6.is_file() else REPO / "scenarios" / "open_loop.toml"
+    fig6 = scenarios_dir() / "fig6.toml"
+    return fig6 if fig6.is_file() else scenarios_dir() / "open_loop.toml"
 
 
 def resolve(scenario: Scenario) -> dict:

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import logging
 import math
 import os
 import shutil
@@ -664,6 +665,8 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
     compiler = find_compiler(cc)
     if compiler is None:
         raise RuntimeError("no C compiler found (tried $CC, gcc, cc, clang): cannot build the FMU")
+    logging.getLogger("districtfr.build").info(
+        "building the plant FMU %s with %s (once: later runs reuse it) …", output, Path(compiler).name)
     BUILD_DIR.mkdir(parents=True, exist_ok=True)
     output.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=BUILD_DIR, prefix="build-") as tmp:

@@ -1,6 +1,6 @@
 """Benchmark: the plant FMUs (FMI 2.0 and 3.0) through fmpy's low-level API vs the Python plant.
 
-``python -m cosim.bench.fmu [--repeat N] [--fmu PATH] [--fmi-version 2|3|both] [--json]`` builds the
+``cosim bench fmu [--repeat N] [--fmu PATH] [--fmi-version 2|3|both] [--json]`` builds the
 FMUs (``fmus/TwoSiteDHC.fmu``, ``fmus/TwoSiteDHC-fmi3.fmu``) if missing or stale, then measures, side
 by side in one process, for each FMI version:
 
@@ -115,7 +115,7 @@ def main(argv=None) -> dict:
     ``fmu_run_s`` and ``ratio`` at the top level. Returns ``{"fmu": None, ...}`` (and prints why)
     when no FMU can be built.
     """
-    ap = argparse.ArgumentParser(prog="python -m cosim.bench.fmu", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="cosim bench fmu", description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5, help="runs of each kind (default 5)")
     ap.add_argument("--fmu", type=Path, default=None, help="one FMU to measure (default: build the plant's)")
     ap.add_argument("--fmi-version", choices=("2", "3", "both"), default="both",

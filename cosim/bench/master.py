@@ -7,7 +7,7 @@
    times ``plant.step`` (+ reading the plant's state and outputs) and ``controller.decide``
    separately for every step; overhead = whole step − plant − controller (building the
    measurement and preview, saturation, the CSV row and its flush, the progress hook).
-   Target (issue 4): ≤ 50 µs per step (median).
+   Target: ≤ 50 µs per step (median).
 2. **A 24-hour RegD day** (``scenarios/open_loop_day.toml``: 43,200 steps, open-loop law, FMU plant)
    end to end *including recording* (CSV per step, Parquet, metadata; metrics and figures are
    reported separately). Target: ≤ 10 s.
