@@ -70,6 +70,7 @@ from types import MappingProxyType
 from typing import Any, Mapping
 
 from controllers.registry import REGISTRY, make_controller
+from fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH
 from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
 from cosim.master import MasterSettings
 from cosim.signals import (SHARED_DATA_ENV, RegDReference, SignalError, load_regd, require_duration,
@@ -85,8 +86,13 @@ __all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", 
            "REPO", "DEFAULT_FMU", "default_scenario_path", "scenarios_dir", "find_scenario"]
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_FMU = REPO / "fmus" / "TwoSiteDHC.fmu"
-DEFAULT_FMU3 = REPO / "fmus" / "TwoSiteDHC-fmi3.fmu"  # the same plant as an FMI 3.0 FMU
+#: the package's own plant FMUs (FMI 2.0, 3.0), built on demand (in fmus/ of a checkout, else in the
+#: user cache)
+DEFAULT_FMU = DEFAULT_FMU_PATH
+DEFAULT_FMU3 = DEFAULT_FMU3_PATH  # the same plant as an FMI 3.0 FMU
+#: how scenario files name them (``plant.fmu = "fmus/TwoSiteDHC.fmu"``), wherever they are built
+_NAMED_FMUS = {REPO / "fmus" / DEFAULT_FMU.name: DEFAULT_FMU, REPO / "fmus" / DEFAULT_FMU3.name: DEFAULT_FMU3,
+               DEFAULT_FMU: DEFAULT_FMU, DEFAULT_FMU3: DEFAULT_FMU3}
 _NOTHING = object()
 
 
@@ -327,8 +333,8 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
             found = next((c for c in cands if c.is_file()), None)
             if found is not None:
                 fmu = found.resolve()
-            elif not p.is_absolute() and (REPO / p).resolve() in (DEFAULT_FMU, DEFAULT_FMU3):
-                fmu = (REPO / p).resolve()  # the repository's own FMUs: built on demand
+            elif not p.is_absolute() and (REPO / p).resolve() in _NAMED_FMUS:
+                fmu = _NAMED_FMUS[(REPO / p).resolve()]  # the repository's own FMUs: built on demand
             elif kind == "fmu":
                 chk.bad("plant.fmu", f"FMU {v!r} not found (looked in {', '.join(map(str, cands))})")
     fallback = chk.boolean(pl, "plant.", "fallback", True)
@@ -535,8 +541,19 @@ def apply_overrides(raw: dict, overrides) -> tuple[dict, list[str]]:
 
 
 def scenarios_dir() -> Path:
-    """The directory of the scenario files that come with the package (``scenarios/``)."""
-    return REPO / "scenarios"
+    """The directory of the scenario files that come with the package: ``scenarios/`` of a source
+    checkout, else the copy an installed package carries (``<prefix>/share/districtfr/scenarios``)."""
+    here = REPO / "scenarios"
+    if here.is_dir():
+        return here
+    try:
+        from importlib.metadata import PackageNotFoundError, files
+        for f in files("districtfr") or ():
+            if f.name == "fig6.toml" and f.parent.name == "scenarios":
+                return Path(f.locate()).resolve().parent
+    except PackageNotFoundError:
+        pass
+    return here
 
 
 def find_scenario(path) -> Path:

@@ -66,7 +66,7 @@ from typing import Any, Callable, Iterable
 
 import pandas as pd
 
-from cosim.scenario import REPO, Scenario, ScenarioError, apply_overrides, parse_scenario, resolve
+from cosim.scenario import REPO, Scenario, ScenarioError, apply_overrides, parse_scenario, resolve, scenarios_dir
 
 __all__ = ["StudyError", "Study", "Case", "load_study", "parse_study", "expand_cases", "case_id",
            "run_case", "run_sweep", "SweepResult", "SweepProgress", "case_metrics", "read_results", "set_path",
@@ -155,7 +155,7 @@ def _find_base(value, study_dir: Path | None) -> Path | None:
     p = Path(value).expanduser()
     if p.is_absolute():
         return p if p.is_file() else None
-    for d in ([study_dir] if study_dir else []) + [Path.cwd(), REPO, REPO / "scenarios"]:
+    for d in ([study_dir] if study_dir else []) + [Path.cwd(), REPO, scenarios_dir()]:
         if (d / p).is_file():
             return (d / p).resolve()
     return None

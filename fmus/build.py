@@ -62,9 +62,21 @@ MODEL_IDENTIFIER = "TwoSiteDHC"
 FMUS_DIR = Path(__file__).resolve().parent
 REPO_DIR = FMUS_DIR.parent
 SRC_DIR = FMUS_DIR / "src"
-BUILD_DIR = FMUS_DIR / "build"
-DEFAULT_FMU_PATH = FMUS_DIR / f"{MODEL_IDENTIFIER}.fmu"
-DEFAULT_FMU3_PATH = FMUS_DIR / f"{MODEL_IDENTIFIER}-fmi3.fmu"
+
+
+def _build_home() -> Path:
+    """Where the FMUs are built: ``fmus/`` of a source checkout (beside its sources, git-ignored),
+    else, for an installed package (whose directory may be read-only and is shared by its users),
+    the user cache (``$DISTRICTFR_CACHE``/``$XDG_CACHE_HOME``/``~/.cache``, ``districtfr/fmu``)."""
+    if (REPO_DIR / "pyproject.toml").is_file():
+        return FMUS_DIR
+    from controllers.cache import cache_dir
+    return cache_dir("fmu")
+
+
+BUILD_DIR = _build_home() / "build"
+DEFAULT_FMU_PATH = _build_home() / f"{MODEL_IDENTIFIER}.fmu"
+DEFAULT_FMU3_PATH = _build_home() / f"{MODEL_IDENTIFIER}-fmi3.fmu"
 CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"  # cosim.fmu_archive.CHECKSUMS_PATH
 VR_TIME3 = 0xFFFFFFFF  # FMI 3.0 'time': a value reference no block of the layout can reach
 
@@ -657,7 +669,7 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
     spec = spec if spec is not None else default_spec()
     if output is None:
         output = (default_path(fmi_version) if spec.identifier == MODEL_IDENTIFIER else
-                  FMUS_DIR / f"{spec.identifier}{'-fmi3' if fmi_version == 3 else ''}.fmu")
+                  _build_home() / f"{spec.identifier}{'-fmi3' if fmi_version == 3 else ''}.fmu")
     output = Path(output)
     guid, files = generate_sources(spec, fmi_version)
     if not force and stale_reason(output, guid=guid, spec=spec, fmi_version=fmi_version) is None:
@@ -799,7 +811,7 @@ def run_build(args) -> int:
     out = args.output
     if out is None:
         out = (default_path(args.fmi_version) if spec.identifier == MODEL_IDENTIFIER else
-               FMUS_DIR / f"{spec.identifier}{'-fmi3' if args.fmi_version == 3 else ''}.fmu")
+               _build_home() / f"{spec.identifier}{'-fmi3' if args.fmi_version == 3 else ''}.fmu")
     try:
         reason = None if args.force else stale_reason(out, spec=spec, fmi_version=args.fmi_version)
         if not args.force and reason is None:

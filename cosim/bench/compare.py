@@ -47,11 +47,11 @@ from controllers.peers.dompc import PRESETS as DOMPC_PRESETS
 from controllers.peers.dompc import dompc_available
 from cosim.bench.controller import run_once
 from cosim.runs import score
-from cosim.scenario import REPO, load_scenario
+from cosim.scenario import load_scenario, scenarios_dir
 
-DEFAULT_SCENARIO = REPO / "scenarios" / "fig5.toml"
-DEFAULT_NMPC_SCENARIO = REPO / "scenarios" / "fig4_nmpc.toml"
-DEFAULT_DOMPC_SCENARIO = REPO / "scenarios" / "fig4_dompc.toml"
+DEFAULT_SCENARIO = scenarios_dir() / "fig5.toml"
+DEFAULT_NMPC_SCENARIO = scenarios_dir() / "fig4_nmpc.toml"
+DEFAULT_DOMPC_SCENARIO = scenarios_dir() / "fig4_dompc.toml"
 #: the peers whose ratios to every proposed row are printed: entry key -> column title
 PEERS = {"nmpc": "NMPC", "dompc_defaults": "do-mpc dflt", "dompc_tuned": "do-mpc tuned"}
 BREAKDOWN = ("t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")

@@ -23,7 +23,7 @@ import numpy as np
 
 from cosim.bench import stats
 from cosim.master import run
-from cosim.scenario import REPO, load_scenario, prepare
+from cosim.scenario import load_scenario, prepare, scenarios_dir
 
 BREAKDOWN = ("t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
 
@@ -50,7 +50,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="cosim bench controller", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3, help="closed-loop runs (default 3)")
-    ap.add_argument("--scenario", default=str(REPO / "scenarios" / "fig6.toml"))
+    ap.add_argument("--scenario", default=str(scenarios_dir() / "fig6.toml"))
     ap.add_argument("--plant", choices=("fmu", "python"), default=None, help="override plant.kind")
     ap.add_argument("--json", action="store_true", help="also print the result as JSON")
     args = ap.parse_args(argv)

@@ -29,7 +29,7 @@ from cosim.master import run
 from cosim.progress import ProgressBar
 from cosim.recording import RunRecorder
 from cosim.runs import score
-from cosim.scenario import REPO, load_scenario, prepare
+from cosim.scenario import load_scenario, prepare, scenarios_dir
 
 
 def _us(d: dict) -> str:
@@ -67,7 +67,7 @@ def main(argv=None) -> dict:
         # (1) overhead per step, 1,290-step open-loop run through the FMU, recorded, progress hook on
         master, plant, ctrl, total = [], [], [], []
         for i in range(max(1, args.repeat)):
-            _, prep, res, _, _ = _run_once(REPO / "scenarios" / "open_loop.toml", (), tmp / f"ol{i}",
+            _, prep, res, _, _ = _run_once(scenarios_dir() / "open_loop.toml", (), tmp / f"ol{i}",
                                            progress=True)
             t = res.timing
             master.append(t.master_s)
@@ -88,7 +88,7 @@ def main(argv=None) -> dict:
             walls, loops, metric_t = [], [], []
             for i in range(max(1, args.repeat)):
                 t0 = time.perf_counter()
-                sc, prep, res, rec, loop = _run_once(REPO / "scenarios" / "open_loop_day.toml", (),
+                sc, prep, res, rec, loop = _run_once(scenarios_dir() / "open_loop_day.toml", (),
                                                      tmp / f"day{i}")
                 wall = time.perf_counter() - t0
                 t1 = time.perf_counter()

@@ -14,7 +14,7 @@ import numpy as np
 
 from controllers.feedforward import FeedForward
 from cosim.bench import stats
-from cosim.scenario import REPO, load_scenario
+from cosim.scenario import load_scenario, scenarios_dir
 from cosim.signals import RegDReference, load_regd
 from models.twosite.plant import PythonPlant
 
@@ -22,7 +22,7 @@ from models.twosite.plant import PythonPlant
 def open_loop_inputs() -> np.ndarray:
     """(1290, 2) inputs of the authors' open-loop run: their feed-forward law on the paper's RegD
     reference, t = −180 … 2398 s (reference held at nominal before t = 0)."""
-    sc = load_scenario(REPO / "scenarios" / "open_loop.toml")
+    sc = load_scenario(scenarios_dir() / "open_loop.toml")
     ref = RegDReference(load_regd(sc.signal.file), nominal_mw=sc.signal.nominal_mw,
                         amplitude_mw=sc.signal.amplitude_mw)
     ff = FeedForward()

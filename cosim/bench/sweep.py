@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from cosim.bench import stats
-from cosim.scenario import REPO
+from cosim.scenario import scenarios_dir
 from cosim.sweep import parse_study, run_sweep
 
-DEFAULT_SCENARIO = REPO / "scenarios" / "fig6.toml"
+DEFAULT_SCENARIO = scenarios_dir() / "fig6.toml"
 TARGET_SPEEDUP_2 = 1.7
 
 
