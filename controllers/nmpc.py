@@ -37,7 +37,8 @@ the shifted previous plan's first input (:attr:`SolveStatus.FALLBACK_SOLVER_FAIL
 
 Compilation (setting ``compile``): the NLP functions can be generated as C and built with the system
 C compiler into a shared library that IPOPT then calls; the library is cached on disk by the hash
-of its source (``$DISTRICTFR_CACHE``/``$XDG_CACHE_HOME``/``~/.cache``, ``districtfr/nmpc``), so the compiler runs once per formulation.
+of its source (``$DISTRICTFR_CACHE``/``$XDG_CACHE_HOME``/``~/.cache``, ``districtfr/nmpc``), so the
+compiler runs once per formulation.
 ``"auto"`` compiles if a compiler is found and falls back to CasADi's virtual machine otherwise (or
 if the build fails); ``true`` insists. The default is ``false``: the fully expanded exact-Hessian code
 is ~21 MB of C, which gcc builds in ≈ 40 s at -O0 (no faster than the virtual machine), ≈ 4 min at
@@ -59,19 +60,16 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from models.contract import (Constraints, ControllerContext, Decision, Measurement, Preview,
-                             SolveStatus)
-from models.twosite.equations import NU, NX, outputs_function, rhs_function, rk4_expr
-from models.twosite.equilibrium import steady_output_map
-from models.twosite.params import TwoSiteParams, derived
-from models.twosite.structure import structure
-
 # the tracking cost (reference construction, default weights, terminal weight) is the proposed
 # controller's, from the shared tracking module; the cost is built from the same terms
 from controllers.cache import build_shared
 from controllers.terms import NLPVariables, Term, make_term
-from controllers.tracking import (DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa,  # noqa: F401
-                                  reference_trajectory, terminal_weight)
+from controllers.tracking import DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa, reference_trajectory, terminal_weight  # noqa: F401
+from models.contract import Constraints, ControllerContext, Decision, Measurement, Preview, SolveStatus
+from models.twosite.equations import NU, NX, outputs_function, rhs_function, rk4_expr
+from models.twosite.equilibrium import steady_output_map
+from models.twosite.params import TwoSiteParams, derived
+from models.twosite.structure import structure
 
 NZ = 9
 #: the Figs. 4–5 weights (authors' script): on z = ξ, and R on v
@@ -237,7 +235,8 @@ class NMPC:
     """Multiple-shooting NMPC on the two-site plant (module docstring for the formulation).
 
     ``params`` the prediction model's :class:`TwoSiteParams`; ``ts_s`` the sampling period [s];
-    ``constraints`` the input box and optional pressure band [kPa]; ``base_mw`` the power base [MW] (default: the model's P_base);
+    ``constraints`` the input box and optional pressure band [kPa]; ``base_mw`` the power base [MW]
+    (default: the model's P_base);
     ``terms`` user terms (:class:`controllers.terms.Term` with an NLP builder, e.g.
     ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), added after the built-in ``tracking``,
     ``terminal`` and ``input`` terms (the same terms as the proposed controller's cost).

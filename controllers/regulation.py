@@ -27,7 +27,6 @@ below (p1 ≥ lo, p2 ≤ hi). Every row is linear, so the QP stays a QP and DPP.
 from __future__ import annotations
 
 import cvxpy as cp
-import numpy as np
 
 from controllers.terms import Term, TermParts, register_term
 

@@ -428,8 +428,8 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
             out_dir / "runs.parquet", index=False)
     fig = None
     try:
-        from cosim.studyplots import plot_capability
         from cosim.plots import save_figure
+        from cosim.studyplots import plot_capability
         fig, _ = save_figure(plot_capability(table, title=f"{study.name}: regulation capacity "
                                              f"(PJM composite >= {study.min_score:g} on every day)"),
                              out_dir / "capability")

@@ -233,8 +233,7 @@ def _comparison_dir(run_dirs: list[Path]) -> Path:
 def _cmd_report(args) -> int:
     from cosim.plots import plot_comparison, save_figure
     from cosim.recording import load_run
-    from cosim.runs import (draw_figures, draw_paper_figure, figure_runs_on_disk, portrait, score,
-                            settings_from_metadata)
+    from cosim.runs import draw_figures, draw_paper_figure, figure_runs_on_disk, portrait, score, settings_from_metadata
     from cosim.sweep import is_sweep_dir
 
     if any(is_sweep_dir(d) for d in args.run_dirs):
@@ -480,7 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-figures", action="store_true", help="only the table: draw nothing")
     rp.add_argument("--metric", action="append", metavar="NAME",
                     help="sweep directory: the metric to map (repeatable; default pjm_composite)")
-    rp.add_argument("--x", metavar="AXIS", help="sweep directory: the heat map's x axis (default: the first varying axis)")
+    rp.add_argument("--x", metavar="AXIS",
+                    help="sweep directory: the heat map's x axis (default: the first varying axis)")
     rp.add_argument("--y", metavar="AXIS", help="sweep directory: the heat map's y axis (default: the next one)")
     rp.set_defaults(func=_cmd_report)
 

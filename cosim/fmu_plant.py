@@ -38,24 +38,23 @@ from __future__ import annotations
 
 import ctypes
 import itertools
-import os
-import zipfile
 import math
+import os
 import re
 import shutil
 import warnings
 import weakref
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
+from cosim.fmu_archive import FMUArchiveError, entry_problem, safe_extract, verify_checksums
 from models.twosite.equations import NX, STATE_DESCRIPTIONS, STATE_NAMES
 from models.twosite.params import TwoSiteParams, describe, numeric_names
 from models.twosite.plant import StepClock
-
-from cosim.fmu_archive import FMUArchiveError, entry_problem, safe_extract, verify_checksums
 
 __all__ = [
     "FMUInterfaceError",
@@ -422,8 +421,7 @@ class FMUInstance:
 
     def _make_callbacks(self):
         from fmpy import calloc, free
-        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                               fmi2CallbackFunctions)
+        from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions
         cb = fmi2CallbackFunctions()
         cb.logger = _dispatch_logger()
         cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
@@ -611,7 +609,8 @@ def read_checked(path: Path):
         with zipfile.ZipFile(path) as zf:
             bad = [p for p in map(entry_problem, zf.infolist()) if p]
     except (OSError, zipfile.BadZipFile) as exc:
-        raise FMUInterfaceError(str(path), [f"{path}: cannot read the FMU: not a readable zip archive ({exc})"]) from None
+        raise FMUInterfaceError(
+            str(path), [f"{path}: cannot read the FMU: not a readable zip archive ({exc})"]) from None
     if bad:  # refused before fmpy reads anything from the archive
         raise FMUInterfaceError(str(path), [f"{path}: {p}" for p in bad])
     try:

@@ -1,11 +1,14 @@
 """A progress line on stderr for ``cosim run``: simulated time and live metrics.
 
-``fig6 [#########.........]  47%  t = 1032/2400 s | y1 RMS 0.153 MW | p 781.2 kPa | decide 0.02 ms (max 0.9) | 0 late | 3 s left``
+::
+
+    fig6 [#########.........]  47%  t = 1032/2400 s | y1 RMS 0.153 MW | p 781.2 kPa | decide 0.02 ms (max 0.9) | …
 
 The line starts with the run's ``label`` (e.g. the scenario name, or a figure run's label), so
 that the progress of the several runs of a figure can be told apart. y1 RMS is the root-mean-square
 of y1 − y1_ref over the steps so far with t ≥ 0 (the warm-up is excluded, as in ``cosim.metrics``);
-during the lead-in (t < 0) the line says ``lead-in`` instead. On a terminal the line is redrawn at most every ``interval_s``;
+during the lead-in (t < 0) the line says ``lead-in`` instead; it ends with the number of late
+decisions and the time left. On a terminal the line is redrawn at most every ``interval_s``;
 elsewhere (logs, CI) a line is printed at every 10 % of the run. The per-step cost is a few
 arithmetic operations, so the bar does not slow the run down.
 """

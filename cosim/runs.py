@@ -24,8 +24,7 @@ from cosim.plots import plot_comparison, plot_portrait, plot_run, save_figure
 from cosim.recording import RunRecorder, default_run_dir, load_run
 from cosim.scenario import Scenario, load_scenario, prepare, resolve
 from models.twosite.equations import outputs_function
-from models.twosite.equilibrium import (equilibrium, equilibrium_at_input, equilibrium_line,
-                                        input_limit_halfplanes)
+from models.twosite.equilibrium import equilibrium, equilibrium_at_input, equilibrium_line, input_limit_halfplanes
 from models.twosite.params import TwoSiteParams
 
 __all__ = ["run_scenario", "score", "draw_figures", "portrait", "run_figure", "run_settings",

@@ -70,18 +70,18 @@ from types import MappingProxyType
 from typing import Any, Mapping
 
 from controllers.registry import REGISTRY, make_controller
-from fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH
 from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
 from cosim.master import MasterSettings
-from cosim.signals import (SHARED_DATA_ENV, RegDReference, SignalError, load_regd, require_duration,
-                           shared_data_dir)
+from cosim.signals import SHARED_DATA_ENV, RegDReference, SignalError, load_regd, require_duration, shared_data_dir
+from fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH
 from models.contract import Constraints, ControllerContext
 from models.twosite.equations import NX
 from models.twosite.equilibrium import equilibrium_heat_flow_mjps
 from models.twosite.params import TwoSiteParams
 from models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
 
-__all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", "SignalSpec", "RunSpec", "ControllerSpec",
+__all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", "SignalSpec", "RunSpec",
+           "ControllerSpec",
            "load_scenario", "parse_scenario", "apply_overrides", "resolve", "prepare", "Prepared",
            "REPO", "DEFAULT_FMU", "default_scenario_path", "scenarios_dir", "find_scenario"]
 

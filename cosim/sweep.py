@@ -56,7 +56,6 @@ import math
 import os
 import shutil
 import socket
-import sys
 import time
 import tomllib
 import warnings

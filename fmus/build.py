@@ -117,9 +117,9 @@ def layout(nx: int, nu: int, ny: int, n_p: int) -> dict[str, int]:
 
 
 def _twosite_layout() -> dict[str, int]:
+    from fmus.twosite import OUTPUTS, SCALED
     from models.twosite.equations import NU, NX
     from models.twosite.params import numeric_names
-    from fmus.twosite import OUTPUTS, SCALED
     return layout(NX, NU, len(OUTPUTS) + len(SCALED), len(numeric_names()))
 
 
@@ -167,6 +167,7 @@ def _model_functions(spec):
     The spec's functions are wrapped (MX calls, not re-expanded), so the generated arithmetic is
     exactly theirs; the Jacobian is built from the spec's rhs and outputs."""
     import casadi as ca
+
     from fmus.model import rk4_step
     nx, nu, n_p = spec.nx, spec.nu, spec.np
     x, u, p, h = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("p", n_p), ca.MX.sym("h")
@@ -767,7 +768,8 @@ def fmu_info(path: Path | str) -> str:
     order = ("input", "output", "parameter", "calculatedParameter", "structuralParameter",
              "independent", "local")
     by = {c: [v for v in md.modelVariables if v.causality == c] for c in order}
-    header = f"    {'name':<16} {'vr':>4}  {'type':<7} {'variability':<11} {'initial':<10} {'unit':<7} {'start':>22}  description"
+    header = (f"    {'name':<16} {'vr':>4}  {'type':<7} {'variability':<11} {'initial':<10} {'unit':<7} "
+              f"{'start':>22}  description")
     for c in order:
         vs = by[c]
         if not vs:

@@ -88,8 +88,15 @@ def model(measured_only: bool = False) -> ModelSpec:
     the outputs as the measured signals of ``models.twosite.sensors`` (where it exists; else
     y1_mw, y2_mjps, pressure_kpa), so the FMU's interface is the inputs and measured outputs only."""
     import casadi as ca
-    from models.twosite.equations import (INPUT_NAMES, STATE_DESCRIPTIONS, STATE_NAMES,
-                                          rhs_function, rk4_step_function, symbolic_model)
+
+    from models.twosite.equations import (
+        INPUT_NAMES,
+        STATE_DESCRIPTIONS,
+        STATE_NAMES,
+        rhs_function,
+        rk4_step_function,
+        symbolic_model,
+    )
     from models.twosite.equilibrium import equilibrium
     from models.twosite.params import TwoSiteParams
     from models.twosite.plant import DEFAULT_SUBSTEP_S, MAX_SUBSTEPS

@@ -1,9 +1,8 @@
 """The LTV-MPC's applied input: the paper's sampled inner law, or its mean over the step."""
+import casadi as ca
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
-
-import casadi as ca
 
 from controllers.ltv_mpc import LTVMPC, from_settings
 from controllers.ltv_mpc.transform import inner_loop_symbols, outer_model, stage_average_law_function

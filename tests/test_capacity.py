@@ -8,9 +8,15 @@ import math
 import pandas as pd
 import pytest
 
-from cosim.capacity import (bisect_many, feasible, load_capacity_study, load_prices, parse_capacity_study,
-                            revenue, run_capacity)
-from cosim.scenario import REPO
+from cosim.capacity import (
+    bisect_many,
+    feasible,
+    load_capacity_study,
+    load_prices,
+    parse_capacity_study,
+    revenue,
+    run_capacity,
+)
 from cosim.sweep import StudyError
 
 

@@ -134,7 +134,8 @@ label = "as written"
     assert paper.is_file() and paper.stat().st_mtime_ns >= first  # the paper figure redrawn
     assert "paper figure redrawn" in text
     header = text.splitlines()
-    assert any(line.startswith("open_loop: ") for line in header) and any(line.startswith("gain 0.5: ") for line in header)
+    assert any(line.startswith("open_loop: ") for line in header)
+    assert any(line.startswith("gain 0.5: ") for line in header)
     assert not list(elsewhere.iterdir())  # nothing in the working directory
     (cmp_dir,) = [d for d in runs.iterdir() if d.name.startswith("comparison-")]
     assert (cmp_dir / "comparison.png").is_file() and (cmp_dir / "comparison_portrait.png").is_file()

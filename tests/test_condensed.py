@@ -118,6 +118,7 @@ def test_settings_select_path_and_solver():
 
 def test_a_term_with_an_undetermined_variable_cannot_be_condensed():
     import cvxpy as cp
+
     from controllers.terms import Term, TermParts
 
     def qp(m):

@@ -33,7 +33,7 @@ def test_ekf_on_a_linear_plant_is_the_steady_state_kalman_filter_of_the_dare():
     P_pred = solve_discrete_are(A.T, C.T, Q, R)              # a-priori steady-state covariance
     K = P_pred @ C.T @ np.linalg.inv(C @ P_pred @ C.T + R)
     xt = rng.normal(size=n)
-    x_ss = None
+    x_ss = uk_prev = None
     for k in range(400):
         uk = rng.normal(size=nu)
         y = C @ xt + rng.multivariate_normal(np.zeros(m), R)

@@ -6,11 +6,9 @@ core: identical runs), the authors' Simulink golden run (1e-5), fmpy's CVode for
 """
 from __future__ import annotations
 
-import ctypes
 import shutil
 import subprocess
 import zipfile
-from pathlib import Path
 
 import numpy as np
 import pytest

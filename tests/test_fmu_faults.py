@@ -145,7 +145,8 @@ def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_pat
     code = c.read_text()
     anchor = '    INST("fmi2DoStep", M_STEP);\n'
     assert code.count(anchor) == 1
-    c.write_text(code.replace(anchor, anchor + "    { static int n = 0; if (++n == 10) { volatile int *p = 0; *p = 1; } }\n"))
+    crash_at_10 = "    { static int n = 0; if (++n == 10) { volatile int *p = 0; *p = 1; } }\n"
+    c.write_text(code.replace(anchor, anchor + crash_at_10))
     fb._compile(src / "sources", src / BINARY, fb.find_compiler(), 2)
     crash = rewrite(fmu_path, tmp_path / "Crash.fmu", replace={BINARY: (src / BINARY).read_bytes(),
                                                                fb.CHECKSUMS_PATH: None})

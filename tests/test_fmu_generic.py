@@ -17,7 +17,6 @@ from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
 from cosim.cli import main
-from fmus import build as fb
 from models.twosite.equations import STATE_NAMES
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"

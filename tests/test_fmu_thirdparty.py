@@ -17,8 +17,7 @@ import numpy as np
 import pytest
 
 from cosim.fmu_archive import safe_extract, verify_checksums
-from cosim.fmu_plant import (EXPECTED_UNITS, INPUT_NAMES, OUTPUT_NAMES, REQUIRED_NAMES, FMUInterfaceError,
-                             FMUPlant)
+from cosim.fmu_plant import EXPECTED_UNITS, OUTPUT_NAMES, REQUIRED_NAMES, FMUInterfaceError, FMUPlant
 from models.twosite.equations import STATE_NAMES
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"

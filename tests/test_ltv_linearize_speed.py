@@ -12,8 +12,7 @@ import pytest
 
 from controllers.ltv_mpc import linearize as L
 from controllers.ltv_mpc.linearize import HorizonLinearizer
-from controllers.ltv_mpc.transform import (inner_loop_symbols, outer_model, phi_jacobian_function,
-                                           selection_matrix)
+from controllers.ltv_mpc.transform import inner_loop_symbols, outer_model, phi_jacobian_function, selection_matrix
 from models.twosite.equilibrium import equilibrium
 from models.twosite.params import TwoSiteParams
 

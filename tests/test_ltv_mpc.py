@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from math import comb
 
+import casadi as ca
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -20,13 +21,11 @@ from controllers.ltv_mpc import LTVMPC, ReplicationOptions, from_settings
 from controllers.ltv_mpc.controller import reference_trajectory
 from controllers.ltv_mpc.linearize import HorizonLinearizer
 from controllers.ltv_mpc.problem import MPCProblem, QPSettings, StageData
-from controllers.ltv_mpc.transform import (dare, inner_loop_symbols, outer_model,
-                                           phi_jacobian_function, selection_matrix)
-from models.contract import (ControllerContext, Constraints, Measurement, Preview, SolveStatus)
+from controllers.ltv_mpc.transform import dare, inner_loop_symbols, outer_model, phi_jacobian_function, selection_matrix
+from models.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus
 from models.twosite.equilibrium import equilibrium
 from models.twosite.params import TwoSiteParams
 from models.twosite.plant import PythonPlant
-import casadi as ca
 
 TS = 2.0
 P0 = TwoSiteParams()
@@ -182,7 +181,7 @@ def test_nominal_equals_an_accurate_integration_and_the_ltv_prediction_reproduce
     L = HorizonLinearizer(5, TS, PV, om.gains)(x0, V)
     x, z = x0.copy(), L.z[0].copy()
     for l in range(5):
-        sol = solve_ivp(lambda t, y: np.asarray(fcl(y, V[l], PV, om.gains)).ravel(), (0, TS), x,
+        sol = solve_ivp(lambda t, y, v=V[l]: np.asarray(fcl(y, v, PV, om.gains)).ravel(), (0, TS), x,
                         method="RK45", rtol=1e-12, atol=1e-13)
         x = sol.y[:, -1]
         z = om.F @ z + om.G @ V[l]

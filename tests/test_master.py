@@ -147,7 +147,7 @@ def test_trace_measurement_at_tk_and_input_over_tk_tk1():
     direct = PythonPlant()
     direct.reset(None, -10.0)
     traj = res.trajectory()
-    for k, (m, pv) in enumerate(ctl.seen):
+    for k, (m, _pv) in enumerate(ctl.seen):
         assert m.k == k and m.t_s == -10.0 + 2.0 * k
         np.testing.assert_array_equal(m.x, direct.x)  # measurement at t_k: before u_k acted
         assert m.y1_mw == direct.outputs()["y1_mw"]

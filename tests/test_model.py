@@ -10,9 +10,15 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from models.twosite.equations import rhs_function, symbolic_model, outputs_function
-from models.twosite.equilibrium import (equilibrium, equilibrium_at_input, equilibrium_line,
-                                        input_limit_halfplanes, residual, steady_output_map)
+from models.twosite.equations import outputs_function, rhs_function, symbolic_model
+from models.twosite.equilibrium import (
+    equilibrium,
+    equilibrium_at_input,
+    equilibrium_line,
+    input_limit_halfplanes,
+    residual,
+    steady_output_map,
+)
 from models.twosite.params import TwoSiteParams, derived, numeric_names
 from models.twosite.structure import structure
 

@@ -100,7 +100,8 @@ def test_plot_portrait_draws_given_lines(tmp_path):
     with pytest.raises(ValueError, match="input_limit_lines"):
         plot_portrait(runs, equilibrium_line=eq, input_limit_lines=limits)
     limits = [(0.77, 1.0, 5.6, "u1 = 0.6"), ((-0.308, 1.0, 0.2), "u2 = 1"), (1.0, 0.0, 6.5, "vertical")]
-    fig = plot_portrait(runs, equilibrium_line=eq, input_limit_lines=limits, points={"A": (5.0, 1.69), "B": (5.45, 1.6)})
+    fig = plot_portrait(runs, equilibrium_line=eq, input_limit_lines=limits,
+                        points={"A": (5.0, 1.69), "B": (5.45, 1.6)})
     (ax,) = fig.get_axes()
     assert ax.get_xlabel() == "$y_1$ [MW]" and ax.get_ylabel() == "$y_2$ [MJ/s]"
     by_label = {ln.get_label(): ln for ln in ax.get_lines()}

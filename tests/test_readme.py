@@ -36,7 +36,8 @@ def test_readme_python_snippets_run(tmp_path, monkeypatch, capsys):
     # the load snippet on a run directory written by the CLI
     from cosim.cli import main
     run_dir = tmp_path / "run"
-    assert main(["run", "scenarios/open_loop.toml", "--set", "run.t_start_s=0", "--set", "run.duration_s=20", "--out", str(run_dir),
+    assert main(["run", "scenarios/open_loop.toml", "--set", "run.t_start_s=0", "--set", "run.duration_s=20",
+                 "--out", str(run_dir),
                  "--quiet", "--plant", "python"]) == 0
     ns = {"run_dir": run_dir}
     exec(compile(load_snippet, "README.md[load]", "exec"), ns)

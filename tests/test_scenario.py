@@ -6,8 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from cosim.scenario import (REPO, ScenarioError, apply_overrides, load_scenario, parse_scenario,
-                            prepare, resolve)
+from cosim.scenario import REPO, ScenarioError, apply_overrides, load_scenario, parse_scenario, prepare, resolve
 from cosim.signals import shared_data_dir
 from models.contract import Constraints
 
@@ -261,7 +260,7 @@ def test_no_compiler_falls_back_to_the_python_plant_with_a_warning(monkeypatch):
     from models.twosite.plant import PythonPlant
 
     def no_compiler(path=None):
-        warnings.warn("no C compiler found: falling back to the Python plant", RuntimeWarning)
+        warnings.warn("no C compiler found: falling back to the Python plant", RuntimeWarning, stacklevel=2)
         return None
 
     monkeypatch.setattr(fmus.build, "ensure_fmu", no_compiler)

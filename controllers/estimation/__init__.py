@@ -10,8 +10,15 @@
 """
 from .kalman import ExtendedKalmanFilter
 from .observability import hautus
-from .twosite import (DEFAULT_DISTURBANCES, DEFAULT_SENSORS, DISTURBANCE_CHOICES, Estimate,
-                      ObservabilityError, PerfectEstimator, TwoSiteEKF)
+from .twosite import (
+                      DEFAULT_DISTURBANCES,
+                      DEFAULT_SENSORS,
+                      DISTURBANCE_CHOICES,
+                      Estimate,
+                      ObservabilityError,
+                      PerfectEstimator,
+                      TwoSiteEKF,
+)
 
 ESTIMATORS = ("perfect", "ekf")
 

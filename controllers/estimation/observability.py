@@ -10,7 +10,8 @@ A-invariant subspace inside ker C, computed by the usual recursion V ← {v ∈ 
 only from the eigenvectors: a disturbance that drives an unmeasured integrator (a heat demand without
 the pressures) is a generalized eigenvector of the slow mode. Its slow part (ordered Schur form of A
 restricted to it) is the span the coordinates are projected on; a coordinate takes part when its
-projection is ≥ ``involvement`` (structurally zero coordinates come out at round-off; coordinates pre-scaled by ``scale`` so that they are comparable,
+projection is ≥ ``involvement`` (structurally zero coordinates come out at round-off; coordinates
+pre-scaled by ``scale`` so that they are comparable,
 e.g. by the prior standard deviations; outputs whitened by the noise, e.g. R^{-1/2}).
 """
 from __future__ import annotations

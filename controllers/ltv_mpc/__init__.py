@@ -46,11 +46,11 @@ from __future__ import annotations
 
 from typing import Any
 
+from .condensed import CONDENSED_SOLVERS
 from .controller import DEFAULT_Q_Z, DEFAULT_R, LTVMPC, ReplicationOptions
 from .extensions import input_rate_penalty, min_heat_flow
-from .condensed import CONDENSED_SOLVERS
-from .sparse import SPARSE_SOLVERS
 from .problem import QP_PATHS
+from .sparse import SPARSE_SOLVERS
 from .transform import APPLIED_INPUTS
 
 __all__ = ["LTVMPC", "ReplicationOptions", "from_settings", "min_heat_flow", "input_rate_penalty"]

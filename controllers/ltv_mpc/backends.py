@@ -29,6 +29,7 @@ import scipy.sparse as sp
 
 from .verify import Plan
 
+
 class QPDataLengthError(RuntimeError):
     """A vector handed to OSQP does not have the length of the problem it was set up with.
 

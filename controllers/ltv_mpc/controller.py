@@ -21,18 +21,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.tracking import (  # noqa: F401
+    DEFAULT_Q_Z,
+    DEFAULT_R,
+    _difference_operator,
+    default_penalty_per_kpa,
+    reference_trajectory,
+)
 from models.contract import Decision, Measurement, Preview, SolveStatus
 from models.twosite.equilibrium import equilibrium, input_limit_halfplanes
 from models.twosite.params import TwoSiteParams, derived
 
-from controllers.tracking import (DEFAULT_Q_Z, DEFAULT_R, _difference_operator,  # noqa: F401
-                                  default_penalty_per_kpa, reference_trajectory)
-
 from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
 from .problem import MPCProblem, QPSettings, StageData, Units
-from .transform import (APPLIED_INPUTS, DEFAULT_POLES_E, DEFAULT_POLES_H, NV, NZ, dare,
-                        inner_law_function, stage_average_law_function,
-                        outer_model)
+from .transform import (
+    APPLIED_INPUTS,
+    DEFAULT_POLES_E,
+    DEFAULT_POLES_H,
+    NV,
+    NZ,
+    dare,
+    inner_law_function,
+    outer_model,
+    stage_average_law_function,
+)
 
 
 @functools.lru_cache(maxsize=None)
@@ -114,7 +126,8 @@ class LTVMPC:
     failed solve is repeated on the direct path), ``"direct"`` (OSQP driven directly on CVXPY's
     tabulated data map), ``"cvxpy"`` (``problem.solve``) or ``"sparse"`` (the full QP on
     ``qp_solver``), see :mod:`controllers.ltv_mpc.problem`; ``solver_settings`` the condensed /
-    sparse solver's options; ``osqp`` OSQP settings (the same on both OSQP paths); ``applied_input`` how the held input is formed
+    sparse solver's options; ``osqp`` OSQP settings (the same on both OSQP paths); ``applied_input``
+    how the held input is formed
     from v[k|k]: ``"sampled"`` (default, as the paper's authors apply it: the inner law at the sampled
     state) or ``"stage_average"`` (its mean over the step along the predicted continuous inner loop,
     :func:`~controllers.ltv_mpc.transform.stage_average_law_function`, which the held input follows

@@ -30,7 +30,8 @@ Solving paths (``QPSettings.qp_path``): back-ends behind one interface (:mod:`.b
 formulation — ``"condensed"`` (default: the predicted states eliminated, DAQP with a warm active
 set, :mod:`.condensed`; a failed solve is repeated on the direct path and recorded), ``"direct"``
 (OSQP on the tabulated DPP data map, :mod:`.datamap`), ``"cvxpy"`` (``problem.solve``) and
-``"sparse"`` (the full QP on a sparse solver, :mod:`.sparse`). On every path the returned plan is verified against this step's
+``"sparse"`` (the full QP on a sparse solver, :mod:`.sparse`). On every path the returned plan is
+verified against this step's
 numbers (:mod:`.verify`) before it is used; a plan that fails is reported ``stale`` and the
 controller falls back.
 
@@ -55,8 +56,8 @@ from controllers.tracking import NV, NW, NZ, default_penalty_per_kpa  # noqa: F4
 
 from .backends import BACKENDS, OSQPDirect, QPDataLengthError  # noqa: F401  (re-export)
 from .condensed import CONDENSED_SOLVERS  # noqa: F401  (registers the "condensed" path)
-from .sparse import SPARSE_SOLVERS  # noqa: F401  (registers the "sparse" path)
 from .datamap import DataMap
+from .sparse import SPARSE_SOLVERS  # noqa: F401  (registers the "sparse" path)
 from .verify import Plan, PlanVerifier
 
 #: the selectable solving paths of :class:`MPCProblem` (one CVXPY formulation)

@@ -25,8 +25,19 @@ import numpy as np
 from models.twosite.equations import symbolic_model
 from models.twosite.structure import INTERNAL_STATE_SPEC, structure
 
-from ..tracking import (DEFAULT_POLES_E, DEFAULT_POLES_H, NV, NW, NZ, OuterModel,  # noqa: F401
-                        char_poly_gains, companion, dare, outer_model, zoh)
+from ..tracking import (  # noqa: F401
+    DEFAULT_POLES_E,
+    DEFAULT_POLES_H,
+    NV,
+    NW,
+    NZ,
+    OuterModel,
+    char_poly_gains,
+    companion,
+    dare,
+    outer_model,
+    zoh,
+)
 
 
 def selection_matrix() -> np.ndarray:

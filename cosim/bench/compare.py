@@ -12,7 +12,8 @@ plant (the FMU): the proposed controller once per QP path (every back-end of
 written as a do-mpc MPC (``scenarios/fig4_dompc.toml``, :mod:`controllers.peers.dompc`) once per
 preset (``defaults``: do-mpc's collocation and IPOPT defaults; ``tuned``: its documented settings
 for this plant) when do-mpc is installed (``pip install -e '.[peers]'``; said plainly when it is
-not). The peers' plant, signal, run and constraints are checked to match. The proposed controller also runs on the direct path with the stage-average applied input
+not). The peers' plant, signal, run and constraints are checked to match. The proposed controller
+also runs on the direct path with the stage-average applied input
 (``controller.applied_input = "stage_average"``, "avg u"; ``--no-stage-average`` leaves it out).
 Printed and written as JSON:
 
@@ -186,7 +187,7 @@ def print_report(result: dict) -> None:
                                             "y2_dev_rms_mjps": 5}.get(k, 4)) for k, _ in QUALITY)
               + (f"   [{e['fallbacks']} fallback steps]" if e["fallbacks"] else ""))
     print()
-    for key, e in entries.items():
+    for e in entries.values():
         if "breakdown_ms" not in e:
             continue
         b = e["breakdown_ms"]

@@ -147,6 +147,7 @@ class PythonPlant:
 def _looped_zoh(n_sub: int):
     """``n_sub`` RK4 sub-steps as a loop (CasADi fold) instead of an unrolled graph; same arithmetic."""
     import casadi as ca
+
     from .equations import rk4_step_function
     step = rk4_step_function()
     x, u = ca.MX.sym("x", NX), ca.MX.sym("u", NU)
