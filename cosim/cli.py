@@ -282,7 +282,11 @@ def _cmd_report(args) -> int:
         png, _ = save_figure(plot_comparison(trajs, band_kpa=kw["band_kpa"]), out / "comparison")
         save_figure(portrait(trajs, u_min=kw["u_min"], u_max=kw["u_max"], params=kw["params"]),
                     out / "comparison_portrait")
-        print(f"comparison figures: {png} and {out / 'comparison_portrait.png'} (and .pdf)")
+        from cosim.studyplots import plot_site_pressures
+        save_figure(plot_site_pressures(trajs, band_kpa=kw["band_kpa"], params=kw["params"]),
+                    out / "comparison_sites")
+        print(f"comparison figures: {png}, {out / 'comparison_portrait.png'} and "
+              f"{out / 'comparison_sites.png'} (each site's pressure, y2) (and .pdf)")
     return 0
 
 

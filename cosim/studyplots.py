@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 
 from cosim.plots import RUN_COLORS
 
-__all__ = ["plot_heatmap", "plot_metric_curves", "plot_capability", "varying_axes"]
+__all__ = ["plot_heatmap", "plot_metric_curves", "plot_capability", "plot_site_pressures", "varying_axes"]
 
 
 def _figure(size) -> Figure:
@@ -114,4 +114,41 @@ def plot_capability(table: pd.DataFrame, *, title: str | None = None) -> Figure:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=9, loc="best")
     ax.set_title(textwrap.fill(title or "regulation capacity", 70), fontsize=10)
+    return fig
+
+
+def plot_site_pressures(trajs: dict, *, band_kpa=(730.0, 830.0), params=None, title: str | None = None,
+                        hours: bool = True) -> Figure:
+    """Runs side by side (label → trajectory): power y1 against its reference [MW], each site's
+    pressure p1 (solid), p2 (dashed) [kPa] with the band, and the inter-site heat flow y2 [MJ/s]."""
+    from models.twosite.params import TwoSiteParams, derived
+
+    D = derived(params if params is not None else TwoSiteParams())
+    fig = _figure((9.0, 7.2))
+    axs = fig.subplots(3, 1, sharex=True)
+    scale = 3600.0 if hours else 1.0
+    for i, (lab, tr) in enumerate(trajs.items()):
+        c = RUN_COLORS[i % len(RUN_COLORS)]
+        t = tr["t_s"].to_numpy(dtype=float) / scale
+        if i == 0:
+            axs[0].plot(t, tr["y1_ref_mw"], color="0.5", lw=0.8, label="reference")
+        axs[0].plot(t, tr["y1_mw"], color=c, lw=0.7, label=lab)
+        for site, ls in (("p1", "-"), ("p2", "--")):
+            p = (D.p_origin + D.p_r * tr[site].to_numpy(dtype=float)) / 1e3
+            axs[1].plot(t, p, color=c, lw=0.7, ls=ls, label=f"{lab}: {site}")
+        axs[2].plot(t, tr["y2_mjps"], color=c, lw=0.7, label=lab)
+    lo, hi = band_kpa
+    for v in (lo, hi):
+        axs[1].axhline(v, color="k", lw=0.6, ls=":")
+    axs[1].set_ylim(lo - 8, hi + 8)
+    axs[0].set_ylabel("y1 [MW]")
+    axs[1].set_ylabel("site pressure [kPa]")
+    axs[2].set_ylabel("y2 [MJ/s]")
+    axs[2].axhline(0.0, color="k", lw=0.6, ls=":")
+    axs[2].set_xlabel("time [h]" if hours else "time [s]")
+    for ax in axs:
+        ax.grid(alpha=0.3)
+    axs[0].legend(fontsize=7, loc="upper right", ncol=3)
+    axs[1].legend(fontsize=7, loc="lower right", ncol=2)
+    fig.suptitle(textwrap.fill(title or "site pressures", 90), fontsize=10)
     return fig

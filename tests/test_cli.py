@@ -119,6 +119,7 @@ def test_report_tabulates_and_compares(tmp_path, capsys):
     assert (a / "figures" / "run.png").is_file() and (b / "figures" / "portrait.png").is_file()
     assert (tmp_path / "cmp" / "comparison.png").is_file()
     assert (tmp_path / "cmp" / "comparison_portrait.pdf").is_file()
+    assert (tmp_path / "cmp" / "comparison_sites.png").is_file()   # each site's pressure and y2
     # the table's numbers are the run's metrics
     rms = json.loads((a / "metrics.json").read_text())["y1_err_rms_mw"]
     assert f"{rms:.4f}" in text
