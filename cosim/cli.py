@@ -610,9 +610,9 @@ def _report_crash(signum: int, run_dir: str, crash_log: str) -> None:
     if run_dir and Path(run_dir, "trajectory.csv").is_file():
         with open(Path(run_dir, "trajectory.csv"), "rb") as f:
             steps = max(0, sum(1 for _ in f) - 1)
+        _mark_crashed(Path(run_dir), steps, name)
         print(f"  {steps} completed step(s) are kept in {Path(run_dir, 'trajectory.csv')} "
-              f"(its metadata.json still says the run is running; load_run reads the CSV).",
-              file=sys.stderr)
+              f"(load_run reads them; metadata.json says the run crashed).", file=sys.stderr)
     elif run_dir:
         print(f"  no step was completed; the run directory was {run_dir}", file=sys.stderr)
     print("  If the FMU is not one of this project's, check it with `fmpy validate` and its "
@@ -630,6 +630,26 @@ def _show_build_messages() -> None:
         h._cosim = True
         log.addHandler(h)
         log.setLevel(logging.INFO)
+
+
+def _mark_crashed(run_dir: Path, steps: int, signal_name: str) -> None:
+    """metadata.json of a run the child left "running": crashed at step k, with the end time."""
+    import json
+
+    from cosim.recording import _now, _write_json
+    meta_path = run_dir / "metadata.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError):
+        return
+    if meta.get("status") != "running":
+        return
+    meta.update(status=f"crashed at step {steps}: {signal_name} in native code", steps_completed=steps,
+                ended=_now())
+    try:
+        _write_json(meta_path, meta)
+    except OSError:
+        pass
 
 
 def main(argv=None) -> int:

@@ -164,3 +164,6 @@ def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_pat
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert len(rows) - 1 == 9
     assert "9 completed step(s) are kept" in err
+    import json
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["status"] == "crashed at step 9: SIGSEGV in native code" and meta["steps_completed"] == 9
