@@ -45,7 +45,7 @@ import shutil
 import warnings
 import weakref
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -829,6 +829,21 @@ class FMUPlant:
         """``y1_mw`` [MW], ``y2_mjps`` [MJ/s], ``pressure_kpa`` [kPa] at the current time."""
         y = self._y
         return {"y1_mw": float(y[0]), "y2_mjps": float(y[1]), "pressure_kpa": float(y[2])}
+
+    def set_params(self, **changes) -> None:
+        """Change tunable parameters from now on (``fmi2SetReal`` between steps). Only parameters
+        that were given at construction (``params_overrides``) have a value reference here."""
+        missing = sorted(set(changes) - set(self.interface.parameters))
+        if missing:
+            raise ValueError(f"{self.path.name}: no parameter value reference for "
+                             f"{', '.join(missing)} (give them in params_overrides)")
+        names = list(changes)
+        self._call("fmi2SetReal(parameters)", self._fmu.setReal,
+                   [self.interface.parameters[n][1] for n in names], [float(changes[n]) for n in names])
+        self._param_values.update({n: float(changes[n]) for n in names})
+        model = {n: v for n, v in changes.items() if n in {f.name for f in fields(TwoSiteParams)}}
+        if model:
+            self.params = self.params.replace(**model)
 
     # -- pause / resume ---------------------------------------------------------------------------
 

@@ -41,6 +41,7 @@ import pandas as pd
 
 from models.contract import Controller, Decision, Measurement, Plant, Preview, SolveStatus
 from models.twosite.equations import STATE_NAMES
+from models.twosite.sensors import plant_readings
 
 __all__ = [
     "MasterSettings",
@@ -320,7 +321,8 @@ class _InterruptFlag:
 
 
 def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, settings: MasterSettings,
-        recorder=None, *, progress=None, start: Checkpoint | None = None) -> RunResult:
+        recorder=None, *, progress=None, start: Checkpoint | None = None, sensors=None,
+        events=None) -> RunResult:
     """Run the closed loop from step 0 (or from ``start``) to ``settings.n_steps`` (or ``stop_after``).
 
     Parameters
@@ -338,6 +340,10 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         decide_s, deadline_missed)`` (``decide_s`` the wall time of ``decide`` as the master
         measured it), ``finish(status)`` (see ``cosim.progress``), optional.
     start : :class:`Checkpoint` to resume from (its ``k`` must be < ``n_steps``).
+    sensors : object with ``read(signals: dict, k) -> dict`` (noise, bias, quantization of the
+        readings; ``cosim.sensors.SensorModel``), optional; without it the readings are exact.
+    events : object with ``apply(plant, k, t_k)`` called before step k's measurement (changes of the
+        plant's parameters at given times; ``cosim.sensors.PlantEvents``), optional.
 
     Returns
     -------
@@ -376,11 +382,20 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     if abs(plant.t_s - t_first) > 1e-9 * max(1.0, abs(t_first)):
         raise ValueError(f"plant is at t = {plant.t_s:g} s, the run starts at t = {t_first:g} s")
 
+    u_applied = [math.nan, math.nan]      # the input applied over the previous step (none yet)
+
     def measure(k: int, t_k: float) -> Measurement:
         out = plant.outputs()
+        sig = plant_readings(plant)
+        sig["u1"], sig["u2"] = u_applied
+        if sensors is not None:
+            sig = sensors.read(sig, k)
         return Measurement(k=k, t_s=t_k, x=plant.x, y1_mw=float(out["y1_mw"]),
-                           y2_mjps=float(out["y2_mjps"]), pressure_kpa=float(out["pressure_kpa"]))
+                           y2_mjps=float(out["y2_mjps"]), pressure_kpa=float(out["pressure_kpa"]),
+                           signals=sig)
 
+    if events is not None:
+        events.apply(plant, k0, t_first)
     m = measure(k0, t_first)
     if start is not None and start.controller_state is not None and callable(getattr(controller, "set_state", None)):
         controller.set_state(start.controller_state)
@@ -413,6 +428,8 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
             tic = perf()
             t_k = t0 + k * ts_f
             if k != k0:
+                if events is not None:
+                    events.apply(plant, k, t_k)
                 m = measure(k, t_k)
             t_meas = perf() - tic  # reading the plant's state and outputs counts as plant time
             pv = Preview(t_s=t_k, dt_s=ts_f, y1_mw=y1_ref[k:k + L], y2_mjps=y2_ref[k:k + L],
@@ -431,6 +448,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
             advancing = True
             p0 = perf()
             plant.step(np.array((a1, a2)), ts_f)
+            u_applied[0], u_applied[1] = a1, a2
             p1 = perf()
             dt_dec = d1 - d0
             missed = dt_dec > budget

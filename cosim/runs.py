@@ -50,7 +50,7 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
                 "n_steps": prep.settings.n_steps, "warnings": list(prep.warnings)}
         recorder = RunRecorder(out, metadata=meta, resume=start is not None)
         result = run(prep.plant, prep.controller, prep.reference, prep.settings, recorder,
-                     progress=progress, start=start)
+                     progress=progress, start=start, sensors=prep.sensors, events=prep.events)
     finally:
         prep.plant.close()
     traj = recorder.trajectory()

@@ -18,6 +18,29 @@ Schema (every key optional unless marked; units in the names)::
     [plant.variables]                  # FMU variable names: interface name = "name in the FMU"
     u1 = "fuel_ref_gt1"
 
+    [model]                            # the controller's prediction-model parameters (TwoSiteParams
+    Q_L2 = 5.0                         #   fields); default: the nominal parameters (TwoSiteParams()
+                                       #   with the plant's friction_law), NOT [plant.params]: the
+                                       #   plant's parameters are the truth, unknown to the controller
+
+    [sensors]                          # imperfect readings (models.twosite.sensors names)
+    seed = 0                           # the same seed gives the same run bit for bit
+    [sensors.p1_kpa]                   # per signal, all optional (the signal's unit):
+    std = 1.0                          #   noise σ; rel_std = 0.005 (σ relative to the reading);
+                                       #   bias = 0.1; quantum = 0.1 (quantization step)
+
+    [disturbances]                     # changes of the true plant's parameters during the run
+    [[disturbances.events]]            # a step (or a ramp over ramp_s) at run time t_s
+    param = "Q_L2"                     #   any TwoSiteParams field (heat demands Q_L1, Q_L2, …)
+    t_s = 1200.0
+    scale = 1.1                        #   exactly one of value / delta / scale
+    ramp_s = 0.0
+    [[disturbances.profiles]]          # a time profile from a CSV (sample and hold)
+    param = "Q_L1"
+    file = "heat_site1.csv"            #   relative to the scenario file
+    column = "Q_L1_mjps"
+    time_column = "t_s"                #   run time [s]
+
     [signal]
     file = "regd_paper_40min_2s.csv"   # relative to the scenario file, the repository, or the
                                        #   shared data directory (cosim.signals.shared_data_dir())
@@ -68,6 +91,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
+
+import numpy as np
 
 from controllers.registry import REGISTRY, make_controller
 from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
@@ -177,6 +202,23 @@ class FigureSpec:
 
 
 @dataclass(frozen=True)
+class SensorsSpec:
+    """``[sensors]``: ``seed`` and per-signal noise (name -> cosim.sensors.SignalNoise)."""
+
+    seed: int = 0
+    noise: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+
+
+@dataclass(frozen=True)
+class DisturbancesSpec:
+    """``[disturbances]``: ``events`` (cosim.sensors.ParamEvent) and ``profiles``
+    (cosim.sensors.ParamProfile)."""
+
+    events: tuple = ()
+    profiles: tuple = ()
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -187,12 +229,23 @@ class Scenario:
     controller: ControllerSpec
     source: Path | None = None
     figure: FigureSpec | None = None
+    model: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    sensors: SensorsSpec = SensorsSpec()
+    disturbances: DisturbancesSpec = DisturbancesSpec()
 
-    def model_params(self):
-        """The plant's ``TwoSiteParams`` (defaults with the ``[plant.params]`` fields that are model
-        parameters; FMU-only parameters do not enter the model)."""
+    def plant_params(self):
+        """The true plant's ``TwoSiteParams`` (defaults with the ``[plant.params]`` fields that are
+        model parameters; FMU-only parameters do not enter the model)."""
         names = {f.name for f in fields(TwoSiteParams)}
         return TwoSiteParams(**{k: v for k, v in self.plant.params.items() if k in names})
+
+    def model_params(self):
+        """The controller's prediction model: the nominal ``TwoSiteParams`` (with the plant's
+        friction law, a modelling choice) overridden by ``[model]``."""
+        from models.twosite.params import TwoSiteParams
+        kw = {"friction_law": self.plant.params.get("friction_law", "authors")}
+        kw.update(self.model)
+        return TwoSiteParams(**kw)
 
     def y2_ref_mjps(self) -> float:
         """The heat-flow reference [MJ/s]: given, or y2 on the model's equilibrium line at nominal power."""
@@ -315,7 +368,7 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     chk = _Checker()
     base = source.parent if source is not None else None
     chk.unknown(raw, "", {"name", "description", "plant", "signal", "run", "constraints", "controller",
-                         "figure"})
+                         "figure", "model", "sensors", "disturbances"})
     name = chk.string(raw, "", "name", source.stem if source is not None else "scenario")
     description = chk.string(raw, "", "description", "")
 
@@ -457,11 +510,122 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
                                 settings=MappingProxyType({k: v for k, v in ct.items() if k != "type"}))
 
     figure = _parse_figure(raw, chk, base)
+    model = _parse_model(raw, chk, model_fields)
+    sensors = _parse_sensors(raw, chk)
+    disturbances = _parse_disturbances(raw, chk, base, model_fields)
 
     if chk.problems:
         raise ScenarioError(str(source) if source else "scenario", chk.problems)
     return Scenario(name=name, description=description, plant=plant, signal=signal, run=run,
-                    constraints=constraints, controller=controller, source=source, figure=figure)
+                    constraints=constraints, controller=controller, source=source, figure=figure,
+                    model=model, sensors=sensors, disturbances=disturbances)
+
+
+def _parse_model(raw: dict, chk: _Checker, model_fields) -> Mapping[str, Any]:
+    from models.twosite.params import TwoSiteParams
+
+    md = chk.table(raw, "", "model")
+    kw = {}
+    for k, v in md.items():
+        if k not in model_fields:
+            chk.bad(f"model.{k}", "unknown model parameter (the fields of "
+                                  "models.twosite.params.TwoSiteParams)")
+        elif k == "friction_law":
+            if isinstance(v, str):
+                kw[k] = v
+            else:
+                chk.bad("model.friction_law", f"must be a string, got {v!r}")
+        elif not _is_num(v):
+            chk.bad(f"model.{k}", f"must be a finite number, got {v!r}")
+        else:
+            kw[k] = float(v)
+    try:
+        TwoSiteParams(**kw)
+    except ValueError as exc:
+        chk.bad("model", str(exc))
+    return MappingProxyType(kw)
+
+
+def _parse_sensors(raw: dict, chk: _Checker) -> SensorsSpec:
+    from cosim.sensors import SignalNoise
+    from models.twosite.sensors import UNITS
+
+    sn = chk.table(raw, "", "sensors")
+    seed = sn.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        chk.bad("sensors.seed", f"must be a non-negative integer, got {seed!r}")
+        seed = 0
+    noise = {}
+    for name, tbl in sn.items():
+        if name == "seed":
+            continue
+        path = f"sensors.{name}"
+        if name not in UNITS:
+            chk.bad(path, f"unknown signal (known: {', '.join(UNITS)})")
+            continue
+        if not isinstance(tbl, dict):
+            chk.bad(path, f"must be a table (std, rel_std, bias, quantum), got {tbl!r}")
+            continue
+        chk.unknown(tbl, path + ".", {"std", "rel_std", "bias", "quantum"})
+        vals = {}
+        for k in ("std", "rel_std", "bias", "quantum"):
+            v = chk.num(tbl, path + ".", k, 0.0)
+            if k != "bias" and v < 0:
+                chk.bad(f"{path}.{k}", f"must be >= 0, got {v!r}")
+                v = 0.0
+            vals[k] = v
+        noise[name] = SignalNoise(**vals)
+    return SensorsSpec(seed=int(seed), noise=MappingProxyType(noise))
+
+
+def _parse_disturbances(raw: dict, chk: _Checker, base: Path | None, model_fields) -> DisturbancesSpec:
+    from cosim.sensors import ParamEvent, ParamProfile
+
+    ds = chk.table(raw, "", "disturbances")
+    chk.unknown(ds, "disturbances.", {"events", "profiles"})
+    events, profiles = [], []
+    for key in ("events", "profiles"):
+        entries = ds.get(key, [])
+        if not (isinstance(entries, list) and all(isinstance(e, dict) for e in entries)):
+            chk.bad(f"disturbances.{key}", f"must be an array of tables ([[disturbances.{key}]])")
+            continue
+        for i, e in enumerate(entries):
+            path = f"disturbances.{key}[{i}]."
+            param = chk.string(e, path, "param", None)
+            if param is None:
+                chk.bad(path + "param", "missing (a TwoSiteParams field, e.g. Q_L2)")
+            elif param not in model_fields or param == "friction_law":
+                chk.bad(path + "param", f"unknown model parameter {param!r}")
+                param = None
+            if key == "events":
+                chk.unknown(e, path, {"param", "t_s", "value", "delta", "scale", "ramp_s"})
+                t = chk.num(e, path, "t_s", None)
+                if t is None:
+                    chk.bad(path + "t_s", "missing (run time of the change [s])")
+                given = [k for k in ("value", "delta", "scale") if k in e]
+                if len(given) != 1:
+                    chk.bad(path.rstrip("."), f"needs exactly one of value, delta, scale (got {given or 'none'})")
+                vals = {k: chk.num(e, path, k, None) for k in given}
+                ramp = chk.num(e, path, "ramp_s", 0.0)
+                if ramp < 0:
+                    chk.bad(path + "ramp_s", f"must be >= 0, got {ramp!r}")
+                if param is not None and t is not None and len(given) == 1:
+                    events.append(ParamEvent(param=param, t_s=t, ramp_s=max(ramp, 0.0), **vals))
+            else:
+                chk.unknown(e, path, {"param", "file", "column", "time_column"})
+                f = chk.string(e, path, "file", None)
+                col = chk.string(e, path, "column", None)
+                tcol = chk.string(e, path, "time_column", "t_s")
+                if f is None or col is None:
+                    chk.bad(path.rstrip("."), "needs file and column")
+                    continue
+                fp = _resolve_file(f, base, [], "profile file", chk, path + "file")
+                if fp is not None and param is not None:
+                    try:
+                        profiles.append(ParamProfile.from_csv(param, fp, col, tcol))
+                    except (OSError, ValueError) as exc:
+                        chk.bad(path + "file", str(exc))
+    return DisturbancesSpec(events=tuple(events), profiles=tuple(profiles))
 
 
 def _parse_figure(raw: dict, chk: _Checker, base: Path | None) -> FigureSpec | None:
@@ -625,6 +789,12 @@ def resolve(scenario: Scenario) -> dict:
                                               if scenario.constraints.pressure_band_kpa else False),
                         "u_min": list(scenario.constraints.u_min), "u_max": list(scenario.constraints.u_max)},
         "controller": {"type": scenario.controller.type, **_plain(scenario.controller.settings)},
+        "model": {k: v for k, v in vars(scenario.model_params()).items()},
+        "sensors": {"seed": scenario.sensors.seed,
+                    **{k: vars(v) for k, v in scenario.sensors.noise.items()}},
+        "disturbances": {"events": [vars(e) for e in scenario.disturbances.events],
+                         "profiles": [{"param": p.param, "t_s": p.t.tolist(), "value": p.value.tolist()}
+                                      for p in scenario.disturbances.profiles]},
         "figure": (None if scenario.figure is None else
                    {"title": scenario.figure.title,
                     "runs": [{"label": r.label, "scenario": str(r.scenario) if r.scenario else None,
@@ -657,10 +827,12 @@ class Prepared:
     plant_info: dict
     warnings: list[str]
     resolved: dict = field(default_factory=dict)
+    sensors: Any = None
+    events: Any = None
 
 
 def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str]):
-    params = sc.model_params()
+    params = sc.plant_params()
     info: dict[str, Any] = {"kind": kind}
     if kind == "fmu":
         path = sc.plant.fmu or DEFAULT_FMU
@@ -695,7 +867,11 @@ def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str])
         if kind == "fmu":
             import hashlib
             try:
-                plant = FMUPlant(path, params_overrides=dict(sc.plant.params),
+                # parameters that change during the run need their value references now
+                moving = {e.param for e in sc.disturbances.events} | {p.param for p in sc.disturbances.profiles}
+                overrides = {n: getattr(params, n) for n in moving}
+                overrides.update(sc.plant.params)
+                plant = FMUPlant(path, params_overrides=overrides,
                                  variable_map=dict(sc.plant.variables), substep_s=sc.plant.substep_s,
                                  allow_invalid=sc.plant.allow_invalid_fmu)
             except FMUInterfaceError as exc:
@@ -754,7 +930,7 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
         ctx = ControllerContext(params=params, ts_s=sc.run.ts_s, constraints=sc.constraints,
                                 base_mw=params.base_mw)
         try:
-            controller = make_controller(sc.controller.type, _plain(sc.controller.settings), ctx)
+            controller = make_controller(sc.controller.type, _estimator_noise(sc, params), ctx)
         except (ValueError, TypeError, KeyError) as exc:
             problems.append(f"controller: {exc}")
         except ImportError as exc:
@@ -773,5 +949,39 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
                               u_max=c.u_max if sc.run.clip_inputs else None)
     reference = RegDReference(signal, nominal_mw=sc.signal.nominal_mw, amplitude_mw=sc.signal.amplitude_mw,
                               y2_ref_mjps=sc.y2_ref_mjps(), start_offset_s=sc.signal.start_offset_s)
+    from cosim.sensors import PlantEvents, SensorModel
+    sensors = SensorModel(dict(sc.sensors.noise), sc.sensors.seed) if sc.sensors.noise else None
+    d = sc.disturbances
+    events = None
+    if d.events or d.profiles:
+        truth = sc.plant_params()
+        events = PlantEvents({n: getattr(truth, n) for n in {e.param for e in d.events}
+                              | {p.param for p in d.profiles}}, d.events, d.profiles)
     return Prepared(plant=plant, controller=controller, reference=reference, settings=settings,
-                    plant_info=info, warnings=notes, resolved=resolve(sc))
+                    plant_info=info, warnings=notes, resolved=resolve(sc), sensors=sensors,
+                    events=events)
+
+
+def _estimator_noise(sc: Scenario, params) -> dict:
+    """The controller settings, with the EKF told the declared sensor noise (σ at the nominal
+    readings, never below its own default) unless the settings name it themselves."""
+    settings = _plain(sc.controller.settings)
+    if settings.get("estimator") != "ekf" or not sc.sensors.noise:
+        return settings
+    from controllers.estimation.twosite import DEFAULT_NOISE_STD
+    from models.twosite.equilibrium import equilibrium
+    from models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
+
+    nominal = dict(zip(SIGNAL_NAMES, np.asarray(
+        measured_signals_function()(equilibrium(P=params)[0], params.vector())).ravel()))
+    est = dict(settings.get("estimator_settings", {}))
+    given = dict(est.get("noise_std", {}))
+    for name, sn in sc.sensors.noise.items():
+        if name in given or name not in nominal:
+            continue
+        sigma = sn.sigma_at(nominal[name])
+        if sigma > 0:
+            given[name] = max(sigma, DEFAULT_NOISE_STD.get(name, 0.0))
+    est["noise_std"] = given
+    settings["estimator_settings"] = est
+    return settings

@@ -12,21 +12,32 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
 
 @dataclass(frozen=True)
 class Measurement:
-    """What the controller sees at t_k: the full state and the outputs in physical units."""
+    """What the controller sees at t_k.
+
+    ``signals`` the sensor readings in physical units, name -> value (``models.twosite.sensors``:
+    powers [MW], speeds [Hz], valve/fuel [p.u.], pressures [kPa], steam velocity [m/s], and the
+    inputs ``u1``, ``u2`` applied over the previous step; noise, bias and quantization of the
+    scenario's ``[sensors]`` included). This is what an estimator reads.
+    ``x`` (13,) the plant's internal normalized state (normalized by the *plant's* parameters), or
+    None when the plant exposes only measured signals: only the ``perfect`` estimator (the paper's
+    full-state assumption) reads it. ``y1_mw``, ``y2_mjps``, ``pressure_kpa`` the plant's true
+    outputs (what the run records and scores).
+    """
 
     k: int
     t_s: float
-    x: np.ndarray          # (13,) normalized states
+    x: np.ndarray | None   # (13,) normalized states, or None
     y1_mw: float
     y2_mjps: float
     pressure_kpa: float
+    signals: Mapping[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

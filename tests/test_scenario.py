@@ -164,7 +164,7 @@ def test_overrides(tmp_path):
     assert sc.controller.settings["gain"] == 0.5
     assert sc.plant.kind == "python"  # a bare word is a string
     assert sc.constraints.pressure_band_kpa is None
-    assert sc.model_params().Q_L2 == 5.5
+    assert sc.plant_params().Q_L2 == 5.5 and sc.model_params().Q_L2 == 5.0  # truth, not the model
     with pytest.raises(ScenarioError) as exc:
         load_scenario(p, ["run.duration_s", "run.nope=1", "controller.type.x=1"])
     msg = str(exc.value)
@@ -239,7 +239,7 @@ def test_resolve_is_complete_and_json(tmp_path):
     sc = load_scenario(write(tmp_path, MINIMAL + "[run]\nduration_s = 20\n"))
     r = resolve(sc)
     assert set(r) == {"name", "description", "source", "plant", "signal", "run", "constraints", "controller",
-                      "figure"}
+                      "figure", "model", "sensors", "disturbances"}
     assert r["run"]["deadline_s"] == 2.0 and r["signal"]["y2_ref_mjps"] == pytest.approx(1.686667, abs=1e-6)
     assert r["constraints"]["pressure_band_kpa"] == [730.0, 830.0]
     json.dumps(r)

@@ -40,6 +40,19 @@ Scenario factory :func:`from_settings` (registry name ``ltv_mpc``). Settings (al
 ``qp_solver``                          the condensed path's solver: "daqp" (default), "proxsuite",
                                        "piqp", "clarabel", "osqp"; the sparse path's (the full QP):
                                        "clarabel" (default), "piqp", "qpalm", "proxsuite"
+``estimator``                          "perfect" (reads the plant's internal state: the paper's
+                                       assumption, default) or "ekf" (estimates state and
+                                       disturbances from the physical readings)
+``estimator_settings``                 table for the EKF: ``sensors`` (signal names), ``disturbances``
+                                       (parameter names: Q_L1, Q_L2, k_h1, k_h2, k_e1, k_e2, lam),
+                                       ``noise_std`` (signal -> σ in its unit), ``process_std``
+                                       (disturbance -> random-walk σ per Ts), ``state_std``
+``backoff_sigma``                      band tightening in σ of the estimated mean pressure (3 with
+                                       the EKF, 0 otherwise), added to ``backoff_kpa``
+``offset_free``                        estimated parameters into the prediction and the y2 target
+                                       (true; EKF only)
+``nominal_y1_pu``                      power [p.u.] at which the y2 target sits on the estimated
+                                       equilibrium line (1.0)
 =====================================  ============================================================
 """
 from __future__ import annotations
@@ -63,7 +76,9 @@ _KNOWN = {"horizon", "Q_z", "R", "poles_e", "poles_h", "substep_s", "sens_subste
           "pressure_band_kpa",
           "backoff_kpa", "penalty_per_kpa", "u_min", "u_max", "authors_all", "y2_min_mjps",
           "det_min", "osqp", "compiled", "qp_path", "qp_solver", "applied_input", "terms",
+          "estimator", "estimator_settings", "backoff_sigma", "offset_free", "nominal_y1_pu",
           *_AUTHORS_KEYS}
+_ESTIMATOR_KEYS = {"sensors", "disturbances", "noise_std", "process_std", "state_std"}
 
 
 def _numbers(value, n: int | None, key: str, problems: list[str]):
@@ -90,7 +105,7 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
         problems.append(f"unknown ltv_mpc setting(s): {', '.join(unknown)} "
                         f"(known: {', '.join(sorted(_KNOWN))})")
     kw: dict[str, Any] = {}
-    for key in ("authors_all", "compiled", *_AUTHORS_KEYS):
+    for key in ("authors_all", "compiled", "offset_free", *_AUTHORS_KEYS):
         if key in settings and not isinstance(settings[key], bool):
             problems.append(f"{key} must be true or false, got {settings[key]!r}")
     if "horizon" in settings:
@@ -107,15 +122,32 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
                 kw[key] = vals[0] if key == "R" and len(vals) == 1 else vals
     if "R" in kw and isinstance(kw["R"], list) and len(kw["R"]) not in (1, 2):
         problems.append(f"R needs 1 or 2 numbers (one weight per set-point), got {len(kw['R'])}")
+    if "estimator" in settings and settings["estimator"] not in ("perfect", "ekf"):
+        problems.append(f"estimator must be 'perfect' or 'ekf', got {settings['estimator']!r}")
+    es = settings.get("estimator_settings", {})
+    if not isinstance(es, dict):
+        problems.append(f"estimator_settings must be a table, got {es!r}")
+    else:
+        for k in sorted(set(es) - _ESTIMATOR_KEYS):
+            problems.append(f"estimator_settings.{k}: unknown key (known: {', '.join(sorted(_ESTIMATOR_KEYS))})")
+        for k in ("sensors", "disturbances"):
+            if k in es and not (isinstance(es[k], list) and all(isinstance(a, str) for a in es[k])):
+                problems.append(f"estimator_settings.{k} must be a list of names, got {es[k]!r}")
+        for k in ("noise_std", "process_std"):
+            if k in es and not (isinstance(es[k], dict) and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in es[k].values())):
+                problems.append(f"estimator_settings.{k} must be a table of positive numbers, got {es[k]!r}")
+        if es and settings.get("estimator", "perfect") != "ekf":
+            problems.append("estimator_settings need estimator = \"ekf\"")
     for key in ("substep_s", "sens_substep_s", "backoff_kpa", "penalty_per_kpa", "det_min",
-                "y2_min_mjps"):
+                "y2_min_mjps", "backoff_sigma", "nominal_y1_pu"):
         if key in settings:
             v = settings[key]
             if not isinstance(v, (int, float)) or isinstance(v, bool):
                 problems.append(f"{key} must be a number, got {v!r}")
             elif key in ("substep_s", "sens_substep_s", "penalty_per_kpa") and v <= 0:
                 problems.append(f"{key} must be > 0, got {v!r}")
-            elif key in ("backoff_kpa", "det_min") and v < 0:
+            elif key in ("backoff_kpa", "det_min", "backoff_sigma") and v < 0:
                 problems.append(f"{key} must be >= 0, got {v!r}")
     band = settings.get("pressure_band_kpa", ctx.constraints.pressure_band_kpa)
     if band is False or band is None or band == "none":
@@ -158,9 +190,18 @@ def from_settings(settings: dict[str, Any], ctx) -> LTVMPC:
     kw.setdefault("u_max", list(ctx.constraints.u_max))
     kw.setdefault("Q_z", list(DEFAULT_Q_Z))
     kw.setdefault("R", list(DEFAULT_R))
-    for key in ("substep_s", "sens_substep_s", "backoff_kpa", "penalty_per_kpa", "det_min"):
+    for key in ("substep_s", "sens_substep_s", "backoff_kpa", "penalty_per_kpa", "det_min",
+                "backoff_sigma", "nominal_y1_pu"):
         if key in settings:
             kw[key] = float(settings[key])
+    if settings.get("estimator", "perfect") == "ekf":
+        kw["estimator"] = "ekf"
+        est = dict(settings.get("estimator_settings", {}))
+        for k in ("sensors", "disturbances"):
+            if k in est:
+                est[k] = tuple(est[k])
+        kw["estimator_settings"] = est
+        kw["offset_free"] = bool(settings.get("offset_free", True))
     return LTVMPC(ctx.params, ts_s=ctx.ts_s, pressure_band_kpa=band, replication=rep,
                   terms=extra, osqp=settings.get("osqp"),
                   compiled=settings.get("compiled", True), base_mw=ctx.base_mw,

@@ -29,7 +29,7 @@ from controllers.tracking import (  # noqa: F401
     reference_trajectory,
 )
 from models.contract import Decision, Measurement, Preview, SolveStatus
-from models.twosite.equilibrium import equilibrium, input_limit_halfplanes
+from models.twosite.equilibrium import equilibrium, equilibrium_heat_flow_mjps, input_limit_halfplanes
 from models.twosite.params import TwoSiteParams, derived
 
 from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
@@ -106,6 +106,10 @@ class _BufferCall:
         self._eval()
         return self._out[0].copy()
 
+    def set_input(self, i: int, value) -> None:
+        """Overwrite input ``i`` (kept for later calls that pass fewer arguments)."""
+        self._in[i][:] = value
+
 
 class LTVMPC:
     """Feedback linearization + successive linearization + LTV-MPC (the paper's controller).
@@ -132,6 +136,16 @@ class LTVMPC:
     state) or ``"stage_average"`` (its mean over the step along the predicted continuous inner loop,
     :func:`~controllers.ltv_mpc.transform.stage_average_law_function`, which the held input follows
     much more closely; both saturated to [u_min, u_max]).
+
+    **What it measures.** ``estimator = "perfect"`` (default, the paper's assumption) reads the
+    plant's internal state from the measurement; ``"ekf"`` estimates the state and the parameter-
+    offset disturbances from the physical readings (:class:`~controllers.estimation.TwoSiteEKF`,
+    ``estimator_settings`` its keywords: sensors, disturbances, noise_std, process_std). With the
+    EKF and ``offset_free`` (default) each step writes the estimated parameters θ + E·d̂ into the
+    prediction model (linearization, inner law), moves the y2 set-point by the estimated model's
+    equilibrium shift (y2 on the estimated equilibrium line at ``nominal_y1_pu`` minus the nominal
+    one), and tightens the band by ``backoff_sigma`` (default 3 with the EKF, 0 otherwise) times the
+    estimate's mean-pressure σ, on top of ``backoff_kpa``.
     """
 
     name = "ltv_mpc"
@@ -146,7 +160,10 @@ class LTVMPC:
                  det_min: float | None = None, osqp: dict | None = None, compiled: bool = True,
                  base_mw: float | None = None, qp_path: str = "condensed",
                  applied_input: str = "sampled", terms=(), parametric_limits: bool = False,
-                 qp_solver: str | None = None, solver_settings: dict | None = None) -> None:
+                 qp_solver: str | None = None, solver_settings: dict | None = None,
+                 estimator: str = "perfect", estimator_settings: dict | None = None,
+                 backoff_sigma: float | None = None, offset_free: bool = True,
+                 nominal_y1_pu: float = 1.0) -> None:
         self.params = params if params is not None else TwoSiteParams()
         self.ts_s, self.N = float(ts_s), int(horizon)
         if self.N < 1:
@@ -212,21 +229,79 @@ class LTVMPC:
         self.det_min = 0.01 * det_eq if det_min is None else float(det_min)
         self.preview_length = self.N + 1
         self._w4_band_cache = None
+        self._setup_estimator(estimator, estimator_settings, backoff_sigma, offset_free,
+                              nominal_y1_pu, substep_s, compiled)
         self._plan: np.ndarray | None = None
         self._u_prev: np.ndarray | None = None
         self.n_restarts = 0
         self.n_fallbacks = 0
 
+    # ----------------------------------------------------------------- estimation
+    def _setup_estimator(self, estimator, settings, backoff_sigma, offset_free, nominal_y1_pu,
+                         substep_s, compiled) -> None:
+        from controllers.estimation import ESTIMATORS, PerfectEstimator, TwoSiteEKF
+
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+        if estimator == "perfect":
+            if settings:
+                raise ValueError("estimator_settings are for estimator = \"ekf\"")
+            self.estimator = PerfectEstimator(self.params)
+        else:
+            kw = dict(settings or {})
+            kw.setdefault("substep_s", substep_s)
+            self.estimator = TwoSiteEKF(self.params, self.ts_s, compiled=compiled, **kw)
+        self.backoff_sigma = (3.0 if estimator == "ekf" else 0.0) if backoff_sigma is None \
+            else float(backoff_sigma)
+        if self.backoff_sigma < 0:
+            raise ValueError(f"backoff_sigma must be >= 0, got {backoff_sigma!r}")
+        self.offset_free = bool(offset_free) and estimator == "ekf"
+        self.nominal_y1_pu = float(nominal_y1_pu)
+        self._p_nominal = self._p.copy()
+        self._y2_eq_nominal = equilibrium_heat_flow_mjps(self.nominal_y1_pu, self.params)
+        self._y2_shift_mjps = 0.0
+        self._backoff_now = self.backoff_kpa
+        self.info_keys = tuple(type(self).info_keys) + tuple(self.estimator.info_keys) + (
+            "y2_target_shift_mjps", "backoff_now_kpa")
+
+    def _use_estimate(self, est) -> None:
+        """Write the estimated model into the prediction (offset-free) and set the back-off."""
+        self._backoff_now = self.backoff_kpa + self.backoff_sigma * est.sigma_pressure_kpa
+        if self.band_kpa is not None:
+            self._backoff_now = min(self._backoff_now, 0.25 * (self.band_kpa[1] - self.band_kpa[0]))
+        if not self.offset_free or est.params_vector is None:
+            return
+        pv = est.params_vector
+        self.lin.p[:] = pv
+        self._inner_call.set_input(2, pv)
+        if self._stage_average is not None:
+            self._stage_average.set_input(2, pv)
+        try:
+            P_hat = self.params.replace(**{n: getattr(self.params, n) + v for n, v in est.d.items()})
+            self._y2_shift_mjps = (equilibrium_heat_flow_mjps(self.nominal_y1_pu, P_hat)
+                                   - self._y2_eq_nominal)
+        except ValueError:   # an estimate outside the physical range: keep the last target
+            pass
+
+    def _applied_before(self, measurement) -> np.ndarray:
+        """The input applied over the last step: the measured one, else what this controller sent."""
+        sig = measurement.signals or {}
+        u = np.array([sig.get("u1", np.nan), sig.get("u2", np.nan)], dtype=float)
+        if np.all(np.isfinite(u)):
+            return u
+        return self._u_prev if self._u_prev is not None else 0.5 * (self.u_min + self.u_max)
+
     # ----------------------------------------------------------------- helpers
     def w4_band(self) -> tuple[float, float]:
         """The (backed-off) band in w4 units; a huge band when there is none (cached per band)."""
-        key = (self.band_kpa, self.backoff_kpa)
+        backoff = getattr(self, "_backoff_now", self.backoff_kpa)
+        key = (self.band_kpa, backoff)
         if self._w4_band_cache is not None and self._w4_band_cache[0] == key:
             return self._w4_band_cache[1]
         if self.band_kpa is None:
             band = (-1e6, 1e6)
         else:
-            lo, hi = self.band_kpa[0] + self.backoff_kpa, self.band_kpa[1] - self.backoff_kpa
+            lo, hi = self.band_kpa[0] + backoff, self.band_kpa[1] - backoff
             band = (float(self.units.w4_of_kpa(lo)), float(self.units.w4_of_kpa(hi)))
         self._w4_band_cache = (key, band)
         return band
@@ -235,7 +310,7 @@ class LTVMPC:
         """(z_d (N+1, 9), v_d (N, 2)) of :func:`reference_trajectory` for this preview, as two
         precomputed linear maps of it (10 µs less a step than padding and differencing)."""
         y1 = np.asarray(preview.y1_mw, float) / self.units.base_mw
-        y2 = np.asarray(preview.y2_mjps, float) / self.units.q_unit_mjps
+        y2 = (np.asarray(preview.y2_mjps, float) + self._y2_shift_mjps) / self.units.q_unit_mjps
         L, N = len(y1), self.N
         if L < 1 or len(y2) != L:
             return reference_trajectory(y1, y2, N, self.ts_s, self.outer.r)
@@ -266,7 +341,7 @@ class LTVMPC:
 
     # ----------------------------------------------------------------- protocol
     #: decision-info keys, in the order the master records them as columns
-    info_keys = ("t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s", "slack_kpa",
+    info_keys = ("t_est_s", "t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s", "slack_kpa",
                  "pred_pressure_kpa", "pred_pressure_min_kpa", "pred_pressure_max_kpa",
                  "min_abs_det_A", "nominal_restart", "nominal_restarts", "fallbacks", "qp_status",
                  "osqp_status", "qp_iter", "qp_residual", "objective", "v1_pu", "v2_mjps",
@@ -297,20 +372,35 @@ class LTVMPC:
         """Forget the plan; warm up (compile the QP, load the linearization) at the measurement."""
         self._plan, self._u_prev = None, None
         self.n_restarts = self.n_fallbacks = 0
+        self._restore_nominal_model()
         n = self.preview_length
         pv = Preview(t_s=measurement.t_s, dt_s=self.ts_s, y1_mw=np.full(n, measurement.y1_mw),
                      y2_mjps=np.full(n, measurement.y2_mjps), regd=np.zeros(n))
         self.decide(measurement, pv)
         self._plan, self._u_prev = None, None
         self.n_restarts = self.n_fallbacks = 0
+        self._restore_nominal_model()
         if self.freeze_gc_after_warmup:
             gc.collect()
             gc.freeze()
 
+    def _restore_nominal_model(self) -> None:
+        """Back to the controller's own model and a fresh estimator (before and after the warm-up)."""
+        self.estimator.reset()
+        self.lin.p[:] = self._p_nominal
+        self._inner_call.set_input(2, self._p_nominal)
+        if self._stage_average is not None:
+            self._stage_average.set_input(2, self._p_nominal)
+        self._y2_shift_mjps = 0.0
+        self._backoff_now = self.backoff_kpa
+
     def decide(self, measurement: Measurement, preview: Preview) -> Decision:
         perf = time.perf_counter
         t_start = perf()
-        x = np.asarray(measurement.x, dtype=float)
+        est = self.estimator.update(measurement, self._applied_before(measurement))
+        self._use_estimate(est)
+        t_est = perf() - t_start
+        x = est.x
         zd, vd = self.references(preview)
         if self._plan is None:
             shifted = vd.copy()
@@ -387,5 +477,8 @@ class LTVMPC:
                     v2_mjps=v0[1] * self.units.q_unit_mjps,
                     u1_unsat=r1, u2_unsat=r2, saturated=(a1 != r1 or a2 != r2),
                     t_lin_s=t_lin, t_qp_update_s=t_upd, t_solve_s=t_solve,
-                    t_overhead_s=max(0.0, t_total - t_lin - t_upd - t_solve))
+                    t_overhead_s=max(0.0, t_total - t_lin - t_upd - t_solve - t_est),
+                    t_est_s=t_est, y2_target_shift_mjps=self._y2_shift_mjps,
+                    backoff_now_kpa=self._backoff_now)
+        info.update(est.info)
         return Decision(u=u, status=status, solve_time_s=t_total, info=info)

@@ -132,6 +132,12 @@ class PythonPlant:
         return {"y1_mw": yp[0], "y2_mjps": yp[1], "pressure_kpa": yp[2],
                 "y1_pu": y[0], "y2": y[1], "y3": y[2]}
 
+    def set_params(self, **changes) -> None:
+        """Change physical parameters from now on (a disturbance: a heat-demand step, a new
+        friction factor…); names and values as in :class:`TwoSiteParams`."""
+        self.params = self.params.replace(**changes)
+        self._p = np.array(self.params.vector())
+
     def get_state(self) -> PlantState:
         return PlantState(self._clock.t_s, self._x.copy())
 

@@ -86,3 +86,46 @@ def measured_signals_function() -> ca.Function:
     m = symbolic_model()
     return ca.Function("twosite_sensors", [m.x, m.p], [signal_expressions(m.x, m.p)],
                        ["x", "p"], ["y"])
+
+
+class _Reader:
+    """:func:`measured_signals_function` on numpy buffers (a few µs a call)."""
+
+    def __init__(self) -> None:
+        import numpy as np
+
+        f = measured_signals_function()
+        self._buf, self._eval = f.buffer()
+        self.x = np.zeros(f.nnz_in(0))
+        self.p = np.zeros(f.nnz_in(1))
+        self.y = np.zeros(f.nnz_out(0))
+        self._buf.set_arg(0, memoryview(self.x))
+        self._buf.set_arg(1, memoryview(self.p))
+        self._buf.set_res(0, memoryview(self.y))
+
+    def __call__(self, x, p) -> dict[str, float]:
+        self.x[:] = x
+        self.p[:] = p
+        self._eval()
+        return dict(zip(SIGNAL_NAMES, self.y.tolist()))
+
+
+@functools.lru_cache(maxsize=1)
+def _reader() -> _Reader:
+    return _Reader()
+
+
+def plant_readings(plant) -> dict[str, float]:
+    """The exact readings of ``plant`` at its current time, name -> value (physical units).
+
+    A plant that measures for itself (an FMU exposing only its measured outputs) provides
+    ``measured_signals() -> mapping``; otherwise they are computed from the plant's internal state
+    with the plant's *own* parameters (``plant.params``), i.e. what its instruments would read.
+    A plant with neither gives no readings (an empty mapping)."""
+    read = getattr(plant, "measured_signals", None)
+    if callable(read):
+        return dict(read())
+    params = getattr(plant, "params", None)
+    if params is None or not hasattr(params, "vector"):
+        return {}
+    return _reader()(plant.x, params.vector())
