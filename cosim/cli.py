@@ -33,7 +33,7 @@ from pathlib import Path
 
 __all__ = ["main"]
 
-BENCH_NAMES = ("plant", "fmu", "master", "controller", "compare", "sweep", "day", "qp")
+BENCH_NAMES = ("plant", "fmu", "master", "controller", "compare", "sweep", "day", "qp", "estimator")
 
 # metrics shown in the summary and the report table: (key, label, format)
 _TABLE = (
@@ -446,6 +446,31 @@ def _cmd_bench(args) -> int:
     return rc if isinstance(rc, int) else 0
 
 
+def _cmd_robustness(args) -> int:
+    from cosim import robustness as rb
+
+    day = args.day is not None
+    base = Path(args.scenario) if args.scenario else Path(__file__).resolve().parents[1] / "scenarios" / "fig6.toml"
+    overrides = list(args.set or [])
+    if day:
+        from cosim.signals import load_regd
+        from cosim.scenario import load_scenario
+        sig = load_scenario(base, [f"signal.file={args.day}"]).signal.file
+        s = load_regd(sig)
+        span = float(s.t_s[-1] - s.t_s[0]) + s.dt_s
+        overrides = [f"signal.file={args.day}", f"run.duration_s={span + 180.0}", *overrides]
+    out = Path(args.out or ("robustness-day" if day else "robustness-fig6"))
+    ests = tuple(args.estimators.split(","))
+    print(f"robustness matrix on {base.name}{' with ' + args.day if day else ''}: "
+          f"estimators {', '.join(ests)}; run directories in {out / 'runs'}")
+    df = rb.run_matrix(base, out, extra_overrides=overrides, estimators=ests,
+                       only=args.case or None, plant_kind=args.plant)
+    print(rb.format_table(df))
+    fig = rb.plot(df, out / "robustness.png", f"robustness: {base.stem}" + (f" on {Path(args.day).name}" if day else ""))
+    print(f"table: {out / 'robustness.csv'}; figure: {fig}")
+    return 0
+
+
 # --------------------------------------------------------------------------------------------- main
 
 
@@ -526,6 +551,20 @@ def build_parser() -> argparse.ArgumentParser:
     fi = fsub.add_parser("info", help="print an FMU's interface")
     fi.add_argument("path")
     f.set_defaults(func=_cmd_fmu)
+
+    rb = sub.add_parser("robustness", help="the controller on a plant that is not its model: the mismatch matrix",
+                        description="Run the robustness matrix (parameter errors, a heat step, sensor noise, "
+                                    "all at once) with the EKF and with the full-state assumption; "
+                                    "table (CSV + printed) and one figure, each cell met/missed.")
+    rb.add_argument("scenario", nargs="?", help="base scenario (default scenarios/fig6.toml, 40 min)")
+    rb.add_argument("--day", metavar="SIGNAL_CSV",
+                    help="run on this RegD day instead (e.g. regd_pjm_2020-07-17_2s.csv, the whole file)")
+    rb.add_argument("--set", action="append", metavar="KEY=VALUE", help="override of the base scenario")
+    rb.add_argument("--case", action="append", metavar="NAME", help="run only this case (repeatable)")
+    rb.add_argument("--estimators", default="ekf,perfect", help="comma-separated (default ekf,perfect)")
+    rb.add_argument("--plant", choices=("python", "fmu"), default="python")
+    rb.add_argument("--out", metavar="DIR", help="output directory (default robustness-fig6 / robustness-day)")
+    rb.set_defaults(func=_cmd_robustness)
 
     b = sub.add_parser("bench", help="run a benchmark: " + ", ".join(BENCH_NAMES), add_help=True,
                        description="Speed benchmarks: median, p99 and max, with ratios against a baseline "

@@ -18,6 +18,7 @@ import gc
 import math
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -30,7 +31,7 @@ from controllers.tracking import (  # noqa: F401
 )
 from models.contract import Decision, Measurement, Preview, SolveStatus
 from models.twosite.equilibrium import equilibrium, equilibrium_heat_flow_mjps, input_limit_halfplanes
-from models.twosite.params import TwoSiteParams, derived
+from models.twosite.params import TwoSiteParams, derived, numeric_names
 
 from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
 from .problem import MPCProblem, QPSettings, StageData, Units
@@ -258,6 +259,7 @@ class LTVMPC:
         self.offset_free = bool(offset_free) and estimator == "ekf"
         self.nominal_y1_pu = float(nominal_y1_pu)
         self._p_nominal = self._p.copy()
+        self._param_names = numeric_names()
         self._y2_eq_nominal = equilibrium_heat_flow_mjps(self.nominal_y1_pu, self.params)
         self._y2_shift_mjps = 0.0
         self._backoff_now = self.backoff_kpa
@@ -276,12 +278,15 @@ class LTVMPC:
         self._inner_call.set_input(2, pv)
         if self._stage_average is not None:
             self._stage_average.set_input(2, pv)
-        try:
-            P_hat = self.params.replace(**{n: getattr(self.params, n) + v for n, v in est.d.items()})
-            self._y2_shift_mjps = (equilibrium_heat_flow_mjps(self.nominal_y1_pu, P_hat)
-                                   - self._y2_eq_nominal)
-        except ValueError:   # an estimate outside the physical range: keep the last target
-            pass
+        # the estimated model as plain attributes (TwoSiteParams' validation costs 20 µs a step)
+        P_hat = SimpleNamespace(**dict(zip(self._param_names, pv.tolist())))
+        with np.errstate(all="ignore"):
+            try:
+                y2 = equilibrium_heat_flow_mjps(self.nominal_y1_pu, P_hat)
+            except (ValueError, ZeroDivisionError, np.linalg.LinAlgError):
+                y2 = float("nan")
+        if np.isfinite(y2):    # else an estimate outside the physical range: keep the last target
+            self._y2_shift_mjps = y2 - self._y2_eq_nominal
 
     def _applied_before(self, measurement) -> np.ndarray:
         """The input applied over the last step: the measured one, else what this controller sent."""

@@ -1,0 +1,212 @@
+"""The robustness report: the proposed controller on a plant that is not its model.
+
+A matrix of cases — each a true plant that differs from the controller's nominal model (parameter
+errors of ±10 % or ±20 %, a heat-demand step at mid-run, sensor noise, all at once in two sign
+combinations) — is run on a base scenario (the paper's Fig. 6 case, 40 min; or a 24-h RegD day)
+with the state estimator and offset-free targets (``estimator = "ekf"``) and, for comparison, with
+the paper's full-state assumption (``estimator = "perfect"``, nominal model). Each EKF cell is
+marked met/missed against:
+
+* ``band``: the TRUE mean pressure leaves the band by at most 0.5 kPa;
+* ``offset``: when the band is not active, the mean y1 tracking error is at most 0.02 MW (steps at
+  t ≥ 0 whose true pressure is ≥ 2 kPa inside the band and whose soft-band slack is zero);
+* ``fallbacks``: no nominal restart and no step without a solved QP;
+* ``pjm``: the PJM composite within 0.03 of the perfect-model run (nominal plant, full state).
+
+The case parameters are computed from the nominal model (``TwoSiteParams()``), never typed in.
+Writes ``robustness.csv`` and ``robustness.png`` in the output directory, one run directory per
+cell under ``runs/``, and prints the table.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from models.twosite.params import TwoSiteParams
+
+BAND_TOL_KPA = 0.5
+OFFSET_TOL_MW = 0.02
+PJM_TOL = 0.03
+#: a step counts as "band inactive" when the true pressure is at least this far inside [kPa]
+INACTIVE_MARGIN_KPA = 2.0
+
+NOISE_PRESSURE_KPA = 1.0
+NOISE_REL = 0.005
+_PRESSURES = ("p1_kpa", "p2_kpa", "pressure_kpa")
+_POWERS_FLOWS = ("y1_mw", "pe1_mw", "pe2_mw", "fuel1_pu", "fuel2_pu", "steam_velocity_mps", "y2_mjps")
+
+
+def noise_overrides(seed: int = 1) -> list[str]:
+    """Sensor noise of the matrix: 1 kPa on the pressures, 0.5 % on powers and flows."""
+    out = [f"sensors.seed={seed}"]
+    out += [f"sensors.{s}.std={NOISE_PRESSURE_KPA}" for s in _PRESSURES]
+    out += [f"sensors.{s}.rel_std={NOISE_REL}" for s in _POWERS_FLOWS]
+    return out
+
+
+def _scaled(names, factor) -> list[str]:
+    P = TwoSiteParams()
+    return [f"plant.params.{n}={getattr(P, n) * factor!r}" for n in names]
+
+
+def cases(mid_run_s: float) -> dict[str, list[str]]:
+    """Case name -> scenario overrides (the true plant, disturbances, sensors)."""
+    heat_step = [f'disturbances.events=[{{param="Q_L2", t_s={mid_run_s!r}, scale=1.1}}]']
+    groups = {"k_e": (("k_e1", "k_e2"), 0.10), "k_h1": (("k_h1",), 0.10), "k_h2": (("k_h2",), 0.10),
+              "Q_L1": (("Q_L1",), 0.10), "Q_L2": (("Q_L2",), 0.10), "L": (("L",), 0.20),
+              "lam": (("lam",), 0.20), "d": (("d",), 0.20), "e": (("e1", "e2"), 0.20)}
+    out: dict[str, list[str]] = {"nominal": []}
+    for g, (names, frac) in groups.items():
+        for sign, tag in ((1, "+"), (-1, "-")):
+            out[f"{g} {tag}{int(frac * 100)}%"] = _scaled(names, 1 + sign * frac)
+    out["Q_L2 step +10% mid-run"] = heat_step
+    out["noise 1 kPa, 0.5%"] = noise_overrides()
+    for tag, sign in (("all +", 1), ("all -", -1)):
+        ov = []
+        for g, (names, frac) in groups.items():
+            ov += _scaled(names, 1 + sign * frac)
+        out[tag] = ov + heat_step + noise_overrides()
+    return out
+
+
+def _cell_metrics(traj, metrics: dict, band=(730.0, 830.0)) -> dict:
+    t = traj["t_s"].to_numpy(float)
+    p = traj["pressure_kpa"].to_numpy(float)
+    e = (traj["y1_mw"] - traj["y1_ref_mw"]).to_numpy(float)
+    slack = traj.get("info_slack_kpa")
+    slack = np.zeros(len(traj)) if slack is None else np.nan_to_num(slack.to_numpy(float), nan=0.0)
+    inactive = (t >= 0) & (p >= band[0] + INACTIVE_MARGIN_KPA) & (p <= band[1] - INACTIVE_MARGIN_KPA) \
+        & (slack <= 1e-9)
+    status = traj["status"].astype(str)
+    return {
+        "band_excursion_kpa": float(metrics.get("pressure_max_excursion_kpa", math.nan)),
+        "outside_band_s": float(metrics.get("pressure_outside_band_time_s", math.nan)),
+        "y1_offset_mw": float(np.mean(e[inactive])) if inactive.any() else math.nan,
+        "y1_rms_mw": float(metrics.get("y1_err_rms_mw", math.nan)),
+        "restarts": int((status == "FALLBACK_NOMINAL_RESTART").sum()),
+        "no_qp_steps": int(status.isin(["FALLBACK_NOMINAL_IRREGULAR", "FALLBACK_SOLVER_FAILED",
+                                        "FALLBACK_STALE", "FALLBACK_INPUT_NONFINITE"]).sum()),
+        "pjm_composite": float(metrics.get("pjm_composite", math.nan)),
+        "pjm_accuracy": float(metrics.get("pjm_accuracy", math.nan)),
+        "pjm_delay": float(metrics.get("pjm_delay", math.nan)),
+        "pjm_precision": float(metrics.get("pjm_precision", math.nan)),
+        "est_time_median_us": float(np.nanmedian(traj["info_t_est_s"]) * 1e6) if "info_t_est_s" in traj else math.nan,
+        "decide_median_ms": float(np.median(traj["decide_time_s"]) * 1e3),
+    }
+
+
+def judge(row: dict, pjm_ref: float) -> dict:
+    """met / missed of one cell against the four criteria (module docstring)."""
+    off = row["y1_offset_mw"]
+    return {
+        "band": "met" if row["band_excursion_kpa"] <= BAND_TOL_KPA else "missed",
+        "offset": "met" if (math.isfinite(off) and abs(off) <= OFFSET_TOL_MW) else
+                  ("n/a" if not math.isfinite(off) else "missed"),
+        "fallbacks": "met" if row["restarts"] == 0 and row["no_qp_steps"] == 0 else "missed",
+        "pjm": "met" if abs(row["pjm_composite"] - pjm_ref) <= PJM_TOL else "missed",
+    }
+
+
+def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimators=("ekf", "perfect"),
+               only=None, plant_kind: str = "python", progress=print) -> "pd.DataFrame":
+    """Run every case × estimator of :func:`cases` on scenario ``base``; returns the table."""
+    import pandas as pd
+
+    from cosim.recording import load_run
+    from cosim.runs import run_scenario
+    from cosim.scenario import load_scenario
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sc0 = load_scenario(base, list(extra_overrides))
+    from cosim.signals import load_regd
+    n_steps = sc0.n_steps(load_regd(sc0.signal.file, column=sc0.signal.column))
+    t_end = sc0.run.t_start_s + n_steps * sc0.run.ts_s
+    mid = max(0.0, round(t_end / 2.0 / sc0.run.ts_s) * sc0.run.ts_s)   # mid-way through t >= 0
+    rows = []
+    table = cases(mid)
+    names = [n for n in table if only is None or n in only]
+    for est in estimators:
+        for name in names:
+            ov = [*extra_overrides, f"controller.estimator={est}", *table[name]]
+            sc = dataclasses.replace(load_scenario(base, ov), figure=None)
+            slug = f"{est}_" + "".join(c if c.isalnum() else "_" for c in name)
+            run_dir = out_dir / "runs" / slug
+            if run_dir.exists():
+                import shutil
+                shutil.rmtree(run_dir)
+            t0 = time.perf_counter()
+            res = run_scenario(sc, run_dir=run_dir, plant_kind=plant_kind, figures=False)
+            traj = load_run(res.run_dir)[0]
+            row = {"case": name, "estimator": est, "status": res.status,
+                   **_cell_metrics(traj, res.metrics), "wall_s": time.perf_counter() - t0}
+            rows.append(row)
+            progress(f"  {est:8s} {name:26s} band {row['band_excursion_kpa']:.3f} kPa, offset "
+                     f"{row['y1_offset_mw']:+.4f} MW, restarts {row['restarts']}, no-QP "
+                     f"{row['no_qp_steps']}, PJM {row['pjm_composite']:.3f} ({row['wall_s']:.0f} s)")
+    df = pd.DataFrame(rows)
+    ref = df[(df.case == "nominal") & (df.estimator == "perfect")]
+    pjm_ref = float(ref.pjm_composite.iloc[0]) if len(ref) else math.nan
+    marks = [judge(r, pjm_ref) for r in df.to_dict("records")]
+    for k in ("band", "offset", "fallbacks", "pjm"):
+        df[k] = [m[k] for m in marks]
+    df["pjm_reference"] = pjm_ref
+    df.to_csv(out_dir / "robustness.csv", index=False)
+    return df
+
+
+def format_table(df) -> str:
+    cols = ["case", "estimator", "band_excursion_kpa", "y1_offset_mw", "restarts", "no_qp_steps",
+            "pjm_composite", "band", "offset", "fallbacks", "pjm"]
+    head = (f"{'case':26s} {'est':8s} {'band exc':>9s} {'y1 off':>8s} {'rst':>4s} {'noQP':>5s} "
+            f"{'PJM':>6s}  band   offset fallbk pjm")
+    lines = [head, "-" * len(head)]
+    for r in df[cols].to_dict("records"):
+        lines.append(f"{r['case']:26s} {r['estimator']:8s} {r['band_excursion_kpa']:9.3f} "
+                     f"{r['y1_offset_mw']:+8.4f} {r['restarts']:4d} {r['no_qp_steps']:5d} "
+                     f"{r['pjm_composite']:6.3f}  {r['band']:6s} {r['offset']:6s} {r['fallbacks']:6s} {r['pjm']}")
+    return "\n".join(lines)
+
+
+def plot(df, path: Path, title: str):
+    """One figure: per case, the band excursion, |y1 offset| and PJM composite of both estimators,
+    with the criteria as dashed lines."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(df.case))
+    x = np.arange(len(names))
+    fig, axes = plt.subplots(3, 1, figsize=(12, 8.5), sharex=True)
+    specs = [("band_excursion_kpa", "band excursion [kPa]", BAND_TOL_KPA),
+             ("y1_offset_mw", "|y1 offset|, band inactive [MW]", OFFSET_TOL_MW),
+             ("pjm_composite", "PJM composite", None)]
+    ests = list(dict.fromkeys(df.estimator))
+    w = 0.8 / max(1, len(ests))
+    for ax, (col, label, tol) in zip(axes, specs):
+        for i, est in enumerate(ests):
+            sub = df[df.estimator == est].set_index("case").reindex(names)
+            vals = sub[col].to_numpy(float)
+            if col == "y1_offset_mw":
+                vals = np.abs(vals)
+            ax.bar(x + (i - (len(ests) - 1) / 2) * w, vals, w, label=f"estimator = {est}")
+        if tol is not None:
+            ax.axhline(tol, ls="--", color="k", lw=1, label="criterion")
+        if col == "pjm_composite" and len(df):
+            ref = float(df.pjm_reference.iloc[0])
+            ax.axhline(ref - PJM_TOL, ls="--", color="k", lw=1, label="perfect-model run − 0.03")
+        if col != "pjm_composite":
+            ax.set_yscale("symlog", linthresh=tol / 10)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(loc="upper left", fontsize=8, ncol=3)
+    axes[-1].set_xticks(x, names, rotation=40, ha="right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

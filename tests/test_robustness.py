@@ -1,0 +1,43 @@
+"""`cosim robustness`: the case matrix is computed from the model, cells are judged, the command
+writes its table and figure (a short run of two cells; the real matrix is a report, not a test)."""
+import math
+
+import pandas as pd
+import pytest
+
+from cosim import robustness as rb
+from cosim.cli import main
+from models.twosite.params import TwoSiteParams
+
+
+def test_cases_are_computed_from_the_nominal_model():
+    c = rb.cases(1200.0)
+    P = TwoSiteParams()
+    assert len(c) == 1 + 9 * 2 + 2 + 2
+    assert f"plant.params.k_e1={P.k_e1 * 1.1!r}" in c["k_e +10%"]
+    assert f"plant.params.k_e2={P.k_e2 * 1.1!r}" in c["k_e +10%"]
+    assert f"plant.params.d={P.d * 0.8!r}" in c["d -20%"]
+    assert any("t_s=1200.0" in o and "Q_L2" in o for o in c["Q_L2 step +10% mid-run"])
+    assert "sensors.p1_kpa.std=1.0" in c["noise 1 kPa, 0.5%"] and "sensors.pe1_mw.rel_std=0.005" in c["all -"]
+
+
+def test_judge_marks_each_criterion():
+    row = {"band_excursion_kpa": 0.4, "y1_offset_mw": -0.019, "restarts": 0, "no_qp_steps": 0,
+           "pjm_composite": 0.80}
+    assert rb.judge(row, 0.82) == {"band": "met", "offset": "met", "fallbacks": "met", "pjm": "met"}
+    bad = dict(row, band_excursion_kpa=0.6, y1_offset_mw=0.03, restarts=1, pjm_composite=0.78)
+    assert set(rb.judge(bad, 0.82).values()) == {"missed"}
+    assert rb.judge(dict(row, y1_offset_mw=math.nan), 0.82)["offset"] == "n/a"
+
+
+def test_command_writes_table_and_figure(tmp_path, capsys):
+    out = tmp_path / "rb"
+    rc = main(["robustness", "--case", "nominal", "--case", "Q_L2 +10%", "--set", "run.duration_s=40",
+               "--set", "run.t_start_s=-20", "--out", str(out)])
+    assert rc == 0
+    df = pd.read_csv(out / "robustness.csv")
+    assert sorted(zip(df.case, df.estimator)) == sorted(
+        [("nominal", "ekf"), ("Q_L2 +10%", "ekf"), ("nominal", "perfect"), ("Q_L2 +10%", "perfect")])
+    assert set(df.band) <= {"met", "missed"} and (out / "robustness.png").stat().st_size > 1000
+    assert (out / "runs" / "ekf_Q_L2__10_").is_dir()
+    assert "Q_L2 +10%" in capsys.readouterr().out
