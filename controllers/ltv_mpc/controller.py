@@ -205,7 +205,9 @@ class LTVMPC:
                         penalty_per_kpa=self.penalty_per_kpa,
                         authors_input_weight_sign=replication.input_weight_sign,
                         extra_cost=tuple(extra_cost), extra_constraints=tuple(extra_constraints),
-                        terms=tuple(terms), parametric_limits=parametric_limits, qp_path=qp_path,
+                        terms=tuple(terms), qp_path=qp_path,
+                        # the half-planes follow the estimated model when the EKF feeds the prediction
+                        parametric_limits=parametric_limits or (estimator == "ekf" and offset_free),
                         qp_solver=qp_solver, solver_settings=solver_settings,
                         compiled_condensing=compiled)
         if osqp:
@@ -287,6 +289,21 @@ class LTVMPC:
                 y2 = float("nan")
         if np.isfinite(y2):    # else an estimate outside the physical range: keep the last target
             self._y2_shift_mjps = y2 - self._y2_eq_nominal
+        if self.halfplanes and "input_limits.rhs" in self.qp.term_parameters:
+            with np.errstate(all="ignore"):
+                try:
+                    hps = input_limit_halfplanes(tuple(self.u_min), tuple(self.u_max), P_hat)
+                except (ValueError, ZeroDivisionError, np.linalg.LinAlgError):
+                    hps = []
+            if self.replication.upper_limits_only:
+                hps = [h for h in hps if h.upper_limit]
+            if len(hps) == len(self.halfplanes):
+                q = self.units.q_unit_mjps
+                rows = np.array([[h.a, h.b * q] for h in hps])
+                rhs = np.array([h.c for h in hps])
+                if np.all(np.isfinite(rows)) and np.all(np.isfinite(rhs)):
+                    self.qp.set_parameter("input_limits.coef", rows)
+                    self.qp.set_parameter("input_limits.rhs", rhs)
 
     def _applied_before(self, measurement) -> np.ndarray:
         """The input applied over the last step: the measured one, else what this controller sent."""
@@ -398,6 +415,10 @@ class LTVMPC:
             self._stage_average.set_input(2, self._p_nominal)
         self._y2_shift_mjps = 0.0
         self._backoff_now = self.backoff_kpa
+        if self.halfplanes and "input_limits.rhs" in self.qp.term_parameters:
+            q = self.units.q_unit_mjps
+            self.qp.set_parameter("input_limits.coef", np.array([[h.a, h.b * q] for h in self.halfplanes]))
+            self.qp.set_parameter("input_limits.rhs", np.array([h.c for h in self.halfplanes]))
 
     def decide(self, measurement: Measurement, preview: Preview) -> Decision:
         perf = time.perf_counter
