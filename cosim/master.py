@@ -63,6 +63,8 @@ _BASE_COLUMNS = ("k", "t_s", "regd", "y1_ref_mw", "y1_mw", "y2_ref_mjps", "y2_mj
                  "u1", "u2", "u1_cmd", "u2_cmd", "status", "solve_time_s", "decide_time_s",
                  "deadline_missed")
 INFO_PREFIX = "info_"
+#: column prefix of the sensor readings handed to the controller
+MEAS_PREFIX = "meas_"
 
 
 def trajectory_columns(info_keys=()) -> list[str]:
@@ -73,7 +75,8 @@ def trajectory_columns(info_keys=()) -> list[str]:
     [t_k, t_{k+1}] and ``u1_cmd``, ``u2_cmd`` the controller's value before saturation; ``status`` the
     :class:`~models.contract.SolveStatus` name; ``solve_time_s`` as the controller reported it;
     ``decide_time_s`` the wall time of ``decide`` measured by the master [s]; ``deadline_missed``;
-    the 13 states at t_k under their model names; then ``info_<key>`` for each decision info entry.
+    the 13 states at t_k under their model names; then ``info_<key>`` for each decision info entry;
+    then ``meas_<signal>`` for each sensor reading the controller received (added at the first step).
     """
     return list(_BASE_COLUMNS) + list(STATE_NAMES) + [INFO_PREFIX + k for k in info_keys]
 
@@ -407,6 +410,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     # the recorder may keep info columns of an earlier part of a resumed run: record them too
     info_keys = [c[len(INFO_PREFIX):] for c in columns if c.startswith(INFO_PREFIX)]
     known_info = set(info_keys)
+    known_meas = {c for c in columns if c.startswith(MEAS_PREFIX)}
     n_exec = max(0, k_stop - k0)
     t_dec = np.zeros(n_exec)
     t_pl = np.zeros(n_exec)
@@ -466,7 +470,15 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
                    "status": status.name if isinstance(status, SolveStatus) else str(status),
                    "solve_time_s": float(decision.solve_time_s), "decide_time_s": dt_dec,
                    "deadline_missed": missed}
-            row.update(zip(STATE_NAMES, m.x.tolist()))
+            if m.x is not None:   # a plant exposing only measured signals has no state columns to fill
+                row.update(zip(STATE_NAMES, m.x.tolist()))
+            if m.signals:         # the readings the controller got (noise included), meas_<signal>
+                new = [MEAS_PREFIX + n for n in m.signals if MEAS_PREFIX + n not in known_meas]
+                if new:
+                    known_meas.update(new)
+                    recorder.extend_columns(new)
+                for n, v in m.signals.items():
+                    row[MEAS_PREFIX + n] = float(v)
             for key in info_keys:
                 row[INFO_PREFIX + key] = _cell(info.get(key))
             recorder.record(row)

@@ -25,7 +25,7 @@ from cosim.bench import stats
 from cosim.master import run
 from cosim.scenario import load_scenario, prepare, scenarios_dir
 
-BREAKDOWN = ("t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
+BREAKDOWN = ("t_est_s", "t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
 
 
 def _ms(d: dict) -> str:
@@ -77,7 +77,7 @@ def main(argv=None) -> dict:
            "targets": {"step_median_s": 5e-3, "step_max_s": 50e-3, "run_s": 15.0}}
     print(f"LTV-MPC, {Path(args.scenario).name}: {n} steps x {len(walls)}, plant: {kind}")
     print(f"  per step       {_ms(step)}   (targets: median <= 5 ms, max <= 50 ms)")
-    names = {"t_lin_s": "linearization", "t_qp_update_s": "QP update", "t_solve_s": "solve",
+    names = {"t_est_s": "estimator", "t_lin_s": "linearization", "t_qp_update_s": "QP update", "t_solve_s": "solve",
              "t_overhead_s": "overhead"}
     for k in BREAKDOWN:
         print(f"  {names[k]:<15}{_ms(brk[k])}")
