@@ -463,8 +463,13 @@ def _cmd_robustness(args) -> int:
     ests = tuple(args.estimators.split(","))
     print(f"robustness matrix on {base.name}{' with ' + args.day if day else ''}: "
           f"estimators {', '.join(ests)}; run directories in {out / 'runs'}")
-    df = rb.run_matrix(base, out, extra_overrides=overrides, estimators=ests,
-                       only=args.case or None, plant_kind=args.plant)
+    if args.workers:
+        overrides.append(f"plant.kind={args.plant}")
+        df = rb.run_matrix_sweep(base, out, workers=args.workers, extra_overrides=overrides,
+                                 estimators=ests, only=args.case or None)
+    else:
+        df = rb.run_matrix(base, out, extra_overrides=overrides, estimators=ests,
+                           only=args.case or None, plant_kind=args.plant)
     print(rb.format_table(df))
     fig = rb.plot(df, out / "robustness.png", f"robustness: {base.stem}" + (f" on {Path(args.day).name}" if day else ""))
     print(f"table: {out / 'robustness.csv'}; figure: {fig}")
@@ -563,6 +568,8 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--case", action="append", metavar="NAME", help="run only this case (repeatable)")
     rb.add_argument("--estimators", default="ekf,perfect", help="comma-separated (default ekf,perfect)")
     rb.add_argument("--plant", choices=("python", "fmu"), default="python")
+    rb.add_argument("--workers", type=int, metavar="N",
+                    help="run the cells on the Dask sweep engine with N local processes (cosim.sweep)")
     rb.add_argument("--out", metavar="DIR", help="output directory (default robustness-fig6 / robustness-day)")
     rb.set_defaults(func=_cmd_robustness)
 

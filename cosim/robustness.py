@@ -148,7 +148,54 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
             progress(f"  {est:8s} {name:26s} band {row['band_excursion_kpa']:.3f} kPa, offset "
                      f"{row['y1_offset_mw']:+.4f} MW, restarts {row['restarts']}, no-QP "
                      f"{row['no_qp_steps']}, PJM {row['pjm_composite']:.3f} ({row['wall_s']:.0f} s)")
-    df = pd.DataFrame(rows)
+    return _finish(pd.DataFrame(rows), out_dir)
+
+
+def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra_overrides=(),
+                     estimators=("ekf", "perfect"), only=None, progress=print):
+    """:func:`run_matrix` on the Dask sweep engine (``cosim.sweep``), ``workers`` local processes;
+    the cells' run directories are kept (``trajectories = true``) and judged as in run_matrix."""
+    import pandas as pd
+
+    from cosim.recording import load_run
+    from cosim.scenario import _parse_value, load_scenario
+    from cosim.signals import load_regd
+    from cosim.sweep import SweepProgress, parse_study, run_sweep
+
+    out_dir = Path(out_dir)
+    sc0 = load_scenario(base, list(extra_overrides))
+    n_steps = sc0.n_steps(load_regd(sc0.signal.file, column=sc0.signal.column))
+    t_end = sc0.run.t_start_s + n_steps * sc0.run.ts_s
+    table = cases(max(0.0, round(t_end / 2.0 / sc0.run.ts_s) * sc0.run.ts_s))
+    labels, entries = [], []
+    for est in estimators:
+        for name, ov in table.items():
+            if only is not None and name not in only:
+                continue
+            e = {"controller.estimator": est}
+            for item in ov:
+                k, v = item.split("=", 1)
+                e[k.strip()] = _parse_value(v.strip())
+            labels.append((name, est))
+            entries.append(e)
+    study = parse_study({"name": "robustness", "base": str(Path(base).resolve()),
+                         "set": list(extra_overrides), "trajectories": True, "cases": entries})
+    import sys
+    res = run_sweep(study, out_dir / "sweep", workers=workers, progress=SweepProgress(sys.stderr))
+    by_index = {int(r["case_index"]): r for r in res.results.to_dict("records")}
+    rows = []
+    for i, (case, est) in enumerate(zip(study.cases, labels)):
+        r = by_index.get(int(case.index))
+        if r is None or r.get("status") == "failed":
+            progress(f"  {est[1]:8s} {est[0]:26s} FAILED: {None if r is None else r.get('error')}")
+            continue
+        traj = load_run(out_dir / "sweep" / "runs" / case.id)[0]
+        rows.append({"case": est[0], "estimator": est[1], "status": r["status"],
+                     **_cell_metrics(traj, r), "wall_s": float(r.get("wall_s", math.nan))})
+    return _finish(pd.DataFrame(rows), out_dir)
+
+
+def _finish(df, out_dir: Path):
     ref = df[(df.case == "nominal") & (df.estimator == "perfect")]
     pjm_ref = float(ref.pjm_composite.iloc[0]) if len(ref) else math.nan
     marks = [judge(r, pjm_ref) for r in df.to_dict("records")]

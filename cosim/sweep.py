@@ -347,7 +347,7 @@ def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
     m = dict(score(traj, scenario))
     sel = traj[traj["t_s"] >= -1e-9]
     if len(sel):
-        d = derived(scenario.model_params())
+        d = derived(scenario.plant_params())   # the recorded states are the plant's
         lo, hi = scenario.constraints.pressure_band_kpa or SCORED_BAND_KPA
         exc = []
         for site in ("p1", "p2"):
@@ -415,7 +415,8 @@ def run_case(payload: dict) -> dict:
                 meta = {"scenario": resolve(sc), "plant": prep.plant_info, "case_id": payload["id"],
                         "overrides": payload["overrides"]}
                 rec = RunRecorder(run_dir, metadata=meta, flush_every=500)
-                result = run(prep.plant, prep.controller, prep.reference, prep.settings, rec)
+                result = run(prep.plant, prep.controller, prep.reference, prep.settings, rec,
+                             sensors=prep.sensors, events=prep.events)
             finally:
                 prep.plant.close()
             traj = rec.trajectory()
