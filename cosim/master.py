@@ -473,12 +473,12 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
             if m.x is not None:   # a plant exposing only measured signals has no state columns to fill
                 row.update(zip(STATE_NAMES, m.x.tolist()))
             if m.signals:         # the readings the controller got (noise included), meas_<signal>
-                new = [MEAS_PREFIX + n for n in m.signals if MEAS_PREFIX + n not in known_meas]
+                new = [MEAS_PREFIX + name for name in m.signals if MEAS_PREFIX + name not in known_meas]
                 if new:
                     known_meas.update(new)
                     recorder.extend_columns(new)
-                for n, v in m.signals.items():
-                    row[MEAS_PREFIX + n] = float(v)
+                for name, v in m.signals.items():
+                    row[MEAS_PREFIX + name] = float(v)
             for key in info_keys:
                 row[INFO_PREFIX + key] = _cell(info.get(key))
             recorder.record(row)
