@@ -76,7 +76,9 @@ def trajectory_columns(info_keys=()) -> list[str]:
     :class:`~models.contract.SolveStatus` name; ``solve_time_s`` as the controller reported it;
     ``decide_time_s`` the wall time of ``decide`` measured by the master [s]; ``deadline_missed``;
     the 13 states at t_k under their model names; then ``info_<key>`` for each decision info entry;
-    then ``meas_<signal>`` for each sensor reading the controller received (added at the first step).
+    then, with a sensor model (noise, bias, quantization), ``meas_<signal>`` for each reading the
+    controller received (added at the first step; without one the readings are exact functions of
+    the recorded state and not repeated).
     """
     return list(_BASE_COLUMNS) + list(STATE_NAMES) + [INFO_PREFIX + k for k in info_keys]
 
@@ -472,7 +474,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
                    "deadline_missed": missed}
             if m.x is not None:   # a plant exposing only measured signals has no state columns to fill
                 row.update(zip(STATE_NAMES, m.x.tolist()))
-            if m.signals:         # the readings the controller got (noise included), meas_<signal>
+            if sensors is not None and m.signals:   # the imperfect readings the controller got
                 new = [MEAS_PREFIX + name for name in m.signals if MEAS_PREFIX + name not in known_meas]
                 if new:
                     known_meas.update(new)
