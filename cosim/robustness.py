@@ -11,7 +11,7 @@ marked met/missed against:
 * ``offset``: when the band is not active, the mean y1 tracking error is at most 0.02 MW (steps at
   t ≥ 0 whose true pressure is ≥ 2 kPa inside the band and whose soft-band slack is zero);
 * ``fallbacks``: no nominal restart and no step without a solved QP;
-* ``pjm``: the PJM composite within 0.03 of the perfect-model run (nominal plant, full state).
+* ``pjm``: the PJM composite at most 0.03 below the perfect-model run's (nominal plant, full state).
 
 The case parameters are computed from the nominal model (``TwoSiteParams()``), never typed in.
 Writes ``robustness.csv`` and ``robustness.png`` in the output directory, one run directory per
@@ -107,7 +107,8 @@ def judge(row: dict, pjm_ref: float) -> dict:
         "offset": "met" if (math.isfinite(off) and abs(off) <= OFFSET_TOL_MW) else
                   ("n/a" if not math.isfinite(off) else "missed"),
         "fallbacks": "met" if row["restarts"] == 0 and row["no_qp_steps"] == 0 else "missed",
-        "pjm": "met" if abs(row["pjm_composite"] - pjm_ref) <= PJM_TOL else "missed",
+        # "within 0.03 of the perfect-model run": not worse by more than that (a better score is met)
+        "pjm": "met" if row["pjm_composite"] >= pjm_ref - PJM_TOL else "missed",
     }
 
 
@@ -134,7 +135,7 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
         for name in names:
             ov = [*extra_overrides, f"controller.estimator={est}", *table[name]]
             sc = dataclasses.replace(load_scenario(base, ov), figure=None)
-            slug = f"{est}_" + "".join(c if c.isalnum() else "_" for c in name)
+            slug = f"{est}_" + "".join(c if c.isalnum() else {"+": "p", "-": "m"}.get(c, "_") for c in name)
             run_dir = out_dir / "runs" / slug
             if run_dir.exists():
                 import shutil
@@ -248,6 +249,9 @@ def plot(df, path: Path, title: str):
             ax.axhline(ref - PJM_TOL, ls="--", color="k", lw=1, label="perfect-model run − 0.03")
         if col != "pjm_composite":
             ax.set_yscale("symlog", linthresh=tol / 10)
+        else:
+            lo = np.nanmin(df[col].to_numpy(float)) if len(df) else 0.5
+            ax.set_ylim(max(0.0, min(lo, float(df.pjm_reference.iloc[0]) - PJM_TOL) - 0.05), 1.0)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(loc="upper left", fontsize=8, ncol=3)

@@ -97,3 +97,14 @@ def test_perfect_estimator_reads_the_internal_state_and_says_what_it_needs():
     assert np.array_equal(PerfectEstimator().update(_M({}, x)).x, x)
     with pytest.raises(ValueError, match="exposes only measured signals"):
         PerfectEstimator().update(_M({}, None))
+
+
+def test_prior_from_the_readings_is_the_state_at_an_equilibrium():
+    P = TwoSiteParams(Q_L2=5.4)
+    x, _ = equilibrium(y1_pu=1.1, mean_pressure_kpa=800.0, P=P)
+    y = dict(zip(SIGNAL_NAMES, np.asarray(measured_signals_function()(x, P.vector())).ravel()))
+    est = TwoSiteEKF(P, compiled=False, check=False)
+    assert np.max(np.abs(est.state_from_readings(y) - x)) < 1e-9
+    # a missing reading falls back to the nominal equilibrium's value for that state
+    y.pop("p2_kpa")
+    assert est.state_from_readings(y)[11] == pytest.approx(equilibrium(P=P)[0][11])

@@ -28,6 +28,7 @@ def test_judge_marks_each_criterion():
     bad = dict(row, band_excursion_kpa=0.6, y1_offset_mw=0.03, restarts=1, pjm_composite=0.78)
     assert set(rb.judge(bad, 0.82).values()) == {"missed"}
     assert rb.judge(dict(row, y1_offset_mw=math.nan), 0.82)["offset"] == "n/a"
+    assert rb.judge(dict(row, pjm_composite=0.90), 0.82)["pjm"] == "met"     # better is not a miss
 
 
 def test_command_writes_table_and_figure(tmp_path, capsys):
@@ -39,5 +40,5 @@ def test_command_writes_table_and_figure(tmp_path, capsys):
     assert sorted(zip(df.case, df.estimator)) == sorted(
         [("nominal", "ekf"), ("Q_L2 +10%", "ekf"), ("nominal", "perfect"), ("Q_L2 +10%", "perfect")])
     assert set(df.band) <= {"met", "missed"} and (out / "robustness.png").stat().st_size > 1000
-    assert (out / "runs" / "ekf_Q_L2__10_").is_dir()
+    assert (out / "runs" / "ekf_Q_L2_p10_").is_dir()
     assert "Q_L2 +10%" in capsys.readouterr().out

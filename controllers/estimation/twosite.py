@@ -218,10 +218,55 @@ class TwoSiteEKF:
 
     # ----------------------------------------------------------------- estimator protocol
     def reset(self, measurement=None, x0=None) -> None:
-        """Prior: the model's nominal equilibrium (or ``x0``) and zero disturbances."""
-        x = equilibrium(P=self.params)[0] if x0 is None else np.asarray(x0, dtype=float)
+        """Prior: ``x0``, else the state the readings of ``measurement`` imply (see
+        :meth:`state_from_readings`), else the model's nominal equilibrium; zero disturbances."""
+        if x0 is not None:
+            x = np.asarray(x0, dtype=float)
+        elif measurement is not None and getattr(measurement, "signals", None):
+            x = self.state_from_readings(measurement.signals)
+        else:
+            x = equilibrium(P=self.params)[0]
         self.kf.reset(np.concatenate([x, np.zeros(len(self.disturbances))]),
                       np.diag(self.prior_std ** 2))
+
+    def state_from_readings(self, signals: Mapping[str, float]) -> np.ndarray:
+        """The state (13,) the readings imply in the model's units, assuming a steady plant for
+        what is not measured (compressor-discharge lag = fuel flow; rotor angles from the two
+        electrical powers); nominal-equilibrium values where a reading is missing. Starting the
+        filter there instead of at the model's nominal point spares its first steps the whole
+        plant-model difference (a large mismatch otherwise shows as a first estimate far off)."""
+        P, D = self.params, derived(self.params)
+        x = equilibrium(P=P)[0].copy()
+
+        def get(name):
+            v = signals.get(name, math.nan)
+            return float(v) if v is not None and math.isfinite(float(v)) else None
+
+        for i, site in ((0, "1"), (3, "2")):
+            v, f = get("valve" + site + "_pu"), get("fuel" + site + "_pu")
+            if v is not None:
+                x[i] = v
+            if f is not None:
+                x[i + 1] = x[i + 2] = f
+        for i, site, te in ((7, "1", P.t_e1), (9, "2", P.t_e2)):
+            f = get(f"f{site}_dev_hz")
+            if f is not None:
+                x[i] = f * 2 * math.pi * te
+        for i, name in ((10, "p1_kpa"), (11, "p2_kpa")):
+            p = get(name)
+            if p is not None:
+                x[i] = (p * 1e3 - D.p_origin) / D.p_r
+        v = get("steam_velocity_mps")
+        if v is not None:
+            x[12] = v / D.w_r
+        pe1, pe2 = get("pe1_mw"), get("pe2_mw")
+        if pe1 is not None and pe2 is not None:
+            from models.twosite.equilibrium import _solve_angles
+            try:
+                x[6], x[8] = _solve_angles(pe1 / P.base_mw, pe2 / P.base_mw, P, guess=(x[6], x[8]))
+            except ValueError:      # readings without a synchronous solution: keep the nominal angles
+                pass
+        return x
 
     def readings(self, signals: Mapping[str, float]) -> np.ndarray:
         """The filter's reading vector from a mapping signal name -> value (missing: NaN)."""

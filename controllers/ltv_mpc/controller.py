@@ -402,6 +402,7 @@ class LTVMPC:
         self._plan, self._u_prev = None, None
         self.n_restarts = self.n_fallbacks = 0
         self._restore_nominal_model()
+        self.estimator.reset(measurement)   # the filter's prior from the first readings
         if self.freeze_gc_after_warmup:
             gc.collect()
             gc.freeze()
