@@ -458,7 +458,7 @@ def _cmd_robustness(args) -> int:
         sig = load_scenario(base, [f"signal.file={args.day}"]).signal.file
         s = load_regd(sig)
         span = float(s.t_s[-1] - s.t_s[0]) + s.dt_s
-        overrides = [f"signal.file={args.day}", f"run.duration_s={span + 180.0}", *overrides]
+        overrides = [f"signal.file={args.day}", f"run.duration_s={span}", *overrides]
     out = Path(args.out or ("robustness-day" if day else "robustness-fig6"))
     ests = tuple(args.estimators.split(","))
     print(f"robustness matrix on {base.name}{' with ' + args.day if day else ''}: "
