@@ -453,8 +453,8 @@ def _cmd_robustness(args) -> int:
     base = Path(args.scenario) if args.scenario else Path(__file__).resolve().parents[1] / "scenarios" / "fig6.toml"
     overrides = list(args.set or [])
     if day:
-        from cosim.signals import load_regd
         from cosim.scenario import load_scenario
+        from cosim.signals import load_regd
         sig = load_scenario(base, [f"signal.file={args.day}"]).signal.file
         s = load_regd(sig)
         span = float(s.t_s[-1] - s.t_s[0]) + s.dt_s
@@ -471,7 +471,8 @@ def _cmd_robustness(args) -> int:
         df = rb.run_matrix(base, out, extra_overrides=overrides, estimators=ests,
                            only=args.case or None, plant_kind=args.plant)
     print(rb.format_table(df))
-    fig = rb.plot(df, out / "robustness.png", f"robustness: {base.stem}" + (f" on {Path(args.day).name}" if day else ""))
+    title = f"robustness: {base.stem}" + (f" on {Path(args.day).name}" if day else "")
+    fig = rb.plot(df, out / "robustness.png", title)
     print(f"table: {out / 'robustness.csv'}; figure: {fig}")
     return 0
 

@@ -23,10 +23,14 @@ import dataclasses
 import math
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from models.twosite.params import TwoSiteParams
+
+if TYPE_CHECKING:  # the return annotation only
+    import pandas as pd
 
 BAND_TOL_KPA = 0.5
 OFFSET_TOL_MW = 0.02
@@ -67,7 +71,7 @@ def cases(mid_run_s: float) -> dict[str, list[str]]:
     out["noise 1 kPa, 0.5%"] = noise_overrides()
     for tag, sign in (("all +", 1), ("all -", -1)):
         ov = []
-        for g, (names, frac) in groups.items():
+        for names, frac in groups.values():
             ov += _scaled(names, 1 + sign * frac)
         out[tag] = ov + heat_step + noise_overrides()
     return out
@@ -185,7 +189,7 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
     res = run_sweep(study, out_dir / "sweep", workers=workers, progress=SweepProgress(sys.stderr))
     by_index = {int(r["case_index"]): r for r in res.results.to_dict("records")}
     rows = []
-    for i, (case, est) in enumerate(zip(study.cases, labels)):
+    for case, est in zip(study.cases, labels):
         r = by_index.get(int(case.index))
         if r is None or r.get("status") == "failed":
             progress(f"  {est[1]:8s} {est[0]:26s} FAILED: {None if r is None else r.get('error')}")

@@ -3,7 +3,6 @@ writes its table and figure (a short run of two cells; the real matrix is a repo
 import math
 
 import pandas as pd
-import pytest
 
 from cosim import robustness as rb
 from cosim.cli import main

@@ -85,7 +85,8 @@ column = "q"
 
 def test_sensor_noise_and_events():
     sm = SensorModel({"p1_kpa": SignalNoise(std=1.0, quantum=0.5), "pe1_mw": SignalNoise(rel_std=0.01)}, seed=4)
-    a, b = sm.read({"p1_kpa": 780.0, "pe1_mw": 3.0, "u1": 0.5}, 7), sm.read({"p1_kpa": 780.0, "pe1_mw": 3.0, "u1": 0.5}, 7)
+    reading = {"p1_kpa": 780.0, "pe1_mw": 3.0, "u1": 0.5}
+    a, b = sm.read(dict(reading), 7), sm.read(dict(reading), 7)
     assert a == b and a["u1"] == 0.5 and a["p1_kpa"] % 0.5 == 0 and a["p1_kpa"] != 780.0
     assert sm.read({"p1_kpa": 780.0}, 8) != a["p1_kpa"]
     draws = np.array([sm.read({"p1_kpa": 0.0, "pe1_mw": 3.0}, k)["pe1_mw"] for k in range(4000)])
