@@ -1,9 +1,21 @@
-"""Compiled controller code: where it is cached and how it is built.
+"""Compiled controller code: where it is cached, how it is built, and why it can be trusted.
 
 The cache is ``$DISTRICTFR_CACHE``, else ``$XDG_CACHE_HOME``, else ``~/.cache``, then
-``districtfr/<name>``. Libraries are keyed by a hash of their source, the compiler flags, the
-CasADi version and (for ``-march=native`` builds) the CPU, so a stale entry is never reused and the
-directory can be deleted at any time.
+``districtfr/<name>``. A library is loaded into the process, so the cache is treated as code:
+
+* **keyed by content**: the file name carries a hash of the C source, the compiler flags, the CasADi
+  version, the platform (OS, machine) and, for ``-march=native`` builds, the CPU, so a stale or
+  foreign entry is never reused;
+* **verified before loading**: the sha256 of each library is recorded beside it
+  (``<lib>.so.sha256``); a library whose hash does not match (truncated, corrupted, replaced) or
+  that has no record is deleted and rebuilt, never loaded;
+* **written atomically**: built under a temporary name in the same directory, its hash recorded,
+  then renamed into place, so concurrent builds race harmlessly and half a library is never seen;
+* **private**: the ``districtfr`` directory and its subdirectories must be owned by the user and
+  not writable by group or others (they are created with mode 0700); otherwise nothing is loaded
+  and :class:`CacheError` says what to fix.
+
+The directory can be deleted at any time.
 """
 from __future__ import annotations
 
@@ -12,11 +24,19 @@ import logging
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import tempfile
+import warnings
 from pathlib import Path
 
 import casadi as ca
+
+__all__ = ["CacheError", "cache_dir", "host_identity", "entry_path", "build_shared", "file_sha256"]
+
+
+class CacheError(RuntimeError):
+    """The compiled-code cache cannot be trusted (not private), so nothing is loaded from it."""
 
 
 def cache_dir(name: str) -> Path:
@@ -45,36 +65,108 @@ def host_identity() -> str:
     return "\n".join(ident)
 
 
+def entry_path(kind: str, name: str, src: str, flags: tuple[str, ...]) -> Path:
+    """Where the library of ``src`` built with ``flags`` lives in the cache (its content key)."""
+    host = host_identity() if any(f.startswith("-march=native") for f in flags) else ""
+    plat = f"{platform.system()} {platform.machine()}"
+    key = hashlib.sha256("\0".join((src, " ".join(flags), ca.__version__, plat, host)).encode()).hexdigest()[:16]
+    return cache_dir(kind) / f"{name}_{key}.so"
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _check_private(path: Path, what: str) -> None:
+    """``path`` must be a real directory or file owned by this user, not writable by group/others."""
+    st = os.lstat(path)
+    fix = ("make it private (chmod go-w, owned by you) or point DISTRICTFR_CACHE at a private "
+           "directory")
+    if stat.S_ISLNK(st.st_mode):
+        raise CacheError(f"refusing to load compiled code: the cache {what} {path} is a symlink; {fix}")
+    if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
+        raise CacheError(f"refusing to load compiled code: the cache {what} {path} is owned by uid "
+                         f"{st.st_uid}, not by you (uid {os.geteuid()}); {fix}")
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        raise CacheError(f"refusing to load compiled code: the cache {what} {path} is writable by "
+                         f"others (mode {stat.S_IMODE(st.st_mode):03o}); {fix}")
+
+
+def _private_dir(d: Path) -> None:
+    """Create ``…/districtfr/<kind>`` with mode 0700 if missing and check both levels."""
+    for p in (d.parent, d):
+        try:
+            p.mkdir(mode=0o700, parents=True, exist_ok=True)
+        except FileExistsError:
+            raise CacheError(f"the compiled-code cache {p} exists and is not a directory") from None
+        _check_private(p, "directory")
+
+
+def _sidecar(lib: Path) -> Path:
+    return lib.with_name(lib.name + ".sha256")
+
+
+def _verified(lib: Path) -> bool:
+    """The library exists, is private, and matches its recorded hash. A corrupt or unrecorded
+    entry is removed (and warned about) so that it is rebuilt."""
+    if not lib.exists() and not lib.is_symlink():
+        return False
+    _check_private(lib, "library")
+    try:
+        recorded = _sidecar(lib).read_text(encoding="ascii").split()[0]
+    except (OSError, IndexError, UnicodeDecodeError):
+        recorded = None
+    actual = file_sha256(lib)
+    if recorded == actual:
+        return True
+    why = "has no recorded hash" if recorded is None else "does not match its recorded hash"
+    warnings.warn(f"compiled-code cache: {lib.name} {why} (corrupt or foreign); rebuilding it",
+                  RuntimeWarning, stacklevel=3)
+    lib.unlink(missing_ok=True)
+    _sidecar(lib).unlink(missing_ok=True)
+    return False
+
+
 def build_shared(kind: str, name: str, src: str, flags: tuple[str, ...], *,
                  timeout_s: float | None = None) -> Path | None:
-    """The cached shared library of C source ``src`` built with ``flags`` (built now if missing).
+    """The cached shared library of C source ``src`` built with ``flags`` (built now if missing or
+    corrupt), verified against its recorded hash.
 
     ``kind`` names the cache subdirectory. Returns None if no compiler is found or the build fails.
-    The library is written next to its final place and renamed into it, so concurrent builds of the
-    same code race harmlessly and a half-written library is never loaded (a rename from a temporary
-    directory could cross file systems).
+    Raises :class:`CacheError` if the cache directory is not private (see the module docstring).
     """
-    host = host_identity() if any(f.startswith("-march=native") for f in flags) else ""
-    key = hashlib.sha256((src + " ".join(flags) + ca.__version__ + host).encode()).hexdigest()[:16]
-    out = cache_dir(kind) / f"{name}_{key}.so"
-    if out.exists():
+    out = entry_path(kind, name, src, tuple(flags))
+    _private_dir(out.parent)
+    if _verified(out):
         return out
     cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if cc is None:
         return None
-    out.parent.mkdir(parents=True, exist_ok=True)
     # a cold start spends seconds here: say so (the `cosim` command shows the "districtfr" log)
     logging.getLogger("districtfr.build").info(
         "compiling %s code with %s (once: later runs load it from %s) …", name, Path(cc).name, out.parent)
-    part = out.parent / f".{out.name}.{os.getpid()}"
+    tag = f"{os.getpid()}.{os.urandom(4).hex()}"
+    part = out.parent / f".{out.name}.{tag}"
+    side_part = out.parent / f".{_sidecar(out).name}.{tag}"
     try:
         with tempfile.TemporaryDirectory() as tmp:
             c_path = Path(tmp) / f"{name}.c"
             c_path.write_text(src)
             subprocess.run([cc, *flags, "-fPIC", "-shared", str(c_path), "-o", str(part), "-lm"],
                            check=True, capture_output=True, timeout=timeout_s)
+        os.chmod(part, 0o700)
+        fd = os.open(side_part, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+        with os.fdopen(fd, "w", encoding="ascii") as fh:
+            fh.write(f"{file_sha256(part)}  {out.name}\n")
+        # the record first: a crash between the renames leaves a record without a library (rebuilt)
+        os.replace(side_part, _sidecar(out))
         os.replace(part, out)
     except (OSError, subprocess.SubprocessError):
         part.unlink(missing_ok=True)
+        side_part.unlink(missing_ok=True)
         return None
     return out

@@ -18,16 +18,21 @@ else ``scenarios/open_loop.toml``. A scenario with a ``[figure]`` section then r
 of that figure (e.g. Fig. 6 without the pressure constraint) and draws the paper's overlay figure;
 ``--main-only`` skips them. Exit codes: 0 success; 1 a run that failed part-way (its completed
 steps are saved); 2 bad input (scenario, signal, FMU, run directory), reported without a traceback;
-130 interrupted with Ctrl-C (completed steps saved).
+3 the run completed but the safety supervisor tripped (the plant left its safe region; see
+``cosim.supervisor``); 130 interrupted with Ctrl-C, 143 terminated with SIGTERM (completed steps
+saved, metadata "interrupted at step k"; a second signal while saving is ignored).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import math
 import os
+import signal
 import sys
+import threading
 import warnings
 from pathlib import Path
 
@@ -62,11 +67,12 @@ _TABLE = (
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
+    from controllers.cache import CacheError
     from cosim.fmu_plant import FMUInterfaceError
     from cosim.recording import RunDirError
     from cosim.scenario import ScenarioError
     from cosim.signals import SignalError
-    return (ScenarioError, SignalError, FMUInterfaceError, RunDirError, FileNotFoundError)
+    return (ScenarioError, SignalError, FMUInterfaceError, RunDirError, CacheError, FileNotFoundError)
 
 
 def _fmt(v, fmt: str) -> str:
@@ -119,22 +125,109 @@ def _cmd_run(args) -> int:
         from cosim.recording import default_run_dir
         args.out = args.out or str(default_run_dir(scenario))
         Path(note).write_text(str(Path(args.out).resolve()) + "\n")
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _interruptible() as guard:
         # the fallback warning is shown once, in the summary style, not as a Python warning line
         warnings.simplefilter("ignore", RuntimeWarning)
         try:
             result = run_scenario(scenario, run_dir=args.out, progress=progress, plant_kind=args.plant,
-                                  figures=not args.no_figures)
-        except KeyboardInterrupt as exc:
+                                  figures=not args.no_figures, stop=guard.check)
+        except BaseException as exc:
+            if _interrupt_of(exc) is None:
+                raise
             _print_saved(exc)
-            return 130
+            return _interrupt_code(_interrupt_of(exc))
     _summary(result, scenario)
+    if guard.fired is not None:   # a signal after the last step (while scoring or drawing)
+        print(f"{signal.Signals(guard.fired).name} received after the last step: the run is complete",
+              file=sys.stderr)
+        return 128 + guard.fired
+    if "tripped" in result.status:
+        # the plant left its safe region: the run is recorded, but it is not a result to publish
+        from cosim.supervisor import EXIT_TRIPPED
+        print(f"  the safety supervisor tripped: see metadata.json \"supervisor\" and the trajectory's "
+              f"safe_mode/supervisor_event columns (exit code {EXIT_TRIPPED})", file=sys.stderr)
+        return EXIT_TRIPPED
     if scenario.figure is not None and not (args.no_figures or args.main_only) and result.status == "complete":
-        _paper_figure(args, scenario, result, overrides)
+        with _interruptible() as guard:
+            try:
+                _paper_figure(args, scenario, result, overrides, stop=guard.check)
+            except BaseException as exc:
+                if _interrupt_of(exc) is None:
+                    raise
+                _print_saved(exc)
+                return _interrupt_code(_interrupt_of(exc))
     return 0
 
 
-def _paper_figure(args, scenario, result, overrides) -> None:
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM during a run: handled alike (every completed step kept, the record
+    finished as "interrupted at step k"); ``signum`` the signal (exit code 128 + signum)."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = int(signum)
+        super().__init__(f"{signal.Signals(signum).name} received")
+
+
+def _interrupt_code(exc: BaseException) -> int:
+    """130 for SIGINT (also a plain KeyboardInterrupt), 143 for SIGTERM."""
+    return 128 + getattr(exc, "signum", signal.SIGINT)
+
+
+def _interrupt_of(exc: BaseException | None) -> BaseException | None:
+    """The KeyboardInterrupt behind ``exc`` (itself, or its cause/context: an interrupt raised inside
+    native code may surface as another exception), or None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+class _SignalGuard:
+    """SIGINT and SIGTERM during a command: the first one is remembered and, once the loop runs,
+    acted on at the next step boundary (:meth:`check`, called by the master before each step), so
+    the interrupt is never raised inside a plant's or solver's native code; before the loop (set-up,
+    compiling) it raises at once. Any further signal is ignored, so it cannot cut short the final
+    write of the record."""
+
+    def __init__(self) -> None:
+        self.fired: int | None = None
+        self.in_loop = False
+
+    def handler(self, signum, frame) -> None:
+        if self.fired is not None:
+            # os.write, not print: a handler must not re-enter a buffered stream the code it
+            # interrupted may be writing
+            os.write(2, f"({signal.Signals(signum).name} again: still saving the record)\n".encode())
+            return
+        self.fired = signum
+        if not self.in_loop:
+            raise Interrupted(signum)
+
+    def check(self) -> None:
+        self.in_loop = True
+        if self.fired is not None:
+            raise Interrupted(self.fired)
+
+
+@contextlib.contextmanager
+def _interruptible():
+    """A :class:`_SignalGuard` handling SIGINT and SIGTERM for the duration (main thread only)."""
+    guard = _SignalGuard()
+    if threading.current_thread() is not threading.main_thread():
+        yield guard
+        return
+    old = {sig: signal.signal(sig, guard.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield guard
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def _paper_figure(args, scenario, result, overrides, stop=None) -> None:
     """The scenario's ``[figure]``: run the other runs it overlays and draw the paper's figure."""
     from cosim.progress import ProgressBar
     from cosim.runs import run_figure
@@ -145,7 +238,7 @@ def _paper_figure(args, scenario, result, overrides) -> None:
     factory = None if args.quiet else (lambda label: ProgressBar(sys.stderr, label=label))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        metrics = run_figure(scenario, result, overrides=overrides, progress_factory=factory,
+        metrics = run_figure(scenario, result, overrides=overrides, progress_factory=factory, stop=stop,
                              plant_kind=args.plant)
     print(metrics_table(metrics))
     for label, m in metrics.items():
@@ -717,12 +810,16 @@ def main(argv=None) -> int:
     except KeyboardInterrupt as exc:
         _print_saved(exc)
         print("interrupted", file=sys.stderr)
-        return 130
+        return _interrupt_code(exc)
     except Exception as exc:
         # a run that failed part-way: say where and what is saved, without a traceback
         # (COSIM_TRACEBACK=1 shows it, for debugging)
         if os.environ.get("COSIM_TRACEBACK"):
             raise
+        if _interrupt_of(exc) is not None:   # an interrupt that surfaced as another exception
+            _print_saved(exc)
+            print("interrupted", file=sys.stderr)
+            return _interrupt_code(_interrupt_of(exc))
         print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
         _print_saved(exc)
         return 1

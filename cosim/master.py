@@ -6,10 +6,13 @@ One step k (sampling instant ``t_k = t0 + k·Ts`` from the integer k, never an a
 2. **decide**: ``controller.decide(measurement, preview)`` with the reference preview of
    ``controller.preview_length`` samples at t_k, t_k + Ts, … (wall time measured; a decision
    slower than the deadline — default Ts — is counted and flagged, never aborted);
-3. **apply**: the decision's u, saturated to [u_min, u_max] if the settings say so, held over
+3. **supervise** (optional, :class:`cosim.supervisor.Supervisor`): independent of the controller,
+   it checks the measurement and the decision and, when the plant leaves its safe region, applies
+   its safe law instead until control can be handed back;
+4. **apply**: the decision's u, saturated to [u_min, u_max] if the settings say so, held over
    [t_k, t_{k+1}] (zero-order hold);
-4. **advance**: ``plant.step(u, Ts)``;
-5. **record**: one row for step k — the measurement at t_k, the reference at t_k, the input applied
+5. **advance**: ``plant.step(u, Ts)``;
+6. **record**: one row for step k — the measurement at t_k, the reference at t_k, the input applied
    over [t_k, t_{k+1}], the decision's status, solve time and info entries.
 
 Pause/resume: :func:`run` returns a :class:`Checkpoint` (state before the first step not run);
@@ -61,7 +64,7 @@ OK_STATUSES = tuple(s.name for s in SolveStatus if not s.is_fallback)
 
 _BASE_COLUMNS = ("k", "t_s", "regd", "y1_ref_mw", "y1_mw", "y2_ref_mjps", "y2_mjps", "pressure_kpa",
                  "u1", "u2", "u1_cmd", "u2_cmd", "status", "solve_time_s", "decide_time_s",
-                 "deadline_missed")
+                 "deadline_missed", "safe_mode", "supervisor_event")
 INFO_PREFIX = "info_"
 #: column prefix of the sensor readings handed to the controller
 MEAS_PREFIX = "meas_"
@@ -75,6 +78,8 @@ def trajectory_columns(info_keys=()) -> list[str]:
     [t_k, t_{k+1}] and ``u1_cmd``, ``u2_cmd`` the controller's value before saturation; ``status`` the
     :class:`~models.contract.SolveStatus` name; ``solve_time_s`` as the controller reported it;
     ``decide_time_s`` the wall time of ``decide`` measured by the master [s]; ``deadline_missed``;
+    ``safe_mode`` whether the supervisor's safe law, not the controller, gave the applied input and
+    ``supervisor_event`` its trip/recovery/fallback-rate event at that step ("" if none);
     the 13 states at t_k under their model names; then ``info_<key>`` for each decision info entry;
     then, with a sensor model (noise, bias, quantization), ``meas_<signal>`` for each reading the
     controller received (added at the first step; without one the readings are exact functions of
@@ -210,12 +215,15 @@ class RunResult:
 
 
 def typed_trajectory(df: pd.DataFrame) -> pd.DataFrame:
-    """Column types of a trajectory: k int, status str, deadline_missed bool, the rest numeric
-    where every value parses as a number (info columns may hold text)."""
+    """Column types of a trajectory: k int, status and supervisor_event str, deadline_missed and
+    safe_mode bool, the rest numeric where every value parses as a number (info columns may hold
+    text)."""
     for c in df.columns:
         if c == "status":
             df[c] = df[c].astype(str)
-        elif c == "deadline_missed":
+        elif c == "supervisor_event":
+            df[c] = df[c].fillna("").astype(str)
+        elif c in ("deadline_missed", "safe_mode"):
             df[c] = df[c].map(lambda v: v is True or str(v) == "True").astype(bool)
         elif c == "k":
             df[c] = pd.to_numeric(df[c]).astype("int64")
@@ -327,7 +335,7 @@ class _InterruptFlag:
 
 def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, settings: MasterSettings,
         recorder=None, *, progress=None, start: Checkpoint | None = None, sensors=None,
-        events=None) -> RunResult:
+        events=None, supervisor=None, stop=None) -> RunResult:
     """Run the closed loop from step 0 (or from ``start``) to ``settings.n_steps`` (or ``stop_after``).
 
     Parameters
@@ -349,6 +357,12 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         readings; ``cosim.sensors.SensorModel``), optional; without it the readings are exact.
     events : object with ``apply(plant, k, t_k)`` called before step k's measurement (changes of the
         plant's parameters at given times; ``cosim.sensors.PlantEvents``), optional.
+    stop : callable or None, called before each step; it raises (e.g. ``KeyboardInterrupt``) to end
+        the run there, recorded like any interruption. The command line's signal handlers use it so
+        that SIGINT/SIGTERM stop the run at a step boundary, never inside a plant's or a solver's
+        native code (an exception raised there can be swallowed or turned into a SystemError).
+    supervisor : :class:`cosim.supervisor.Supervisor` or None. When it tripped during the run, the
+        status is ``"tripped …"`` instead of ``"complete"`` and its events are in the metadata.
 
     Returns
     -------
@@ -406,6 +420,8 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         controller.set_state(start.controller_state)
     else:
         controller.reset(m)
+    if supervisor is not None:
+        supervisor.reset()
 
     declared = list(getattr(controller, "info_keys", ()) or ())
     columns = recorder.begin(trajectory_columns(declared), start_k=k0)
@@ -431,6 +447,8 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     interrupt = _InterruptFlag().install()
     try:
         for k in range(k0, k_stop):
+            if stop is not None:
+                stop()
             tic = perf()
             t_k = t0 + k * ts_f
             if k != k0:
@@ -451,6 +469,13 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
                 # (the controller contract: a failed solve returns a fallback u, never NaN)
             c1, c2 = float(u[0]), float(u[1])
             a1, a2 = (min(max(c1, lo1), hi1), min(max(c2, lo2), hi2)) if clip else (c1, c2)
+            status = decision.status
+            safe, event = False, ""
+            if supervisor is not None:
+                fb = status.is_fallback if isinstance(status, SolveStatus) else str(status).startswith("FALLBACK")
+                (a1, a2), event = supervisor.supervise(m, (a1, a2), fb)
+                a1, a2 = float(a1), float(a2)
+                safe = supervisor.tripped
             advancing = True
             p0 = perf()
             plant.step(np.array((a1, a2)), ts_f)
@@ -465,13 +490,13 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
                 info_keys += new
                 known_info.update(new)
                 recorder.extend_columns([INFO_PREFIX + key for key in new])
-            status = decision.status
             row = {"k": k, "t_s": t_k, "regd": regd[k], "y1_ref_mw": y1_ref[k], "y1_mw": m.y1_mw,
                    "y2_ref_mjps": y2_ref[k], "y2_mjps": m.y2_mjps, "pressure_kpa": m.pressure_kpa,
                    "u1": a1, "u2": a2, "u1_cmd": c1, "u2_cmd": c2,
                    "status": status.name if isinstance(status, SolveStatus) else str(status),
                    "solve_time_s": float(decision.solve_time_s), "decide_time_s": dt_dec,
-                   "deadline_missed": missed}
+                   "deadline_missed": missed,
+                   "safe_mode": safe, "supervisor_event": event}
             if m.x is not None:   # a plant exposing only measured signals has no state columns to fill
                 row.update(zip(STATE_NAMES, m.x.tolist()))
             if sensors is not None and m.signals:   # the imperfect readings the controller got
@@ -494,6 +519,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         k = k_stop
     except BaseException as exc:
         interrupt.restore()
+        _supervisor_metadata(recorder, supervisor)
         reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         status_text = f"interrupted at step {k_done}: {reason}"
         # The plant is at t_{k_done} unless the exception came between its step and the row.
@@ -510,12 +536,21 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         raise
     interrupt.restore()
     status_text = "complete" if k_stop == n else f"paused at step {k_stop}"
+    tripped = supervisor.status_suffix() if supervisor is not None else None
+    if tripped:   # a run whose plant left its safe region is not "complete" (see cosim.supervisor)
+        status_text = f"tripped: {tripped}" if k_stop == n else f"{status_text}, tripped: {tripped}"
+    _supervisor_metadata(recorder, supervisor)
     cp = _checkpoint(plant, controller, k_stop, settings.t_at(k_stop))
     recorder.finish(status_text, resume=cp)
     progress.finish(status_text)
     return RunResult(status=status_text, k_start=k0, k_end=k_stop, n_steps=n, checkpoint=cp,
                      deadline_misses=misses, timing=StepTiming(t_dec, t_pl, t_tot),
                      recorder=recorder, run_dir=getattr(recorder, "run_dir", None))
+
+
+def _supervisor_metadata(recorder, supervisor) -> None:
+    if supervisor is not None and isinstance(getattr(recorder, "metadata", None), dict):
+        recorder.metadata["supervisor"] = supervisor.summary()
 
 
 def _cell(v):

@@ -21,13 +21,18 @@ from __future__ import annotations
 
 import csv
 import datetime as _dt
+import errno
+import hashlib
 import io
 import json
 import math
 import os
 import platform
+import re
+import secrets
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +43,14 @@ from cosim.master import Checkpoint, MemoryRecorder, _resume_entry, typed_trajec
 from models.twosite.equations import STATE_NAMES
 
 __all__ = ["RunRecorder", "load_run", "resume_point", "versions", "git_commit", "default_run_dir",
-           "RunDirError"]
+           "RunDirError", "RecordingError", "safe_name", "scenario_hash"]
 
 CSV_NAME = "trajectory.csv"
 PARQUET_NAME = "trajectory.parquet"
 META_NAME = "metadata.json"
 METRICS_NAME = "metrics.json"
+#: created exclusively by the run that claims the directory (and locked while it runs)
+CLAIM_NAME = ".run-claim"
 REPO = Path(__file__).resolve().parents[1]
 # values read back must equal the recorded ones bit for bit: pandas ≥ 3 parses floats exactly by
 # default (and deprecates the option); older pandas needs float_precision="round_trip"
@@ -53,7 +60,64 @@ _PACKAGES = ("districtfr", "numpy", "scipy", "pandas", "pyarrow", "casadi", "cvx
 
 
 class RunDirError(ValueError):
-    """A run directory that cannot be written (already holds a run) or read (not a run)."""
+    """A run directory that cannot be written (already holds a run, claimed by another run, not a
+    writable directory) or read (not a run)."""
+
+
+class RecordingError(OSError):
+    """Writing the record failed part-way (e.g. the disk is full); the message says how many steps
+    are on disk."""
+
+
+def safe_name(name: str) -> str:
+    """``name`` as one path component: characters other than letters, digits, ``_ . -`` become
+    ``_``, leading dots are removed (no ``..``, no hidden or absolute names); ``"run"`` if empty."""
+    slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(name)).lstrip(".")
+    return slug[:100] or "run"
+
+
+def scenario_hash(resolved: dict) -> str:
+    """sha256 of a resolved scenario (canonical JSON): what a resume compares."""
+    text = json.dumps(resolved, sort_keys=True, default=_json_default, allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in (d or {}).items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _open_new(path: Path, mode: str = "w", **kw):
+    """Open a file that must not exist yet, never through a symlink (O_CREAT|O_EXCL|O_NOFOLLOW)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    fd = os.open(path, flags, 0o644)
+    return os.fdopen(fd, mode, **kw)
+
+
+def _atomic_write(path: Path, write, *, binary: bool = False) -> None:
+    """Write ``path`` through a fresh temporary file in the same directory (unique name, created
+    exclusively, never following a symlink), fsync'd and renamed over ``path``: a reader, a crash
+    or a kill never sees half a file, and a symlink planted at any name is neither followed nor
+    overwritten (rename replaces the link itself)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        kw = {} if binary else {"encoding": "utf-8", "newline": ""}
+        with _open_new(tmp, "wb" if binary else "w", **kw) as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
 
 
 def _now() -> str:
@@ -88,9 +152,11 @@ def git_commit(repo: Path = REPO) -> dict[str, Any] | None:
 
 
 def default_run_dir(scenario) -> Path:
-    """``<run.output_dir>/<scenario name>-<UTC YYYYmmdd-HHMMSS>`` (``-2``, ``-3``… if it exists)."""
+    """``<run.output_dir>/<scenario name>-<UTC YYYYmmdd-HHMMSS>`` (``-2``, ``-3``… if it exists);
+    the name made one safe path component (:func:`safe_name`), so it stays inside the output
+    directory whatever the scenario calls itself."""
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    base = Path(scenario.run.output_dir) / f"{scenario.name}-{stamp}"
+    base = Path(scenario.run.output_dir) / f"{safe_name(scenario.name)}-{stamp}"
     out, i = base, 1
     while out.exists():
         i += 1
@@ -109,10 +175,8 @@ def _json_default(o):
 
 
 def _write_json(path: Path, obj) -> None:
-    # write-then-rename: a reader (or a crash) never sees half a metadata file
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default, allow_nan=True) + "\n")
-    os.replace(tmp, path)
+    text = json.dumps(obj, indent=2, default=_json_default, allow_nan=True) + "\n"
+    _atomic_write(path, lambda fh: fh.write(text))
 
 
 def _jsonable_metrics(metrics: dict) -> dict:
@@ -150,9 +214,67 @@ class RunRecorder(MemoryRecorder):
         self._fh = None
         self._writer = None
         self._n_unflushed = 0
-        if self.run_dir is not None and not self._resume:
-            if (self.run_dir / META_NAME).exists() or (self.run_dir / CSV_NAME).exists():
-                raise RunDirError(f"{self.run_dir} already holds a run; choose another directory")
+        self._claim_fd = None
+        if self.run_dir is not None:
+            self._claim()
+
+    def _claim(self) -> None:
+        """Claim the run directory for this run, atomically: the claim file is created exclusively
+        (a second run on the directory is refused, whichever starts first) and locked while the
+        run goes (a resume of a directory another process is writing is refused too)."""
+        import fcntl
+
+        d = self.run_dir
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise RunDirError(f"{d}: exists and is not a directory; choose another --out") from None
+        except NotADirectoryError:
+            raise RunDirError(f"{d}: a parent of it is not a directory; choose another --out") from None
+        except PermissionError:
+            raise RunDirError(f"{d}: cannot create the run directory (permission denied); "
+                              f"choose a writable --out") from None
+        except OSError as exc:
+            raise RunDirError(f"{d}: cannot create the run directory ({exc.strerror})") from None
+        if not d.is_dir():
+            raise RunDirError(f"{d}: not a directory; choose another --out")
+        if not os.access(d, os.W_OK | os.X_OK):
+            raise RunDirError(f"{d}: the run directory is not writable; choose a writable --out")
+        claim = d / CLAIM_NAME
+        flags = os.O_RDWR | getattr(os, "O_NOFOLLOW", 0)
+        try:
+            if self._resume:
+                fd = os.open(claim, flags | os.O_CREAT, 0o644)
+            else:
+                if (d / META_NAME).exists() or (d / CSV_NAME).exists():
+                    raise RunDirError(f"{d} already holds a run; choose another directory")
+                fd = os.open(claim, flags | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            raise RunDirError(f"{d} is claimed by another run ({_claim_owner(claim)}); "
+                              f"choose another directory") from None
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise RunDirError(f"{claim}: is a symlink; refusing to write through it") from None
+            raise RunDirError(f"{d}: cannot claim the run directory ({exc.strerror})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise RunDirError(f"{d} is being written by another run ({_claim_owner(claim)}); "
+                              f"choose another directory") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"pid {os.getpid()} since {_now()}\n".encode())
+        self._claim_fd = fd
+
+    def _release(self) -> None:
+        if self._claim_fd is not None:
+            try:
+                os.close(self._claim_fd)   # closing releases the lock; the claim file stays
+            finally:
+                self._claim_fd = None
+
+    def __del__(self):
+        self._release()
 
     # -- master protocol --------------------------------------------------------------------------
 
@@ -168,6 +290,14 @@ class RunRecorder(MemoryRecorder):
         self.run_dir.mkdir(parents=True, exist_ok=True)
         csv_path = self.run_dir / CSV_NAME
         previous = self._read_meta() if self._resume else None
+        if "scenario" in self._extra:
+            self._extra["scenario_sha256"] = scenario_hash(self._extra["scenario"])
+        if previous is not None and start_k > 0:
+            try:
+                self._check_same_scenario(previous)
+            except RunDirError:
+                self._release()
+                raise
         kept: list[list[str]] = []
         old_cols: list[str] = []
         if start_k > 0 and csv_path.exists():
@@ -199,17 +329,29 @@ class RunRecorder(MemoryRecorder):
         _write_json(self.run_dir / META_NAME, self.metadata)
         return self.columns
 
+    def _check_same_scenario(self, previous: dict) -> None:
+        """A resume must continue the recorded scenario: refuse one whose resolved scenario differs
+        (listing the differing entries)."""
+        old, new = previous.get("scenario_sha256"), self._extra.get("scenario_sha256")
+        if old is None or new is None or old == new:
+            return
+        a, b = _flat(previous.get("scenario")), _flat(self._extra.get("scenario"))
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise RunDirError(f"{self.run_dir}: cannot resume: the scenario differs from the recorded one "
+                          f"(scenario hash {new[:12]} ≠ {old[:12]}; differing: {', '.join(diff[:10]) or '?'})")
+
     def _rewrite_csv(self, rows: list[list]) -> None:
         """Write the header and ``rows`` to a temporary file, rename it over the CSV, and keep
         appending to it: an interruption mid-rewrite leaves the previous, complete CSV."""
         path = self.run_dir / CSV_NAME
-        tmp = path.with_name(path.name + ".tmp")
-        with tmp.open("w", newline="", encoding="utf-8") as fh:
+
+        def write(fh):
             w = csv.writer(fh, lineterminator="\n")
             w.writerow(self.columns)
             w.writerows(rows)
-        os.replace(tmp, path)
-        self._fh = path.open("a", newline="", encoding="utf-8")
+        _atomic_write(path, write)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | getattr(os, "O_NOFOLLOW", 0))
+        self._fh = os.fdopen(fd, "a", newline="", encoding="utf-8")
         self._writer = csv.writer(self._fh, lineterminator="\n")
 
     def record(self, row) -> None:
@@ -217,12 +359,35 @@ class RunRecorder(MemoryRecorder):
         if self._writer is None:
             super().record(row)
             return
-        self._writer.writerow([row.get(c) for c in self.columns])
-        self._n_unflushed += 1
-        if self._n_unflushed >= self.flush_every:
-            self._fh.flush()
-            self._n_unflushed = 0
+        try:
+            self._writer.writerow([row.get(c) for c in self.columns])
+            self._n_unflushed += 1
+            if self._n_unflushed >= self.flush_every:
+                self._fh.flush()
+                self._n_unflushed = 0
+        except OSError as exc:
+            self._write_failed(exc)
         self.n_rows += 1
+
+    def steps_on_disk(self) -> int:
+        """Complete rows in the CSV as it is on disk now."""
+        try:
+            return max(0, _complete_text(self.run_dir / CSV_NAME).count("\n") - 1)
+        except (OSError, UnicodeDecodeError):
+            return 0
+
+    def _write_failed(self, exc: OSError):
+        # the row (and whatever was buffered) may be partly on disk: close, and count what is there
+        fh, self._fh, self._writer = self._fh, None, None
+        try:
+            fh.close()
+        except OSError:
+            pass
+        n = self.steps_on_disk()
+        self._disk_error = exc
+        what = "the disk is full" if exc.errno == errno.ENOSPC else exc.strerror or str(exc)
+        raise RecordingError(exc.errno, f"cannot write {self.run_dir / CSV_NAME}: {what}; "
+                                        f"{n} steps are on disk") from exc
 
     def extend_columns(self, names: list[str]) -> None:
         """Add columns (a decision-info key seen for the first time); earlier rows get empty cells.
@@ -249,21 +414,48 @@ class RunRecorder(MemoryRecorder):
 
         ``resume``: a :class:`cosim.master.Checkpoint` (its k, t_s, x are stored) or None.
         """
-        if self._writer is None:
+        if self.run_dir is None:
             super().finish(status, resume=resume)
             return
+        try:
+            self._finish(status, resume)
+        finally:
+            self._release()
+
+    def _finish(self, status: str, resume) -> None:
         resume = _resume_entry(resume)
-        self._fh.flush()
-        self._fh.close()
+        if self._fh is not None:
+            try:
+                self._fh.flush()
+                self._fh.close()
+            except OSError as exc:
+                self._disk_error = exc
         self._writer = None
         self._fh = None
-        self.metadata.update(status=status, ended=_now(), steps_completed=self.n_rows, resume=resume)
+        disk_error = getattr(self, "_disk_error", None)
+        n = self.steps_on_disk() if disk_error is not None else self.n_rows
+        if disk_error is not None:
+            # the metadata describes what is on disk: the complete CSV rows, not the steps run
+            resume = None
+            self.metadata["disk_error"] = f"{disk_error.strerror or disk_error}: {n} steps on disk"
+        self.metadata.update(status=status, ended=_now(), steps_completed=n, resume=resume)
         try:
-            _read_trajectory_csv(self.run_dir / CSV_NAME).to_parquet(self.run_dir / PARQUET_NAME,
-                                                                     index=False)
+            table = _read_trajectory_csv(self.run_dir / CSV_NAME)
+            _atomic_write(self.run_dir / PARQUET_NAME, lambda fh: table.to_parquet(fh, index=False),
+                          binary=True)
         except Exception as exc:  # never lose the metadata over the optional copy
             self.metadata["parquet_error"] = f"{type(exc).__name__}: {exc}"
-        _write_json(self.run_dir / META_NAME, self.metadata)
+        try:
+            _write_json(self.run_dir / META_NAME, self.metadata)
+        except OSError as exc:
+            # the previous metadata.json is intact (atomic write); say why it is not updated
+            warnings.warn(f"{self.run_dir / META_NAME}: not updated ({exc.strerror or exc}); it still "
+                          f"says {self._read_meta_status()!r}; {n} steps are in {CSV_NAME}",
+                          RuntimeWarning, stacklevel=3)
+
+    def _read_meta_status(self) -> str:
+        m = self._read_meta()
+        return (m or {}).get("status", "?")
 
     # -- results ----------------------------------------------------------------------------------
 
@@ -286,9 +478,16 @@ class RunRecorder(MemoryRecorder):
         if p.exists():
             try:
                 return json.loads(p.read_text())
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, UnicodeDecodeError, OSError):
                 return None
         return None
+
+
+def _claim_owner(claim: Path) -> str:
+    try:
+        return claim.read_text(errors="replace").strip()[:80] or "owner unknown"
+    except OSError:
+        return "owner unknown"
 
 
 def _complete_text(path: Path) -> str:
@@ -310,7 +509,8 @@ def _read_trajectory_csv(path: Path) -> pd.DataFrame:
     text = _complete_text(path)
     if not text.strip():
         return pd.DataFrame()
-    df = pd.read_csv(io.StringIO(text), keep_default_na=True, dtype={"status": str}, **_EXACT_FLOATS)
+    df = pd.read_csv(io.StringIO(text), keep_default_na=True, dtype={"status": str, "supervisor_event": str},
+                     **_EXACT_FLOATS)
     return typed_trajectory(df)
 
 
@@ -330,18 +530,33 @@ def load_run(run_dir) -> tuple[pd.DataFrame, dict]:
     meta: dict = {}
     if meta_path.exists():
         try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as exc:
-            meta = {"status": f"unreadable metadata: {exc}"}
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            meta = {"status": f"unreadable metadata: {str(exc)[:200]}"}
     traj = None
+    why = None
     if pq_path.exists():
-        traj = pd.read_parquet(pq_path)
-        if csv_path.exists():
+        try:
+            traj = pd.read_parquet(pq_path)
+        except Exception as exc:   # a torn or foreign file: the CSV holds every completed step
+            why = f"{PARQUET_NAME} is unreadable ({type(exc).__name__}: {str(exc)[:200]})"
+        if traj is not None and csv_path.exists():
             n_csv = max(0, _complete_text(csv_path).count("\n") - 1)
             if n_csv != len(traj):
                 traj = None
+                why = f"{PARQUET_NAME} holds a different number of rows than {CSV_NAME}"
+    elif csv_path.exists():
+        why = f"no {PARQUET_NAME}"
     if traj is None:
+        if not csv_path.exists():
+            raise RunDirError(f"{d}: {why} and no {CSV_NAME} to fall back to")
         traj = _read_trajectory_csv(csv_path)
+        meta["trajectory_source"] = f"{CSV_NAME} ({why})"
+        if why and "different number" not in why and meta.get("status") not in (None, "running"):
+            warnings.warn(f"{d}: {why}; read the trajectory from {CSV_NAME}", RuntimeWarning,
+                          stacklevel=2)
+    else:
+        meta["trajectory_source"] = PARQUET_NAME
     if (d / METRICS_NAME).exists():
         try:
             meta["metrics"] = json.loads((d / METRICS_NAME).read_text())

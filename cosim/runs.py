@@ -21,7 +21,7 @@ import numpy as np
 from cosim.master import OK_STATUSES, Checkpoint, RunResult, run
 from cosim.metrics import compute_metrics
 from cosim.plots import plot_comparison, plot_portrait, plot_run, save_figure
-from cosim.recording import RunRecorder, default_run_dir, load_run
+from cosim.recording import RunDirError, RunRecorder, default_run_dir, load_run
 from cosim.scenario import Scenario, load_scenario, prepare, resolve
 from models.twosite.equations import outputs_function
 from models.twosite.equilibrium import equilibrium, equilibrium_at_input, equilibrium_line, input_limit_halfplanes
@@ -33,7 +33,7 @@ __all__ = ["run_scenario", "score", "draw_figures", "portrait", "run_figure", "r
 
 
 def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | None = None,
-                 figures: bool = True, start: Checkpoint | None = None) -> RunResult:
+                 figures: bool = True, start: Checkpoint | None = None, stop=None) -> RunResult:
     """Prepare, run, record, score and draw one scenario (what ``cosim run`` does).
 
     ``run_dir``: the run directory (must not hold a previous run; default
@@ -44,13 +44,21 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
     """
     prep = prepare(scenario, plant_kind=plant_kind)
     try:
-        out = Path(run_dir) if run_dir is not None else default_run_dir(scenario)
         meta = {"scenario": prep.resolved, "plant": prep.plant_info,
                 "controller": {"type": scenario.controller.type, "name": prep.controller.name},
                 "n_steps": prep.settings.n_steps, "warnings": list(prep.warnings)}
-        recorder = RunRecorder(out, metadata=meta, resume=start is not None)
+        for attempt in range(100):
+            out = Path(run_dir) if run_dir is not None else default_run_dir(scenario)
+            try:
+                recorder = RunRecorder(out, metadata=meta, resume=start is not None)
+                break
+            except RunDirError:
+                # a default name taken by a run started in the same second: take the next one
+                if run_dir is not None or attempt == 99:
+                    raise
         result = run(prep.plant, prep.controller, prep.reference, prep.settings, recorder,
-                     progress=progress, start=start, sensors=prep.sensors, events=prep.events)
+                     progress=progress, start=start, sensors=prep.sensors, events=prep.events,
+                     supervisor=prep.supervisor, stop=stop)
     finally:
         prep.plant.close()
     traj = recorder.trajectory()
@@ -143,7 +151,7 @@ SHARED_OVERRIDE_PREFIXES = ("run.", "plant.", "signal.")
 
 
 def run_figure(scenario, main: RunResult, *, overrides=(), progress_factory=None,
-               plant_kind: str | None = None) -> dict:
+               plant_kind: str | None = None, stop=None) -> dict:
     """Run the other runs of the scenario's ``[figure]`` and draw the paper's overlay figure.
 
     Each other run is recorded as a full run directory under ``<main run>/figure_runs/<label>/``.
@@ -168,7 +176,7 @@ def run_figure(scenario, main: RunResult, *, overrides=(), progress_factory=None
         other = dataclasses.replace(other, figure=None)
         res = run_scenario(other, run_dir=main.run_dir / "figure_runs" / figure_run_slug(fr.label),
                            progress=progress_factory(fr.label) if progress_factory else None,
-                           plant_kind=plant_kind, figures=False)
+                           plant_kind=plant_kind, figures=False, stop=stop)
         trajs[fr.label] = load_run(res.run_dir)[0]
         metrics[fr.label] = res.metrics
     draw_paper_figure(trajs, main.metadata.get("scenario") or resolve(scenario), main.run_dir / "figures")

@@ -69,6 +69,12 @@ Schema (every key optional unless marked; units in the names)::
     type = "feedforward"               # a name in controllers.registry.REGISTRY
     # … every other key is the controller's setting, validated by its factory
 
+    [supervisor]                       # the safety supervisor (cosim.supervisor), on by default
+    enabled = true
+    pressure_margin_kpa = 15.0         # trip when the pressure leaves the band by more than this
+    max_speed_dev_hz = 0.05            # trip on a generator speed deviation above this
+    # … every field of cosim.supervisor.SupervisorSettings
+
     [figure]                           # optional: the paper's overlay figure of several runs
     title = "Fig. 6"
     [[figure.runs]]                    # one entry per run, in colour order (blue, green, orange, …)
@@ -97,11 +103,20 @@ import numpy as np
 from controllers.registry import REGISTRY, make_controller
 from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
 from cosim.master import MasterSettings
-from cosim.signals import SHARED_DATA_ENV, RegDReference, SignalError, load_regd, require_duration, shared_data_dir
+from cosim.signals import (
+    SHARED_DATA_ENV,
+    RegDReference,
+    SignalError,
+    clip_text,
+    load_regd,
+    require_duration,
+    shared_data_dir,
+)
+from cosim.supervisor import Supervisor, SupervisorSettings
 from fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH
 from models.contract import Constraints, ControllerContext
 from models.twosite.equations import NX
-from models.twosite.equilibrium import equilibrium_heat_flow_mjps
+from models.twosite.equilibrium import equilibrium_heat_flow_mjps, max_stable_rk4_step_s
 from models.twosite.params import TwoSiteParams
 from models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
 
@@ -232,6 +247,7 @@ class Scenario:
     model: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     sensors: SensorsSpec = SensorsSpec()
     disturbances: DisturbancesSpec = DisturbancesSpec()
+    supervisor: Any = None     # cosim.supervisor.SupervisorSettings (None: the defaults)
 
     def plant_params(self):
         """The true plant's ``TwoSiteParams`` (defaults with the ``[plant.params]`` fields that are
@@ -281,7 +297,8 @@ class _Checker:
         self.problems: list[str] = []
 
     def bad(self, path: str, msg: str) -> None:
-        self.problems.append(f"{path}: {msg}")
+        # bad values are echoed, never whole (a 100-MB string must not become the message)
+        self.problems.append(f"{clip_text(path, 200)}: {clip_text(msg, 400)}")
 
     def table(self, raw: dict, path: str, key: str) -> dict:
         v = raw.get(key, {})
@@ -368,7 +385,7 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     chk = _Checker()
     base = source.parent if source is not None else None
     chk.unknown(raw, "", {"name", "description", "plant", "signal", "run", "constraints", "controller",
-                         "figure", "model", "sensors", "disturbances"})
+                         "figure", "model", "sensors", "disturbances", "supervisor"})
     name = chk.string(raw, "", "name", source.stem if source is not None else "scenario")
     description = chk.string(raw, "", "description", "")
 
@@ -513,12 +530,14 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     model = _parse_model(raw, chk, model_fields)
     sensors = _parse_sensors(raw, chk)
     disturbances = _parse_disturbances(raw, chk, base, model_fields)
+    supervisor = _parse_supervisor(raw, chk)
 
     if chk.problems:
         raise ScenarioError(str(source) if source else "scenario", chk.problems)
     return Scenario(name=name, description=description, plant=plant, signal=signal, run=run,
                     constraints=constraints, controller=controller, source=source, figure=figure,
-                    model=model, sensors=sensors, disturbances=disturbances)
+                    model=model, sensors=sensors, disturbances=disturbances,
+                    supervisor=supervisor)
 
 
 def _parse_model(raw: dict, chk: _Checker, model_fields) -> Mapping[str, Any]:
@@ -626,6 +645,18 @@ def _parse_disturbances(raw: dict, chk: _Checker, base: Path | None, model_field
                     except (OSError, ValueError) as exc:
                         chk.bad(path + "file", str(exc))
     return DisturbancesSpec(events=tuple(events), profiles=tuple(profiles))
+
+
+def _parse_supervisor(raw: dict, chk: _Checker):
+    sv = chk.table(raw, "", "supervisor")
+    known = {f.name for f in fields(SupervisorSettings)}
+    chk.unknown(sv, "supervisor.", known)
+    try:
+        return SupervisorSettings(**{k: v for k, v in sv.items() if k in known})
+    except ValueError as exc:
+        for part in str(exc).split(": ", 1)[-1].split("; "):
+            chk.bad("supervisor." + part.split("=", 1)[0], part)
+        return SupervisorSettings()
 
 
 def _parse_figure(raw: dict, chk: _Checker, base: Path | None) -> FigureSpec | None:
@@ -747,7 +778,15 @@ def load_scenario(path, overrides=()) -> Scenario:
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(str(path), [f"not valid TOML: {exc}"]) from None
+        raise ScenarioError(str(path), [f"not valid TOML: {clip_text(str(exc), 300)}"]) from None
+    except UnicodeDecodeError as exc:
+        line = path.read_bytes()[:exc.start].count(b"\n") + 1
+        raise ScenarioError(str(path), [f"line {line}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} "
+                                        f"at offset {exc.start}); TOML files are UTF-8"]) from None
+    except IsADirectoryError:
+        raise ScenarioError(str(path), ["is a directory, not a scenario file"]) from None
+    except PermissionError:
+        raise ScenarioError(str(path), ["cannot be read (permission denied)"]) from None
     raw, problems = apply_overrides(raw, overrides)
     try:
         sc = parse_scenario(raw, source=path.resolve())
@@ -762,6 +801,11 @@ def default_scenario_path() -> Path:
     """scenarios/fig6.toml (the paper's main case) if it exists, else scenarios/open_loop.toml."""
     fig6 = scenarios_dir() / "fig6.toml"
     return fig6 if fig6.is_file() else scenarios_dir() / "open_loop.toml"
+
+
+def _supervisor_dict(scenario: Scenario) -> dict:
+    from dataclasses import asdict
+    return asdict(scenario.supervisor or SupervisorSettings())
 
 
 def resolve(scenario: Scenario) -> dict:
@@ -795,6 +839,7 @@ def resolve(scenario: Scenario) -> dict:
         "disturbances": {"events": [vars(e) for e in scenario.disturbances.events],
                          "profiles": [{"param": p.param, "t_s": p.t.tolist(), "value": p.value.tolist()}
                                       for p in scenario.disturbances.profiles]},
+        "supervisor": _supervisor_dict(scenario),
         "figure": (None if scenario.figure is None else
                    {"title": scenario.figure.title,
                     "runs": [{"label": r.label, "scenario": str(r.scenario) if r.scenario else None,
@@ -829,6 +874,7 @@ class Prepared:
     resolved: dict = field(default_factory=dict)
     sensors: Any = None
     events: Any = None
+    supervisor: Any = None   # cosim.supervisor.Supervisor, or None when disabled
 
 
 def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str]):
@@ -925,6 +971,11 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
     except ValueError as exc:
         problems.append(f"plant.params: {exc}")
         params = None
+    if params is not None and sc.plant.substep_s is not None:
+        h_max = max_stable_rk4_step_s(params)
+        if sc.plant.substep_s > h_max:
+            problems.append(f"plant.substep_s: {sc.plant.substep_s:g} s exceeds the model's stable RK4 "
+                            f"step {h_max:.3g} s (the plant's integrator would diverge)")
     controller = None
     if params is not None:
         ctx = ControllerContext(params=params, ts_s=sc.run.ts_s, constraints=sc.constraints,
@@ -957,9 +1008,13 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
         truth = sc.plant_params()
         events = PlantEvents({n: getattr(truth, n) for n in {e.param for e in d.events}
                               | {p.param for p in d.profiles}}, d.events, d.profiles)
+    sv = sc.supervisor or SupervisorSettings()
+    supervisor = (Supervisor.for_model(params, ts_s=sc.run.ts_s, band_kpa=c.pressure_band_kpa,
+                                       u_min=c.u_min, u_max=c.u_max, settings=sv)
+                  if sv.enabled else None)
     return Prepared(plant=plant, controller=controller, reference=reference, settings=settings,
                     plant_info=info, warnings=notes, resolved=resolve(sc), sensors=sensors,
-                    events=events)
+                    events=events, supervisor=supervisor)
 
 
 def _estimator_noise(sc: Scenario, params) -> dict:

@@ -156,11 +156,38 @@ class RegDSignal:
         return np.atleast_1d(self.value_at(times)).astype(float)
 
 
+#: longest header line read [characters]: a signal header is a few names, not megabytes
+MAX_HEADER_CHARS = 4096
+
+
+def clip_text(text: str, n: int = 120) -> str:
+    """``text`` shortened to at most ``n`` characters for an error message (bad content is
+    echoed, but never whole: a 100-MB line must not become a 100-MB message)."""
+    text = str(text)
+    return text if len(text) <= n else f"{text[:n]}… ({len(text):,} characters)"
+
+
+def _not_utf8(path: Path, exc: UnicodeDecodeError) -> SignalError:
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(exc.start + 1) if exc.start < (1 << 26) else b""
+        line = head[:exc.start].count(b"\n") + 1
+        where = f"line {line}: " if head else ""
+    except OSError:
+        where = ""
+    return SignalError(f"{path}: {where}not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
+                       f"{exc.start}); save the signal as a UTF-8 (or ASCII) CSV")
+
+
 def _read_header(path: Path) -> list[str]:
     with path.open("r", encoding="utf-8-sig", newline="") as fh:
-        first = fh.readline()
+        first = fh.readline(MAX_HEADER_CHARS + 1)
+    if len(first) > MAX_HEADER_CHARS and not first.endswith("\n"):
+        raise SignalError(f"{path}: line 1: the header is longer than {MAX_HEADER_CHARS} characters "
+                          f"(starts {clip_text(first, 60)!r}); expected 't_s,regd'")
     if not first.strip():
         raise SignalError(f"{path}: line 1: empty file or empty header (expected 't_s,regd')")
+    # names are taken without surrounding spaces: "t_s, regd" is the header t_s,regd
     return [name.strip() for name in first.rstrip("\r\n").split(",")]
 
 
@@ -183,7 +210,7 @@ def _parse_slow(path: Path, names: list[str], t_col: int, v_col: int) -> tuple[n
         if len(fields) != n_fields:
             raise SignalError(
                 f"{path}: line {lineno}: expected {n_fields} comma-separated fields "
-                f"({','.join(names)}), found {len(fields)}: {line!r}"
+                f"({clip_text(','.join(names))}), found {len(fields)}: {clip_text(line)!r}"
             )
         for col, dest in ((t_col, t), (v_col, v)):
             text = fields[col].strip()
@@ -191,10 +218,11 @@ def _parse_slow(path: Path, names: list[str], t_col: int, v_col: int) -> tuple[n
                 x = float(text)
             except ValueError:
                 raise SignalError(
-                    f"{path}: line {lineno}: column {names[col]!r} is not a number: {text!r}"
+                    f"{path}: line {lineno}: column {names[col]!r} is not a number: {clip_text(text)!r}"
                 ) from None
             if not math.isfinite(x):
-                raise SignalError(f"{path}: line {lineno}: column {names[col]!r} is {text!r} (must be finite)")
+                raise SignalError(f"{path}: line {lineno}: column {names[col]!r} is {clip_text(text)!r} "
+                                  f"(must be finite)")
             dest[i] = x
     return t, v
 
@@ -225,15 +253,23 @@ def load_regd(path: str | os.PathLike, *, column: str = "regd") -> RegDSignal:
     path = Path(path)
     if not path.is_file():
         raise SignalError(f"{path}: file not found")
+    try:
+        return _load_regd(path, column)
+    except UnicodeDecodeError as exc:
+        raise _not_utf8(path, exc) from None
+
+
+def _load_regd(path: Path, column: str) -> RegDSignal:
     names = _read_header(path)
     for required in ("t_s", column):
         if required not in names:
             raise SignalError(
-                f"{path}: line 1: header has no column {required!r} (found {names}); expected 't_s,{column}'"
+                f"{path}: line 1: header has no column {required!r} (found {clip_text(names)}); "
+                f"expected 't_s,{column}'"
             )
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
-        raise SignalError(f"{path}: line 1: duplicate column name(s) {dupes} in header")
+        raise SignalError(f"{path}: line 1: duplicate column name(s) {clip_text(dupes)} in header")
     t_col, v_col = names.index("t_s"), names.index(column)
 
     t = v = None
@@ -249,6 +285,7 @@ def load_regd(path: str | os.PathLike, *, column: str = "regd") -> RegDSignal:
             io.BytesIO(raw),
             sep=",",
             header=0,
+            names=names,          # the stripped names (a header "t_s, regd" is accepted)
             dtype={"t_s": np.float64, column: np.float64},
             skip_blank_lines=False,
             keep_default_na=False,
@@ -262,7 +299,7 @@ def load_regd(path: str | os.PathLike, *, column: str = "regd") -> RegDSignal:
             np.isfinite(t).all() and np.isfinite(v).all()
         ):
             t = v = None
-    except (ValueError, pd.errors.ParserError):
+    except (ValueError, KeyError, pd.errors.ParserError):
         t = v = None
     if t is None:
         t, v = _parse_slow(path, names, t_col, v_col)

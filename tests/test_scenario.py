@@ -239,7 +239,7 @@ def test_resolve_is_complete_and_json(tmp_path):
     sc = load_scenario(write(tmp_path, MINIMAL + "[run]\nduration_s = 20\n"))
     r = resolve(sc)
     assert set(r) == {"name", "description", "source", "plant", "signal", "run", "constraints", "controller",
-                      "figure", "model", "sensors", "disturbances"}
+                      "figure", "model", "sensors", "disturbances", "supervisor"}
     assert r["run"]["deadline_s"] == 2.0 and r["signal"]["y2_ref_mjps"] == pytest.approx(1.686667, abs=1e-6)
     assert r["constraints"]["pressure_band_kpa"] == [730.0, 830.0]
     json.dumps(r)

@@ -30,7 +30,8 @@ from controllers.tracking import (  # noqa: F401
     reference_trajectory,
 )
 from models.contract import Decision, Measurement, Preview, SolveStatus
-from models.twosite.equilibrium import equilibrium, equilibrium_heat_flow_mjps, input_limit_halfplanes
+from models.twosite.equilibrium import (equilibrium, equilibrium_heat_flow_mjps, input_limit_halfplanes,
+                                        steady_output_map)
 from models.twosite.params import TwoSiteParams, derived, numeric_names
 
 from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
@@ -84,6 +85,78 @@ class ReplicationOptions:
     @classmethod
     def all(cls) -> "ReplicationOptions":
         return cls(True, True, True, True)
+
+
+#: the longest horizon accepted: building the QP grows with N (measured on this project's 2-core
+#: machine: N = 20 41 s, N = 50 108 s, N = 100 267 s; N = 2000 did not finish in 300 s)
+MAX_HORIZON = 100
+
+
+def settings_problems(params, *, ts_s, horizon, Q_z, R, poles_e, poles_h, pressure_band_kpa,
+                      backoff_kpa, penalty_per_kpa, u_min, u_max, substep_s, det_min, osqp) -> list[str]:
+    """Every problem of the controller's numeric settings (NaN and ±inf never pass, whatever the
+    comparison), the horizon bound :data:`MAX_HORIZON`, the prediction sub-step bound (at most Ts
+    and at most the model's stable RK4 step,
+    :func:`~models.twosite.equilibrium.max_stable_rk4_step_s`) and the OSQP settings
+    (:func:`~controllers.ltv_mpc.osqp_settings.osqp_problems`)."""
+    import math
+
+    from models.twosite.equilibrium import max_stable_rk4_step_s
+
+    from .osqp_settings import osqp_problems
+
+    out = []
+
+    def finite(name, v, *, lo=None, lo_open=False, none_ok=False):
+        if v is None and none_ok:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+            out.append(f"{name} must be a finite number, got {v!r}")
+            return None
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            out.append(f"{name} must be {'>' if lo_open else '>='} {lo:g}, got {v!r}")
+            return None
+        return float(v)
+
+    def finite_list(name, v, *, lo=None, lo_open=False, none_ok=False):
+        if v is None and none_ok:
+            return
+        try:
+            a = np.asarray(v, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            out.append(f"{name} must be numbers, got {v!r}")
+            return
+        if not np.all(np.isfinite(a)):
+            out.append(f"{name} must be finite numbers, got {list(a)}")
+        elif lo is not None and np.any(a <= lo if lo_open else a < lo):
+            out.append(f"{name} must be {'>' if lo_open else '>='} {lo:g}, got {list(a)}")
+
+    ts = finite("ts_s", ts_s, lo=0.0, lo_open=True)
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)):
+        out.append(f"horizon must be an integer, got {horizon!r}")
+    elif not 1 <= horizon <= MAX_HORIZON:
+        out.append(f"horizon must be in 1…{MAX_HORIZON}, got {horizon}")
+    finite_list("Q_z", Q_z, lo=0.0)
+    finite_list("R", R, lo=0.0, lo_open=True)
+    finite_list("poles_e", poles_e)
+    finite_list("poles_h", poles_h)
+    finite_list("pressure_band_kpa", pressure_band_kpa, none_ok=True)
+    finite_list("u_min", u_min)
+    finite_list("u_max", u_max)
+    finite("backoff_kpa", backoff_kpa, lo=0.0)
+    finite("penalty_per_kpa", penalty_per_kpa, lo=0.0, lo_open=True, none_ok=True)
+    finite("det_min", det_min, lo=0.0, none_ok=True)
+    h = finite("substep_s", substep_s, lo=0.0, lo_open=True)
+    if h is not None:
+        h_max = max_stable_rk4_step_s(params)
+        if h > h_max:
+            out.append(f"substep_s = {h:g} s exceeds the model's stable RK4 step {h_max:.3g} s "
+                       f"(the prediction would diverge)")
+        elif ts is not None and h > ts:
+            out.append(f"substep_s = {h:g} s exceeds the sampling period Ts = {ts:g} s")
+    if osqp:
+        out += osqp_problems(osqp)
+    return out
 
 
 class _BufferCall:
@@ -166,9 +239,14 @@ class LTVMPC:
                  backoff_sigma: float | None = None, offset_free: bool = True,
                  nominal_y1_pu: float = 1.0) -> None:
         self.params = params if params is not None else TwoSiteParams()
+        problems = settings_problems(self.params, ts_s=ts_s, horizon=horizon, Q_z=Q_z, R=R,
+                                     poles_e=poles_e, poles_h=poles_h, pressure_band_kpa=pressure_band_kpa,
+                                     backoff_kpa=backoff_kpa, penalty_per_kpa=penalty_per_kpa,
+                                     u_min=u_min, u_max=u_max, substep_s=substep_s, det_min=det_min,
+                                     osqp=osqp)
+        if problems:
+            raise ValueError("invalid ltv_mpc settings: " + "; ".join(problems))
         self.ts_s, self.N = float(ts_s), int(horizon)
-        if self.N < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.Q_z = np.asarray(Q_z, dtype=float).reshape(-1)
         self.R = np.broadcast_to(np.asarray(R, dtype=float), (NV,)).copy()
         if self.Q_z.shape != (NZ,) or np.any(self.Q_z < 0) or np.any(self.R <= 0):
@@ -231,6 +309,7 @@ class LTVMPC:
         det_eq = abs(float(self._inner(x_eq, [1.0, 0.0], self._p, self.outer.gains)[3]))
         self.det_min = 0.01 * det_eq if det_min is None else float(det_min)
         self.preview_length = self.N + 1
+        self._steady_map = steady_output_map(self.params)
         self._w4_band_cache = None
         self._setup_estimator(estimator, estimator_settings, backoff_sigma, offset_free,
                               nominal_y1_pu, substep_s, compiled)
@@ -354,6 +433,12 @@ class LTVMPC:
         if self._stage_average is None:
             return self.inner_law(x, v)
         return self._stage_average(x, v)
+
+    def steady_input(self, v: np.ndarray) -> np.ndarray:
+        """The input (2,) whose quasi-steady flows are v = (y1 [p.u.], y2 [QP units]), unsaturated:
+        the inverse of the model's steady output map (no division by det A(x))."""
+        M, c = self._steady_map
+        return np.linalg.solve(M, np.array([v[0], v[1] * self.units.q_unit_mjps]) - c)
 
     def _nominal_ok(self, lin) -> bool:
         if not (lin.finite and lin.min_abs_det_A >= self.det_min):
@@ -480,7 +565,15 @@ class LTVMPC:
             info.update(slack_kpa=nan, pred_pressure_kpa=nan, pred_pressure_min_kpa=nan,
                         pred_pressure_max_kpa=nan, objective=nan)
         self._plan = plan
-        u_raw = self.applied_law(x, plan[0])
+        if result is None:
+            # No regular nominal even from the measured state: the inner law A(x)⁻¹(−b + s) is
+            # not to be trusted here (|det A| small along the horizon, z(x) far from the plan), and
+            # evaluating it anyway gave |u| of 10²–10⁵ that saturation turned into 0↔1 chatter,
+            # which pumped the rotors out of synchronism and kept the nominal irregular. Apply the
+            # steady-state input whose quasi-steady flows are the plan's (v1, v2) instead.
+            u_raw = self.steady_input(plan[0])
+        else:
+            u_raw = self.applied_law(x, plan[0])
         r1, r2 = float(u_raw[0]), float(u_raw[1])
         if not (math.isfinite(r1) and math.isfinite(r2)):
             self.n_fallbacks += 1

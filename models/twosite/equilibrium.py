@@ -173,3 +173,21 @@ def equilibrium_at_input(u1: float, mean_pressure_kpa: float = 780.0,
 def residual(x, u, P: TwoSiteParams = TwoSiteParams()) -> np.ndarray:
     """ẋ at (x, u): zero at an equilibrium."""
     return np.asarray(rhs_function()(x, u, P.vector())).ravel()
+
+
+#: the RK4 stability boundary on the negative real axis, |h·λ| ≤ 2.785 (on the imaginary axis 2.828)
+RK4_STABILITY_RADIUS = 2.785
+
+
+def max_stable_rk4_step_s(P: TwoSiteParams = TwoSiteParams()) -> float:
+    """The largest RK4 step [s] that is stable for the model linearized at its nominal equilibrium:
+    ``RK4_STABILITY_RADIUS / max |λ(∂f/∂x)|`` (0.139 s for the default model: its fastest modes are
+    the fuel-system lags at −20 1/s). A larger step makes the integrator diverge."""
+    import casadi as ca
+
+    x0, u0 = equilibrium(P=P)
+    xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", 2)
+    jac = ca.Function("stable_step_jacobian", [xs, us], [ca.jacobian(rhs_function()(xs, us, P.vector()), xs)])
+    lam = np.linalg.eigvals(np.asarray(jac(x0, u0), dtype=float))
+    return float(RK4_STABILITY_RADIUS / np.max(np.abs(lam)))
+

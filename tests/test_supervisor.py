@@ -1,0 +1,186 @@
+"""The safety supervisor: trips, the safe law, recovery, and the run's status and exit code."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from controllers.ltv_mpc import LTVMPC
+from cosim.master import MasterSettings, run
+from cosim.signals import RegDReference, load_regd, shared_data_dir
+from cosim.supervisor import EXIT_TRIPPED, SafeLaw, Supervisor, SupervisorSettings
+from models.contract import Decision, SolveStatus
+from models.twosite.equations import rhs_function
+from models.twosite.equilibrium import equilibrium
+from models.twosite.params import TwoSiteParams, derived
+from models.twosite.plant import PythonPlant
+
+P = TwoSiteParams()
+D = derived(P)
+X_EQ = np.asarray(equilibrium(P=P)[0], float)
+
+
+def start_at(mean_kpa: float) -> np.ndarray:
+    """The nominal equilibrium with both site pressures moved so that the mean is ``mean_kpa``."""
+    x = X_EQ.copy()
+    shift = (mean_kpa * 1e3 - D.p_origin) / D.p_r - 0.5 * (x[10] + x[11])
+    x[10] += shift
+    x[11] += shift
+    return x
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return RegDReference(load_regd(shared_data_dir() / "regd_paper_40min_2s.csv"))
+
+
+def test_safe_law_is_the_lqr_of_a_finite_difference_linearization():
+    """K from CasADi's Jacobian equals K from central differences of the model's right-hand side
+    through scipy's DARE; the closed loop is stable."""
+    law = SafeLaw(P)
+    f = rhs_function()
+    p = P.vector()
+    x0, u0 = law.x_eq, law.u_eq
+    h = 1e-6
+    A = np.column_stack([(np.asarray(f(x0 + h * e, u0, p)).ravel() - np.asarray(f(x0 - h * e, u0, p)).ravel())
+                         / (2 * h) for e in np.eye(13)])
+    B = np.column_stack([(np.asarray(f(x0, u0 + h * e, p)).ravel() - np.asarray(f(x0, u0 - h * e, p)).ravel())
+                         / (2 * h) for e in np.eye(2)])
+    M = np.zeros((15, 15))
+    M[:13, :13], M[:13, 13:] = A, B
+    E = scipy.linalg.expm(2.0 * M)
+    Ad, Bd = E[:13, :13], E[:13, 13:]
+    S = scipy.linalg.solve_discrete_are(Ad, Bd, law.Q, law.R)
+    K = np.linalg.solve(law.R + Bd.T @ S @ Bd, Bd.T @ S @ Ad)
+    assert np.allclose(law.gain, K, rtol=1e-4, atol=1e-6)
+    assert law.closed_loop_radius < 1.0
+    assert 0 < law.max_pressure_error_kpa < 50.0
+
+
+# the starts: mean pressure a few kPa below/above the band and at the band edges ± 10 kPa
+STARTS_KPA = (720.0, 725.2, 728.0, 832.0, 840.0)
+
+
+@pytest.mark.parametrize("mean_kpa", STARTS_KPA)
+def test_off_equilibrium_starts_end_synchronous_with_the_band_regained(reference, mean_kpa):
+    sup = Supervisor.for_model(P)
+    res = run(PythonPlant(P), LTVMPC(P), reference, MasterSettings(n_steps=120, x0=start_at(mean_kpa), t0_s=0.0),
+              supervisor=sup)
+    tr = res.trajectory()
+    end = tr.iloc[-10:]
+    # synchronous: angles well inside the stability limit, speed deviations ~0 at the end
+    assert tr[["delta1", "delta2"]].abs().to_numpy().max() < math.pi / 2
+    assert end[["omega1", "omega2"]].abs().to_numpy().max() < 0.01
+    assert end["pressure_kpa"].between(730.0 - 0.5, 830.0 + 0.5).all()
+    if sup.n_trips:   # every trip is in the status, the columns and the metadata
+        assert res.status.startswith("tripped:")
+        assert tr["safe_mode"].sum() == sup.n_safe_steps > 0
+        assert tr["supervisor_event"].str.startswith("trip:").sum() == sup.n_trips
+        meta = res.recorder.metadata["supervisor"]
+        assert meta["trips"] == sup.n_trips and meta["events"][0]["kind"] in ("trip", "fallback_rate")
+        assert not sup.tripped, "control is handed back to the controller once the plant is safe"
+    else:
+        assert res.status == "complete"
+
+
+def test_below_the_band_trips_and_recovers(reference):
+    """4.8 kPa below the band the MPC pushes the rotors toward slipping: the supervisor trips on
+    the speed deviation within a few steps, and hands back after the band is regained."""
+    sup = Supervisor.for_model(P)
+    res = run(PythonPlant(P), LTVMPC(P), reference, MasterSettings(n_steps=80, x0=start_at(725.2), t0_s=0.0),
+              supervisor=sup)
+    kinds = [e.kind for e in sup.events]
+    assert "trip" in kinds and "recovery" in kinds
+    trip = next(e for e in sup.events if e.kind == "trip")
+    assert trip.k <= 5 and "synchronism" in trip.reason
+    tr = res.trajectory()
+    rec = next(e for e in sup.events if e.kind == "recovery")
+    assert tr.loc[tr.k == rec.k, "pressure_kpa"].item() >= 730.0 + sup.settings.recover_margin_kpa
+
+
+def test_the_ltv_mpc_fallback_does_not_chatter(reference):
+    """Without the supervisor, from below the band: the irregular-nominal fallback applies the
+    steady-state input of the plan instead of the inner law at a near-singular A(x), so the inputs
+    no longer flip between 0 and 1 (they flipped on ~140 of 300 steps)."""
+    res = run(PythonPlant(P), LTVMPC(P), reference, MasterSettings(n_steps=60, x0=start_at(725.2), t0_s=0.0))
+    tr = res.trajectory()
+    flips = int((np.abs(np.diff(tr[["u1", "u2"]].to_numpy(), axis=0)) > 0.5).sum())
+    assert flips <= 2
+
+
+class _Chatter:
+    """A controller whose input flips by ±0.05 around the equilibrium every step (a broken
+    fallback, small enough not to trip on the speed first), never with a fallback status."""
+
+    name = "chatter"
+    preview_length = 1
+
+    def reset(self, m):
+        self.i = 0
+
+    def decide(self, m, pv):
+        self.i += 1
+        return Decision(u=np.asarray(equilibrium(P=P)[1]) + (0.05 if self.i % 2 else -0.05),
+                        status=SolveStatus.OK)
+
+
+class _AlwaysFallback:
+    name = "always_fallback"
+    preview_length = 1
+
+    def reset(self, m):
+        pass
+
+    def decide(self, m, pv):
+        return Decision(u=np.asarray(equilibrium(P=P)[1]), status=SolveStatus.FALLBACK_SOLVER_FAILED)
+
+
+def test_chattering_input_trips_to_the_safe_law(reference):
+    sup = Supervisor.for_model(P, settings=SupervisorSettings(chatter_jump=0.08))
+    res = run(PythonPlant(P), _Chatter(), reference, MasterSettings(n_steps=30, t0_s=0.0), supervisor=sup)
+    trip = next(e for e in sup.events if e.kind == "trip")
+    assert "chattering" in trip.reason and trip.k <= 6
+    tr = res.trajectory()
+    after = tr[tr.k > trip.k]
+    assert after["safe_mode"].all()     # the broken controller's plans are never sane: never handed back
+    assert np.abs(np.diff(after["u1"].to_numpy())).max() < 0.5
+    assert tr[["delta1", "delta2"]].abs().to_numpy().max() < math.pi / 2
+
+
+def test_a_high_fallback_rate_is_an_event_not_a_trip(reference):
+    sup = Supervisor.for_model(P, settings=SupervisorSettings(fallback_window=20))
+    res = run(PythonPlant(P), _AlwaysFallback(), reference, MasterSettings(n_steps=25, t0_s=0.0), supervisor=sup)
+    kinds = [e.kind for e in sup.events]
+    assert kinds == ["fallback_rate"]       # recorded once per crossing
+    assert res.status == "complete"
+    assert res.trajectory()["supervisor_event"].str.startswith("fallback_rate:").sum() == 1
+
+
+def test_cli_run_that_tripped_exits_with_its_code(tmp_path):
+    from cosim.cli import main
+
+    x0 = ", ".join(repr(float(v)) for v in start_at(725.2))
+    sc = tmp_path / "off.toml"
+    sc.write_text(f'name = "off"\n[plant]\nkind = "python"\ninitial_state = [{x0}]\n'
+                  '[signal]\nfile = "regd_paper_40min_2s.csv"\n[run]\nt_start_s = 0.0\nduration_s = 60.0\n'
+                  '[controller]\ntype = "ltv_mpc"\n')
+    out = tmp_path / "run"
+    assert main(["run", str(sc), "--out", str(out), "--quiet", "--no-figures"]) == EXIT_TRIPPED
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["status"].startswith("tripped:") and meta["supervisor"]["trips"] >= 1
+
+
+def test_supervisor_settings_are_validated(tmp_path):
+    from cosim.scenario import ScenarioError, load_scenario
+
+    sc = tmp_path / "s.toml"
+    sc.write_text('[supervisor]\nmax_speed_dev_hz = nan\nchatter_window = 0\nbogus = 1\n'
+                  '[controller]\ntype = "feedforward"\n')
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(sc)
+    text = str(e.value)
+    assert "supervisor.max_speed_dev_hz" in text and "supervisor.chatter_window" in text
+    assert "supervisor.bogus" in text
