@@ -30,8 +30,12 @@ from controllers.tracking import (  # noqa: F401
     reference_trajectory,
 )
 from models.contract import Decision, Measurement, Preview, SolveStatus
-from models.twosite.equilibrium import (equilibrium, equilibrium_heat_flow_mjps, input_limit_halfplanes,
-                                        steady_output_map)
+from models.twosite.equilibrium import (
+    equilibrium,
+    equilibrium_heat_flow_mjps,
+    input_limit_halfplanes,
+    steady_output_map,
+)
 from models.twosite.params import TwoSiteParams, derived, numeric_names
 
 from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
