@@ -12,19 +12,27 @@ import time
 import numpy as np
 
 from models.contract import Decision, Measurement, Preview, SolveStatus
+from models.twosite.params import TwoSiteParams
 
 AUTHORS_U_NOM = (0.499278, 0.41847)
 AUTHORS_GAIN = 0.666
 
 
 class FeedForward:
+    """u = u_nom + (gain, 0)·(y1_ref / base − 1): a static law of the reference at t_k.
+
+    ``base_mw`` the power base [MW] (None: the default model's ``base_mw``). Being memoryless it
+    works at any sampling period (``ts_s`` None).
+    """
+
     name = "feedforward"
     preview_length = 1
+    ts_s = None
 
-    def __init__(self, *, u_nom=AUTHORS_U_NOM, gain: float = AUTHORS_GAIN, base_mw: float = 5.0) -> None:
+    def __init__(self, *, u_nom=AUTHORS_U_NOM, gain: float = AUTHORS_GAIN, base_mw: float | None = None) -> None:
         self.u_nom = np.asarray(u_nom, dtype=float)
         self.gain = float(gain)
-        self.base_mw = float(base_mw)
+        self.base_mw = float(TwoSiteParams().base_mw if base_mw is None else base_mw)
 
     @classmethod
     def from_model(cls, params, *, gain: float | None = None) -> "FeedForward":

@@ -65,7 +65,16 @@ import numpy as np
 from controllers.cache import build_shared
 from controllers.terms import NLPVariables, Term, make_term
 from controllers.tracking import DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa, reference_trajectory, terminal_weight  # noqa: F401
-from models.contract import Constraints, ControllerContext, Decision, Measurement, Preview, SolveStatus
+from models.contract import (
+    TS_S,
+    Constraints,
+    ControllerContext,
+    Decision,
+    Measurement,
+    Preview,
+    SolveStatus,
+    check_preview_spacing,
+)
 from models.twosite.equations import NU, NX, outputs_function, rhs_function, rk4_expr
 from models.twosite.equilibrium import steady_output_map
 from models.twosite.params import TwoSiteParams, derived
@@ -246,7 +255,7 @@ class NMPC:
 
     settings: NMPCSettings = NMPCSettings()
     params: TwoSiteParams = field(default_factory=TwoSiteParams)
-    ts_s: float = 2.0
+    ts_s: float = TS_S
     constraints: Constraints = Constraints()
     base_mw: float | None = None
     terms: tuple = ()
@@ -462,6 +471,8 @@ class NMPC:
         """u (2,) to hold over [t_k, t_k + Ts]; ``info``: ipopt_iter, return_status, t_solve_s,
         slack_kpa (largest σ_l of the solution, 0 without a band), cost (the NLP objective)."""
         t_start = time.perf_counter()
+        if preview.dt_s != self.ts_s:   # exact equality first: the check costs nothing per step
+            check_preview_spacing(self.ts_s, preview, self.name)
         if not self._built:
             self._build()
         N = self.settings.horizon

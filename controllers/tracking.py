@@ -22,6 +22,7 @@ from math import comb
 import numpy as np
 import scipy.linalg
 
+from models.contract import TS_S
 from models.twosite.structure import structure
 
 NZ, NW, NV = 9, 4, 2
@@ -141,7 +142,7 @@ def outer_model(ts_s: float, poles_e=DEFAULT_POLES_E, poles_h=DEFAULT_POLES_H) -
     return OuterModel(np.concatenate([ce, ch]), A_z, B_z, F, G, float(ts_s), tuple(r))
 
 
-def terminal_weight(q_diag, r_diag, ts_s: float = 2.0, poles_e=DEFAULT_POLES_E,
+def terminal_weight(q_diag, r_diag, ts_s: float = TS_S, poles_e=DEFAULT_POLES_E,
                     poles_h=DEFAULT_POLES_H) -> np.ndarray:
     """Terminal weight P_z (9,9): the DARE solution for the ZOH of the inner closed loop
     (:func:`outer_model`, poles (s+5)⁵ and (s+1)⁴ by default) with weights ``q_diag`` (9,) on z and

@@ -42,7 +42,17 @@ from typing import Any, Mapping, Protocol
 import numpy as np
 import pandas as pd
 
-from models.contract import Controller, Decision, Measurement, Plant, Preview, SolveStatus
+from models.contract import (
+    TS_S,
+    Controller,
+    Decision,
+    Measurement,
+    Plant,
+    Preview,
+    SamplingTimeMismatch,
+    SolveStatus,
+    same_sampling_time,
+)
 from models.twosite.equations import STATE_NAMES
 from models.twosite.sensors import plant_readings
 
@@ -56,6 +66,7 @@ __all__ = [
     "ControllerError",
     "trajectory_columns",
     "run",
+    "check_sampling_time",
     "OK_STATUSES",
 ]
 
@@ -112,7 +123,7 @@ class MasterSettings:
     """
 
     n_steps: int
-    ts_s: float = 2.0
+    ts_s: float = TS_S
     t0_s: float = -180.0
     deadline_s: float | None = None
     x0: Any = None
@@ -373,7 +384,10 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     Whatever the plant or controller raised (also ``KeyboardInterrupt``), after the recorder has been
     finished with status ``"interrupted at step k: …"``: every completed step is on disk.
     :class:`ControllerError` for a decision whose u is not 2 finite numbers.
+    :class:`~models.contract.SamplingTimeMismatch` (before anything runs) for a controller whose
+    ``ts_s`` is not the run's Ts.
     """
+    check_sampling_time(controller, settings.ts_s)
     if recorder is None:
         recorder = MemoryRecorder()
     progress = progress or _NullProgress()
@@ -551,6 +565,16 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
 def _supervisor_metadata(recorder, supervisor) -> None:
     if supervisor is not None and isinstance(getattr(recorder, "metadata", None), dict):
         recorder.metadata["supervisor"] = supervisor.summary()
+
+
+def check_sampling_time(controller, ts_s: float) -> None:
+    """Refuse a controller built for another sampling period than the run's ``ts_s`` [s]: its
+    discretization and preview would silently be wrong for the whole run. ``controller.ts_s`` None
+    (or absent) means a memoryless law that works at any Ts."""
+    c_ts = getattr(controller, "ts_s", None)
+    if c_ts is not None and not same_sampling_time(c_ts, ts_s):
+        raise SamplingTimeMismatch(f"controller {getattr(controller, 'name', '?')!r} was built for "
+                                   f"Ts = {float(c_ts):g} s, the run samples every {float(ts_s):g} s")
 
 
 def _cell(v):

@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cosim.signals import AMPLITUDE_MW, NOMINAL_MW, RegDSignal
+from cosim.signals import RegDSignal
+from models.contract import AMPLITUDE_MW, NOMINAL_MW, PRESSURE_BAND_KPA
 
 __all__ = ["compute_metrics", "pjm_performance_score", "REQUIRED_COLUMNS"]
 
@@ -265,7 +266,7 @@ def _grid_step(t: np.ndarray) -> float:
 def compute_metrics(
     traj: pd.DataFrame,
     *,
-    band_kpa: tuple[float, float] = (730.0, 830.0),
+    band_kpa: tuple[float, float] = PRESSURE_BAND_KPA,
     u_max: tuple[float, float] = (1.0, 1.0),
     u_min: tuple[float, float] = (0.0, 0.0),
     t_from_s: float = 0.0,

@@ -25,6 +25,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from models.contract import PRESSURE_BAND_KPA
+
 __all__ = ["plot_run", "plot_comparison", "plot_portrait", "save_figure", "RUN_COLORS"]
 
 RUN_COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple", "tab:brown")
@@ -209,7 +211,7 @@ def plot_run(
     traj: pd.DataFrame,
     *,
     title: str | None = None,
-    band_kpa: tuple[float, float] | None = (730.0, 830.0),
+    band_kpa: tuple[float, float] | None = PRESSURE_BAND_KPA,
     label: str | None = None,
     figsize: tuple[float, float] | None = None,
 ) -> Figure:
@@ -229,7 +231,7 @@ def plot_comparison(
     trajs: Mapping[str, pd.DataFrame],
     *,
     title: str | None = None,
-    band_kpa: tuple[float, float] | None = (730.0, 830.0),
+    band_kpa: tuple[float, float] | None = PRESSURE_BAND_KPA,
     figsize: tuple[float, float] | None = None,
 ) -> Figure:
     """Several runs overlaid on the panels of :func:`plot_run` (the paper's Figs. 6–8 style).

@@ -23,6 +23,7 @@ from cosim.metrics import compute_metrics
 from cosim.plots import plot_comparison, plot_portrait, plot_run, save_figure
 from cosim.recording import RunDirError, RunRecorder, default_run_dir, load_run
 from cosim.scenario import Scenario, load_scenario, prepare, resolve
+from models.contract import AMPLITUDE_MW, NOMINAL_MW, PRESSURE_BAND_KPA
 from models.twosite.equations import outputs_function
 from models.twosite.equilibrium import equilibrium, equilibrium_at_input, equilibrium_line, input_limit_halfplanes
 from models.twosite.params import TwoSiteParams
@@ -76,11 +77,11 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
 
 
 #: the supply-agreement pressure band of the paper (Sec. IV-A), scored even when not enforced
-SCORED_BAND_KPA = (730.0, 830.0)
+SCORED_BAND_KPA = PRESSURE_BAND_KPA
 
 
-def score(traj, scenario=None, *, band_kpa=(730.0, 830.0), u_min=(0.0, 0.0), u_max=(1.0, 1.0),
-          nominal_mw: float = 5.0, amplitude_mw: float = 2.0) -> dict:
+def score(traj, scenario=None, *, band_kpa=PRESSURE_BAND_KPA, u_min=(0.0, 0.0), u_max=(1.0, 1.0),
+          nominal_mw: float = NOMINAL_MW, amplitude_mw: float = AMPLITUDE_MW) -> dict:
     """Metrics of a trajectory (``cosim.metrics.compute_metrics`` over t ≥ 0, PJM score from the
     recorded ``regd``); limits and reference scale from ``scenario`` (a resolved scenario dict or a
     :class:`~cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the keywords
@@ -102,7 +103,7 @@ def score(traj, scenario=None, *, band_kpa=(730.0, 830.0), u_min=(0.0, 0.0), u_m
 
 
 def draw_figures(traj, fig_dir: Path, scenario=None, *, label: str | None = None, title: str | None = None,
-                 band_kpa=(730.0, 830.0), u_min=(0.0, 0.0), u_max=(1.0, 1.0), params=None) -> list[Path]:
+                 band_kpa=PRESSURE_BAND_KPA, u_min=(0.0, 0.0), u_max=(1.0, 1.0), params=None) -> list[Path]:
     """The run figure (outputs with references and the pressure band, inputs, solve times) and
     the (y1, y2) portrait with the equilibrium and input-limit lines (paper Fig. 9), PNG and PDF in
     ``fig_dir`` (``run.*``, ``portrait.*``). Limits and model from ``scenario`` (resolved dict or
@@ -235,8 +236,8 @@ def run_settings(scenario) -> dict:
                       f"model's equilibrium and input-limit lines", RuntimeWarning, stacklevel=2)
         params = TwoSiteParams()
     return {"band_kpa": tuple(band), "u_min": tuple(cons.get("u_min", (0.0, 0.0))),
-            "u_max": tuple(cons.get("u_max", (1.0, 1.0))), "nominal_mw": sig.get("nominal_mw", 5.0),
-            "amplitude_mw": sig.get("amplitude_mw", 2.0), "params": params, "name": sc.get("name")}
+            "u_max": tuple(cons.get("u_max", (1.0, 1.0))), "nominal_mw": sig.get("nominal_mw", NOMINAL_MW),
+            "amplitude_mw": sig.get("amplitude_mw", AMPLITUDE_MW), "params": params, "name": sc.get("name")}
 
 
 def settings_from_metadata(meta: dict) -> dict:

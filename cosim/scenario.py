@@ -102,7 +102,7 @@ import numpy as np
 
 from controllers.registry import REGISTRY, make_controller
 from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
-from cosim.master import MasterSettings
+from cosim.master import MasterSettings, check_sampling_time
 from cosim.signals import (
     SHARED_DATA_ENV,
     RegDReference,
@@ -114,7 +114,15 @@ from cosim.signals import (
 )
 from cosim.supervisor import Supervisor, SupervisorSettings
 from fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH
-from models.contract import Constraints, ControllerContext
+from models.contract import (
+    AMPLITUDE_MW,
+    NOMINAL_MW,
+    PRESSURE_BAND_KPA,
+    TS_S,
+    Constraints,
+    ControllerContext,
+    SamplingTimeMismatch,
+)
 from models.twosite.equations import NX
 from models.twosite.equilibrium import equilibrium_heat_flow_mjps, max_stable_rk4_step_s
 from models.twosite.params import TwoSiteParams
@@ -166,8 +174,8 @@ class SignalSpec:
 
     file: Path
     column: str = "regd"
-    nominal_mw: float = 5.0
-    amplitude_mw: float = 2.0
+    nominal_mw: float = NOMINAL_MW
+    amplitude_mw: float = AMPLITUDE_MW
     start_offset_s: float = 0.0
     y2_ref_mjps: float | None = None
 
@@ -179,7 +187,7 @@ class RunSpec:
     on top: (``duration_s`` − ``t_start_s``)/Ts steps. ``duration_s`` None = until the signal's last
     sample; ``deadline_s`` None = Ts."""
 
-    ts_s: float = 2.0
+    ts_s: float = TS_S
     t_start_s: float = -180.0
     duration_s: float | None = None
     deadline_s: float | None = None
@@ -455,8 +463,8 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     signal = SignalSpec(
         file=spath if spath is not None else Path(sfile or ""),
         column=chk.string(sg, "signal.", "column", "regd"),
-        nominal_mw=chk.num(sg, "signal.", "nominal_mw", 5.0),
-        amplitude_mw=chk.num(sg, "signal.", "amplitude_mw", 2.0),
+        nominal_mw=chk.num(sg, "signal.", "nominal_mw", NOMINAL_MW),
+        amplitude_mw=chk.num(sg, "signal.", "amplitude_mw", AMPLITUDE_MW),
         start_offset_s=chk.num(sg, "signal.", "start_offset_s", 0.0),
         y2_ref_mjps=chk.num(sg, "signal.", "y2_ref_mjps", None),
     )
@@ -467,7 +475,7 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     rn = chk.table(raw, "", "run")
     chk.unknown(rn, "run.", {"ts_s", "t_start_s", "duration_s", "deadline_s", "output_dir", "clip_inputs"})
     n_before = len(chk.problems)
-    ts = chk.num(rn, "run.", "ts_s", 2.0, positive=True)
+    ts = chk.num(rn, "run.", "ts_s", TS_S, positive=True)
     ts_ok = len(chk.problems) == n_before  # no whole-steps check against a rejected ts_s
     n_before = len(chk.problems)
     t_start = chk.num(rn, "run.", "t_start_s", -180.0)
@@ -489,13 +497,13 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     # [constraints]
     cn = chk.table(raw, "", "constraints")
     chk.unknown(cn, "constraints.", {"pressure_band_kpa", "u_min", "u_max"})
-    band: Any = (730.0, 830.0)
+    band: Any = PRESSURE_BAND_KPA
     if "pressure_band_kpa" in cn:
         v = cn["pressure_band_kpa"]
         if v is False:
             band = None
         else:
-            band = chk.pair(cn, "constraints.", "pressure_band_kpa", (730.0, 830.0))
+            band = chk.pair(cn, "constraints.", "pressure_band_kpa", PRESSURE_BAND_KPA)
             if v is not True and band[0] >= band[1] and isinstance(v, list):
                 chk.bad("constraints.pressure_band_kpa", f"low must be < high, got {v!r}")
             if v is True:
@@ -982,6 +990,9 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
                                 base_mw=params.base_mw)
         try:
             controller = make_controller(sc.controller.type, _estimator_noise(sc, params), ctx)
+            check_sampling_time(controller, sc.run.ts_s)
+        except SamplingTimeMismatch as exc:
+            problems.append(f"controller: {exc} (run.ts_s)")
         except (ValueError, TypeError, KeyError) as exc:
             problems.append(f"controller: {exc}")
         except ImportError as exc:

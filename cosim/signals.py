@@ -7,7 +7,8 @@ Conventions (see ``shared/data/README.md``):
 * ``regd`` is PJM's normalized Regulation D dispatch signal, dimensionless, in [-1, 1]:
   +1 = full regulation capability up, -1 = full down.
 * The two-site plant's power reference is ``y1_ref = Y1_nom + Y1_AS * regd`` with
-  ``Y1_nom = 5.0 MW`` and ``Y1_AS = 2.0 MW`` (``1.0 + 0.4 * regd`` in p.u. of 5 MW).
+  Y1_nom = :data:`~models.contract.NOMINAL_MW` and Y1_AS = :data:`~models.contract.AMPLITUDE_MW`
+  (5 MW and 2 MW: ``1.0 + 0.4 * regd`` in p.u. of the model's 5-MW power base).
 
 Line numbers in error messages are 1-based line numbers of the file, the header being line 1, so the
 first data row is line 2.
@@ -25,6 +26,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from models.contract import AMPLITUDE_MW, NOMINAL_MW
+from models.twosite.equilibrium import equilibrium_heat_flow_mjps
+from models.twosite.params import TwoSiteParams
+
 __all__ = [
     "SignalError",
     "RegDSignal",
@@ -39,12 +44,8 @@ __all__ = [
     "RegDReference",
 ]
 
-NOMINAL_MW = 5.0
-"""Y1_nom, the plant's nominal electric output [MW]."""
-AMPLITUDE_MW = 2.0
-"""Y1_AS, the regulation capability sold [MW] (regd = ±1 ↔ ±2 MW)."""
-BASE_MW = 5.0
-"""Per-unit base for y1 [MW]."""
+BASE_MW = TwoSiteParams().base_mw
+"""Per-unit base for y1 [MW]: the default model's (``TwoSiteParams.P_base``)."""
 
 SHARED_DATA_ENV = "DISTRICTFR_SHARED_DATA"
 
@@ -370,17 +371,14 @@ class RegDReference:
     """
 
     signal: Any  # cosim.signals.RegDSignal
-    nominal_mw: float = 5.0
-    amplitude_mw: float = 2.0
+    nominal_mw: float = NOMINAL_MW
+    amplitude_mw: float = AMPLITUDE_MW
     y2_ref_mjps: float | None = None
     start_offset_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.y2_ref_mjps is None:
-            from models.twosite.equilibrium import equilibrium_heat_flow_mjps
-            from models.twosite.params import TwoSiteParams
-            base_mw = TwoSiteParams().base_mw
-            object.__setattr__(self, "y2_ref_mjps", equilibrium_heat_flow_mjps(self.nominal_mw / base_mw))
+            object.__setattr__(self, "y2_ref_mjps", equilibrium_heat_flow_mjps(self.nominal_mw / BASE_MW))
 
     def sample(self, t_s):
         t = np.asarray(t_s, dtype=float)

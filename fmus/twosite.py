@@ -17,6 +17,7 @@ from pathlib import Path
 from xml.sax.saxutils import escape
 
 from fmus.model import ModelSpec, Param, Var
+from models.contract import TS_S
 
 __all__ = ["MODEL_IDENTIFIER", "FIXED_PARAMETERS", "model", "measured_only"]
 
@@ -125,7 +126,7 @@ def model(measured_only: bool = False) -> ModelSpec:
         states=states, inputs=inputs, outputs=outputs, parameters=_parameters(),
         rhs=rhs_function(), outputs_fn=y, step=rk4_step_function(),
         default_substep_s=DEFAULT_SUBSTEP_S, max_substeps=float(MAX_SUBSTEPS),
-        default_experiment=(0.0, 2580.0, 2.0), states_exposed=not measured_only,
+        default_experiment=(0.0, 2580.0, TS_S), states_exposed=not measured_only,
         documentation=_documentation(),
         source_files=tuple(sorted((REPO_DIR / "models" / "twosite").rglob("*.py")))
         + (Path(__file__).resolve(),),

@@ -1,4 +1,5 @@
-"""The contract between the master loop, plants and controllers (it imports only numpy).
+"""The contract between the master loop, plants and controllers (below all three: it imports only
+numpy and the model's parameters).
 
 Conventions (written once, used everywhere):
 
@@ -15,6 +16,21 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
+
+from models.twosite.params import TwoSiteParams
+
+# The study's run-wide values, each defined once here; scenario defaults, controller defaults, the
+# master, scoring and figures all read them from here. (The power base is a model parameter:
+# ``TwoSiteParams.P_base``, read as ``params.base_mw``.)
+
+#: sampling period Ts of the master and of every controller [s] (paper Sec. IV)
+TS_S = 2.0
+#: the pressure band promised to the customers (supply agreement, paper Sec. IV-A) [kPa]
+PRESSURE_BAND_KPA = (730.0, 830.0)
+#: Y1_nom, the nominal electric output around which regulation is offered [MW]
+NOMINAL_MW = 5.0
+#: Y1_AS, the regulation capability sold: regd = ±1 ↔ ±2 MW [MW]
+AMPLITUDE_MW = 2.0
 
 
 @dataclass(frozen=True)
@@ -44,8 +60,10 @@ class Measurement:
 class Preview:
     """Reference preview from t_k: samples at t_k, t_k + dt, … (``n`` samples).
 
-    ``y1_mw`` (n,) is the power reference; ``y2_mjps`` (n,) the inter-site heat-flow reference.
-    ``regd`` (n,) is the normalized RegD value behind ``y1_mw`` (0 during the warm-up).
+    ``dt_s`` [s] is the spacing of the samples (the run's Ts); a controller built for another Ts
+    refuses the preview (:func:`check_preview_spacing`). ``y1_mw`` (n,) is the power reference;
+    ``y2_mjps`` (n,) the inter-site heat-flow reference. ``regd`` (n,) is the normalized RegD value
+    behind ``y1_mw`` (0 during the warm-up).
     """
 
     t_s: float
@@ -53,6 +71,23 @@ class Preview:
     y1_mw: np.ndarray
     y2_mjps: np.ndarray
     regd: np.ndarray
+
+
+class SamplingTimeMismatch(ValueError):
+    """A controller built for one sampling period asked to run at another."""
+
+
+def same_sampling_time(a_s: float, b_s: float) -> bool:
+    """Whether two sampling periods [s] are the same (to float round-off: 1e-9 relative)."""
+    return abs(float(a_s) - float(b_s)) <= 1e-9 * max(abs(float(a_s)), abs(float(b_s)))
+
+
+def check_preview_spacing(controller_ts_s: float, preview: Preview, name: str) -> None:
+    """Raise :class:`SamplingTimeMismatch` naming both values if ``preview.dt_s`` is not the
+    controller's Ts (a controller driven outside the master, which checks once before the run)."""
+    if not same_sampling_time(controller_ts_s, preview.dt_s):
+        raise SamplingTimeMismatch(f"controller {name!r} was built for Ts = {controller_ts_s:g} s, "
+                                   f"the preview is sampled every {preview.dt_s:g} s")
 
 
 class SolveStatus(enum.Enum):
@@ -121,6 +156,10 @@ class Controller(Protocol):
     name: str
     #: how many preview samples (including t_k) the controller wants
     preview_length: int
+    #: the sampling period Ts [s] the controller was built for (its discretization, its preview
+    #: spacing); None for a memoryless law that works at any Ts. The master refuses to run a
+    #: controller whose ``ts_s`` differs from the run's.
+    ts_s: float | None
 
     def reset(self, measurement: Measurement) -> None:
         """Called once before the first decision (warm-ups, compilation)."""
@@ -136,7 +175,7 @@ class Constraints:
     ``u_min`` ≤ u ≤ ``u_max`` (normalized fuel references).
     """
 
-    pressure_band_kpa: tuple[float, float] | None = (730.0, 830.0)
+    pressure_band_kpa: tuple[float, float] | None = PRESSURE_BAND_KPA
     u_min: tuple[float, float] = (0.0, 0.0)
     u_max: tuple[float, float] = (1.0, 1.0)
 
@@ -146,11 +185,19 @@ class ControllerContext:
     """What a controller factory receives besides its own settings.
 
     ``params`` is the prediction model's ``TwoSiteParams`` (by default the plant's), ``ts_s`` the
-    sampling period, ``base_mw`` the power base [MW]. The heat-flow set-point reaches the controller
+    sampling period [s] (the run's: the master refuses a controller built for another), ``base_mw``
+    the power base [MW] (None: ``params.base_mw``). The heat-flow set-point reaches the controller
     with every :class:`Preview`.
     """
 
     params: Any
-    ts_s: float = 2.0
+    ts_s: float = TS_S
     constraints: Constraints = Constraints()
-    base_mw: float = 5.0
+    base_mw: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.base_mw is None:
+            base = getattr(self.params, "base_mw", None)
+            if base is None:
+                base = TwoSiteParams().base_mw
+            object.__setattr__(self, "base_mw", float(base))

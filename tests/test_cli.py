@@ -161,3 +161,21 @@ def test_console_script_entry_point(tmp_path):
     proc = subprocess.run([str(exe), "run", str(tmp_path / "x.toml")], capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def make_half_ts_nmpc(settings, ctx):
+    """An NMPC discretized for half the run's sampling period (a factory that ignores ctx.ts_s)."""
+    from controllers.nmpc import NMPC
+    return NMPC(ts_s=ctx.ts_s / 2, params=ctx.params, constraints=ctx.constraints)
+
+
+def test_controller_for_another_sampling_time_is_exit_code_2_naming_both(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(registry.REGISTRY, "half_ts", "tests.test_cli:make_half_ts_nmpc")
+    out = tmp_path / "run"
+    rc = main(["run", OPEN_LOOP, *SHORT, "--plant", "python", "--out", str(out),
+               "--set", "controller.type=half_ts"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "Traceback" not in err
+    assert "Ts = 1 s" in err and "every 2 s" in err and "run.ts_s" in err
+    assert not out.exists()

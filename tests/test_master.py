@@ -12,12 +12,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cosim.master import Checkpoint, ControllerError, MasterSettings, run, trajectory_columns
+from controllers.feedforward import FeedForward
+from cosim.master import Checkpoint, ControllerError, MasterSettings, check_sampling_time, run, trajectory_columns
 from cosim.recording import _EXACT_FLOATS, RunDirError, RunRecorder, load_run, resume_point
 from cosim.runs import run_scenario
 from cosim.scenario import REPO, load_scenario, prepare
 from cosim.signals import RegDReference, RegDSignal
-from models.contract import Decision, SolveStatus
+from models.contract import Decision, SamplingTimeMismatch, SolveStatus
 from models.twosite.equations import STATE_NAMES
 from models.twosite.plant import PythonPlant
 
@@ -427,3 +428,34 @@ def test_failure_between_plant_step_and_its_row_stores_no_wrong_resume_point(tmp
     assert (cp.k, cp.t_s) == (2, -10.0 + 4.0)
     whole = run(PythonPlant(), TraceController(), reference(), settings(10)).trajectory()
     np.testing.assert_array_equal(cp.x, whole.loc[whole["k"] == 2, list(STATE_NAMES)].to_numpy()[0])
+
+
+def test_a_controller_built_for_another_sampling_time_is_refused_before_anything_runs(tmp_path):
+    """An NMPC discretized for Ts = 1 s in a run at Ts = 2 s would predict with the wrong model and
+    read its preview at the wrong times for the whole run: the master refuses it, naming both
+    periods, before resetting the plant or writing a row; at equal Ts the same controller is let in."""
+    from controllers.nmpc import NMPC
+
+    ctrl = NMPC(ts_s=1.0)
+    plant = PythonPlant()
+    d = tmp_path / "run"
+    with pytest.raises(SamplingTimeMismatch) as err:
+        run(plant, ctrl, reference(), settings(3), RunRecorder(d))
+    assert "Ts = 1 s" in str(err.value) and "every 2 s" in str(err.value) and "'nmpc'" in str(err.value)
+    assert not (d / "trajectory.csv").exists() and plant.t_s == 0.0   # nothing recorded, plant untouched
+    check_sampling_time(NMPC(ts_s=2.0), 2.0)                    # same period: accepted
+    check_sampling_time(TraceController(), 0.5)                 # no ts_s: a law for any Ts
+    run(PythonPlant(), FeedForward(), reference(), MasterSettings(n_steps=3, ts_s=1.0, t0_s=-10.0))
+
+
+def test_a_preview_sampled_at_another_period_is_refused_by_the_controllers():
+    """Driven outside the master, the MPCs check ``Preview.dt_s`` against the Ts they were built for."""
+    from controllers.nmpc import NMPC
+    from models.contract import Measurement, Preview
+
+    x = PythonPlant().x
+    m = Measurement(k=0, t_s=0.0, x=x, y1_mw=5.0, y2_mjps=1.7, pressure_kpa=780.0)
+    n = 6
+    pv = Preview(t_s=0.0, dt_s=1.0, y1_mw=np.full(n, 5.0), y2_mjps=np.full(n, 1.7), regd=np.zeros(n))
+    with pytest.raises(SamplingTimeMismatch, match="Ts = 2 s, the preview is sampled every 1 s"):
+        NMPC(ts_s=2.0).decide(m, pv)

@@ -27,6 +27,7 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
+from models.contract import TS_S
 from models.twosite.equations import NX, STATE_NAMES, rhs_function, rk4_expr
 from models.twosite.equilibrium import equilibrium
 from models.twosite.params import TwoSiteParams, derived, numeric_names
@@ -142,7 +143,7 @@ class TwoSiteEKF:
 
     name = "ekf"
 
-    def __init__(self, params: TwoSiteParams | None = None, ts_s: float = 2.0, *,
+    def __init__(self, params: TwoSiteParams | None = None, ts_s: float = TS_S, *,
                  disturbances=DEFAULT_DISTURBANCES, sensors=DEFAULT_SENSORS,
                  noise_std: Mapping[str, float] | None = None,
                  process_std: Mapping[str, float] | None = None,

@@ -29,7 +29,15 @@ from controllers.tracking import (  # noqa: F401
     default_penalty_per_kpa,
     reference_trajectory,
 )
-from models.contract import Decision, Measurement, Preview, SolveStatus
+from models.contract import (
+    PRESSURE_BAND_KPA,
+    TS_S,
+    Decision,
+    Measurement,
+    Preview,
+    SolveStatus,
+    check_preview_spacing,
+)
 from models.twosite.equilibrium import (
     equilibrium,
     equilibrium_heat_flow_mjps,
@@ -228,9 +236,9 @@ class LTVMPC:
 
     name = "ltv_mpc"
 
-    def __init__(self, params: TwoSiteParams | None = None, *, ts_s: float = 2.0, horizon: int = 5,
+    def __init__(self, params: TwoSiteParams | None = None, *, ts_s: float = TS_S, horizon: int = 5,
                  Q_z=DEFAULT_Q_Z, R=DEFAULT_R, poles_e=DEFAULT_POLES_E, poles_h=DEFAULT_POLES_H,
-                 pressure_band_kpa=(730.0, 830.0), backoff_kpa: float = 0.0,
+                 pressure_band_kpa=PRESSURE_BAND_KPA, backoff_kpa: float = 0.0,
                  penalty_per_kpa: float | None = None, u_min=(0.0, 0.0), u_max=(1.0, 1.0),
                  replication: ReplicationOptions = ReplicationOptions(), extra_cost=(),
                  extra_constraints=(), substep_s: float = DEFAULT_SUBSTEP_S,
@@ -513,6 +521,8 @@ class LTVMPC:
     def decide(self, measurement: Measurement, preview: Preview) -> Decision:
         perf = time.perf_counter
         t_start = perf()
+        if preview.dt_s != self.ts_s:   # exact equality first: the check costs nothing per step
+            check_preview_spacing(self.ts_s, preview, self.name)
         est = self.estimator.update(measurement, self._applied_before(measurement))
         self._use_estimate(est)
         t_est = perf() - t_start

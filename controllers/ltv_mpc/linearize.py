@@ -72,6 +72,7 @@ import casadi as ca
 import numpy as np
 
 from controllers.cache import build_shared
+from models.contract import TS_S
 
 from .transform import NV, NW, NZ, inner_loop_symbols, phi_jacobian_function, selection_matrix
 
@@ -433,7 +434,7 @@ class HorizonLinearizer:
         return Linearization(X, z, w, V, FzFw[:, :, :NZ], FzFw[:, :, NZ:], Gw, w_tilde, mind, True)
 
 
-def benchmark(n_calls: int = 1000, n_stages: int = 5, ts_s: float = 2.0,
+def benchmark(n_calls: int = 1000, n_stages: int = 5, ts_s: float = TS_S,
               authors_open_chain: bool = False) -> dict[str, float]:
     """Median and p99 [µs] of one :class:`HorizonLinearizer` call near the nominal equilibrium
     (default parameters and inner-loop poles). A shared machine: compare ratios in one process."""

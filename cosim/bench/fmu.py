@@ -23,10 +23,11 @@ import numpy as np
 
 from cosim.bench import stats
 from cosim.bench.plant import open_loop_inputs
+from models.contract import TS_S
 from models.twosite.equations import NX
 from models.twosite.plant import PythonPlant
 
-DT_S = 2.0
+DT_S = TS_S
 TARGET_STEP_US = 50.0
 TARGET_RUN_S = 0.3
 

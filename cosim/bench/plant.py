@@ -16,6 +16,7 @@ from controllers.feedforward import FeedForward
 from cosim.bench import stats
 from cosim.scenario import load_scenario, scenarios_dir
 from cosim.signals import RegDReference, load_regd
+from models.contract import TS_S
 from models.twosite.plant import PythonPlant
 
 
@@ -37,7 +38,7 @@ def _run(u: np.ndarray) -> tuple[float, np.ndarray]:
     t0 = time.perf_counter()
     for k, uk in enumerate(u):
         s = time.perf_counter()
-        plant.step(uk, 2.0)
+        plant.step(uk, TS_S)
         steps[k] = time.perf_counter() - s
     return time.perf_counter() - t0, steps
 
