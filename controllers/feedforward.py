@@ -8,10 +8,12 @@ nominal equilibrium inputs and of 1/k_e1). ``FeedForward.from_model(params)`` (s
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from models.contract import Decision, Measurement, Preview, SolveStatus
+from models.schema import Field, parse_settings, setting
 from models.twosite.params import TwoSiteParams
 
 AUTHORS_U_NOM = (0.499278, 0.41847)
@@ -55,14 +57,33 @@ class FeedForward:
         return Decision(u=u, status=SolveStatus.OPEN_LOOP, solve_time_s=time.perf_counter() - t0)
 
 
+def _u_nom(v):
+    """``"model"`` or 2 finite numbers (the nominal inputs)."""
+    if v == "model":
+        return v
+    return Field("u_nom", "floats", length=2).validate(v)
+
+
+@dataclass(frozen=True)
+class FeedForwardSettings:
+    """Settings of the open-loop law (``[controller] type = "feedforward"``)."""
+
+    u_nom: tuple | str = setting(AUTHORS_U_NOM, "any", convert=_u_nom,
+                                 doc='nominal inputs (2 numbers), or "model": the scenario model\'s exact '
+                                     'nominal inputs with gain 1/k_e1')
+    gain: float | None = setting(None, "float", doc=f"Δu1 per p.u. of y1_ref (default {AUTHORS_GAIN}, "
+                                                    f"or 1/k_e1 with u_nom = \"model\")")
+
+
+#: the settings class the scenario parser validates ``[controller] type = "feedforward"`` against
+SETTINGS = FeedForwardSettings
+
+
 def from_settings(settings: dict, ctx) -> FeedForward:
-    """Scenario factory: keys ``u_nom`` (2 numbers, or "model" for the scenario model's exact nominal
-    inputs with gain 1/k_e1) and ``gain``."""
-    unknown = sorted(set(settings) - {"u_nom", "gain"})
-    if unknown:
-        raise ValueError(f"unknown feedforward setting(s): {', '.join(unknown)} (known: u_nom, gain)")
-    u_nom = settings.get("u_nom", AUTHORS_U_NOM)
-    if u_nom == "model":
-        gain = settings.get("gain")
-        return FeedForward.from_model(ctx.params, gain=None if gain is None else float(gain))
-    return FeedForward(u_nom=u_nom, gain=float(settings.get("gain", AUTHORS_GAIN)), base_mw=ctx.base_mw)
+    """Scenario factory: the keys of :class:`FeedForwardSettings` (every problem listed at once)."""
+    st, problems = parse_settings(FeedForwardSettings, settings)
+    if problems:
+        raise ValueError("invalid feedforward settings: " + "; ".join(problems))
+    if st.u_nom == "model":
+        return FeedForward.from_model(ctx.params, gain=st.gain)
+    return FeedForward(u_nom=st.u_nom, gain=AUTHORS_GAIN if st.gain is None else st.gain, base_mw=ctx.base_mw)

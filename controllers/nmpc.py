@@ -49,7 +49,6 @@ not for a first run on a clean machine.
 """
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 import time
@@ -75,6 +74,8 @@ from models.contract import (
     SolveStatus,
     check_preview_spacing,
 )
+from models.schema import array_of_tables, setting, settings_section
+from models.schema import parse_settings as parse_schema_settings
 from models.twosite.equations import NU, NX, outputs_function, rhs_function, rk4_expr
 from models.twosite.equilibrium import steady_output_map
 from models.twosite.params import TwoSiteParams, derived
@@ -121,29 +122,41 @@ def rk4_amplification(params: TwoSiteParams, step_s: float) -> float:
 # Settings
 # --------------------------------------------------------------------------------------------------
 
+def _compile_choice(v) -> str | None:
+    if v is True or v is False or v == "auto":
+        return None
+    return f'must be true, false or "auto", got {v!r}'
+
+
 @dataclass(frozen=True)
 class NMPCSettings:
     """Settings of :class:`NMPC` (scenario ``[controller]`` keys are the field names).
 
-    The weight names follow the proposed controller's (``controllers.ltv_mpc``): horizon N [stages
-    of Ts]; n_substeps RK4 steps per stage (15 is the stability minimum for the plant's −20 1/s modes
-    at Ts = 2 s); Q_z (9,) diagonal weight on ξ; R (2,) diagonal weight on (M u + c − v_d) in
-    (p.u., units of Q_r) — a single number in a scenario means R·I; penalty_per_kpa the L1 penalty
-    on the pressure slack [cost per kPa] (None: 10 × max Q_z); compile: "auto" | True | False (see
-    the module docstring); max_iter, tol, acceptable_tol: IPOPT's; warm_start: shift the previous
-    primal-dual solution (False: every step starts cold, for comparison).
+    The weight names follow the proposed controller's (``controllers.ltv_mpc``); each field is
+    declared once with its kind, bounds and meaning (:mod:`models.schema`), which is what
+    :func:`parse_settings` validates and the key table of the docs lists.
     """
 
-    horizon: int = 5
-    n_substeps: int = 20
-    Q_z: tuple[float, ...] = DEFAULT_Q_Z
-    R: tuple[float, ...] = DEFAULT_R
-    penalty_per_kpa: float | None = None
-    compile: bool | str = False
-    max_iter: int = 100
-    tol: float = 1e-8
-    acceptable_tol: float = 1e-6
-    warm_start: bool = True
+    horizon: int = setting(5, "int", min=1, doc="N, prediction stages of Ts")
+    n_substeps: int = setting(20, "int", min=1,
+                              doc="RK4 steps per stage (15 is the stability minimum for the plant's "
+                                  "−20 1/s modes at Ts = 2 s)")
+    Q_z: tuple[float, ...] = setting(DEFAULT_Q_Z, "floats", length=NZ, min=0.0, doc="diagonal weight on ξ")
+    R: tuple[float, ...] = setting(DEFAULT_R, "floats", length=NU, scalar=True, min=0.0, min_exclusive=True,
+                                   doc="diagonal weight on (M u + c − v_d) in (p.u., units of Q_r); "
+                                       "one number: R·I (the DARE needs R > 0)")
+    penalty_per_kpa: float | None = setting(None, "float", unit="1/kPa", min=0.0, min_exclusive=True,
+                                            doc="L1 penalty on the pressure slack (default 10 × max Q_z)")
+    compile: bool | str = setting(False, "any", check=_compile_choice,
+                                  doc='true | false | "auto": the NLP as compiled C (module docstring)')
+    max_iter: int = setting(100, "int", min=1, doc="IPOPT's max_iter")
+    tol: float = setting(1e-8, "float", min=0.0, min_exclusive=True, doc="IPOPT's tol")
+    acceptable_tol: float = setting(1e-6, "float", min=0.0, min_exclusive=True, doc="IPOPT's acceptable_tol")
+    warm_start: bool = setting(True, "bool", doc="shift the previous primal-dual solution (false: every "
+                                                 "step starts cold, for comparison)")
+    terms: tuple | None = setting(None, "any", check=array_of_tables,
+                                  doc="formulation terms, [[controller.terms]] tables, as for the LTV-MPC "
+                                      "(terms with an NMPC form only; built by from_settings)")
 
     @property
     def rho(self) -> float:
@@ -151,48 +164,19 @@ class NMPCSettings:
                 else default_penalty_per_kpa(self.Q_z))
 
 
-def _is_num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+#: the settings class the scenario parser validates ``[controller] type = "nmpc"`` against
+SETTINGS = NMPCSettings
+if __doc__ is not None:   # the key table, from the schema (python -OO strips docstrings)
+    __doc__ += ("\nScenario settings (``[controller] type = \"nmpc\"``; generated from "
+                ":class:`NMPCSettings`):\n\n" + settings_section(NMPCSettings).doc_table() + "\n")
 
 
 def parse_settings(settings: dict[str, Any]) -> NMPCSettings:
     """Validate scenario settings; every problem (unknown key, wrong type or value) is listed at once."""
-    known = [f for f in NMPCSettings.__dataclass_fields__]
-    problems = []
-    unknown = sorted(set(settings) - set(known))
-    if unknown:
-        problems.append(f"unknown key(s) {', '.join(unknown)} (known: {', '.join(known)})")
-    s = {k: v for k, v in settings.items() if k in known}
-    for key in ("horizon", "n_substeps", "max_iter"):
-        if key in s and not (isinstance(s[key], int) and not isinstance(s[key], bool) and s[key] >= 1):
-            problems.append(f"{key}={s[key]!r} must be a positive integer")
-    if "R" in s and _is_num(s["R"]):
-        s["R"] = [s["R"]] * NU
-    for key, n in (("Q_z", NZ), ("R", NU)):
-        if key in s:
-            v = s[key]
-            if not (isinstance(v, (list, tuple)) and len(v) == n and all(_is_num(e) for e in v)):
-                problems.append(f"{key}={v!r} must be a list of {n} finite numbers"
-                                + (" or one number" if key == "R" else ""))
-            elif key == "Q_z" and min(v) < 0:
-                problems.append(f"Q_z={v!r} must be non-negative")
-            elif key == "R" and min(v) <= 0:
-                problems.append(f"R={v!r} must be positive (the DARE needs R > 0)")
-            else:
-                s[key] = tuple(float(e) for e in v)
-    if "penalty_per_kpa" in s and s["penalty_per_kpa"] is not None and not (
-            _is_num(s["penalty_per_kpa"]) and s["penalty_per_kpa"] > 0):
-        problems.append(f"penalty_per_kpa={s['penalty_per_kpa']!r} must be a positive number")
-    for key in ("tol", "acceptable_tol"):
-        if key in s and not (_is_num(s[key]) and s[key] > 0):
-            problems.append(f"{key}={s[key]!r} must be a positive number")
-    if "compile" in s and s["compile"] not in (True, False, "auto"):
-        problems.append(f"compile={s['compile']!r} must be true, false or \"auto\"")
-    if "warm_start" in s and not isinstance(s["warm_start"], bool):
-        problems.append(f"warm_start={s['warm_start']!r} must be true or false")
+    st, problems = parse_schema_settings(NMPCSettings, settings)
     if problems:
         raise ValueError("invalid nmpc settings: " + "; ".join(problems))
-    return NMPCSettings(**s)
+    return st
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,7 +1,9 @@
 """Controllers by name, for scenario files: ``[controller] type = "ltv_mpc"``.
 
 Each entry names a factory ``from_settings(settings: dict, ctx: ControllerContext) -> Controller``
-that validates its settings (unknown keys and wrong types are errors that list every problem).
+that validates its settings (unknown keys and wrong types are errors that list every problem); the
+factory's module exposes ``SETTINGS``, the settings dataclass declared with :mod:`models.schema`,
+which the scenario parser validates ``[controller]`` against in the same pass as every other section.
 Imports are lazy so that a scenario using one controller does not load the others' solvers.
 """
 from __future__ import annotations
@@ -17,6 +19,13 @@ REGISTRY = {
     "nmpc": "controllers.nmpc:from_settings",
     "dompc": "controllers.peers.dompc:from_settings",   # optional extra [peers] (do-mpc)
 }
+
+
+def settings_class(kind: str):
+    """The settings dataclass (``SETTINGS``) of controller ``kind``, or None if its module has none."""
+    if kind not in REGISTRY:
+        raise ValueError(f"unknown controller type {kind!r}; known: {', '.join(sorted(REGISTRY))}")
+    return getattr(importlib.import_module(REGISTRY[kind].split(":")[0]), "SETTINGS", None)
 
 
 def make_controller(kind: str, settings: dict[str, Any], ctx: ControllerContext) -> Controller:

@@ -1,6 +1,7 @@
 """Scenario files (TOML) → frozen dataclasses, and from them a ready-to-run plant, controller and reference.
 
-Schema (every key optional unless marked; units in the names)::
+An example (every key optional unless marked; units in the names; the full key table, generated from
+the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
 
     name = "open_loop"                 # default: the file's stem
     description = "…"
@@ -84,9 +85,13 @@ Schema (every key optional unless marked; units in the names)::
     label = "with pressure constraint" # no scenario and no set: the scenario itself
     # scenario = "fig5.toml"           # or another scenario file (relative to this one)
 
-Unknown keys and wrong types anywhere are collected and raised as one :class:`ScenarioError` that
-lists every problem with its dotted path. Command-line overrides ``section.key=value`` (value in
-TOML syntax; a bare word is a string) are applied before validation.
+Unknown keys and wrong types anywhere, the controller's settings included, are collected in one
+pass and raised as one :class:`ScenarioError` that lists every problem with its dotted path.
+Command-line overrides ``section.key=value`` (value in TOML syntax; a bare word is a string) are
+applied before validation.
+
+Keys (``controller.*`` beyond ``type``: see the controller's module, e.g. :mod:`controllers.ltv_mpc`):
+
 """
 from __future__ import annotations
 
@@ -100,7 +105,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from controllers.registry import REGISTRY, make_controller
+from controllers.registry import REGISTRY, make_controller, settings_class
 from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
 from cosim.master import MasterSettings, check_sampling_time
 from cosim.signals import (
@@ -123,6 +128,7 @@ from models.contract import (
     ControllerContext,
     SamplingTimeMismatch,
 )
+from models.schema import REQUIRED, Field, Section, parse_settings
 from models.twosite.equations import NX
 from models.twosite.equilibrium import equilibrium_heat_flow_mjps, max_stable_rk4_step_s
 from models.twosite.params import TwoSiteParams
@@ -141,7 +147,6 @@ DEFAULT_FMU3 = DEFAULT_FMU3_PATH  # the same plant as an FMI 3.0 FMU
 #: how scenario files name them (``plant.fmu = "fmus/TwoSiteDHC.fmu"``), wherever they are built
 _NAMED_FMUS = {REPO / "fmus" / DEFAULT_FMU.name: DEFAULT_FMU, REPO / "fmus" / DEFAULT_FMU3.name: DEFAULT_FMU3,
                DEFAULT_FMU: DEFAULT_FMU, DEFAULT_FMU3: DEFAULT_FMU3}
-_NOTHING = object()
 
 
 class ScenarioError(ValueError):
@@ -301,6 +306,8 @@ def _is_num(v) -> bool:
 
 
 class _Checker:
+    """The problems found so far, each ``"dotted.path: message"``."""
+
     def __init__(self) -> None:
         self.problems: list[str] = []
 
@@ -308,61 +315,11 @@ class _Checker:
         # bad values are echoed, never whole (a 100-MB string must not become the message)
         self.problems.append(f"{clip_text(path, 200)}: {clip_text(msg, 400)}")
 
-    def table(self, raw: dict, path: str, key: str) -> dict:
-        v = raw.get(key, {})
-        if not isinstance(v, dict):
-            self.bad(f"{path}{key}", f"must be a table, got {type(v).__name__} {v!r}")
-            return {}
-        return v
-
-    def unknown(self, tbl: dict, path: str, known) -> None:
-        for k in tbl:
-            if k not in known:
-                self.bad(f"{path}{k}", f"unknown key (known: {', '.join(sorted(known))})")
-
-    def num(self, tbl, path, key, default, *, positive=False, allow_none=False):
-        v = tbl.get(key, _NOTHING)
-        if v is _NOTHING:
-            return default
-        if allow_none and v is None:
-            return None
-        if not _is_num(v):
-            self.bad(f"{path}{key}", f"must be a finite number, got {v!r}")
-            return default
-        if positive and v <= 0:
-            self.bad(f"{path}{key}", f"must be > 0, got {v!r}")
-            return default
-        return float(v)
-
-    def string(self, tbl, path, key, default, choices=None):
-        v = tbl.get(key, _NOTHING)
-        if v is _NOTHING:
-            return default
-        if not isinstance(v, str):
-            self.bad(f"{path}{key}", f"must be a string, got {v!r}")
-            return default
-        if choices is not None and v not in choices:
-            self.bad(f"{path}{key}", f"must be one of {', '.join(map(repr, choices))}, got {v!r}")
-            return default
-        return v
-
-    def boolean(self, tbl, path, key, default):
-        v = tbl.get(key, _NOTHING)
-        if v is _NOTHING:
-            return default
-        if not isinstance(v, bool):
-            self.bad(f"{path}{key}", f"must be true or false, got {v!r}")
-            return default
-        return v
-
-    def pair(self, tbl, path, key, default):
-        v = tbl.get(key, _NOTHING)
-        if v is _NOTHING:
-            return default
-        if not (isinstance(v, list) and len(v) == 2 and all(_is_num(a) for a in v)):
-            self.bad(f"{path}{key}", f"must be a list of 2 finite numbers, got {v!r}")
-            return default
-        return (float(v[0]), float(v[1]))
+    def take(self, problems: list[str]) -> None:
+        """Problems ``"path: message"`` found by the schema, clipped as :meth:`bad` does."""
+        for q in problems:
+            path, _, msg = q.partition(": ")
+            self.bad(path, msg)
 
 
 def _resolve_file(value: str, base: Path | None, extra: list[Path], what: str,
@@ -385,57 +342,261 @@ def _resolve_file(value: str, base: Path | None, extra: list[Path], what: str,
     return None
 
 
+# --------------------------------------------------------------------------------------------------
+# the schema: every key declared once (kind, default, unit, bounds, doc); the module docstring's
+# key table, the parser and the documentation test all read it
+# --------------------------------------------------------------------------------------------------
+
+
+def _initial_state(v) -> str | None:
+    if v == "nominal" or (isinstance(v, list) and len(v) == NX and all(_is_num(a) for a in v)):
+        return None
+    return f"must be \"nominal\" or a list of {NX} finite numbers, got {v!r}"
+
+
+def _param_value(v) -> str | None:
+    return None if _is_num(v) or isinstance(v, str) else f"must be a finite number, got {v!r}"
+
+
+def _variable_name(v) -> str | None:
+    return None if isinstance(v, str) and v else f"must be an FMU variable name (string), got {v!r}"
+
+
+def _overrides_list(v) -> str | None:
+    if isinstance(v, list) and all(isinstance(x, str) and "=" in x for x in v):
+        return None
+    return f"must be a list of \"key=value\" strings, got {v!r}"
+
+
+def _known_controller(v) -> str | None:
+    # looked up when validating, not when importing: a registry entry added at run time counts
+    if v in REGISTRY:
+        return None
+    return f"unknown controller {v!r} (one of {', '.join(sorted(REGISTRY))})"
+
+
+def _whole_steps(values: dict, path: str) -> list[str]:
+    # the run ends at t = duration_s counted from t = 0; its steps start at t_start_s
+    ts, t_start, duration = values["ts_s"], values["t_start_s"], values["duration_s"]
+    if duration is None:
+        return []
+    span = (duration - t_start) / ts
+    if span < 1.0 - 1e-9:
+        return [f"{path}duration_s: the run ends at t = duration_s = {duration:g} s, counted from t = 0; "
+                f"it must be at least one step after run.t_start_s = {t_start:g} s"]
+    if abs(span - round(span)) > 1e-9 * max(1.0, span):
+        return [f"{path}duration_s: {duration:g} s − t_start_s ({t_start:g} s) is not a whole number of "
+                f"steps of ts_s = {ts:g} s"]
+    return []
+
+
+def _inputs_ordered(values: dict, path: str) -> list[str]:
+    u_min, u_max = values["u_min"], values["u_max"]
+    if any(a > b for a, b in zip(u_min, u_max)):
+        return [f"{path.rstrip('.')}: u_min {list(u_min)} exceeds u_max {list(u_max)}"]
+    return []
+
+
+PLANT = Section("plant", (
+    Field("kind", "str", "fmu", choices=("fmu", "python"), doc="the FMU through fmpy, or the Python model"),
+    Field("fmu", "str", None, doc="FMU file, relative to the scenario file, else to the repository "
+                                  "(default: fmus/TwoSiteDHC.fmu, built on demand; "
+                                  "fmus/TwoSiteDHC-fmi3.fmu: the plant as FMI 3.0, built too)"),
+    Field("fallback", "bool", True, doc="no C compiler to build the default FMU: the Python plant and a warning"),
+    Field("allow_invalid_fmu", "bool", False, doc="load an FMU that fmpy's validation finds problems in"),
+    Field("substep_s", "float", None, unit="s", min=0.0, min_exclusive=True,
+          doc="integrator sub-step (default: the plant's own, 0.01 s)"),
+    Field("initial_state", "any", "nominal", check=_initial_state,
+          doc="\"nominal\", or 13 numbers (normalized states, model order)"),
+), sections=(
+    Section("params", extra=Field("", "any", check=_param_value),
+            doc="overrides of TwoSiteParams fields (physical units); for an FMU also any other Real parameter"),
+    Section("variables", extra=Field("", "any", check=_variable_name),
+            doc="FMU variable names: interface name = \"name in the FMU\""),
+), doc="the plant")
+
+SIGNAL = Section("signal", (
+    Field("file", "str", "regd_paper_40min_2s.csv",
+          doc="RegD file, relative to the scenario file, the repository or the shared data directory"),
+    Field("column", "str", "regd", doc="the signal's column"),
+    Field("nominal_mw", "float", NOMINAL_MW, unit="MW", doc="y1_ref = nominal_mw + amplitude_mw·regd"),
+    Field("amplitude_mw", "float", AMPLITUDE_MW, unit="MW", doc="the regulation capability sold"),
+    Field("start_offset_s", "float", 0.0, unit="s", min=0.0, doc="signal time at run time 0"),
+    Field("y2_ref_mjps", "float", None, unit="MJ/s",
+          doc="heat-flow reference (default: y2 of the model's equilibrium at nominal power)"),
+), doc="the RegD reference")
+
+RUN = Section("run", (
+    Field("ts_s", "float", TS_S, unit="s", min=0.0, min_exclusive=True, doc="sampling period Ts"),
+    Field("t_start_s", "float", -180.0, unit="s", doc="first step: a lead-in at the nominal reference while t < 0"),
+    Field("duration_s", "float", None, unit="s",
+          doc="the run ends at t = duration_s, counted from t = 0, the lead-in on top "
+              "(default: until the signal's last sample is used)"),
+    Field("deadline_s", "float", None, unit="s", min=0.0, min_exclusive=True, doc="decision budget (default: Ts)"),
+    Field("output_dir", "str", "runs", doc="run directories go here (relative to the working directory)"),
+    Field("clip_inputs", "bool", True, doc="saturate the applied input to [u_min, u_max]"),
+), checks=(_whole_steps,), doc="timing")
+
+CONSTRAINTS = Section("constraints", (
+    Field("pressure_band_kpa", "floats", PRESSURE_BAND_KPA, length=2, nullable=True, increasing=True,
+          unit="kPa", doc="[low, high], or false (no pressure constraint)"),
+    Field("u_min", "floats", (0.0, 0.0), length=2, doc="lower input limits (normalized fuel references)"),
+    Field("u_max", "floats", (1.0, 1.0), length=2, doc="upper input limits"),
+), checks=(_inputs_ordered,), doc="operating limits")
+
+CONTROLLER = Section("controller", (
+    Field("type", "str", REQUIRED, check=_known_controller,
+          doc="a name in controllers.registry.REGISTRY (" + ", ".join(sorted(REGISTRY)) + ")"),
+), extra=True, required=True,
+    doc="needs at least type = one of " + ", ".join(sorted(REGISTRY)) + "; every other key is the "
+        "controller's setting, validated against its settings class (controllers.registry.settings_class)")
+
+FIGURE = Section("figure", (
+    Field("title", "str", None, doc="title of the paper's overlay figure"),
+), sections=(
+    Section("runs", (
+        Field("label", "str", REQUIRED, doc="the legend text of this run"),
+        Field("scenario", "str", None, doc="another scenario file (relative to this one); default: this scenario"),
+        Field("set", "any", (), check=_overrides_list, doc="overrides \"key=value\" of that scenario"),
+    ), array=True, doc="one entry per run, in colour order (blue, green, orange, …)"),
+), doc="optional: the paper's overlay figure of several runs")
+
+#: the scenario file's schema: add a section to ``SECTIONS`` (and read it in :func:`parse_scenario`)
+def _model_fields() -> tuple[Field, ...]:
+    """One field per TwoSiteParams field (unit, positivity and doc from its own declaration)."""
+    from models.twosite.params import FRICTION_LAWS, TwoSiteParams
+    out = []
+    for f in fields(TwoSiteParams):
+        if f.name == "friction_law":
+            out.append(Field(f.name, "str", None, choices=FRICTION_LAWS,
+                             doc=f.metadata["description"] + " (default: the plant's)"))
+        else:
+            positive = f.metadata["positive"]
+            out.append(Field(f.name, "float", None, unit=f.metadata["unit"], min=0.0 if positive else None,
+                             min_exclusive=positive, doc=f"{f.metadata['description']} (default {f.default:g})"))
+    return tuple(out)
+
+
+def _model_parameter(v) -> str | None:
+    from models.twosite.params import TwoSiteParams
+    if v in {f.name for f in fields(TwoSiteParams)} and v != "friction_law":
+        return None
+    return f"unknown model parameter {v!r}"
+
+
+def _sensor_sections() -> tuple[Section, ...]:
+    from models.twosite.sensors import UNITS
+    return tuple(Section(name, (
+        Field("std", "float", 0.0, unit=unit, min=0.0, doc="noise σ"),
+        Field("rel_std", "float", 0.0, unit="1", min=0.0, doc="noise σ relative to the reading"),
+        Field("bias", "float", 0.0, unit=unit, doc="constant offset"),
+        Field("quantum", "float", 0.0, unit=unit, min=0.0, doc="quantization step (0: none)"),
+    ), doc=f"the readings of {name}") for name, unit in UNITS.items())
+
+
+_INT_MIN_1 = ("chatter_flips", "chatter_window", "recover_steps", "fallback_window")
+
+
+def _supervisor_fields() -> tuple[Field, ...]:
+    d = SupervisorSettings
+    return (
+        Field("enabled", "bool", d.enabled, doc="the supervisor on"),
+        Field("pressure_margin_kpa", "float", d.pressure_margin_kpa, unit="kPa", min=0.0,
+              doc="trip when the pressure leaves the band by more than this"),
+        Field("max_angle_rad", "float", d.max_angle_rad, unit="rad", min=0.0, min_exclusive=True, max=math.pi,
+              doc="trip on a rotor angle beyond this (loss of synchronism)"),
+        Field("max_speed_dev_hz", "float", d.max_speed_dev_hz, unit="Hz", min=0.0,
+              doc="trip on a generator speed deviation above this"),
+        Field("reversal_tol_mjps", "float", d.reversal_tol_mjps, unit="MJ/s", min=0.0,
+              doc="trip on a steam-flow reversal beyond this"),
+        Field("chatter_jump", "float", d.chatter_jump, unit="1", min=0.0, min_exclusive=True, max=1.0,
+              doc="an input move at least this large counts towards chattering"),
+        Field("chatter_flips", "int", d.chatter_flips, min=1, doc="direction flips that trip for chattering"),
+        Field("chatter_window", "int", d.chatter_window, min=1, doc="steps over which flips are counted"),
+        Field("recover_margin_kpa", "float", d.recover_margin_kpa, unit="kPa", min=0.0,
+              doc="recovery: the pressure this far inside the band"),
+        Field("recover_steps", "int", d.recover_steps, min=1, doc="recovery: steps inside before handing back"),
+        Field("fallback_rate", "float", d.fallback_rate, unit="1", min=0.0, min_exclusive=True, max=1.0,
+              doc="fraction of fallback steps in fallback_window that trips"),
+        Field("fallback_window", "int", d.fallback_window, min=1, doc="steps over which fallbacks are counted"),
+    )
+
+
+MODEL = Section("model", _model_fields(),
+                doc="the controller's prediction model: TwoSiteParams fields (default: the nominal parameters "
+                    "with the plant's friction_law), NOT [plant.params] (the truth)")
+SENSORS = Section("sensors", (
+    Field("seed", "int", 0, min=0, doc="the same seed gives the same run bit for bit"),
+), sections=_sensor_sections(), doc="imperfect readings (models.twosite.sensors names), per signal")
+DISTURBANCES = Section("disturbances", (), sections=(
+    Section("events", (
+        Field("param", "str", REQUIRED, check=_model_parameter, doc="a TwoSiteParams field, e.g. Q_L2"),
+        Field("t_s", "float", REQUIRED, unit="s", doc="run time of the change"),
+        Field("value", "float", None, doc="the new value (exactly one of value, delta, scale)"),
+        Field("delta", "float", None, doc="added to the value"),
+        Field("scale", "float", None, doc="multiplies the value"),
+        Field("ramp_s", "float", 0.0, unit="s", min=0.0, doc="a ramp over this long (0: a step)"),
+    ), array=True, doc="a step (or a ramp) of a true plant parameter"),
+    Section("profiles", (
+        Field("param", "str", REQUIRED, check=_model_parameter, doc="a TwoSiteParams field, e.g. Q_L1"),
+        Field("file", "str", REQUIRED, doc="CSV file, relative to the scenario file"),
+        Field("column", "str", REQUIRED, doc="the parameter's column"),
+        Field("time_column", "str", "t_s", doc="the run time's column [s]"),
+    ), array=True, doc="a time profile of a true plant parameter from a CSV (sample and hold)"),
+), doc="changes of the true plant's parameters during the run")
+SUPERVISOR = Section("supervisor", _supervisor_fields(),
+                     doc="the safety supervisor (cosim.supervisor.SupervisorSettings), on by default")
+SECTIONS = (PLANT, SIGNAL, RUN, CONSTRAINTS, CONTROLLER, FIGURE, MODEL, SENSORS, DISTURBANCES, SUPERVISOR)
+SCENARIO_SCHEMA = Section("", (
+    Field("name", "str", None, doc="default: the file's stem"),
+    Field("description", "str", "", doc="free text"),
+), sections=SECTIONS)
+if __doc__ is not None:   # the key table, from the schema (python -OO strips docstrings)
+    __doc__ += SCENARIO_SCHEMA.doc_table() + "\n"
+
+
 def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     """Validate a scenario table (as read from TOML) into a :class:`Scenario`.
 
-    Raises :class:`ScenarioError` listing every unknown key, wrong type, bad value and missing file.
+    One pass over :data:`SCENARIO_SCHEMA` and the controller's settings class: raises
+    :class:`ScenarioError` listing every unknown key, wrong type, bad value and missing file.
     """
     chk = _Checker()
     base = source.parent if source is not None else None
-    chk.unknown(raw, "", {"name", "description", "plant", "signal", "run", "constraints", "controller",
-                         "figure", "model", "sensors", "disturbances", "supervisor"})
-    name = chk.string(raw, "", "name", source.stem if source is not None else "scenario")
-    description = chk.string(raw, "", "description", "")
+    found: list[str] = []
+    v = SCENARIO_SCHEMA.parse(raw, "", found)
+    chk.take(found)
+    name = v["name"] if v["name"] is not None else (source.stem if source is not None else "scenario")
 
-    # [plant]
-    pl = chk.table(raw, "", "plant")
-    chk.unknown(pl, "plant.", {"kind", "fmu", "fallback", "substep_s", "initial_state", "params",
-                               "variables", "allow_invalid_fmu"})
-    kind = chk.string(pl, "plant.", "kind", "fmu", ("fmu", "python"))
+    # [plant]: what depends on other keys (the kind, the scenario's directory)
+    pl, raw_pl = v["plant"], raw.get("plant") if isinstance(raw.get("plant"), dict) else {}
+    kind = pl["kind"]
     fmu = None
-    if "fmu" in pl:
-        v = chk.string(pl, "plant.", "fmu", None)
-        if v is not None:
-            p = Path(v).expanduser()
-            cands = [p] if p.is_absolute() else ([base / p] if base else []) + [REPO / p]
-            found = next((c for c in cands if c.is_file()), None)
-            if found is not None:
-                fmu = found.resolve()
-            elif not p.is_absolute() and (REPO / p).resolve() in _NAMED_FMUS:
-                fmu = _NAMED_FMUS[(REPO / p).resolve()]  # the repository's own FMUs: built on demand
-            elif kind == "fmu":
-                chk.bad("plant.fmu", f"FMU {v!r} not found (looked in {', '.join(map(str, cands))})")
-    fallback = chk.boolean(pl, "plant.", "fallback", True)
-    allow_invalid = chk.boolean(pl, "plant.", "allow_invalid_fmu", False)
-    substep = chk.num(pl, "plant.", "substep_s", None, positive=True)
-    init = pl.get("initial_state", "nominal")
-    if init != "nominal" and not (isinstance(init, list) and len(init) == NX and all(_is_num(a) for a in init)):
-        chk.bad("plant.initial_state", f"must be \"nominal\" or a list of {NX} finite numbers, got {init!r}")
-        init = "nominal"
+    if pl["fmu"] is not None:
+        p = Path(pl["fmu"]).expanduser()
+        cands = [p] if p.is_absolute() else ([base / p] if base else []) + [REPO / p]
+        found = next((c for c in cands if c.is_file()), None)
+        if found is not None:
+            fmu = found.resolve()
+        elif not p.is_absolute() and (REPO / p).resolve() in _NAMED_FMUS:
+            fmu = _NAMED_FMUS[(REPO / p).resolve()]  # the repository's own FMUs: built on demand
+        elif kind == "fmu":
+            chk.bad("plant.fmu", f"FMU {pl['fmu']!r} not found (looked in {', '.join(map(str, cands))})")
+    init = pl["initial_state"]
     init = tuple(float(a) for a in init) if isinstance(init, list) else init
-    params = chk.table(pl, "plant.", "params")
+    params = pl["params"]
     model_fields = {f.name for f in fields(TwoSiteParams)}
     model_kw = {}
-    for k, v in params.items():
+    for k, val in params.items():
         if k == "friction_law":
-            if not isinstance(v, str):
-                chk.bad("plant.params.friction_law", f"must be a string, got {v!r}")
+            if not isinstance(val, str):
+                chk.bad("plant.params.friction_law", f"must be a string, got {val!r}")
             else:
-                model_kw[k] = v
-        elif not _is_num(v):
-            chk.bad(f"plant.params.{k}", f"must be a finite number, got {v!r}")
+                model_kw[k] = val
+        elif not _is_num(val):
+            chk.bad(f"plant.params.{k}", f"must be a finite number, got {val!r}")
         elif k in model_fields:
-            model_kw[k] = v
+            model_kw[k] = val
         elif kind == "python":
             chk.bad(f"plant.params.{k}", "unknown model parameter (the Python plant has the fields of "
                                          "models.twosite.params.TwoSiteParams)")
@@ -443,129 +604,65 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
         TwoSiteParams(**model_kw)
     except ValueError as exc:
         chk.bad("plant.params", str(exc))
-    variables = chk.table(pl, "plant.", "variables")
-    for k, v in variables.items():
-        if not isinstance(v, str) or not v:
-            chk.bad(f"plant.variables.{k}", f"must be an FMU variable name (string), got {v!r}")
-        elif k not in _MAPPABLE and k not in params:
+    raw_params = raw_pl.get("params") if isinstance(raw_pl.get("params"), dict) else {}
+    for k, val in pl["variables"].items():
+        if k not in _MAPPABLE and k not in raw_params:
             chk.bad(f"plant.variables.{k}", "not a plant interface name (u1, u2, y1_mw, y2_mjps, "
                                             "pressure_kpa, a state name, or a parameter)")
-    plant = PlantSpec(kind=kind, fmu=fmu, fallback=fallback, substep_s=substep, initial_state=init,
-                      allow_invalid_fmu=allow_invalid,
-                      params=MappingProxyType(dict(params)), variables=MappingProxyType(dict(variables)))
+    plant = PlantSpec(kind=kind, fmu=fmu, fallback=pl["fallback"], substep_s=pl["substep_s"],
+                      initial_state=init, allow_invalid_fmu=pl["allow_invalid_fmu"], params=MappingProxyType(dict(params)),
+                      variables=MappingProxyType(dict(pl["variables"])))
 
     # [signal]
-    sg = chk.table(raw, "", "signal")
-    chk.unknown(sg, "signal.", {"file", "column", "nominal_mw", "amplitude_mw", "start_offset_s",
-                                "y2_ref_mjps"})
-    sfile = chk.string(sg, "signal.", "file", "regd_paper_40min_2s.csv")
+    sg = v["signal"]
+    sfile = sg["file"]
     spath = _resolve_file(sfile, base, [shared_data_dir()], "signal file", chk, "signal.file") if sfile else None
-    signal = SignalSpec(
-        file=spath if spath is not None else Path(sfile or ""),
-        column=chk.string(sg, "signal.", "column", "regd"),
-        nominal_mw=chk.num(sg, "signal.", "nominal_mw", NOMINAL_MW),
-        amplitude_mw=chk.num(sg, "signal.", "amplitude_mw", AMPLITUDE_MW),
-        start_offset_s=chk.num(sg, "signal.", "start_offset_s", 0.0),
-        y2_ref_mjps=chk.num(sg, "signal.", "y2_ref_mjps", None),
-    )
-    if signal.start_offset_s < 0:
-        chk.bad("signal.start_offset_s", f"must be >= 0, got {signal.start_offset_s!r}")
+    signal = SignalSpec(file=spath if spath is not None else Path(sfile or ""), column=sg["column"],
+                        nominal_mw=sg["nominal_mw"], amplitude_mw=sg["amplitude_mw"],
+                        start_offset_s=sg["start_offset_s"], y2_ref_mjps=sg["y2_ref_mjps"])
 
-    # [run]
-    rn = chk.table(raw, "", "run")
-    chk.unknown(rn, "run.", {"ts_s", "t_start_s", "duration_s", "deadline_s", "output_dir", "clip_inputs"})
-    n_before = len(chk.problems)
-    ts = chk.num(rn, "run.", "ts_s", TS_S, positive=True)
-    ts_ok = len(chk.problems) == n_before  # no whole-steps check against a rejected ts_s
-    n_before = len(chk.problems)
-    t_start = chk.num(rn, "run.", "t_start_s", -180.0)
-    times_ok = ts_ok and len(chk.problems) == n_before  # no step-count check against rejected times
-    duration = chk.num(rn, "run.", "duration_s", None)
-    if duration is not None and times_ok:
-        span = (duration - t_start) / ts
-        if span < 1.0 - 1e-9:
-            chk.bad("run.duration_s", f"the run ends at t = duration_s = {duration:g} s, counted from t = 0; "
-                                      f"it must be at least one step after run.t_start_s = {t_start:g} s")
-        elif abs(span - round(span)) > 1e-9 * max(1.0, span):
-            chk.bad("run.duration_s", f"{duration:g} s − t_start_s ({t_start:g} s) is not a whole number of "
-                                      f"steps of ts_s = {ts:g} s")
-    run = RunSpec(ts_s=ts, t_start_s=t_start, duration_s=duration,
-                  deadline_s=chk.num(rn, "run.", "deadline_s", None, positive=True),
-                  output_dir=Path(chk.string(rn, "run.", "output_dir", "runs")).expanduser(),
-                  clip_inputs=chk.boolean(rn, "run.", "clip_inputs", True))
+    rn = v["run"]
+    run = RunSpec(ts_s=rn["ts_s"], t_start_s=rn["t_start_s"], duration_s=rn["duration_s"],
+                  deadline_s=rn["deadline_s"], output_dir=Path(rn["output_dir"]).expanduser(),
+                  clip_inputs=rn["clip_inputs"])
+    cn = v["constraints"]
+    constraints = Constraints(pressure_band_kpa=cn["pressure_band_kpa"], u_min=cn["u_min"], u_max=cn["u_max"])
 
-    # [constraints]
-    cn = chk.table(raw, "", "constraints")
-    chk.unknown(cn, "constraints.", {"pressure_band_kpa", "u_min", "u_max"})
-    band: Any = PRESSURE_BAND_KPA
-    if "pressure_band_kpa" in cn:
-        v = cn["pressure_band_kpa"]
-        if v is False:
-            band = None
-        else:
-            band = chk.pair(cn, "constraints.", "pressure_band_kpa", PRESSURE_BAND_KPA)
-            if v is not True and band[0] >= band[1] and isinstance(v, list):
-                chk.bad("constraints.pressure_band_kpa", f"low must be < high, got {v!r}")
-            if v is True:
-                chk.bad("constraints.pressure_band_kpa", "must be [low, high] or false, got true")
-    u_min = chk.pair(cn, "constraints.", "u_min", (0.0, 0.0))
-    u_max = chk.pair(cn, "constraints.", "u_max", (1.0, 1.0))
-    if any(a > b for a, b in zip(u_min, u_max)):
-        chk.bad("constraints", f"u_min {list(u_min)} exceeds u_max {list(u_max)}")
-    constraints = Constraints(pressure_band_kpa=band, u_min=u_min, u_max=u_max)
+    # [controller]: its settings through the controller's own schema, in this same pass
+    ct = v["controller"]
+    ctype = ct.get("type") or ""
+    settings = {k: val for k, val in ct.items() if k != "type"}
+    if ctype in REGISTRY:
+        try:
+            cls = settings_class(ctype)
+        except ImportError as exc:
+            chk.bad("controller.type", f"{ctype!r} is not available ({exc})")
+            cls = None
+        if cls is not None:
+            found = []
+            parse_settings(cls, settings, "controller.", found)
+            chk.take(found)
+    controller = ControllerSpec(type=ctype, settings=MappingProxyType(settings))
 
-    # [controller]
-    known = ", ".join(sorted(REGISTRY))
-    ct = raw.get("controller", _NOTHING)
-    ctype: Any = ""
-    if ct is _NOTHING:
-        chk.bad("controller", f"missing section (needs at least type = one of {known})")
-        ct = {}
-    elif not isinstance(ct, dict):
-        chk.bad("controller", f"must be a table, got {ct!r}")
-        ct = {}
-    else:
-        ctype = ct.get("type", _NOTHING)
-        if ctype is _NOTHING:
-            chk.bad("controller.type", f"missing (one of {known})")
-            ctype = ""
-        elif not isinstance(ctype, str) or ctype not in REGISTRY:
-            chk.bad("controller.type", f"unknown controller {ctype!r} (one of {known})")
-    controller = ControllerSpec(type=ctype if isinstance(ctype, str) else "",
-                                settings=MappingProxyType({k: v for k, v in ct.items() if k != "type"}))
-
-    figure = _parse_figure(raw, chk, base)
-    model = _parse_model(raw, chk, model_fields)
-    sensors = _parse_sensors(raw, chk)
-    disturbances = _parse_disturbances(raw, chk, base, model_fields)
-    supervisor = _parse_supervisor(raw, chk)
+    figure = _parse_figure(v["figure"], chk, base) if "figure" in raw else None
+    model = _parse_model(v["model"], chk)
+    sensors = _parse_sensors(v["sensors"], raw.get("sensors"))
+    disturbances = _parse_disturbances(v["disturbances"], raw.get("disturbances"), chk, base)
+    supervisor = _parse_supervisor(v["supervisor"], chk)
 
     if chk.problems:
         raise ScenarioError(str(source) if source else "scenario", chk.problems)
-    return Scenario(name=name, description=description, plant=plant, signal=signal, run=run,
+    return Scenario(name=name, description=v["description"], plant=plant, signal=signal, run=run,
                     constraints=constraints, controller=controller, source=source, figure=figure,
                     model=model, sensors=sensors, disturbances=disturbances,
                     supervisor=supervisor)
 
 
-def _parse_model(raw: dict, chk: _Checker, model_fields) -> Mapping[str, Any]:
+def _parse_model(md: dict, chk: _Checker) -> Mapping[str, Any]:
+    """``[model]`` (already checked against :data:`MODEL`): the given fields, checked together."""
     from models.twosite.params import TwoSiteParams
 
-    md = chk.table(raw, "", "model")
-    kw = {}
-    for k, v in md.items():
-        if k not in model_fields:
-            chk.bad(f"model.{k}", "unknown model parameter (the fields of "
-                                  "models.twosite.params.TwoSiteParams)")
-        elif k == "friction_law":
-            if isinstance(v, str):
-                kw[k] = v
-            else:
-                chk.bad("model.friction_law", f"must be a string, got {v!r}")
-        elif not _is_num(v):
-            chk.bad(f"model.{k}", f"must be a finite number, got {v!r}")
-        else:
-            kw[k] = float(v)
+    kw = {k: val for k, val in md.items() if val is not None}
     try:
         TwoSiteParams(**kw)
     except ValueError as exc:
@@ -573,140 +670,77 @@ def _parse_model(raw: dict, chk: _Checker, model_fields) -> Mapping[str, Any]:
     return MappingProxyType(kw)
 
 
-def _parse_sensors(raw: dict, chk: _Checker) -> SensorsSpec:
+def _parse_sensors(sn: dict, raw_sn) -> SensorsSpec:
+    """``[sensors]`` (already checked against :data:`SENSORS`): a noise model for the signals given."""
     from cosim.sensors import SignalNoise
-    from models.twosite.sensors import UNITS
 
-    sn = chk.table(raw, "", "sensors")
-    seed = sn.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        chk.bad("sensors.seed", f"must be a non-negative integer, got {seed!r}")
-        seed = 0
-    noise = {}
-    for name, tbl in sn.items():
-        if name == "seed":
-            continue
-        path = f"sensors.{name}"
-        if name not in UNITS:
-            chk.bad(path, f"unknown signal (known: {', '.join(UNITS)})")
-            continue
-        if not isinstance(tbl, dict):
-            chk.bad(path, f"must be a table (std, rel_std, bias, quantum), got {tbl!r}")
-            continue
-        chk.unknown(tbl, path + ".", {"std", "rel_std", "bias", "quantum"})
-        vals = {}
-        for k in ("std", "rel_std", "bias", "quantum"):
-            v = chk.num(tbl, path + ".", k, 0.0)
-            if k != "bias" and v < 0:
-                chk.bad(f"{path}.{k}", f"must be >= 0, got {v!r}")
-                v = 0.0
-            vals[k] = v
-        noise[name] = SignalNoise(**vals)
-    return SensorsSpec(seed=int(seed), noise=MappingProxyType(noise))
+    given = raw_sn if isinstance(raw_sn, dict) else {}
+    noise = {name: SignalNoise(**sn[name]) for name in given
+             if name != "seed" and isinstance(sn.get(name), dict) and isinstance(given[name], dict)}
+    return SensorsSpec(seed=int(sn["seed"]), noise=MappingProxyType(noise))
 
 
-def _parse_disturbances(raw: dict, chk: _Checker, base: Path | None, model_fields) -> DisturbancesSpec:
+def _parse_disturbances(ds: dict, raw_ds, chk: _Checker, base: Path | None) -> DisturbancesSpec:
+    """``[disturbances]`` (already checked against :data:`DISTURBANCES`): one change per event, the
+    profile files read."""
     from cosim.sensors import ParamEvent, ParamProfile
 
-    ds = chk.table(raw, "", "disturbances")
-    chk.unknown(ds, "disturbances.", {"events", "profiles"})
+    raw_events = raw_ds.get("events") if isinstance(raw_ds, dict) else None
+    raw_events = raw_events if isinstance(raw_events, list) else []
     events, profiles = [], []
-    for key in ("events", "profiles"):
-        entries = ds.get(key, [])
-        if not (isinstance(entries, list) and all(isinstance(e, dict) for e in entries)):
-            chk.bad(f"disturbances.{key}", f"must be an array of tables ([[disturbances.{key}]])")
+    for i, e in enumerate(ds["events"]):
+        path = f"disturbances.events[{i}]"
+        raw_e = raw_events[i] if i < len(raw_events) and isinstance(raw_events[i], dict) else {}
+        given = [k for k in ("value", "delta", "scale") if k in raw_e]
+        if len(given) != 1:
+            chk.bad(path, f"needs exactly one of value, delta, scale (got {given or 'none'})")
+        elif e["param"] is not None and e["t_s"] is not None and e[given[0]] is not None:
+            events.append(ParamEvent(param=e["param"], t_s=e["t_s"], ramp_s=e["ramp_s"],
+                                     **{given[0]: e[given[0]]}))
+    for i, e in enumerate(ds["profiles"]):
+        path = f"disturbances.profiles[{i}]."
+        if e["file"] is None or e["column"] is None:
             continue
-        for i, e in enumerate(entries):
-            path = f"disturbances.{key}[{i}]."
-            param = chk.string(e, path, "param", None)
-            if param is None:
-                chk.bad(path + "param", "missing (a TwoSiteParams field, e.g. Q_L2)")
-            elif param not in model_fields or param == "friction_law":
-                chk.bad(path + "param", f"unknown model parameter {param!r}")
-                param = None
-            if key == "events":
-                chk.unknown(e, path, {"param", "t_s", "value", "delta", "scale", "ramp_s"})
-                t = chk.num(e, path, "t_s", None)
-                if t is None:
-                    chk.bad(path + "t_s", "missing (run time of the change [s])")
-                given = [k for k in ("value", "delta", "scale") if k in e]
-                if len(given) != 1:
-                    chk.bad(path.rstrip("."), f"needs exactly one of value, delta, scale (got {given or 'none'})")
-                vals = {k: chk.num(e, path, k, None) for k in given}
-                ramp = chk.num(e, path, "ramp_s", 0.0)
-                if ramp < 0:
-                    chk.bad(path + "ramp_s", f"must be >= 0, got {ramp!r}")
-                if param is not None and t is not None and len(given) == 1:
-                    events.append(ParamEvent(param=param, t_s=t, ramp_s=max(ramp, 0.0), **vals))
-            else:
-                chk.unknown(e, path, {"param", "file", "column", "time_column"})
-                f = chk.string(e, path, "file", None)
-                col = chk.string(e, path, "column", None)
-                tcol = chk.string(e, path, "time_column", "t_s")
-                if f is None or col is None:
-                    chk.bad(path.rstrip("."), "needs file and column")
-                    continue
-                fp = _resolve_file(f, base, [], "profile file", chk, path + "file")
-                if fp is not None and param is not None:
-                    try:
-                        profiles.append(ParamProfile.from_csv(param, fp, col, tcol))
-                    except (OSError, ValueError) as exc:
-                        chk.bad(path + "file", str(exc))
+        fp = _resolve_file(e["file"], base, [], "profile file", chk, path + "file")
+        if fp is not None and e["param"] is not None:
+            try:
+                profiles.append(ParamProfile.from_csv(e["param"], fp, e["column"], e["time_column"]))
+            except (OSError, ValueError) as exc:
+                chk.bad(path + "file", str(exc))
     return DisturbancesSpec(events=tuple(events), profiles=tuple(profiles))
 
 
-def _parse_supervisor(raw: dict, chk: _Checker):
-    sv = chk.table(raw, "", "supervisor")
-    known = {f.name for f in fields(SupervisorSettings)}
-    chk.unknown(sv, "supervisor.", known)
+def _parse_supervisor(sv: dict, chk: _Checker):
+    """``[supervisor]`` (already checked against :data:`SUPERVISOR`) as SupervisorSettings."""
     try:
-        return SupervisorSettings(**{k: v for k, v in sv.items() if k in known})
+        return SupervisorSettings(**sv)
     except ValueError as exc:
         for part in str(exc).split(": ", 1)[-1].split("; "):
             chk.bad("supervisor." + part.split("=", 1)[0], part)
         return SupervisorSettings()
 
 
-def _parse_figure(raw: dict, chk: _Checker, base: Path | None) -> FigureSpec | None:
-    """``[figure]`` with ``title`` and ``[[figure.runs]]`` entries ``label``, ``scenario``, ``set``."""
-    fg = raw.get("figure", _NOTHING)
-    if fg is _NOTHING:
-        return None
-    if not isinstance(fg, dict):
-        chk.bad("figure", f"must be a table, got {fg!r}")
-        return None
-    chk.unknown(fg, "figure.", {"title", "runs"})
-    title = chk.string(fg, "figure.", "title", None)
-    entries = fg.get("runs", [])
-    if not (isinstance(entries, list) and entries and all(isinstance(e, dict) for e in entries)):
-        chk.bad("figure.runs", "must be a non-empty array of tables ([[figure.runs]])")
+def _parse_figure(fg: dict, chk: _Checker, base: Path | None) -> FigureSpec | None:
+    """``[figure]`` (already checked against :data:`FIGURE`): the files resolved, the labels distinct."""
+    entries = fg["runs"]
+    if not entries:
+        if not any(q.startswith("figure") for q in chk.problems):
+            chk.bad("figure.runs", "must be a non-empty array of tables ([[figure.runs]])")
         return None
     runs = []
     for i, e in enumerate(entries):
-        path = f"figure.runs[{i}]."
-        chk.unknown(e, path, {"label", "scenario", "set"})
-        label = chk.string(e, path, "label", None)
-        if label is None:
-            chk.bad(f"{path}label", "missing (the legend text of this run)")
-            label = f"run {i + 1}"
         sc_path = None
-        if "scenario" in e:
-            if isinstance(e["scenario"], str):
-                sc_path = _resolve_file(e["scenario"], base, [scenarios_dir()], "scenario", chk,
-                                        f"{path}scenario")
-            else:
-                chk.bad(f"{path}scenario", f"must be a file name, got {e['scenario']!r}")
-        sets = e.get("set", [])
-        if not (isinstance(sets, list) and all(isinstance(x, str) and "=" in x for x in sets)):
-            chk.bad(f"{path}set", f"must be a list of \"key=value\" strings, got {sets!r}")
-            sets = []
-        runs.append(FigureRun(label=label, scenario=sc_path, overrides=tuple(sets)))
+        if e["scenario"] is not None:
+            sc_path = _resolve_file(e["scenario"], base, [scenarios_dir()], "scenario", chk,
+                                    f"figure.runs[{i}].scenario")
+        runs.append(FigureRun(label=e["label"] if e["label"] is not None else f"run {i + 1}",
+                              scenario=sc_path, overrides=tuple(e["set"])))
     labels = [r.label for r in runs]
     if len(set(labels)) != len(labels):
         chk.bad("figure.runs", f"labels must differ, got {labels}")
     if sum(r.is_main for r in runs) > 1:
         chk.bad("figure.runs", "at most one entry may be the scenario itself (no scenario, no set)")
-    return FigureSpec(title=title, runs=tuple(runs))
+    return FigureSpec(title=fg["title"], runs=tuple(runs))
 
 
 def _parse_value(text: str):

@@ -426,7 +426,7 @@ def test_from_settings_validates_and_builds():
     with pytest.raises(ValueError) as e:
         from_settings({"Qz": [1], "horizon": 0, "R": "x", "authors_hard_constraints": 1}, ctx)
     msg = str(e.value)
-    for word in ("Qz", "horizon", "R must", "authors_hard_constraints"):
+    for word in ("Qz", "horizon", "R: must", "authors_hard_constraints"):
         assert word in msg
     c2 = from_settings({"pressure_band_kpa": False, "y2_min_mjps": 1.2, "authors_all": True}, ctx)
     assert c2.band_kpa is None and c2.replication == ReplicationOptions.all()

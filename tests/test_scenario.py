@@ -192,8 +192,9 @@ def test_signal_file_resolution(tmp_path):
 
 
 def test_prepare_collects_signal_controller_and_plant_problems(tmp_path):
-    """A signal too short for the run, a controller setting the factory rejects and an FMU that
-    does not exist: one error with all three."""
+    """A misspelled controller key and an FMU that does not exist are found in one pass of the
+    schema; then a signal too short for the run and a controller the factory rejects (a back-off
+    wider than the band) are found by ``prepare``: one error with both."""
     (tmp_path / "short.csv").write_text("t_s,regd\n0,0\n2,0.5\n4,1\n")
     text = """
 [plant]
@@ -209,13 +210,17 @@ gian = 2
 """
     with pytest.raises(ScenarioError) as exc:
         load_scenario(write(tmp_path, text))
-    assert "plant.fmu" in str(exc.value)  # the schema catches the missing file already
-    sc = load_scenario(write(tmp_path, text.replace('fmu = "missing.fmu"', "")))
+    paths = sorted(q.split(":")[0] for q in exc.value.problems)
+    assert paths == ["controller.gian", "plant.fmu"]      # one pass: both at once
+    assert "known: gain, u_nom" in str(exc.value)
+    text = text.replace('fmu = "missing.fmu"', "").replace('type = "feedforward"\ngian = 2',
+                                                          'type = "ltv_mpc"\nbackoff_kpa = 60.0')
+    sc = load_scenario(write(tmp_path, text))
     with pytest.raises(ScenarioError) as exc:
         prepare(sc, plant_kind="python")
     msg = str(exc.value)
     assert "signal.file" in msg and "run needs" in msg
-    assert "controller:" in msg and "gian" in msg
+    assert "controller:" in msg and "back-off 60" in msg
     assert len(exc.value.problems) == 2
 
 
