@@ -6,6 +6,7 @@ constructor of the LTV-MPC (the settings path must build the same controller).
 """
 from __future__ import annotations
 
+import importlib
 import math
 import re
 import tomllib
@@ -13,9 +14,7 @@ import tomllib
 import numpy as np
 import pytest
 
-import controllers.feedforward
 import controllers.ltv_mpc
-import controllers.nmpc
 import cosim.scenario
 from controllers import registry
 from controllers.ltv_mpc import LTVMPC, LTVMPCSettings
@@ -113,8 +112,7 @@ def test_the_scenario_docstring_lists_exactly_the_keys_the_parser_accepts():
 @pytest.mark.parametrize("kind", sorted(registry.REGISTRY))
 def test_each_controller_documents_exactly_its_settings(kind):
     cls = registry.settings_class(kind)
-    module = {"ltv_mpc": controllers.ltv_mpc, "nmpc": controllers.nmpc,
-              "feedforward": controllers.feedforward}[kind]
+    module = importlib.import_module(registry.REGISTRY[kind].split(":")[0])
     keys = [f.name for f in cls.__dataclass_fields__.values() if f.metadata.get("schema")]
     if kind == "feedforward":   # a two-key law: its settings class is its documentation
         assert keys == ["u_nom", "gain"]

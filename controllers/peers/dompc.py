@@ -39,10 +39,9 @@ What differs is the tool's own machinery, chosen by ``preset``:
 """
 from __future__ import annotations
 
-import math
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -52,6 +51,7 @@ from controllers.ltv_mpc.controller import DEFAULT_Q_Z, DEFAULT_R, reference_tra
 from controllers.ltv_mpc.problem import default_penalty_per_kpa
 from controllers.nmpc import terminal_weight
 from models.contract import (
+    TS_S,
     Constraints,
     ControllerContext,
     Decision,
@@ -59,6 +59,8 @@ from models.contract import (
     Preview,
     SolveStatus,
 )
+from models.schema import parse_settings as parse_schema_settings
+from models.schema import setting, settings_section
 from models.twosite.equations import NU, NX, outputs_function, rhs_function
 from models.twosite.equilibrium import steady_output_map
 from models.twosite.params import TwoSiteParams, derived
@@ -92,19 +94,23 @@ def dompc_available() -> bool:
 
 @dataclass(frozen=True)
 class DoMPCSettings:
-    """``horizon`` N; ``Q_z`` (9,), ``R`` (2,) diagonal weights (as the NMPC's); ``penalty_per_kpa`` ρ
-    (None: the NMPC's default); ``preset`` "defaults" | "tuned"; ``collocation_deg``,
-    ``collocation_ni`` (None: the preset's); ``ipopt`` extra IPOPT options (names without the
-    ``ipopt.`` prefix)."""
+    """Settings of the do-mpc peer (``[controller] type = "dompc"``), weights as the NMPC's."""
 
-    horizon: int = 5
-    Q_z: tuple[float, ...] = DEFAULT_Q_Z
-    R: tuple[float, ...] = DEFAULT_R
-    penalty_per_kpa: float | None = None
-    preset: str = "tuned"
-    collocation_deg: int | None = None
-    collocation_ni: int | None = None
-    ipopt: dict = field(default_factory=dict)
+    horizon: int = setting(5, "int", min=1, doc="N, prediction stages of Ts")
+    Q_z: tuple[float, ...] = setting(DEFAULT_Q_Z, "floats", length=NZ, min=0.0, doc="diagonal weight on ξ")
+    R: tuple[float, ...] = setting(DEFAULT_R, "floats", length=NU, scalar=True, min=0.0, min_exclusive=True,
+                                   doc="diagonal weight on (M u + c − v_d); one number: R·I")
+    penalty_per_kpa: float | None = setting(None, "float", unit="1/kPa", min=0.0, min_exclusive=True,
+                                            doc="ρ of the soft band (default: the NMPC's)")
+    preset: str = setting("tuned", "str", choices=tuple(PRESETS), doc="do-mpc discretization preset")
+    collocation_deg: int | None = setting(None, "int", min=1, doc="collocation degree (default: the preset's)")
+    collocation_ni: int | None = setting(None, "int", min=1,
+                                         doc="collocation intervals per stage (default: the preset's)")
+    ipopt: dict = setting(None, "table", doc="extra IPOPT options (names without the ipopt. prefix)")
+
+    def __post_init__(self) -> None:
+        if self.ipopt is None:
+            object.__setattr__(self, "ipopt", {})
 
     def resolved(self) -> dict:
         p = dict(PRESETS[self.preset])
@@ -115,41 +121,19 @@ class DoMPCSettings:
         return p
 
 
+#: the settings class the scenario parser validates ``[controller] type = "dompc"`` against
+SETTINGS = DoMPCSettings
+if __doc__ is not None:   # the key table, from the schema (python -OO strips docstrings)
+    __doc__ += ("\nScenario settings (generated from :class:`DoMPCSettings`):\n\n"
+                + settings_section(DoMPCSettings).doc_table() + "\n")
+
+
 def parse_settings(settings: dict[str, Any]) -> DoMPCSettings:
     """Validate scenario settings; every problem is listed at once (ValueError)."""
-    known = list(DoMPCSettings.__dataclass_fields__)
-    problems = []
-    unknown = sorted(set(settings) - set(known))
-    if unknown:
-        problems.append(f"unknown key(s) {', '.join(unknown)} (known: {', '.join(known)})")
-    s = {k: v for k, v in settings.items() if k in known}
-
-    def num(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-    for key in ("horizon", "collocation_deg", "collocation_ni"):
-        if key in s and not (isinstance(s[key], int) and not isinstance(s[key], bool) and s[key] >= 1):
-            problems.append(f"{key}={s[key]!r} must be a positive integer")
-    if "R" in s and num(s["R"]):
-        s["R"] = [s["R"]] * NU
-    for key, n in (("Q_z", NZ), ("R", NU)):
-        if key in s:
-            v = s[key]
-            if not (isinstance(v, (list, tuple)) and len(v) == n and all(num(e) for e in v)):
-                problems.append(f"{key}={v!r} must be a list of {n} finite numbers")
-            elif (key == "Q_z" and min(v) < 0) or (key == "R" and min(v) <= 0):
-                problems.append(f"{key}={v!r} must be {'non-negative' if key == 'Q_z' else 'positive'}")
-            else:
-                s[key] = tuple(float(e) for e in v)
-    if s.get("penalty_per_kpa") is not None and not (num(s["penalty_per_kpa"]) and s["penalty_per_kpa"] > 0):
-        problems.append(f"penalty_per_kpa={s['penalty_per_kpa']!r} must be a positive number")
-    if "preset" in s and s["preset"] not in PRESETS:
-        problems.append(f"preset={s['preset']!r} must be one of {', '.join(map(repr, PRESETS))}")
-    if "ipopt" in s and not isinstance(s["ipopt"], dict):
-        problems.append(f"ipopt={s['ipopt']!r} must be a table of IPOPT options")
+    st, problems = parse_schema_settings(DoMPCSettings, settings)
     if problems:
         raise ValueError("invalid dompc settings: " + "; ".join(problems))
-    return DoMPCSettings(**s)
+    return st
 
 
 class DoMPC:
@@ -160,7 +144,7 @@ class DoMPC:
     info_keys = ("ipopt_iter", "return_status", "t_solve_s", "slack_kpa", "fallbacks")
 
     def __init__(self, settings: DoMPCSettings = DoMPCSettings(), params: TwoSiteParams | None = None,
-                 ts_s: float = 2.0, constraints: Constraints | None = None,
+                 ts_s: float = TS_S, constraints: Constraints | None = None,
                  base_mw: float | None = None) -> None:
         constraints = constraints if constraints is not None else Constraints()
         self.settings = settings
