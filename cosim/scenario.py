@@ -605,13 +605,13 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     except ValueError as exc:
         chk.bad("plant.params", str(exc))
     raw_params = raw_pl.get("params") if isinstance(raw_pl.get("params"), dict) else {}
-    for k, val in pl["variables"].items():
+    for k in pl["variables"]:
         if k not in _MAPPABLE and k not in raw_params:
             chk.bad(f"plant.variables.{k}", "not a plant interface name (u1, u2, y1_mw, y2_mjps, "
                                             "pressure_kpa, a state name, or a parameter)")
     plant = PlantSpec(kind=kind, fmu=fmu, fallback=pl["fallback"], substep_s=pl["substep_s"],
-                      initial_state=init, allow_invalid_fmu=pl["allow_invalid_fmu"], params=MappingProxyType(dict(params)),
-                      variables=MappingProxyType(dict(pl["variables"])))
+                      initial_state=init, allow_invalid_fmu=pl["allow_invalid_fmu"],
+                      params=MappingProxyType(dict(params)), variables=MappingProxyType(dict(pl["variables"])))
 
     # [signal]
     sg = v["signal"]
