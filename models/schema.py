@@ -266,6 +266,7 @@ class Section:
         out: dict[str, Any] = {}
         known = set(self.known())
         n_before = len(problems)
+        unknown = []
         for key, value in raw.items():
             if key in known:
                 continue
@@ -277,7 +278,9 @@ class Section:
             elif self.extra is True:
                 out[key] = value
             else:
-                problems.append(f"{path}{key}: unknown key (known: {', '.join(sorted(known))})")
+                unknown.append(str(key))
+        for key in sorted(unknown):   # every unknown key, sorted
+            problems.append(f"{path}{key}: unknown key (known: {', '.join(sorted(known))})")
         for f in self.fields:
             if f.name not in raw:
                 if f.default is REQUIRED:

@@ -136,7 +136,8 @@ def test_unknown_and_bad_settings_are_all_listed():
         from_settings({"horizn": 5, "Q": [1] * 9, "R": [1.0, 2.0, 3.0], "compile": "maybe",
                        "max_iter": 0}, _ctx())
     msg = str(exc.value)
-    assert "Q: unknown key" in msg and "horizn: unknown key" in msg     # every unknown key
+    assert "Q: unknown key" in msg and "horizn: unknown key" in msg     # every unknown key,
+    assert msg.index("Q: unknown key") < msg.index("horizn: unknown key")   # sorted
     for word in ("R: ", "compile: ", "max_iter: "):   # and every bad value, in the same error
         assert word in msg, word
     assert "Q_z" in msg and "penalty_per_kpa" in msg   # the known keys are named too
