@@ -1,4 +1,4 @@
-"""``cosim bench compare`` (issue 6) on a short run: the table and the JSON it writes.
+"""``cosim bench compare`` on a short run: the table and the JSON it writes.
 
 200 s from t = −180 s (100 steps, the last 10 at t ≥ 0 so that the quality metrics exist; no 5-min
 PJM window): long enough to exercise every column, short enough for the test suite. The numbers

@@ -1,7 +1,7 @@
 """The fmpy adapter against the real plant FMU (fmus/TwoSiteDHC.fmu, built on demand).
 
 References: the Python plant (same equations, same RK4 and sub-step inside fmi2DoStep), so the two
-must agree to round-off; the FMU engineer's tests cover the FMU itself (fmpy validate, CVode).
+must agree to round-off; tests/test_fmu.py covers the FMU itself (fmpy validate, CVode).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Unit tests of the LTV-MPC (issue 5): inner loop and discretization, sensitivities, the QP, the step.
+"""Unit tests of the LTV-MPC: inner loop and discretization, sensitivities, the QP, the step.
 
 Oracles are independent of the code under test: binomial expansions for the pole polynomials,
 A⁻¹(F − I)B for the ZOH input matrix, the LQR gain for the unconstrained first move, central finite

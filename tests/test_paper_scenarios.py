@@ -6,7 +6,7 @@ are shortened with an override of ``run.duration_s`` (the reason is given at eac
 FMU (the scenario's ``plant.kind``; the scenario layer falls back to the Python plant, with a warning,
 only if no C compiler can build it).
 
-Band tolerance 0.5 kPa (issue 5): the QP holds the band on its prediction exactly, but the plant sees
+Band tolerance 0.5 kPa: the QP holds the band on its prediction exactly, but the plant sees
 the inner law's input held for 2 s (zero-order hold) while the prediction runs the inner loop
 continuously (spec, step 6), so the plant may cross the band by a fraction of a kPa
 (measured 0.13 kPa).

@@ -1,4 +1,4 @@
-"""The proposed controller's QP paths (issue 6): OSQP driven directly on CVXPY's tabulated data map
+"""The proposed controller's QP paths: OSQP driven directly on CVXPY's tabulated data map
 ("direct", the default) against the plain CVXPY route ("cvxpy", ``problem.solve``).
 
 The window: the Fig. 6 run (``scenarios/fig6.toml``, FMU plant) from t = 420 s for 150 steps (5 min).
