@@ -14,7 +14,7 @@ The same problem as the NMPC (its module docstring):
   ``lterm = ‖ξ(x_k) − z_d,k‖²_Q + ‖M u_k + c − v_d,k‖²_R`` (the k = 0 state term is a constant,
   x_0 being the measurement, so this is the NMPC's Σ_{l=1}^{N−1}), and the terminal term
   ``mterm = ‖ξ(x_N) − z_d,N‖²_P`` with the NMPC's P; z_d, v_d as do-mpc time-varying parameters
-  from the same :func:`~controllers.ltv_mpc.controller.reference_trajectory`; no Δu term
+  from the same :func:`~controllers.tracking.reference_trajectory`; no Δu term
   (do-mpc's ``rterm`` left at 0);
 * **constraints**: the input box as bounds on u; the pressure band (if any) as two soft
   nonlinear constraints with do-mpc's per-stage slacks and the NMPC's L1 penalty ρ per kPa.
@@ -47,9 +47,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from controllers.ltv_mpc.controller import DEFAULT_Q_Z, DEFAULT_R, reference_trajectory
-from controllers.ltv_mpc.problem import default_penalty_per_kpa
-from controllers.nmpc import terminal_weight
+from controllers.tracking import DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa, reference_trajectory, terminal_weight
 from models.contract import (
     TS_S,
     Constraints,
