@@ -559,10 +559,12 @@ def _cmd_robustness(args) -> int:
     if args.workers:
         overrides.append(f"plant.kind={args.plant}")
         df = rb.run_matrix_sweep(base, out, workers=args.workers, extra_overrides=overrides,
-                                 estimators=ests, only=args.case or None)
+                                 estimators=ests, only=args.case or None,
+                                 reference_only=args.reference_only)
     else:
         df = rb.run_matrix(base, out, extra_overrides=overrides, estimators=ests,
-                           only=args.case or None, plant_kind=args.plant)
+                           only=args.case or None, plant_kind=args.plant,
+                           reference_only=args.reference_only)
     print(rb.format_table(df))
     title = f"robustness: {base.stem}" + (f" on {Path(args.day).name}" if day else "")
     fig = rb.plot(df, out / "robustness.png", title)
@@ -661,6 +663,9 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--set", action="append", metavar="KEY=VALUE", help="override of the base scenario")
     rb.add_argument("--case", action="append", metavar="NAME", help="run only this case (repeatable)")
     rb.add_argument("--estimators", default="ekf,perfect", help="comma-separated (default ekf,perfect)")
+    rb.add_argument("--reference-only", action="store_true",
+                    help="run estimator 'perfect' on the nominal case only (the PJM reference), "
+                         "not on every case")
     rb.add_argument("--plant", choices=("python", "fmu"), default="python")
     rb.add_argument("--workers", type=int, metavar="N",
                     help="run the cells on the Dask sweep engine with N local processes (cosim.sweep)")

@@ -116,9 +116,17 @@ def judge(row: dict, pjm_ref: float) -> dict:
     }
 
 
+def _selected(est: str, name: str, only, reference_only: bool) -> bool:
+    if est == "perfect" and reference_only:
+        return name == "nominal"
+    return only is None or name in only
+
+
 def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimators=("ekf", "perfect"),
-               only=None, plant_kind: str = "python", progress=print) -> "pd.DataFrame":
-    """Run every case × estimator of :func:`cases` on scenario ``base``; returns the table."""
+               only=None, plant_kind: str = "python", progress=print,
+               reference_only: bool = False) -> "pd.DataFrame":
+    """Run every case × estimator of :func:`cases` on scenario ``base``; returns the table.
+    ``reference_only``: the perfect-state estimator on the nominal case only (the PJM reference)."""
     import pandas as pd
 
     from cosim.recording import load_run
@@ -134,9 +142,8 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
     mid = max(0.0, round(t_end / 2.0 / sc0.run.ts_s) * sc0.run.ts_s)   # mid-way through t >= 0
     rows = []
     table = cases(mid)
-    names = [n for n in table if only is None or n in only]
     for est in estimators:
-        for name in names:
+        for name in [n for n in table if _selected(est, n, only, reference_only)]:
             ov = [*extra_overrides, f"controller.estimator={est}", *table[name]]
             sc = dataclasses.replace(load_scenario(base, ov), figure=None)
             slug = f"{est}_" + "".join(c if c.isalnum() else {"+": "p", "-": "m"}.get(c, "_") for c in name)
@@ -157,7 +164,8 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
 
 
 def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra_overrides=(),
-                     estimators=("ekf", "perfect"), only=None, progress=print):
+                     estimators=("ekf", "perfect"), only=None, progress=print,
+                     reference_only: bool = False):
     """:func:`run_matrix` on the Dask sweep engine (``cosim.sweep``), ``workers`` local processes;
     the cells' run directories are kept (``trajectories = true``) and judged as in run_matrix."""
     import pandas as pd
@@ -175,7 +183,7 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
     labels, entries = [], []
     for est in estimators:
         for name, ov in table.items():
-            if only is not None and name not in only:
+            if not _selected(est, name, only, reference_only):
                 continue
             e = {"controller.estimator": est}
             for item in ov:
