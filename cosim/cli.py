@@ -557,13 +557,12 @@ def _cmd_robustness(args) -> int:
     print(f"robustness matrix on {base.name}{' with ' + args.day if day else ''}: "
           f"estimators {', '.join(ests)}; run directories in {out / 'runs'}")
     if args.workers:
-        overrides.append(f"plant.kind={args.plant}")
         df = rb.run_matrix_sweep(base, out, workers=args.workers, extra_overrides=overrides,
                                  estimators=ests, only=args.case or None,
-                                 reference_only=args.reference_only)
+                                 reference_only=args.reference_only, plant=args.plant)
     else:
         df = rb.run_matrix(base, out, extra_overrides=overrides, estimators=ests,
-                           only=args.case or None, plant_kind=args.plant,
+                           only=args.case or None, plant=args.plant,
                            reference_only=args.reference_only)
     print(rb.format_table(df))
     title = f"robustness: {base.stem}" + (f" on {Path(args.day).name}" if day else "")
@@ -666,7 +665,9 @@ def build_parser() -> argparse.ArgumentParser:
     rb.add_argument("--reference-only", action="store_true",
                     help="run estimator 'perfect' on the nominal case only (the PJM reference), "
                          "not on every case")
-    rb.add_argument("--plant", choices=("python", "fmu"), default="python")
+    rb.add_argument("--plant", choices=("python", "fmu", "fmu-measured"), default="python",
+                    help="the Python model, the FMU, or the FMU exposing only its inputs and measured "
+                         "outputs (fmus/TwoSiteDHCMeasured.fmu; the full-state cells then use the FMU)")
     rb.add_argument("--workers", type=int, metavar="N",
                     help="run the cells on the Dask sweep engine with N local processes (cosim.sweep)")
     rb.add_argument("--out", metavar="DIR", help="output directory (default robustness-fig6 / robustness-day)")

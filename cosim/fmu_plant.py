@@ -9,8 +9,24 @@ interface name         causality    meaning
 ``y1_mw``              output       electric power into the infinite bus [MW]
 ``y2_mjps``            output       heat flow site 1 → site 2 [MJ/s]
 ``pressure_kpa``       output       mean steam pressure [kPa]
-13 state names         output/local ``models.twosite.equations.STATE_NAMES`` (normalized units)
+13 state names         output       ``models.twosite.equations.STATE_NAMES`` (normalized units),
+                                    optional: all 13 or none
+measured signals       output       optional: ``models.twosite.sensors.SIGNAL_NAMES`` (pe1_mw,
+                                    f1_dev_hz, p1_kpa, steam_velocity_mps, … in their units)
 =====================  ===========  =========================================================
+
+**What the plant exposes** (:attr:`FMUPlant.description`). An FMU that declares the 13 states as
+outputs (``fmus/TwoSiteDHC.fmu``) exposes its state: :attr:`FMUPlant.x` is the (13,) state and
+the readings are computed from it with the plant's parameters, as for the Python plant. An FMU that
+declares none of them as outputs exposes only its inputs and measured outputs
+(``cosim fmu build --measured-only`` → ``fmus/TwoSiteDHCMeasured.fmu``, or any FMU with that
+interface): :attr:`FMUPlant.x` is None and :meth:`FMUPlant.measured_signals` reads the measured
+outputs; only a controller that estimates the state can run it. Some but not all 13 as outputs is
+refused (naming the missing ones); so is a variable map that names a state (then all 13 are needed,
+as outputs or locals). Start values: where all 13 state names exist as continuous variables that
+accept a start value (FMI: ``initial`` exact/approx, outputs or locals), the initial state is set
+by name before initialization, as for the full FMU; otherwise the FMU starts from its own start
+values and an explicit ``x0`` is refused.
 
 ``variable_map`` maps interface names (and parameter names) to the FMU's own variable names, e.g.
 ``{"u1": "fuel_ref_gt1", "y1_mw": "P_grid"}``; names not in the map are looked up as they are.
@@ -55,6 +71,8 @@ from cosim.fmu_archive import FMUArchiveError, entry_problem, safe_extract, veri
 from models.twosite.equations import NX, STATE_DESCRIPTIONS, STATE_NAMES
 from models.twosite.params import TwoSiteParams, describe, numeric_names
 from models.twosite.plant import StepClock
+from models.twosite.sensors import SIGNAL_NAMES
+from models.twosite.sensors import UNITS as SIGNAL_UNITS
 
 __all__ = [
     "FMUInterfaceError",
@@ -63,6 +81,7 @@ __all__ = [
     "FMUInstance",
     "FMUPlant",
     "FMUPlantState",
+    "PlantDescription",
     "check_interface",
     "EXPECTED_UNITS",
     "INPUT_NAMES",
@@ -72,11 +91,15 @@ __all__ = [
 
 INPUT_NAMES = ("u1", "u2")
 OUTPUT_NAMES = ("y1_mw", "y2_mjps", "pressure_kpa")
-REQUIRED_NAMES = INPUT_NAMES + OUTPUT_NAMES + tuple(STATE_NAMES)
+#: what every plant FMU must have (the states and the further measured signals are optional)
+REQUIRED_NAMES = INPUT_NAMES + OUTPUT_NAMES
+#: measured outputs read when the FMU has them (the three outputs are measured signals too)
+MEASURED_NAMES = tuple(SIGNAL_NAMES)
 SUBSTEP_NAME = "substep_s"
 _PARAM_FIELDS = frozenset(numeric_names()[:-1]) | {"friction_law"}
-# Names a variable map may translate besides the required ones: the model's parameters.
-_MAPPABLE = frozenset(REQUIRED_NAMES) | frozenset(numeric_names()) | {SUBSTEP_NAME}
+# Names a variable map may translate besides the required ones: states, measured signals, parameters.
+_MAPPABLE = (frozenset(REQUIRED_NAMES) | frozenset(STATE_NAMES) | frozenset(MEASURED_NAMES)
+             | frozenset(numeric_names()) | {SUBSTEP_NAME})
 
 
 # Log categories of FMU status messages, as the FMI standard names them (FMI 2.0 §2.2.4).
@@ -153,9 +176,12 @@ class FMUStepError(RuntimeError):
 class FMUInterface:
     """The resolved interface: interface name → (FMU variable name, value reference).
 
-    ``inputs`` (2), ``outputs`` (3), ``states`` (13) in interface order; ``parameters`` for every
-    requested parameter; ``states_settable`` says whether all 13 state variables accept a start
-    value before initialization (FMI 2.0: ``initial`` is ``exact`` or ``approx``).
+    ``inputs`` (2), ``outputs`` (3), ``states`` (13 exposed as outputs, or none) in interface
+    order; ``measured`` the measured signals the FMU outputs as (interface name, value reference),
+    in ``MEASURED_NAMES`` order;
+    ``parameters`` for every requested parameter; ``state_starts`` the 13 state variables whose
+    start values can be set before initialization (FMI 2.0: ``initial`` is ``exact`` or
+    ``approx``; outputs or locals), or none; ``states_settable`` = bool(``state_starts``).
     """
 
     inputs: tuple[tuple[str, int], ...]
@@ -174,6 +200,29 @@ class FMUInterface:
     output_scales: tuple[float, ...] = (1.0, 1.0, 1.0)
     state_scales: tuple[float, ...] = (1.0,) * NX
     parameter_scales: Mapping[str, float] = field(default_factory=dict)
+    measured: tuple[tuple[str, int], ...] = ()
+    measured_scales: tuple[float, ...] = ()
+    state_starts: tuple[tuple[str, int], ...] = ()
+
+    @property
+    def exposes_state(self) -> bool:
+        return bool(self.states)
+
+
+@dataclass(frozen=True)
+class PlantDescription:
+    """What a plant offers the loop: ``inputs`` and ``outputs`` (the measured signals it reads
+    out, interface names), ``units`` name -> unit, ``states`` the state names it exposes (empty:
+    none, the plant is known only through its measurements)."""
+
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    units: Mapping[str, str]
+    states: tuple[str, ...] = ()
+
+    @property
+    def exposes_state(self) -> bool:
+        return bool(self.states)
 
 
 # The unit each interface name is in (the plant model's units; states normalized, angles in rad).
@@ -182,6 +231,7 @@ EXPECTED_UNITS: dict[str, str] = {
     "y1_mw": "MW", "y2_mjps": "MJ/s", "pressure_kpa": "kPa",
     **{n: ("rad" if "[rad]" in d else "1") for n, d in zip(STATE_NAMES, STATE_DESCRIPTIONS)},
     **{d["name"]: d["unit"] for d in describe() if d["unit"]},
+    **{n: SIGNAL_UNITS[n] for n in MEASURED_NAMES},
     SUBSTEP_NAME: "s",
 }
 _SI = ("kg", "m", "s", "A", "K", "mol", "cd")  # rad is dimensionless in SI: not compared
@@ -245,8 +295,9 @@ def check_interface(model_description, variable_map: Mapping[str, str] | None = 
     ----------
     model_description : fmpy ModelDescription
     variable_map : mapping interface name → FMU variable name, optional
-        Keys must be interface names (inputs, outputs, the 13 states), model parameter names
-        (``models.twosite.params.numeric_names()``) or ``substep_s``.
+        Keys must be interface names (inputs, outputs, the 13 states, measured signals), model
+        parameter names (``models.twosite.params.numeric_names()``) or ``substep_s``. Naming a
+        state requires all 13 (outputs or locals).
     parameters : names (interface spelling) of parameters that will be set; each must be a Real
         variable with causality ``parameter``.
     path : used in the error message.
@@ -259,7 +310,8 @@ def check_interface(model_description, variable_map: Mapping[str, str] | None = 
     ------
     FMUInterfaceError
         Listing every problem: not FMI 2.0, no co-simulation interface, unknown map keys, map targets
-        that do not exist, missing variables, wrong type (not Real), wrong causality.
+        that do not exist, missing variables (some but not all 13 states), wrong type (not Real),
+        wrong causality, incompatible unit.
     """
     vmap = dict(variable_map or {})
     problems: list[str] = []
@@ -274,7 +326,8 @@ def check_interface(model_description, variable_map: Mapping[str, str] | None = 
         problems.append("no <CoSimulation> element: the FMU does not support co-simulation")
     for key in sorted(set(vmap) - _MAPPABLE - set(parameters)):
         problems.append(f"variable map key {key!r} is not a plant interface name "
-                        f"(inputs {INPUT_NAMES}, outputs {OUTPUT_NAMES}, the 13 states, or a parameter)")
+                        f"(inputs {INPUT_NAMES}, outputs {OUTPUT_NAMES}, the 13 states, a measured "
+                        f"signal, or a parameter)")
     for key, target in sorted(vmap.items()):
         if not isinstance(target, str) or not target:
             problems.append(f"variable map {key!r} → {target!r}: the target must be a variable name")
@@ -303,39 +356,66 @@ def check_interface(model_description, variable_map: Mapping[str, str] | None = 
         scales[name] = scale
         return (fmu_name, int(v.valueReference)) if ok else None
 
+    def var(name: str):
+        v = variables.get(vmap.get(name, name))
+        return v if v is not None and isinstance(vmap.get(name, name), str) else None
+
     inputs = [resolve(n, ("input",), "input") for n in INPUT_NAMES]
     outputs = [resolve(n, ("output",), "output") for n in OUTPUT_NAMES]
-    states = [resolve(n, ("output", "local"), "state") for n in STATE_NAMES]
+    # The state is exposed when the FMU declares it as outputs (all 13) or the map names it; an FMU
+    # with none of them as outputs exposes only its measured signals (the measured-only plant).
+    as_output = [n for n in STATE_NAMES if (v := var(n)) is not None and v.causality == "output"]
+    if as_output or any(n in vmap for n in STATE_NAMES):
+        states = [resolve(n, ("output", "local"), "state") for n in STATE_NAMES]
+    else:
+        states = []
+    out_by_name = dict(zip(OUTPUT_NAMES, outputs))
+    measured = [(n, out_by_name[n] if n in out_by_name else resolve(n, ("output",), "measured output"))
+                for n in MEASURED_NAMES
+                if n in OUTPUT_NAMES or ((v := var(n)) is not None and v.causality == "output")]
     params = {n: resolve(n, ("parameter",), "parameter") for n in parameters}
     if problems:
         raise FMUInterfaceError(path, problems)
 
     def settable(name: str) -> bool:
-        v = variables[vmap.get(name, name)]
-        return v.variability == "continuous" and v.initial in ("exact", "approx")
+        v = var(name)
+        return (v is not None and v.type == real and v.causality in ("output", "local")
+                and v.variability == "continuous" and v.initial in ("exact", "approx"))
+
+    starts = ([(vmap.get(n, n), int(var(n).valueReference)) for n in STATE_NAMES]
+              if all(settable(n) for n in STATE_NAMES) else [])
+    for n in STATE_NAMES:   # start values of locals: interface value = FMU value × scale
+        if starts and n not in scales:
+            v = var(n)
+            unit = v.unit or (v.declaredType.unit if getattr(v, "declaredType", None) is not None else None)
+            scales[n] = _unit_scale(unit, EXPECTED_UNITS.get(n), units)[0]
 
     return FMUInterface(
         inputs=tuple(inputs), outputs=tuple(outputs), states=tuple(states),
         parameters=dict(params),
-        states_settable=all(settable(n) for n in STATE_NAMES),
+        states_settable=bool(starts),
+        state_starts=tuple(starts),
+        measured=tuple((n, m[1]) for n, m in measured),
+        measured_scales=tuple(scales[n] for n, _ in measured),
         can_get_set_state=bool(cs.canGetAndSetFMUstate),
         can_serialize_state=bool(cs.canSerializeFMUstate),
         model_identifier=cs.modelIdentifier, guid=model_description.guid,
         fmi_version=3 if version == "3.0" else 2,
         input_scales=tuple(scales[n] for n in INPUT_NAMES),
         output_scales=tuple(scales[n] for n in OUTPUT_NAMES),
-        state_scales=tuple(scales[n] for n in STATE_NAMES),
+        state_scales=tuple(scales.get(n, 1.0) for n in STATE_NAMES),
         parameter_scales={n: scales[n] for n in parameters},
     )
 
 
 @dataclass(frozen=True)
 class FMUPlantState:
-    """A snapshot for pause/resume: time [s], the 13 states and, where the FMU can serialize its
-    state, the serialized FMU state (bytes; exact, including any internal variables)."""
+    """A snapshot for pause/resume: time [s], the 13 states (None for a plant that exposes no
+    state) and, where the FMU can serialize its state, the serialized FMU state (bytes; exact,
+    including any internal variables)."""
 
     t_s: float
-    x: np.ndarray
+    x: np.ndarray | None
     serialized: bytes | None = field(default=None, repr=False)
 
 
@@ -708,15 +788,31 @@ class FMUPlant:
         vr_t, real_t = ctypes.c_uint, ctypes.c_double
         self._vr_in = (vr_t * 2)(*[vr for _, vr in self.interface.inputs])
         self._buf_in = (real_t * 2)()
-        read = [vr for _, vr in self.interface.states] + [vr for _, vr in self.interface.outputs]
+        itf = self.interface
+        # one read per step: the exposed states, the three outputs and, for a plant that exposes no
+        # state, its further measured outputs
+        self._extra = () if itf.exposes_state else tuple(
+            (i, n, vr) for i, (n, vr) in enumerate(itf.measured) if n not in OUTPUT_NAMES)
+        read = ([vr for _, vr in itf.states] + [vr for _, vr in itf.outputs]
+                + [vr for _, _, vr in self._extra])
         self._vr_read = (vr_t * len(read))(*read)
         self._buf_read = (real_t * len(read))()
-        self._vr_states = [vr for _, vr in self.interface.states]
-        self._in_scale = np.array(self.interface.input_scales)
-        self._read_scale = np.array(self.interface.state_scales + self.interface.output_scales)
+        self._vr_states = [vr for _, vr in itf.state_starts]
+        self._in_scale = np.array(itf.input_scales)
+        self._read_scale = np.array((itf.state_scales if itf.exposes_state else ())
+                                    + itf.output_scales
+                                    + tuple(itf.measured_scales[i] for i, _, _ in self._extra))
         self._unit_free = bool(np.all(self._in_scale == 1.0) and np.all(self._read_scale == 1.0))
-        self._x = np.zeros(NX)
+        self._nx = NX if itf.exposes_state else 0
+        self._x = np.zeros(self._nx)
         self._y = np.zeros(3)
+        self._meas = np.zeros(len(self._extra))
+        self._meas_names = tuple(n for _, n, _ in self._extra)
+        self.description = PlantDescription(
+            inputs=INPUT_NAMES,
+            outputs=tuple(n for n, _ in itf.measured),
+            units={n: EXPECTED_UNITS[n] for n in INPUT_NAMES + tuple(n for n, _ in itf.measured)},
+            states=tuple(STATE_NAMES) if itf.exposes_state else ())
         try:
             self.reset(x0, t0_s)
         except BaseException:
@@ -739,6 +835,7 @@ class FMUPlant:
 
         if not (isinstance(t0_s, (int, float)) and math.isfinite(t0_s)):
             raise ValueError(f"t0_s={t0_s!r} must be a finite number of seconds")
+        # (a plant exposing no state still takes start values where its state variables accept them)
         if x0 is None:
             x = equilibrium(P=self.params)[0] if self.interface.states_settable else None
         else:
@@ -783,11 +880,15 @@ class FMUPlant:
         vals = np.frombuffer(self._buf_read, dtype=np.float64)
         if not self._unit_free:
             vals = vals * self._read_scale
-        self._x = vals[:NX].copy()
-        self._y = vals[NX:].copy()
+        nx = self._nx
+        self._x = vals[:nx].copy()
+        self._y = vals[nx:nx + 3].copy()
+        if self._extra:
+            self._meas = vals[nx + 3:].copy()
 
-    def step(self, u, dt_s: float) -> np.ndarray:
-        """Hold ``u`` (2,) over ``dt_s`` [s] (set inputs, then ``doStep``); return the new state (13,).
+    def step(self, u, dt_s: float) -> np.ndarray | None:
+        """Hold ``u`` (2,) over ``dt_s`` [s] (set inputs, then ``doStep``); return the new state (13,)
+        (None for a plant that exposes no state).
 
         Raises ``ValueError`` for a bad ``u``/``dt_s`` and :class:`FMUStepError` if the FMU reports
         an error (its last log messages are in the message).
@@ -810,15 +911,34 @@ class FMUPlant:
         self._read()
         # one reduction instead of an element-wise test: the sum is finite iff every state is
         # (barring overflow of the sum, which the element-wise test below then sorts out)
+        if not self._nx:
+            vals = np.concatenate([self._y, self._meas])
+            if not math.isfinite(float(vals.sum())):
+                names = OUTPUT_NAMES + self._meas_names
+                bad = ", ".join(names[i] for i in np.flatnonzero(~np.isfinite(vals)))
+                raise FloatingPointError(f"{self.path.name}: output turned non-finite at "
+                                         f"t={self._clock.t_s:g} s: {bad}")
+            return None
         if not math.isfinite(float(self._x.sum())) and not np.all(np.isfinite(self._x)):
             bad = ", ".join(STATE_NAMES[i] for i in np.flatnonzero(~np.isfinite(self._x)))
             raise FloatingPointError(f"{self.path.name}: state turned non-finite at t={self._clock.t_s:g} s: {bad}")
         return self._x.copy()
 
     @property
-    def x(self) -> np.ndarray:
-        """The 13 states (normalized units), shape (13,)."""
-        return self._x.copy()
+    def x(self) -> np.ndarray | None:
+        """The 13 states (normalized units), shape (13,); None when the FMU exposes no state."""
+        return self._x.copy() if self._nx else None
+
+    def measured_signals(self) -> dict[str, float] | None:
+        """The FMU's measured outputs, name -> value (physical units), for a plant that exposes no
+        state; None for one that does (its readings are functions of the exposed state, computed
+        with the plant's parameters by ``models.twosite.sensors.plant_readings``, as for the
+        Python plant)."""
+        if self._nx:
+            return None
+        out = dict(zip(OUTPUT_NAMES, self._y.tolist()))
+        out.update(zip(self._meas_names, self._meas.tolist()))
+        return {n: out[n] for n, _ in self.interface.measured}
 
     @property
     def t_s(self) -> float:
@@ -838,8 +958,10 @@ class FMUPlant:
             raise ValueError(f"{self.path.name}: no parameter value reference for "
                              f"{', '.join(missing)} (give them in params_overrides)")
         names = list(changes)
-        self._call("fmi2SetReal(parameters)", self._fmu.setReal,
-                   [self.interface.parameters[n][1] for n in names], [float(changes[n]) for n in names])
+        scale = self.interface.parameter_scales
+        vrs = (ctypes.c_uint * len(names))(*[self.interface.parameters[n][1] for n in names])
+        vals = (ctypes.c_double * len(names))(*[float(changes[n]) / scale.get(n, 1.0) for n in names])
+        self.instance.set_real(vrs, vals, "parameters")
         self._param_values.update({n: float(changes[n]) for n in names})
         model = {n: v for n, v in changes.items() if n in {f.name for f in fields(TwoSiteParams)}}
         if model:
@@ -849,7 +971,7 @@ class FMUPlant:
 
     def get_state(self) -> FMUPlantState:
         """Snapshot of time, states and (if the FMU can serialize it) the complete FMU state."""
-        return FMUPlantState(self._clock.t_s, self._x.copy(), self.instance.get_state())
+        return FMUPlantState(self._clock.t_s, self.x, self.instance.get_state())
 
     def set_state(self, state) -> None:
         """Restore a snapshot from :meth:`get_state` (or any object with ``t_s`` and ``x``).
@@ -862,6 +984,9 @@ class FMUPlant:
             self.instance.set_state(blob)
             self._clock.reset(state.t_s)
             self._read()
+        elif getattr(state, "x", None) is None:
+            raise ValueError(f"{self.path.name}: no serialized FMU state to restore, and the plant "
+                             f"exposes no state to re-initialize from")
         else:
             self.reset(np.asarray(state.x, dtype=float), float(state.t_s))
 

@@ -296,7 +296,8 @@ def _resume_entry(cp: Checkpoint | None) -> dict | None:
     """A checkpoint as metadata stores it: {k, t_s, x}."""
     if cp is None:
         return None
-    return {"k": int(cp.k), "t_s": float(cp.t_s), "x": [float(v) for v in np.asarray(cp.x, dtype=float)]}
+    x = None if cp.x is None else [float(v) for v in np.asarray(cp.x, dtype=float)]
+    return {"k": int(cp.k), "t_s": float(cp.t_s), "x": x}   # x None: a plant that exposes no state
 
 
 class _NullProgress:
@@ -410,6 +411,9 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         plant.reset(settings.x0, settings.t0_s)
     elif start.plant_state is not None:
         plant.set_state(start.plant_state)
+    elif start.x is None or not np.all(np.isfinite(np.asarray(start.x, dtype=float))):
+        raise ValueError(f"cannot resume at step {start.k}: the plant exposes no state and the "
+                         f"checkpoint holds no plant snapshot; run the scenario again from the start")
     else:
         plant.reset(np.asarray(start.x, dtype=float), t_first)
     if abs(plant.t_s - t_first) > 1e-9 * max(1.0, abs(t_first)):

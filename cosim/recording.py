@@ -577,7 +577,8 @@ def resume_point(run_dir, k: int | None = None):
     traj, meta = load_run(run_dir)
     if k is None and meta.get("resume"):
         r = meta["resume"]
-        return Checkpoint(k=int(r["k"]), t_s=float(r["t_s"]), x=np.asarray(r["x"], dtype=float))
+        return Checkpoint(k=int(r["k"]), t_s=float(r["t_s"]),
+                          x=None if r["x"] is None else np.asarray(r["x"], dtype=float))
     if len(traj) == 0:
         raise RunDirError(f"{run_dir}: no recorded step to resume from")
     if k is None:

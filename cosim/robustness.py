@@ -116,6 +116,22 @@ def judge(row: dict, pjm_ref: float) -> dict:
     }
 
 
+#: ``--plant`` choices: the Python model, the FMU exposing its state, the FMU exposing only its
+#: inputs and measured outputs (``fmus/TwoSiteDHCMeasured.fmu``, built on demand)
+PLANTS = ("python", "fmu", "fmu-measured")
+
+
+def plant_overrides(plant: str, estimator: str) -> list[str]:
+    """Scenario overrides choosing the plant of a cell. With ``fmu-measured`` the full-state
+    cells (``perfect``, which must read the state) run the same plant through the FMU that exposes
+    it — the closed loop through either FMU is the same, bit for bit."""
+    if plant not in PLANTS:
+        raise ValueError(f"plant {plant!r}: choose from {', '.join(PLANTS)}")
+    if plant == "fmu-measured":
+        return ["plant.kind=fmu"] + (["plant.fmu=fmus/TwoSiteDHCMeasured.fmu"] if estimator != "perfect" else [])
+    return [f"plant.kind={plant}"]
+
+
 def _selected(est: str, name: str, only, reference_only: bool) -> bool:
     if est == "perfect" and reference_only:
         return name == "nominal"
@@ -123,7 +139,7 @@ def _selected(est: str, name: str, only, reference_only: bool) -> bool:
 
 
 def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimators=("ekf", "perfect"),
-               only=None, plant_kind: str = "python", progress=print,
+               only=None, plant: str = "python", progress=print,
                reference_only: bool = False) -> "pd.DataFrame":
     """Run every case × estimator of :func:`cases` on scenario ``base``; returns the table.
     ``reference_only``: the perfect-state estimator on the nominal case only (the PJM reference)."""
@@ -144,7 +160,7 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
     table = cases(mid)
     for est in estimators:
         for name in [n for n in table if _selected(est, n, only, reference_only)]:
-            ov = [*extra_overrides, f"controller.estimator={est}", *table[name]]
+            ov = [*extra_overrides, *plant_overrides(plant, est), f"controller.estimator={est}", *table[name]]
             sc = dataclasses.replace(load_scenario(base, ov), figure=None)
             slug = f"{est}_" + "".join(c if c.isalnum() else {"+": "p", "-": "m"}.get(c, "_") for c in name)
             run_dir = out_dir / "runs" / slug
@@ -152,7 +168,7 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
                 import shutil
                 shutil.rmtree(run_dir)
             t0 = time.perf_counter()
-            res = run_scenario(sc, run_dir=run_dir, plant_kind=plant_kind, figures=False)
+            res = run_scenario(sc, run_dir=run_dir, figures=False)
             traj = load_run(res.run_dir)[0]
             row = {"case": name, "estimator": est, "status": res.status,
                    **_cell_metrics(traj, res.metrics), "wall_s": time.perf_counter() - t0}
@@ -165,7 +181,7 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
 
 def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra_overrides=(),
                      estimators=("ekf", "perfect"), only=None, progress=print,
-                     reference_only: bool = False):
+                     reference_only: bool = False, plant: str = "python"):
     """:func:`run_matrix` on the Dask sweep engine (``cosim.sweep``), ``workers`` local processes;
     the cells' run directories are kept (``trajectories = true``) and judged as in run_matrix."""
     import pandas as pd
@@ -186,7 +202,7 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
             if not _selected(est, name, only, reference_only):
                 continue
             e = {"controller.estimator": est}
-            for item in ov:
+            for item in plant_overrides(plant, est) + ov:
                 k, v = item.split("=", 1)
                 e[k.strip()] = _parse_value(v.strip())
             labels.append((name, est))

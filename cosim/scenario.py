@@ -118,7 +118,7 @@ from cosim.signals import (
     shared_data_dir,
 )
 from cosim.supervisor import Supervisor, SupervisorSettings
-from fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH
+from fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH, MEASURED_FMU_PATH
 from models.contract import (
     AMPLITUDE_MW,
     NOMINAL_MW,
@@ -144,9 +144,11 @@ REPO = Path(__file__).resolve().parents[1]
 #: user cache)
 DEFAULT_FMU = DEFAULT_FMU_PATH
 DEFAULT_FMU3 = DEFAULT_FMU3_PATH  # the same plant as an FMI 3.0 FMU
+#: the same plant exposing only its inputs and measured outputs (no state: estimator = "ekf")
+MEASURED_FMU = MEASURED_FMU_PATH
 #: how scenario files name them (``plant.fmu = "fmus/TwoSiteDHC.fmu"``), wherever they are built
-_NAMED_FMUS = {REPO / "fmus" / DEFAULT_FMU.name: DEFAULT_FMU, REPO / "fmus" / DEFAULT_FMU3.name: DEFAULT_FMU3,
-               DEFAULT_FMU: DEFAULT_FMU, DEFAULT_FMU3: DEFAULT_FMU3}
+_NAMED_FMUS = {REPO / "fmus" / f.name: f for f in (DEFAULT_FMU, DEFAULT_FMU3, MEASURED_FMU)} | {
+    f: f for f in (DEFAULT_FMU, DEFAULT_FMU3, MEASURED_FMU)}
 
 
 class ScenarioError(ValueError):
@@ -401,7 +403,9 @@ PLANT = Section("plant", (
     Field("kind", "str", "fmu", choices=("fmu", "python"), doc="the FMU through fmpy, or the Python model"),
     Field("fmu", "str", None, doc="FMU file, relative to the scenario file, else to the repository "
                                   "(default: fmus/TwoSiteDHC.fmu, built on demand; "
-                                  "fmus/TwoSiteDHC-fmi3.fmu: the plant as FMI 3.0, built too)"),
+                                  "fmus/TwoSiteDHC-fmi3.fmu: the plant as FMI 3.0, built too; "
+                                  "fmus/TwoSiteDHCMeasured.fmu: inputs and measured outputs only, "
+                                  "no state, built too)"),
     Field("fallback", "bool", True, doc="no C compiler to build the default FMU: the Python plant and a warning"),
     Field("allow_invalid_fmu", "bool", False, doc="load an FMU that fmpy's validation finds problems in"),
     Field("substep_s", "float", None, unit="s", min=0.0, min_exclusive=True,
@@ -919,12 +923,17 @@ class Prepared:
     supervisor: Any = None   # cosim.supervisor.Supervisor, or None when disabled
 
 
+def _measured_spec():
+    from fmus.build import default_spec
+    return default_spec(measured_only=True)
+
+
 def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str]):
     params = sc.plant_params()
     info: dict[str, Any] = {"kind": kind}
     if kind == "fmu":
         path = sc.plant.fmu or DEFAULT_FMU
-        if path in (DEFAULT_FMU, DEFAULT_FMU3):
+        if path in (DEFAULT_FMU, DEFAULT_FMU3, MEASURED_FMU):
             try:
                 from fmus.build import ensure_fmu
             except ImportError:
@@ -933,7 +942,8 @@ def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str])
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 try:
-                    version = {"fmi_version": 3} if path == DEFAULT_FMU3 else {}
+                    version = ({"fmi_version": 3} if path == DEFAULT_FMU3 else
+                               {"spec": _measured_spec()} if path == MEASURED_FMU else {})
                     built = (ensure_fmu(path, **version)
                              if ensure_fmu is not None else (path if path.is_file() else None))
                 except RuntimeError as exc:  # compilation failed
@@ -1033,6 +1043,15 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
             problems.append(f"controller.type: {sc.controller.type!r} is not available ({exc})")
     # built even when other problems were found, so that its own problems join the same list
     plant, info = _build_plant(sc, plant_kind or sc.plant.kind, problems, notes)
+    if plant is not None and controller is not None and plant.x is None \
+            and getattr(controller, "reads_state", True):
+        # checked here, not at the first step: the run would otherwise fail after warm-up
+        est = getattr(getattr(controller, "estimator", None), "name", None)
+        what = (f'controller.estimator = "{est}" reads the plant\'s internal state' if est else
+                f"controller {sc.controller.type!r} reads the plant's internal state")
+        problems.append(f"{what}, and the plant {info.get('fmu', info.get('kind'))} exposes no state "
+                        f"(only its inputs and measured outputs): use controller.estimator = \"ekf\" "
+                        f"(the LTV-MPC), or a plant that exposes its 13 states")
     if problems:
         if plant is not None:
             plant.close()

@@ -77,6 +77,8 @@ def _build_home() -> Path:
 BUILD_DIR = _build_home() / "build"
 DEFAULT_FMU_PATH = _build_home() / f"{MODEL_IDENTIFIER}.fmu"
 DEFAULT_FMU3_PATH = _build_home() / f"{MODEL_IDENTIFIER}-fmi3.fmu"
+#: the plant exposing only its inputs and measured outputs (``--measured-only``)
+MEASURED_FMU_PATH = _build_home() / f"{MODEL_IDENTIFIER}Measured.fmu"
 CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"  # cosim.fmu_archive.CHECKSUMS_PATH
 VR_TIME3 = 0xFFFFFFFF  # FMI 3.0 'time': a value reference no block of the layout can reach
 
@@ -712,9 +714,10 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
     return output
 
 
-def ensure_fmu(path: Path | str | None = None, fmi_version: int = 2) -> Path | None:
+def ensure_fmu(path: Path | str | None = None, fmi_version: int = 2, spec=None) -> Path | None:
     """The plant FMU at ``path`` (default ``fmus/TwoSiteDHC.fmu``, or the FMI 3 one), built first if
-    missing or stale.
+    missing or stale; ``spec`` the model (default the plant; ``default_spec(measured_only=True)``
+    for ``fmus/TwoSiteDHCMeasured.fmu``).
 
     Fallback: if it must be built and no C compiler exists, warn ("no C compiler found: falling
     back to the Python plant") and return None; the caller then runs
@@ -723,12 +726,12 @@ def ensure_fmu(path: Path | str | None = None, fmi_version: int = 2) -> Path | N
     """
     path = Path(path) if path is not None else default_path(fmi_version)
     if find_compiler() is None:
-        if stale_reason(path, fmi_version=fmi_version) is None:
+        if stale_reason(path, fmi_version=fmi_version, spec=spec) is None:
             return path
         warnings.warn("no C compiler found: falling back to the Python plant", RuntimeWarning,
                       stacklevel=2)
         return None
-    return build_fmu(path, fmi_version=fmi_version)
+    return build_fmu(path, fmi_version=fmi_version, spec=spec)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -124,17 +124,24 @@ class Decision:
 
 @runtime_checkable
 class Plant(Protocol):
-    """A plant the master can drive (the FMU through fmpy, or the Python model)."""
+    """A plant the master can drive (the FMU through fmpy, or the Python model).
+
+    A plant that exposes no internal state (an FMU with only inputs and measured outputs) returns
+    None from ``x`` and ``step`` and offers ``measured_signals() -> {name: value}`` (the readings,
+    ``models.twosite.sensors`` names and units); one that exposes its state may return None from
+    ``measured_signals`` (or lack it): its readings are then computed from the state with its own
+    parameters. Optional: ``description`` (inputs, measured outputs, units, exposed states) and
+    ``set_params(**changes)`` (parameter changes during a run)."""
 
     name: str
 
     def reset(self, x0: np.ndarray | None = None, t0_s: float = 0.0) -> None: ...
 
-    def step(self, u: np.ndarray, dt_s: float) -> np.ndarray:
-        """Advance ``dt_s`` with ``u`` held; return the state after the step (13,)."""
+    def step(self, u: np.ndarray, dt_s: float) -> np.ndarray | None:
+        """Advance ``dt_s`` with ``u`` held; return the state after the step (13,), or None."""
 
     @property
-    def x(self) -> np.ndarray: ...
+    def x(self) -> np.ndarray | None: ...
 
     @property
     def t_s(self) -> float: ...
@@ -151,7 +158,10 @@ class Plant(Protocol):
 
 @runtime_checkable
 class Controller(Protocol):
-    """Decides u from a measurement and a reference preview, every Ts seconds."""
+    """Decides u from a measurement and a reference preview, every Ts seconds.
+
+    Optional ``reads_state`` (default True when absent): whether ``decide`` reads
+    ``Measurement.x``; a controller that says False runs a plant that exposes no state."""
 
     name: str
     #: how many preview samples (including t_k) the controller wants

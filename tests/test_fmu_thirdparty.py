@@ -40,8 +40,9 @@ def _variant(src: Path, dst: Path, edit) -> Path:
 @pytest.mark.parametrize("path", REFERENCE_FMUS, ids=lambda p: f"{p.parent.name}-{p.stem}")
 def test_a_reference_fmu_is_refused_with_every_missing_variable_listed(path, tmp_path):
     """Each Reference FMU (2.0 and 3.0) extracts within the limits, has no recorded hashes (nothing
-    to verify), and as a plant is refused naming all 18 interface variables it lacks (2 inputs,
-    3 outputs, 13 states) in one error, together with whatever fmpy's validation reports (fmpy
+    to verify), and as a plant is refused naming all 5 required interface variables it lacks (2
+    inputs, 3 outputs; it declares none of the 13 states as outputs, so it would be a plant exposing
+    no state, which is allowed) in one error, together with whatever fmpy's validation reports (fmpy
     0.3.32 finds two problems in the FMI 2.0 Feedthrough: dependencies and dependenciesKind of
     different lengths; none in the others)."""
     from fmpy.validation import validate_fmu
@@ -52,7 +53,8 @@ def test_a_reference_fmu_is_refused_with_every_missing_variable_listed(path, tmp
     for p in validate_fmu(str(path)):
         assert f"fmpy validation: {p}" in text
     missing = [n for n in REQUIRED_NAMES if re.search(rf"\b{re.escape(n)}: missing", text)]
-    assert missing == list(REQUIRED_NAMES), text
+    assert missing == list(REQUIRED_NAMES) == ["u1", "u2", "y1_mw", "y2_mjps", "pressure_kpa"], text
+    assert "state" not in text.replace("FMU state", ""), text
 
 
 @needs_ref

@@ -41,3 +41,21 @@ def test_command_writes_table_and_figure(tmp_path, capsys):
     assert set(df.band) <= {"met", "missed"} and (out / "robustness.png").stat().st_size > 1000
     assert (out / "runs" / "ekf_Q_L2_p10_").is_dir()
     assert "Q_L2 +10%" in capsys.readouterr().out
+
+
+def test_reference_only_on_the_measured_only_fmu(tmp_path, fmu_path):
+    """--plant fmu-measured: the EKF cells run the FMU that exposes only measured signals, the
+    full-state reference (the only perfect cell with --reference-only) the FMU that exposes its state."""
+    import json
+    out = tmp_path / "rb"
+    rc = main(["robustness", "--case", "nominal", "--case", "Q_L2 +10%", "--reference-only",
+               "--plant", "fmu-measured", "--set", "run.duration_s=20", "--set", "run.t_start_s=-10",
+               "--out", str(out)])
+    assert rc == 0
+    df = pd.read_csv(out / "robustness.csv")
+    assert sorted(zip(df.case, df.estimator)) == sorted(
+        [("nominal", "ekf"), ("Q_L2 +10%", "ekf"), ("nominal", "perfect")])
+    fmus = {d.name: json.loads((d / "metadata.json").read_text())["plant"]["fmu"]
+            for d in (out / "runs").iterdir()}
+    assert fmus["ekf_nominal"].endswith("TwoSiteDHCMeasured.fmu")
+    assert fmus["perfect_nominal"].endswith("TwoSiteDHC.fmu")

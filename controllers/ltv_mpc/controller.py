@@ -350,6 +350,9 @@ class LTVMPC:
         if self.backoff_sigma < 0:
             raise ValueError(f"backoff_sigma must be >= 0, got {backoff_sigma!r}")
         self.offset_free = bool(offset_free) and estimator == "ekf"
+        #: whether decide() needs the plant's internal state (Measurement.x): only the full-state
+        #: assumption does; with the EKF a plant exposing only measured signals runs
+        self.reads_state = estimator == "perfect"
         self.nominal_y1_pu = float(nominal_y1_pu)
         self._p_nominal = self._p.copy()
         self._param_names = numeric_names()

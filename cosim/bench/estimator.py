@@ -1,6 +1,6 @@
 """Benchmark of the state estimator on the paper's Fig. 6 run (``scenarios/fig6.toml``).
 
-``cosim bench estimator [--repeat N] [--plant fmu|python] [--json]`` runs the 40-min closed loop
+``cosim bench estimator [--repeat N] [--plant python|fmu|fmu-measured] [--json]`` runs the 40-min closed loop
 with ``estimator = "ekf"`` and with ``estimator = "perfect"`` alternately in one process and prints
 
 1. the EKF's own time per step (``info_t_est_s``: predict over 2 s with 40 RK4 sub-steps and their
@@ -21,6 +21,7 @@ import numpy as np
 
 from cosim.bench import stats
 from cosim.bench.controller import run_once
+from cosim.robustness import plant_overrides
 from cosim.scenario import REPO
 
 
@@ -33,13 +34,16 @@ def main(argv=None) -> dict:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=2, help="closed-loop runs of each (default 2)")
     ap.add_argument("--scenario", default=str(REPO / "scenarios" / "fig6.toml"))
-    ap.add_argument("--plant", choices=("fmu", "python"), default="python")
+    ap.add_argument("--plant", choices=("python", "fmu", "fmu-measured"), default="python",
+                    help="fmu-measured: the EKF runs through the FMU exposing only measured signals "
+                         "(the full-state run through the FMU)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     est, dec = [], {"ekf": [], "perfect": []}
     for _ in range(max(1, args.repeat)):
         for e in ("ekf", "perfect"):
-            traj, res, *_ = run_once(Path(args.scenario), args.plant, [f"controller.estimator={e}"])
+            ov = plant_overrides(args.plant, e) + [f"controller.estimator={e}"]
+            traj, res, *_ = run_once(Path(args.scenario), None, ov)
             dec[e].append(res.timing.decide_s)
             if e == "ekf":
                 est.append(traj["info_t_est_s"].to_numpy(float))

@@ -67,7 +67,9 @@ def signal_expressions(x, p) -> ca.SX:
     mw = P["P_base"] / 1e6
     kpa = lambda ps: (D.p_origin + D.p_r * ps) / 1e3  # noqa: E731
     return ca.vertcat(
-        (pe10 + pe20) * mw,
+        # y1 as the model's output y_phys rounds it (× P_base, then / 1e6): the plant's recorded
+        # output and the reading of it are then the same number, whichever FMU produced it
+        (pe10 + pe20) * P["P_base"] / 1e6,
         D.k_Q * x[12] * D.q_unit_mjps,
         kpa((x[10] + x[11]) / 2),
         (pe10 + pe12) * mw,
@@ -119,13 +121,16 @@ def plant_readings(plant) -> dict[str, float]:
     """The exact readings of ``plant`` at its current time, name -> value (physical units).
 
     A plant that measures for itself (an FMU exposing only its measured outputs) provides
-    ``measured_signals() -> mapping``; otherwise they are computed from the plant's internal state
-    with the plant's *own* parameters (``plant.params``), i.e. what its instruments would read.
-    A plant with neither gives no readings (an empty mapping)."""
+    ``measured_signals() -> mapping``; otherwise (no such method, or it returns None: a plant that
+    exposes its state) they are computed from the plant's internal state with the plant's *own*
+    parameters (``plant.params``), i.e. what its instruments would read. A plant with neither gives
+    no readings (an empty mapping)."""
     read = getattr(plant, "measured_signals", None)
     if callable(read):
-        return dict(read())
+        sig = read()
+        if sig is not None:
+            return dict(sig)
     params = getattr(plant, "params", None)
-    if params is None or not hasattr(params, "vector"):
+    if params is None or not hasattr(params, "vector") or plant.x is None:
         return {}
     return _reader()(plant.x, params.vector())
