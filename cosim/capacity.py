@@ -53,7 +53,7 @@ import numpy as np
 import pandas as pd
 
 from cosim.scenario import REPO, ScenarioError
-from cosim.sweep import Case, Study, StudyError, parse_study, run_sweep
+from cosim.sweep import STOPPED, Case, Study, StudyError, finished_ids, parse_study, read_results, run_sweep
 
 __all__ = ["CapacityStudy", "Formulation", "load_capacity_study", "bisect_many", "feasible",
            "revenue", "load_prices", "run_capacity", "CapacityResult", "capacity_table"]
@@ -255,7 +255,10 @@ def bisect_many(keys: Iterable[Hashable], lo: float, hi: float, tol: float,
 def feasible(row, *, min_score: float, band_tolerance_kpa: float) -> tuple[bool, str]:
     """(ok, reason) of one day's run: complete, each site within the band tolerance, no reversal,
     PJM composite ≥ ``min_score``."""
-    if row.get("status") != "complete":
+    status = str(row.get("status"))
+    if status.startswith(STOPPED):   # ended early by a broken rule (cosim.sweep.run_case)
+        return False, status.split(":", 1)[-1].strip()
+    if status != "complete":
         return False, f"status {row.get('status')}: {row.get('error')}"
     exc = row.get("site_pressure_max_excursion_kpa")
     if exc is None or not exc <= band_tolerance_kpa:
@@ -316,6 +319,13 @@ def revenue(capacity_mw: float, hourly_score, prices: pd.DataFrame, hours=None) 
 # --------------------------------------------------------------------------------------------------
 
 
+def stop_rules(study: CapacityStudy) -> dict:
+    """The early-stop rules of the study's runs (:func:`cosim.sweep.run_case`): a run ends as soon as
+    a site's pressure is beyond the band tolerance or y2 ≤ 0 — either makes the point infeasible
+    whatever the rest of the day does. Checked every 15 steps (30 s)."""
+    return {"tolerance_kpa": float(study.band_tolerance_kpa), "y2_min_mjps": 0.0, "every_steps": 15}
+
+
 def _level_overrides(form: Formulation, level: float, sets) -> dict:
     """Q_L1, Q_L2 of the formulation's scenario scaled by ``level``."""
     from cosim.scenario import load_scenario
@@ -360,27 +370,61 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
     rows_by_point: dict[tuple, list[dict]] = {}
     round_no = [0]
 
+    rules = stop_rules(study)
+
+    def ok_row(r) -> bool:
+        return feasible(r, min_score=study.min_score, band_tolerance_kpa=study.band_tolerance_kpa)[0]
+
     def evaluate(points):
         pts = [(k[0], k[1], x) for k, x in points]
         cases, per_point = _cases(study, pts)
+        points_of: dict[str, list[tuple]] = {}
+        for pt, ids in per_point.items():
+            for cid, _ in ids:
+                points_of.setdefault(cid, []).append(pt)
+        # a point is infeasible once one day is: its other days are not run (or are cancelled)
+        known = read_results(sweep_dir, [c.id for c in cases]) if (sweep_dir / "cases").is_dir() else None
+        decided = set()
+        if known is not None and len(known):
+            usable = finished_ids(sweep_dir, cases, False, rules)
+            for _, r in known.iterrows():
+                if r["case_id"] in usable and not ok_row(r.to_dict()):
+                    decided.update(points_of.get(r["case_id"], []))
+        needed = {cid for pt, ids in per_point.items() if pt not in decided for cid, _ in ids}
+        known_ids = set(known["case_id"]) if known is not None and len(known) else set()
+        # day by day (the study's order): the first day of every point runs before any second day
+        order = {d: i for i, d in enumerate(study.days)}
+        run_cases = sorted((c for c in cases if c.id in needed or c.id in known_ids),
+                           key=lambda c: order.get(c.overrides["signal.file"], 0))
         round_no[0] += 1
-        log(f"capacity round {round_no[0]}: {len(pts)} amplitude(s) × {len(study.days)} day(s) = {len(cases)} run(s)")
+        log(f"capacity round {round_no[0]}: {len(pts)} amplitude(s) × {len(study.days)} day(s) = "
+            f"{len(cases)} run(s), {len(cases) - len(run_cases)} not needed (a day already infeasible)")
+
+        def on_row(row):
+            if ok_row(row):
+                return []
+            return [cid for pt in points_of.get(row["case_id"], []) for cid, _ in per_point[pt]
+                    if cid != row["case_id"]]
+
         st = Study(name=f"{study.name}-round{round_no[0]}", description="", source=None,
                    base=study.formulations[0].scenario, sets=(), axes=("signal.file", "signal.amplitude_mw"),
                    cases=tuple(Case(index=i, overrides=c.overrides, scenario=c.scenario, raw=c.raw, id=c.id)
-                               for i, c in enumerate(cases)))
-        res = run_sweep(st, sweep_dir, client=client, progress=progress)
-        df = res.results.set_index("case_id")
+                               for i, c in enumerate(run_cases)), stop_rules=rules)
+        res = run_sweep(st, sweep_dir, client=client, progress=progress, on_row=on_row)
+        df = res.results.set_index("case_id") if len(res.results) else pd.DataFrame()
         out = {}
         for (key, x), (lab, lv, amp) in zip(points, pts):
             day_rows = [df.loc[cid].to_dict() | {"case_id": cid, "day": day}
-                        for cid, day in per_point[(lab, lv, float(amp))]]
+                        for cid, day in per_point[(lab, lv, float(amp))] if cid in df.index]
             oks = [feasible(r, min_score=study.min_score, band_tolerance_kpa=study.band_tolerance_kpa)
                    for r in day_rows]
             for r, (ok, why) in zip(day_rows, oks):
                 r.update(formulation=lab, heat_level=lv, amplitude_mw=float(amp), feasible=ok, reason=why)
             rows_by_point[(lab, lv, float(amp))] = day_rows
-            out[(key, x)] = all(ok for ok, _ in oks)
+            complete = len(day_rows) == len(per_point[(lab, lv, float(amp))])
+            if not complete and all(ok for ok, _ in oks):
+                raise RuntimeError(f"capacity: runs of {lab} at {lv:g}, {amp:g} MW missing from {sweep_dir}")
+            out[(key, x)] = complete and all(ok for ok, _ in oks)
         return out
 
     keys = [(f.label, lv) for f in study.formulations for lv in study.heat_levels]

@@ -70,7 +70,7 @@ from cosim.scenario import REPO, Scenario, ScenarioError, apply_overrides, parse
 __all__ = ["StudyError", "Study", "Case", "load_study", "parse_study", "expand_cases", "case_id",
            "run_case", "run_sweep", "SweepResult", "SweepProgress", "case_metrics", "read_results", "set_path",
            "prebuild", "summary_table", "open_client", "is_sweep_dir", "AXIS_COLUMNS_KEY",
-           "flatten"]
+           "flatten", "finished_ids", "STOPPED", "CANCELLED"]
 
 CASES_DIR = "cases"
 RESULTS_NAME = "results.parquet"
@@ -108,6 +108,8 @@ class Study:
     axes: tuple[str, ...]
     cases: tuple[Case, ...]
     trajectories: bool = False
+    #: early-stop rules of every case (:func:`run_case`), None: every case runs to its end
+    stop_rules: dict | None = None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -391,39 +393,134 @@ def _worker_name() -> str:
         return f"{socket.gethostname()}:{os.getpid()}"
 
 
+class _Verdict(Exception):
+    """Raised by the early-stop check: the run has already broken one of the study's rules."""
+
+
+#: status prefix of a case ended early by its study's stop rules
+STOPPED = "stopped"
+#: status of a case the sweep cancelled while it ran (never journalled)
+CANCELLED = "cancelled"
+CANCEL_DIR = "cancel"
+
+
+class _Cancelled(Exception):
+    """Raised by the early-stop check when the sweep no longer needs the case (its cancel file)."""
+
+
+def _stop_check(rules: dict | None, plant, scenario: Scenario, settings, cancel_path: str | None = None):
+    """The ``stop`` callable of :func:`cosim.master.run` for ``rules``: every ``every_steps`` steps
+    (from t = 0 on) it reads the plant and raises :class:`_Verdict` once a site's pressure is more
+    than ``tolerance_kpa`` beyond ``band_kpa`` (default: the scored band, as :func:`case_metrics`)
+    or, with ``y2_min_mjps``, y2 ≤ that value. A
+    verdict is only ever a rule already broken; a run that breaks a rule between two checks still
+    shows it in its metrics at the end. With ``cancel_path`` it also raises :class:`_Cancelled`
+    once that file exists (the sweep cancelled the case: a running task cannot be stopped otherwise)."""
+    from models.twosite.equations import STATE_NAMES
+    from models.twosite.params import derived
+
+    rules = rules or {}
+    d = derived(scenario.plant_params())
+    i1, i2 = STATE_NAMES.index("p1"), STATE_NAMES.index("p2")
+    from cosim.runs import SCORED_BAND_KPA
+
+    band = rules.get("band_kpa") or scenario.constraints.pressure_band_kpa or SCORED_BAND_KPA
+    lo, hi = (float(v) for v in band)
+    active = "tolerance_kpa" in rules or "band_kpa" in rules
+    tol = float(rules.get("tolerance_kpa", 0.0))
+    y2_min = rules.get("y2_min_mjps")
+    every = max(1, int(rules.get("every_steps", 15)))
+    k = [-1]
+    t0, ts = settings.t0_s, settings.ts_s
+
+    def stop():
+        k[0] += 1
+        t = t0 + k[0] * ts
+        if k[0] % every:
+            return
+        if cancel_path is not None and os.path.exists(cancel_path):
+            raise _Cancelled(cancel_path)
+        if t < 0:
+            return
+        x = plant.x if active else None
+        if x is not None:
+            for name, i in (("p1", i1), ("p2", i2)):
+                p = (d.p_origin + d.p_r * float(x[i])) / 1e3
+                exc = max(lo - p, p - hi)
+                if exc > tol:
+                    raise _Verdict(f"{name} {p:.2f} kPa, {exc:.2f} kPa beyond the band at t = {t:.0f} s")
+        if y2_min is not None:
+            y2 = float(plant.outputs()["y2_mjps"])
+            if y2 <= float(y2_min):
+                raise _Verdict(f"y2 {y2:.3f} MJ/s at t = {t:.0f} s")
+
+    return stop
+
+
 def run_case(payload: dict) -> dict:
     """Run one case from its ``payload`` (``raw`` scenario table, ``source``, ``id``, ``index``,
-    ``overrides``, ``run_dir`` or None) and return its result row; never raises (an exception
-    becomes ``status = "failed"`` with ``error``)."""
+    ``overrides``, ``run_dir`` or None, optional ``stop_rules``) and return its result row; never
+    raises (an exception becomes ``status = "failed"`` with ``error``).
+
+    ``stop_rules`` ({"band_kpa": [lo, hi] (optional), "tolerance_kpa", "y2_min_mjps" (optional),
+    "every_steps"}) end the run as soon as it breaks one (:func:`_stop_check`): the row's status is
+    ``"stopped: <reason>"``, it carries the rules (``stop_rules``, JSON) and only the site-pressure
+    metrics of the part run. The row also splits the wall time: ``prepare_s`` (scenario, plant,
+    controller build), ``loop_s`` (the closed loop), ``score_s`` (metrics and files)."""
     from cosim.master import run
     from cosim.recording import RunRecorder
     from cosim.scenario import prepare
 
     t0 = time.perf_counter()
+    rules = payload.get("stop_rules")
     row: dict[str, Any] = {"case_id": payload["id"], "case_index": int(payload["index"]),
                            "overrides": json.dumps(payload["overrides"], sort_keys=True, default=str),
                            "worker": _worker_name(), "error": None}
+    if rules:
+        row["stop_rules"] = json.dumps(rules, sort_keys=True)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             sc = parse_scenario(payload["raw"], source=Path(payload["source"]))
             prep = prepare(sc)
+            t1 = time.perf_counter()
+            row["prepare_s"] = t1 - t0
             run_dir = payload.get("run_dir")
             if run_dir is not None:
                 shutil.rmtree(run_dir, ignore_errors=True)   # a half-run case from an interrupted sweep
+            verdict = None
             try:
                 meta = {"scenario": resolve(sc), "plant": prep.plant_info, "case_id": payload["id"],
                         "overrides": payload["overrides"]}
                 rec = RunRecorder(run_dir, metadata=meta, flush_every=500)
-                result = run(prep.plant, prep.controller, prep.reference, prep.settings, rec,
-                             sensors=prep.sensors, events=prep.events)
+                cancel = payload.get("cancel_path")
+                stop = (_stop_check(rules, prep.plant, sc, prep.settings, cancel)
+                        if rules or cancel else None)
+                try:
+                    result = run(prep.plant, prep.controller, prep.reference, prep.settings, rec,
+                                 sensors=prep.sensors, events=prep.events, stop=stop)
+                except _Verdict as exc:
+                    verdict = str(exc)
             finally:
                 prep.plant.close()
+            t2 = time.perf_counter()
+            row["loop_s"] = t2 - t1
             traj = rec.trajectory()
-            metrics = case_metrics(traj, sc)
-            rec.write_metrics(metrics)
-        row["status"] = result.status
+            if verdict is None:
+                metrics = case_metrics(traj, sc)
+                rec.write_metrics(metrics)
+                row["status"] = result.status
+            else:   # a part run: its PJM scores would mean nothing, its pressures are the verdict
+                try:
+                    metrics = {k: v for k, v in case_metrics(traj, sc).items()
+                               if k.startswith(("p1_", "p2_", "site_", "y2_"))}
+                except Exception:   # noqa: BLE001 — the verdict is the result
+                    metrics = {}
+                row["status"] = f"{STOPPED}: {verdict}"
+            row["score_s"] = time.perf_counter() - t2
         row.update({k: v for k, v in metrics.items() if k not in row})
+    except _Cancelled:
+        row["status"] = CANCELLED
     except Exception as exc:   # a failed case is a result too; the sweep goes on
         row["status"] = "failed"
         row["error"] = f"{type(exc).__name__}: {exc}"
@@ -449,6 +546,7 @@ class SweepResult:
     ran: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
+    cancelled: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     dispatch_s: float = 0.0
     workers: int = 0
@@ -505,18 +603,24 @@ def read_results(out_dir, case_ids: Iterable[str] | None = None) -> pd.DataFrame
     return df
 
 
-def _finished(out_dir: Path, cases, retry_failed: bool) -> set[str]:
+def finished_ids(out_dir: Path, cases, retry_failed: bool, stop_rules: dict | None = None) -> set[str]:
+    """Ids of the cases with a journal row; a failed row does not count with ``retry_failed``, a
+    stopped one only if it was stopped under the same ``stop_rules`` (else it is run again)."""
     done = set()
+    rules = json.dumps(stop_rules, sort_keys=True) if stop_rules else None
     for c in cases:
         p = _journal(out_dir, c.id)
         if not p.is_file():
             continue
-        if retry_failed:
-            try:
-                if str(pd.read_parquet(p, columns=["status"])["status"].iloc[0]) == "failed":
-                    continue
-            except Exception:
-                continue
+        try:
+            row = pd.read_parquet(p).iloc[0]
+        except Exception:
+            continue
+        status = str(row.get("status"))
+        if retry_failed and status == "failed":
+            continue
+        if status.startswith(STOPPED) and row.get("stop_rules") != rules:
+            continue
         done.add(c.id)
     return done
 
@@ -596,19 +700,23 @@ class SweepProgress:
 
 def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: str | None = None,
               retry_failed: bool = False, progress: SweepProgress | None = None,
-              cluster_kwargs: dict | None = None, client=None) -> SweepResult:
+              cluster_kwargs: dict | None = None, client=None,
+              on_row: Callable[[dict], Iterable[str]] | None = None) -> SweepResult:
     """Run every unfinished case of ``study`` into ``out_dir`` on Dask; see the module docstring.
 
     ``workers`` local worker processes (default: the CPU count; ignored with ``scheduler``);
     ``scheduler`` the address of a running Dask scheduler (e.g. ``tcp://10.0.0.5:8786``).
     ``client`` an open ``distributed.Client`` to use (and leave open) instead of either.
+    ``on_row(row)`` is called with each row as it is written and returns the ids of cases no longer
+    needed (e.g. the other days of a point a capacity study already knows to be infeasible): those
+    not finished yet are cancelled and get no row (a rerun would run them).
     On KeyboardInterrupt the rows written so far stay; rerunning continues from them.
     """
     from distributed import wait
 
     out_dir = Path(out_dir)
     progress = progress or SweepProgress(None)
-    done_ids = _finished(out_dir, study.cases, retry_failed)
+    done_ids = finished_ids(out_dir, study.cases, retry_failed, study.stop_rules)
     todo = [c for c in study.cases if c.id not in done_ids]
     t_start = time.perf_counter()
     result = SweepResult(out_dir=out_dir, results=pd.DataFrame(), skipped=sorted(done_ids))
@@ -617,6 +725,8 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
         if bad:   # before anything is written: a rejected study leaves no output directory
             raise StudyError(str(study.source or study.name), bad)
     (out_dir / CASES_DIR).mkdir(parents=True, exist_ok=True)
+    for c in todo:   # a cancel mark left by an earlier call would end the case at once
+        (out_dir / CANCEL_DIR / c.id).unlink(missing_ok=True)
     if study.source is not None and study.source.is_file():
         shutil.copyfile(study.source, out_dir / "study.toml")
     if todo:
@@ -634,11 +744,14 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
             for c in todo:
                 payload = {"raw": c.raw, "source": str(c.scenario.source or study.base), "id": c.id,
                            "index": c.index, "overrides": c.overrides,
-                           "run_dir": str(out_dir / RUNS_DIR / c.id) if study.trajectories else None}
+                           "run_dir": str(out_dir / RUNS_DIR / c.id) if study.trajectories else None,
+                           "stop_rules": study.stop_rules,
+                           "cancel_path": str(out_dir / CANCEL_DIR / c.id) if on_row is not None else None}
                 fut = client.submit(run_case, payload, key=f"case-{c.id}", pure=False)
                 by_key[fut.key] = c
                 futures.append(fut)
             pending = set(futures)
+            fut_of = {by_key[f.key].id: f for f in futures}
             walls: list[float] = []
             n_done = n_failed = 0
             while pending:
@@ -656,6 +769,10 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
                                "overrides": json.dumps(c.overrides, sort_keys=True, default=str),
                                "error": f"{type(exc).__name__}: {exc}", "worker": None, "wall_s": math.nan,
                                "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+                    if row.get("status") == CANCELLED:   # not a result: a rerun runs the case
+                        fut.release()
+                        result.cancelled.append(c.id)
+                        continue
                     _write_row(out_dir, row, c.overrides)
                     fut.release()
                     n_done += 1
@@ -663,8 +780,17 @@ def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: s
                     result.ran.append(c.id)
                     if row["status"] == "failed":
                         n_failed += 1
+                    for cid in (on_row(row) if on_row is not None else ()):
+                        f = fut_of.get(cid)
+                        if f is not None and f in pending:
+                            # a queued task is dropped; a running one sees its cancel file and ends
+                            (out_dir / CANCEL_DIR).mkdir(exist_ok=True)
+                            (out_dir / CANCEL_DIR / cid).touch()
+                            f.cancel()
+                            pending.discard(f)
+                            result.cancelled.append(cid)
                 running = _n_running(client, {f.key for f in pending})
-                progress.update(n_done, running, n_failed, walls, force=bool(finished))
+                progress.update(n_done + len(result.cancelled), running, n_failed, walls, force=bool(finished))
             result.dispatch_s = time.perf_counter() - t_dispatch
         finally:
             closer()

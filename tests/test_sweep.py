@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -217,3 +218,41 @@ def test_readme_study_example_is_valid():
     st = parse_study(tomllib.loads(block), source=REPO / "README_study.toml")
     assert len(st.cases) == 2 * 3 * 2 and set(st.axes) == {"signal.amplitude_mw", "plant.params.Q_L2",
                                                             "signal.file"}
+
+
+def test_early_stop_rules_end_a_case_at_the_first_check_that_breaks_one_and_cancel_marks(tmp_path):
+    """A case with stop rules ends at the first checked step (every 3rd, from t = 0) whose site
+    pressure, as the full run recorded it, is beyond the band tolerance; its row is kept only by a
+    sweep with the same rules; a case whose cancel file exists ends at once without a result."""
+    from cosim.sweep import CANCELLED, STOPPED, finished_ids, run_case
+    from models.twosite.params import TwoSiteParams, derived
+
+    st = parse_study({"name": "s", "base": "fig6.toml", "set": ["run.t_start_s=-10", "run.duration_s=60"]})
+    c = st.cases[0]
+    pay = {"raw": c.raw, "source": str(c.scenario.source), "id": c.id, "index": 0, "overrides": {}}
+    full = run_case({**pay, "run_dir": str(tmp_path / "full")})
+    assert full["status"] == "complete" and full["loop_s"] > 0 and full["prepare_s"] > 0
+    traj = pd.read_parquet(next((tmp_path / "full").glob("trajectory*.parquet")))
+    d = derived(TwoSiteParams())
+    p1, p2 = ((d.p_origin + d.p_r * traj[s].to_numpy()) / 1e3 for s in ("p1", "p2"))
+    hi = float(p1[traj["t_s"] >= 0].mean())       # p1 crosses this during the run
+    tol = 0.01
+    k = traj["k"].to_numpy()
+    hit = (traj["t_s"].to_numpy() >= 0) & (k % 3 == 0) & (np.maximum(p1, p2) - hi > tol)
+    assert hit.any() and not hit[:1].any()
+    t_ref = float(traj["t_s"].to_numpy()[hit][0])
+    rules = {"band_kpa": [700.0, hi], "tolerance_kpa": tol, "every_steps": 3}
+    r = run_case({**pay, "run_dir": None, "stop_rules": rules})
+    assert r["status"].startswith(f"{STOPPED}: p") and r["status"].endswith(f"at t = {t_ref:.0f} s")
+    assert "pjm_composite" not in r
+    # journalled: it counts as finished for the same rules only
+    from cosim.sweep import _write_row
+    (tmp_path / "sw" / "cases").mkdir(parents=True)
+    _write_row(tmp_path / "sw", r, {})
+    assert finished_ids(tmp_path / "sw", [c], False, rules) == {c.id}
+    assert finished_ids(tmp_path / "sw", [c], False, {**rules, "tolerance_kpa": 0.5}) == set()
+    assert finished_ids(tmp_path / "sw", [c], False, None) == set()
+    mark = tmp_path / "cancel-me"
+    mark.touch()
+    r = run_case({**pay, "run_dir": None, "cancel_path": str(mark)})
+    assert r["status"] == CANCELLED
