@@ -32,6 +32,13 @@ All (formulation, heat level) pairs bisect together: each round evaluates one am
 every day as one sweep (:mod:`cosim.sweep`), so the cluster stays busy, and every run is journalled
 under the study's output directory — a restarted study reuses every run already finished.
 
+Infeasibility is cheaper to find than feasibility, so the study does not pay for it in whole days:
+each run ends as soon as a site's pressure is beyond the band tolerance or y2 ≤ 0 (checked every
+30 s of simulated time; the row says ``stopped: …`` with the reason and the time), and a point's
+runs are dispatched day by day in the study's order, so the later days of a point whose earlier day
+is already infeasible are dropped from the queue or cancelled while they run. Only the composite
+criterion needs a whole day. A stopped row is reused by a restarted study with the same rules only.
+
 **Revenue** (PJM Manual 28, regulation market settlement): for each hour h of a day,
 capability credit = A · s_h · RMCCP_h and performance credit = A · s_h · mileage_h · RMPCP_h,
 A the capacity [MW], s_h the hour's performance score (composite of its 5-min windows), RMCCP and
