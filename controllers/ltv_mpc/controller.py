@@ -540,17 +540,19 @@ class LTVMPC:
         nominal_plan = shifted
         lin = self.lin(x, shifted)
         restarted = not self._nominal_ok(lin)
+        regular = not restarted
         if restarted:
             self.n_restarts += 1
             nominal_plan = vd
             lin = self.lin(x, vd)
+            regular = self._nominal_ok(lin)
         t_lin = perf() - t0
         info = {"nominal_restart": restarted, "nominal_restarts": self.n_restarts,
                 "min_abs_det_A": lin.min_abs_det_A}
 
         result = None
         t_upd = t_solve = 0.0
-        if self._nominal_ok(lin):
+        if regular:
             t_upd = self.qp.set_data(StageData(z0=lin.z[0], w0=lin.w[0], zd=zd, vd=vd, Fz=lin.Fz,
                                                Fw=lin.Fw, Gw=lin.Gw, wt=lin.w_tilde,
                                                w4_band=self.w4_band()))

@@ -92,6 +92,9 @@ DEFAULT_SENS_SUBSTEP_S = 0.1
 #: C compiler flags of the generated code: the host's vector instructions (FMA, AVX)
 NATIVE_FLAGS = ("-O2", "-march=native")
 PORTABLE_FLAGS = ("-O2",)
+#: the horizon function's flags (then without -march=native): -O3 measured 172 µs a call against
+#: 183 µs at -O2 (N = 5, one process, interleaved), outputs equal to 5e-16
+HORIZON_FLAGS = (("-O3", "-march=native"), ("-O3",))
 _NADJ = NW * NX + NW * NV   # adjoint state of a backward sweep: vec(λ) (4 × 13), vec(v̄) (4 × 2)
 
 
@@ -313,21 +316,24 @@ def build_horizon_function(n_stages: int, ts_s: float, substep_s: float = DEFAUL
                        ["X", "FzFwT", "GwT", "w_tilde", "min_det", "Z", "W"])
 
 
-def compile_function(fun: ca.Function, *, flags=None) -> ca.Function:
+def compile_function(fun: ca.Function, *, flags=None, flag_sets=None) -> ca.Function:
     """``fun`` as generated C, built into a shared library once and cached by the code's hash.
 
     ``flags`` default: :data:`NATIVE_FLAGS`, and :data:`PORTABLE_FLAGS` if the compiler rejects
-    them. Without a working C compiler it returns ``fun`` itself, to be evaluated by CasADi's
-    virtual machine (measured for the N = 5 horizon: generated C at -O2 -march=native 0.28 ms a
-    call, -O2 0.32 ms; the MX graph of SX kernels 6.5 ms, where the previous forward-mode build's
-    expanded SX took 21 ms; the QR solves of T cannot be expanded to SX).
+    them; ``flag_sets`` a sequence of alternatives tried in order instead. Without a working C
+    compiler it returns ``fun`` itself, to be evaluated by CasADi's virtual machine (measured for
+    the N = 5 horizon: generated C at -O2 -march=native 0.28 ms a call, -O2 0.32 ms; the MX graph
+    of SX kernels 6.5 ms, where the previous forward-mode build's expanded SX took 21 ms; the QR
+    solves of T cannot be expanded to SX).
     """
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
         cg.add(fun)
         cg.generate(tmp + os.sep)
         src = (Path(tmp) / f"{fun.name()}.c").read_text()
-    for fl in ((NATIVE_FLAGS, PORTABLE_FLAGS) if flags is None else (tuple(flags),)):
+    if flag_sets is None:
+        flag_sets = (NATIVE_FLAGS, PORTABLE_FLAGS) if flags is None else (tuple(flags),)
+    for fl in flag_sets:
         lib = build_shared("ltv_mpc", fun.name(), src, fl)
         if lib is not None:
             return ca.external(fun.name(), str(lib))
@@ -340,7 +346,7 @@ def horizon_function(n_stages: int, ts_s: float, substep_s: float = DEFAULT_SUBS
                      sens_substep_s: float | None = None) -> ca.Function:
     """The (cached, by default compiled) horizon function of :func:`build_horizon_function`."""
     f = build_horizon_function(n_stages, ts_s, substep_s, authors_open_chain, sens_substep_s)
-    return compile_function(f) if compiled else f
+    return compile_function(f, flag_sets=HORIZON_FLAGS) if compiled else f
 
 
 @dataclass

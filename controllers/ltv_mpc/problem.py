@@ -305,7 +305,8 @@ class MPCProblem:
         self.datamap = DataMap(self._problem, P, N)
         self._plan_slices = {name: self.datamap.slice_of(getattr(self._vars, name))
                              for name in ("v", "z", "w", "slack") if getattr(self._vars, name) is not None}
-        self.verifier = PlanVerifier(N, self.F, self.G, settings.verify_abs, settings.verify_rel)
+        self.verifier = PlanVerifier(N, self.F, self.G, settings.verify_abs, settings.verify_rel,
+                                     compiled=settings.compiled_condensing)
         self.backend = BACKENDS[self.qp_path](self)
         self._fallback_backend = None
         self.n_backend_fallbacks = 0
