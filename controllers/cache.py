@@ -15,6 +15,11 @@ The cache is ``$DISTRICTFR_CACHE``, else ``$XDG_CACHE_HOME``, else ``~/.cache``,
   not writable by group or others (they are created with mode 0700); otherwise nothing is loaded
   and :class:`CacheError` says what to fix.
 
+Beside the libraries, :func:`store_data` / :func:`load_data` keep data files under the same rules
+(content-keyed by the caller, hash-recorded, written atomically, private; e.g. the LTV-MPC's
+tabulated QP data map, :mod:`controllers.ltv_mpc.datamap`). Data read back is numbers, never code,
+and its user checks it against the problem it describes.
+
 The directory can be deleted at any time.
 """
 from __future__ import annotations
@@ -32,7 +37,8 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["CacheError", "cache_dir", "host_identity", "entry_path", "build_shared", "file_sha256"]
+__all__ = ["CacheError", "cache_dir", "host_identity", "entry_path", "build_shared", "file_sha256",
+           "load_data", "store_data"]
 
 
 class CacheError(RuntimeError):
@@ -166,6 +172,46 @@ def build_shared(kind: str, name: str, src: str, flags: tuple[str, ...], *,
         os.replace(side_part, _sidecar(out))
         os.replace(part, out)
     except (OSError, subprocess.SubprocessError):
+        part.unlink(missing_ok=True)
+        side_part.unlink(missing_ok=True)
+        return None
+    return out
+
+
+def data_path(kind: str, name: str) -> Path:
+    """Where the data file ``name`` (the caller's content key in it) of ``kind`` lives."""
+    return cache_dir(kind) / name
+
+
+def load_data(kind: str, name: str) -> Path | None:
+    """The cached data file ``name`` of ``kind`` if it exists, is private and matches its recorded
+    hash (a corrupt or unrecorded one is removed, with a warning); else None.
+    Raises :class:`CacheError` if the cache directory is not private."""
+    path = data_path(kind, name)
+    _private_dir(path.parent)
+    return path if _verified(path) else None
+
+
+def store_data(kind: str, name: str, write) -> Path | None:
+    """Write the data file ``name`` of ``kind`` through ``write(file object)`` (binary): under a
+    temporary name, its hash recorded, then renamed into place (the library rules above). Returns
+    the path, or None if it could not be written (the cache is an optimization: never an error).
+    Raises :class:`CacheError` if the cache directory is not private."""
+    out = data_path(kind, name)
+    _private_dir(out.parent)
+    tag = f"{os.getpid()}.{os.urandom(4).hex()}"
+    part = out.parent / f".{out.name}.{tag}"
+    side_part = out.parent / f".{_sidecar(out).name}.{tag}"
+    try:
+        fd = os.open(part, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        fd = os.open(side_part, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+        with os.fdopen(fd, "w", encoding="ascii") as fh:
+            fh.write(f"{file_sha256(part)}  {out.name}\n")
+        os.replace(side_part, _sidecar(out))
+        os.replace(part, out)
+    except OSError:
         part.unlink(missing_ok=True)
         side_part.unlink(missing_ok=True)
         return None

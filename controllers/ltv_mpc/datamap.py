@@ -12,6 +12,12 @@ read from their columns of the solution vector. P must not depend on a Parameter
 
 Every solving path that does not go through ``problem.solve`` reads the QP from here, so any term
 (built-in or the user's, with its own Parameters) reaches every such path without further code.
+
+Tabulating probes CVXPY once per Parameter entry (≈ 400 calls, ≈ 2 s for the N = 5 problem). The map
+is kept on disk (``controllers.cache``, kind ``datamap``: private, hash-recorded, atomic), keyed by
+the problem's full QP data at two random Parameter values (which every probe-built map needs anyway
+for A's pattern); a copy is used only if it reproduces the data at both of them (to 1e-9 of their
+scale), so a later build of the same problem costs the two probes.
 """
 from __future__ import annotations
 
@@ -62,11 +68,13 @@ class DataMap:
                 p.value = theta[a:b].reshape(p.shape) if p.shape else float(theta[a])
 
         # sparsity pattern of A: union over two generic (random) parameter values
-        pats = []
+        pats, probes = [], []
         for _ in range(2):
-            assign(rng.standard_normal(n_theta))
+            theta_r = rng.standard_normal(n_theta)
+            assign(theta_r)
             Pt, q, A, l, u, prog = cvxpy_osqp_data(problem)
             pats.append(sp.csc_matrix((np.ones(A.nnz), A.indices, A.indptr), shape=A.shape))
+            probes.append((theta_r, Pt, q, A.tocsc(), l, u))
         pattern = (pats[0] + pats[1]).tocsc()
         pattern.sort_indices()
         m, n = pattern.shape
@@ -89,17 +97,28 @@ class DataMap:
             Pt, q, A, l, u, prog = cvxpy_osqp_data(problem)
             return Pt, np.concatenate([q, on_pattern(A), l, u]), prog
 
-        Pt0, d0, prog = vector(np.zeros(n_theta))
-        cols_ = []
-        for i in range(n_theta):
-            e = np.zeros(n_theta)
-            e[i] = 1.0
-            Pt, di, _ = vector(e)
-            if Pt.nnz != Pt0.nnz or np.max(np.abs(Pt.data - Pt0.data), initial=0.0) > 0:
-                raise RuntimeError("the QP's Hessian depends on a Parameter (not supported)")
-            with np.errstate(invalid="ignore"):
-                col = np.where(np.isfinite(d0), di - d0, 0.0)
-            cols_.append(sp.csc_matrix(col.reshape(-1, 1)))
+        # the probes at the random values key the on-disk copy of the map (and check it)
+        key = _map_key(probes, pattern, sizes, [(v.name(), v.shape, int(prog.var_id_to_col[v.id]))
+                                               for v in problem.variables() if v.id in prog.var_id_to_col])
+        cached = _load_map(key, pattern, probes, on_pattern)
+        if cached is not None and _same_csc(probes[0][1], probes[1][1]):
+            Pt0, d0, M = probes[0][1], cached[0], cached[1]
+        else:
+            Pt0, d0, prog0 = vector(np.zeros(n_theta))
+            cols_ = []
+            for i in range(n_theta):
+                e = np.zeros(n_theta)
+                e[i] = 1.0
+                Pt, di, _ = vector(e)
+                if Pt.nnz != Pt0.nnz or np.max(np.abs(Pt.data - Pt0.data), initial=0.0) > 0:
+                    raise RuntimeError("the QP's Hessian depends on a Parameter (not supported)")
+                with np.errstate(invalid="ignore"):
+                    col = np.where(np.isfinite(d0), di - d0, 0.0)
+                cols_.append(sp.csc_matrix(col.reshape(-1, 1)))
+            M = sp.hstack(cols_).tocsr() if cols_ else sp.csr_matrix((len(d0), 0))
+            _store_map(key, d0, M)
+        #: whether the map came from the on-disk cache (checked against this problem's probes)
+        self.from_cache = cached is not None and _same_csc(probes[0][1], probes[1][1])
         for p, v in zip(params, saved):
             p.value = v
         # θ buffer with a view per Parameter (C order, as CVXPY ravels values); see fill
@@ -118,9 +137,9 @@ class DataMap:
         self.theta_offsets = {(names.get(id(p)) or p.name()): (int(a), int(b))
                               for p, a, b in zip(params, offs[:-1], offs[1:])}
         self.filled_for = None
-        self.M = sp.hstack(cols_).tocsr() if cols_ else sp.csr_matrix((len(d0), 0))
+        self.M = M
         self.d = d0
-        self.nq, self.nA = len(q), pattern.nnz
+        self.nq, self.nA = len(probes[0][2]), pattern.nnz
         self.Pt = sp.csc_matrix((Pt0.data, Pt0.indices.astype(np.int32), Pt0.indptr.astype(np.int32)),
                                 shape=Pt0.shape)
         # the whole symmetric P (OSQP takes its upper triangle), for the objective value
@@ -189,3 +208,89 @@ class DataMap:
         without CVXPY's constant offset, which the built-in terms do not have: it equals
         ``problem.value``, what the CVXPY path reports."""
         return float(0.5 * x @ (self.P_full @ x) + q @ x)
+
+
+# ----------------------------------------------------------------------------- on-disk copy
+#: cache subdirectory of the tabulated maps (``controllers.cache``: private, hash-recorded)
+CACHE_KIND = "datamap"
+
+
+def _map_key(probes, pattern, sizes, variables) -> str:
+    """sha256 of what the map is a function of, as seen from outside: CVXPY's version, the
+    Parameter sizes, the variables' names, shapes and columns, A's pattern, and the full QP data at
+    the two random Parameter values (every constant of the problem shows in them)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(f"datamap-1 cvxpy {cp.__version__} sizes {list(sizes)} vars {variables}".encode())
+    h.update(np.asarray(pattern.indices, np.int64).tobytes() + np.asarray(pattern.indptr, np.int64).tobytes())
+    h.update(repr(pattern.shape).encode())
+    for theta, Pt, q, A, l, u in probes:
+        for a in (theta, Pt.data, Pt.indices, Pt.indptr, q, A.data, A.indices, A.indptr, l, u):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _same_csc(a, b) -> bool:
+    return (a.shape == b.shape and np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
+            and np.array_equal(a.data, b.data))
+
+
+def _cache_name(key: str) -> str:
+    return f"datamap_{key[:32]}.npz"
+
+
+def _load_map(key, pattern, probes, on_pattern):
+    """(d, M) from the on-disk copy for ``key``, if there is one and it reproduces both probes
+    (to 1e-9 of their scale, infinities in the same places); else None."""
+    import warnings
+
+    from controllers.cache import CacheError, load_data
+
+    try:
+        path = load_data(CACHE_KIND, _cache_name(key))
+    except CacheError:
+        return None     # an untrusted cache directory: tabulate afresh (and do not write there)
+    if path is None:
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = np.array(z["d"], dtype=float)
+            M = sp.csr_matrix((z["M_data"], z["M_indices"], z["M_indptr"]), shape=tuple(z["M_shape"]))
+    except Exception:   # an unreadable entry is rebuilt (and overwritten)
+        return None
+    ok = M.shape[0] == len(d)
+    for theta, _Pt, q, A, l, u in probes if ok else ():
+        want = np.concatenate([q, on_pattern(A), l, u])
+        if M.shape != (len(want), len(theta)):
+            ok = False
+            break
+        with np.errstate(invalid="ignore"):
+            got = d + M @ theta
+        fin = np.isfinite(want)
+        if not np.array_equal(fin, np.isfinite(d)) or np.any(want[~fin] != d[~fin]):
+            ok = False
+            break
+        scale = 1.0 + np.max(np.abs(want[fin]), initial=0.0)
+        if np.max(np.abs(got[fin] - want[fin]), initial=0.0) > 1e-9 * scale:
+            ok = False
+            break
+    if not ok:
+        warnings.warn(f"QP data map cache: {path.name} does not reproduce this problem's data; "
+                      "tabulating it again", RuntimeWarning, stacklevel=3)
+        return None
+    return d, M
+
+
+def _store_map(key, d, M) -> None:
+    from controllers.cache import CacheError, store_data
+
+    M = sp.csr_matrix(M)
+
+    def write(fh):
+        np.savez(fh, d=d, M_data=M.data, M_indices=M.indices, M_indptr=M.indptr,
+                 M_shape=np.array(M.shape, dtype=np.int64))
+    try:
+        store_data(CACHE_KIND, _cache_name(key), write)
+    except CacheError:
+        pass
