@@ -79,6 +79,21 @@ def _window_correlation(s: np.ndarray, r: np.ndarray, flat_std: float) -> float:
     return float(np.clip(c, 0.0, 1.0)) if np.isfinite(c) else 0.0
 
 
+def _shifted_correlations(s: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """:func:`_window_correlation` of the (not flat) signal window ``s`` (n,) against each row of
+    ``R`` (m, n), as numpy's corrcoef computes it (centred sums, divided by each standard
+    deviation), clipped to [0, 1], 0 for a flat response or a non-finite value."""
+    xs = s - s.mean()
+    Rs = R - R.mean(axis=1, keepdims=True)
+    n1 = s.size - 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = (Rs @ xs / n1) / np.sqrt(xs @ xs / n1) / np.sqrt(np.einsum("ij,ij->i", Rs, Rs) / n1)
+    c = np.clip(c, -1.0, 1.0)     # (corrcoef clips its real part to [-1, 1] too)
+    c = np.where(np.isfinite(c), np.clip(c, 0.0, 1.0), 0.0)
+    c[R.std(axis=1) < 1e-12] = 0.0
+    return c
+
+
 def pjm_performance_score(
     regd_signal: np.ndarray,
     response: np.ndarray,
@@ -185,11 +200,20 @@ def pjm_performance_score(
     dly = np.zeros(n_win)
     prec = np.zeros(n_win)
     dly_s = np.zeros(n_win)
+    # every full-length shifted response window at once (rows: start sample a + d)
+    shifted = np.lib.stride_tricks.sliding_window_view(r10, win) if r10.size >= win else None
     for w in range(n_win):
         a = w * win
         s_w = s10[a : a + win]
         corr = np.full(n_delay + 1, -np.inf)
-        for d in range(n_delay + 1):
+        # the delays whose response window is complete: all at once (same numbers as
+        # _window_correlation to round-off); the truncated ones near the end, one by one
+        n_full = 0 if shifted is None else min(n_delay + 1, shifted.shape[0] - a)
+        if n_full > 0 and not np.std(s_w) < flat_std:
+            corr[:n_full] = _shifted_correlations(s_w, shifted[a : a + n_full])
+        else:
+            n_full = 0
+        for d in range(n_full, n_delay + 1):
             r_w = r10[a + d : a + d + win]
             m = r_w.size
             if m < win and m < min_overlap:

@@ -215,6 +215,7 @@ class RunRecorder(MemoryRecorder):
         self._writer = None
         self._n_unflushed = 0
         self._claim_fd = None
+        self._final_table = None
         if self.run_dir is not None:
             self._claim()
 
@@ -287,6 +288,7 @@ class RunRecorder(MemoryRecorder):
         if self.run_dir is None:
             return super().begin(columns, start_k=start_k)
         self.columns = list(columns)
+        self._final_table = None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         csv_path = self.run_dir / CSV_NAME
         previous = self._read_meta() if self._resume else None
@@ -441,6 +443,7 @@ class RunRecorder(MemoryRecorder):
         self.metadata.update(status=status, ended=_now(), steps_completed=n, resume=resume)
         try:
             table = _read_trajectory_csv(self.run_dir / CSV_NAME)
+            self._final_table = table   # what trajectory() returns now (the CSV is complete)
             _atomic_write(self.run_dir / PARQUET_NAME, lambda fh: table.to_parquet(fh, index=False),
                           binary=True)
         except Exception as exc:  # never lose the metadata over the optional copy
@@ -465,6 +468,8 @@ class RunRecorder(MemoryRecorder):
             return super().trajectory()
         if self._fh is not None:
             self._fh.flush()
+        elif self._final_table is not None:   # finished: the table finish() read (and wrote)
+            return self._final_table.copy()
         return _read_trajectory_csv(self.run_dir / CSV_NAME)
 
     def write_metrics(self, metrics: dict) -> None:

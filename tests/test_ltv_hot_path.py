@@ -100,3 +100,90 @@ def test_controller_uses_coarse_sensitivities_and_its_references_equal_the_plain
                                       np.asarray(pv.y2_mjps) / c.units.q_unit_mjps, 5, TS, c.outer.r)
         np.testing.assert_allclose(zd, zr, rtol=1e-12, atol=1e-12)
         np.testing.assert_array_equal(vd, vr)
+
+
+# ------------------------------------------------------------------ plan verification, compiled
+def _solved_problem():
+    from controllers.ltv_mpc.problem import StageData
+
+    ctl = LTVMPC(horizon=5, qp_path="condensed")
+    x0, V = _point(7)
+    lin = ctl.lin(x0, V)
+    zd, vd = ctl.references(_preview(ctl, x0))
+    qp = ctl.qp
+    qp.set_data(StageData(z0=lin.z[0], w0=lin.w[0], zd=zd, vd=vd, Fz=lin.Fz, Fw=lin.Fw, Gw=lin.Gw,
+                          wt=lin.w_tilde, w4_band=ctl.w4_band()))
+    res = qp.solve()
+    assert res.ok
+    return qp, res
+
+
+def _preview(ctl, x0):
+    from models.contract import Preview
+    n = ctl.preview_length
+    return Preview(t_s=0.0, dt_s=TS, y1_mw=np.linspace(5.0, 5.6, n), y2_mjps=np.full(n, 1.7),
+                   regd=np.zeros(n))
+
+
+def test_compiled_dynamics_residual_equals_the_numpy_one():
+    """The verifier's compiled residual against its numpy reference: the solved plan, perturbed
+    plans (residuals from 1e-3 to 1e3 tolerances), and a NaN anywhere is never accepted."""
+    from controllers.ltv_mpc.verify import Plan
+    qp, res = _solved_problem()
+    ver = qp.verifier
+    assert ver._fun is not None
+    FG = qp.datamap.stage_FG(qp.data)
+    plan = Plan(res.v, res.z, res.w, res.slack_kpa)
+    rng = np.random.default_rng(3)
+    for scale in (0.0, 1e-9, 1e-7, 1e-5, 1e-2):
+        p = Plan(plan.v + scale * rng.standard_normal(plan.v.shape),
+                 plan.z + scale * rng.standard_normal(plan.z.shape),
+                 plan.w + scale * rng.standard_normal(plan.w.shape), plan.slack_kpa)
+        a, b = ver.dynamics(p, qp.data, FG), ver.dynamics_numpy(p, qp.data, FG)
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-12)
+    assert ver.dynamics(plan, qp.data, FG) <= 1.0 < ver.dynamics(
+        plan._replace(z=plan.z + 1e-2), qp.data, FG)
+    for field in ("v", "z", "w"):
+        bad = getattr(plan, field).copy()
+        bad[1, 1] = np.nan
+        assert not ver.dynamics(plan._replace(**{field: bad}), qp.data, FG) <= 1.0
+
+
+# ------------------------------------------------------------------ data map on disk
+def test_the_data_map_is_reused_from_disk_only_where_it_reproduces_the_problem(tmp_path, monkeypatch):
+    """A second build of the same problem loads the tabulated map (bit for bit the fresh one); an
+    entry with a valid recorded hash but other numbers is refused by the probe check and rebuilt;
+    another problem (other weights) gets its own entry."""
+    import hashlib
+    import warnings
+
+    monkeypatch.setenv("DISTRICTFR_CACHE", str(tmp_path))
+
+    def build(R=0.01):
+        return LTVMPC(horizon=2, R=R, qp_path="direct", compiled=False).qp.datamap
+
+    first = build()
+    assert not first.from_cache
+    entries = sorted((tmp_path / "districtfr" / "datamap").glob("datamap_*.npz"))
+    assert len(entries) == 1
+    second = build()
+    assert second.from_cache
+    assert np.array_equal(second.d, first.d, equal_nan=True)
+    assert (second.M != first.M).nnz == 0 and second.M.shape == first.M.shape
+    # a planted entry: other numbers, its hash recorded as if it were genuine
+    with np.load(entries[0]) as z:
+        data = {k: z[k] for k in z.files}
+    data["M_data"] = data["M_data"] * 1.001
+    with open(entries[0], "wb") as fh:
+        np.savez(fh, **data)
+    digest = hashlib.sha256(entries[0].read_bytes()).hexdigest()
+    entries[0].with_name(entries[0].name + ".sha256").write_text(f"{digest}  {entries[0].name}\n")
+    with pytest.warns(RuntimeWarning, match="does not reproduce"):
+        third = build()
+    assert not third.from_cache and (third.M != first.M).nnz == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert build().from_cache            # the rebuilt entry replaced the planted one
+    other = build(R=0.02)
+    assert not other.from_cache
+    assert len(list((tmp_path / "districtfr" / "datamap").glob("datamap_*.npz"))) == 2

@@ -351,3 +351,19 @@ def test_compute_metrics_pjm_from_reference_and_from_signal():
         assert m["pjm_composite"] == pytest.approx(2.8 / 3.0, abs=EXACT)
         # The y1 error is 0.4·|regd| MW, time-weighted over t ≥ 0 only.
         assert m["y1_err_mean_abs_mw"] == pytest.approx(0.4 * np.mean(np.abs(sig.regd)), rel=1e-12)
+
+
+def test_the_shifted_correlations_at_once_equal_the_one_window_function():
+    """All delays of a window in one product give what _window_correlation gives row by row:
+    random, perfectly correlated, anti-correlated and flat responses (0 there, never NaN)."""
+    from cosim.metrics import _shifted_correlations, _window_correlation
+
+    rng = np.random.default_rng(11)
+    s = np.cumsum(rng.standard_normal(30)) * 0.1
+    R = np.vstack([rng.standard_normal((5, 30)), s * 3 + 1, -s, np.full(30, 0.2),
+                   s + 1e-14 * rng.standard_normal(30)])
+    got = _shifted_correlations(s, R)
+    want = np.array([_window_correlation(s, r, 1e-3) for r in R])
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
+    assert got[5] == pytest.approx(1.0) and got[6] == 0.0 and got[7] == 0.0

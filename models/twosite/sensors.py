@@ -133,4 +133,22 @@ def plant_readings(plant) -> dict[str, float]:
     params = getattr(plant, "params", None)
     if params is None or not hasattr(params, "vector") or plant.x is None:
         return {}
-    return _reader()(plant.x, params.vector())
+    return _reader()(plant.x, _params_vector(params))
+
+
+_last_params: list = [None, None]   # (frozen parameter object, its vector)
+
+
+def _params_vector(params):
+    """``params.vector()``, kept for the last parameter object if its class is a frozen dataclass
+    (as :class:`~models.twosite.params.TwoSiteParams` is): building it costs ≈ 5 µs, a tenth of a
+    plant step, and such parameters change only by replacing the object."""
+    import numpy as np
+
+    if _last_params[0] is params:
+        return _last_params[1]
+    vec = np.asarray(params.vector(), dtype=float)
+    dc = getattr(type(params), "__dataclass_params__", None)
+    if dc is not None and dc.frozen:
+        _last_params[0], _last_params[1] = params, vec
+    return vec
