@@ -29,6 +29,7 @@ then name terms with their settings.
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
@@ -247,10 +248,21 @@ def input_limits(halfplanes, parametric: bool = False) -> Term:
             cons = [y @ rows.T <= np.tile(rhs, (N, 1))]
 
         def residual(plan, data, ta, tr):
+            # on plain floats: for the few (N × rows) entries a numpy expression costs more in calls
+            # (7.5 µs) than the arithmetic; NaN anywhere gives NaN (never accepted)
             A = params["coef"].value if parametric else rows
             c = params["rhs"].value if parametric else rhs
-            g = plan.z[1:, [0, NZ - 4]] @ np.asarray(A).T - c
-            return float((np.maximum(g, 0.0) / (ta + tr * np.abs(c))).max())
+            lines = [(float(a), float(b), float(ci), ta + tr * abs(float(ci)))
+                     for (a, b), ci in zip(np.asarray(A).tolist(), np.asarray(c).tolist())]
+            worst = 0.0
+            for z1, z6 in plan.z[1:, 0:NZ - 3:NZ - 4].tolist():      # (ξ₁, ξ₆) at l = 1…N
+                for a, b, ci, tol in lines:
+                    g = (a * z1 + b * z6 - ci) / tol
+                    if not g <= worst:
+                        if g != g:
+                            return math.nan
+                        worst = g
+            return worst
 
         return TermParts(constraints=cons, parameters=params, residual=residual)
 
@@ -283,10 +295,20 @@ def pressure_band(penalty_per_kpa: float | None = None, soft: bool = True) -> Te
             cons = [w4 <= band[1], w4 >= band[0]]
 
         def residual(plan, data, ta, tr):
-            ks = 0.0 if plan.slack_kpa is None else kappa * np.asarray(plan.slack_kpa, dtype=float)
-            w = plan.w[1:, 3]
-            viol = np.maximum(np.maximum(w - data.w4_band[1] - ks, data.w4_band[0] - ks - w), 0.0)
-            return float((viol / (ta + tr * (np.abs(w) + 1.0))).max())
+            # on plain floats (N entries; see input_limits); NaN anywhere gives NaN
+            lo, hi = float(data.w4_band[0]), float(data.w4_band[1])
+            w4 = plan.w[1:, 3].tolist()
+            ks = ([0.0] * len(w4) if plan.slack_kpa is None
+                  else [kappa * float(v) for v in np.asarray(plan.slack_kpa).tolist()])
+            worst = 0.0
+            for w, k in zip(w4, ks):
+                above, below = w - hi - k, lo - k - w
+                if above != above or below != below:
+                    return math.nan
+                g = (above if above >= below else below) / (ta + tr * (abs(w) + 1.0))
+                if g > worst:
+                    worst = g
+            return worst
 
         return TermParts(cost=cost, constraints=cons, residual=residual,
                          variables={} if slack is None else {"slack": slack})

@@ -187,3 +187,42 @@ def test_the_data_map_is_reused_from_disk_only_where_it_reproduces_the_problem(t
     other = build(R=0.02)
     assert not other.from_cache
     assert len(list((tmp_path / "districtfr" / "datamap").glob("datamap_*.npz"))) == 2
+
+
+def test_the_built_in_terms_residuals_on_floats_equal_the_array_formulas():
+    """The input-limit and band residuals (plain-float loops) against the array formulas of the
+    rows they check, on perturbed plans (violations from none to large), with CVXPY's own
+    violation() of the same constraints as a sign check; NaN anywhere gives NaN."""
+    from controllers.tracking import NZ
+    qp, res = _solved_problem()
+    il, band = qp.parts("input_limits").residual, qp.parts("pressure_band").residual
+    A, c, kappa, ta, tr = qp.hp_rows, qp.hp_rhs, qp.units.w4_per_kpa, 1e-4, 1e-4
+    lo, hi = qp.data.w4_band
+    rng = np.random.default_rng(4)
+    from controllers.ltv_mpc.verify import Plan
+    base = Plan(res.v, res.z, res.w, res.slack_kpa)
+    for i in range(200):
+        s = 10 ** rng.uniform(-8, 0)
+        p = Plan(base.v, base.z + s * rng.standard_normal(base.z.shape),
+                 base.w + s * rng.standard_normal(base.w.shape),
+                 np.maximum(base.slack_kpa + s * rng.standard_normal(base.slack_kpa.shape), 0.0))
+        g = p.z[1:, [0, NZ - 4]] @ A.T - c
+        want_il = float((np.maximum(g, 0.0) / (ta + tr * np.abs(c))).max())
+        w, ks = p.w[1:, 3], kappa * p.slack_kpa
+        viol = np.maximum(np.maximum(w - hi - ks, lo - ks - w), 0.0)
+        want_band = float((viol / (ta + tr * (np.abs(w) + 1.0))).max())
+        assert il(p, qp.data, ta, tr) == pytest.approx(want_il, rel=1e-12, abs=1e-12)
+        assert band(p, qp.data, ta, tr) == pytest.approx(want_band, rel=1e-12, abs=1e-12)
+        if i % 40 == 0:   # CVXPY's own check of the same rows agrees on whether they hold
+            qp.write_params(clear_solution=True)
+            v = qp.variables_raw
+            v.z.value, v.w.value, v.slack.value = p.z, p.w, p.slack_kpa
+            cv_il = max(float(np.max(k.violation())) for k in qp.parts("input_limits").constraints)
+            cv_band = max(float(np.max(k.violation())) for k in qp.parts("pressure_band").constraints[1:])
+            assert (cv_il > 1e-12) == (want_il > 1e-8) or abs(cv_il) < 1e-6
+            assert (cv_band > 1e-12) == (want_band > 1e-8) or abs(cv_band) < 1e-6
+    zn, wn = base.z.copy(), base.w.copy()
+    zn[2, 5] = np.nan
+    wn[3, 3] = np.nan
+    assert np.isnan(il(base._replace(z=zn), qp.data, ta, tr))
+    assert np.isnan(band(base._replace(w=wn), qp.data, ta, tr))

@@ -174,13 +174,13 @@ class DataMap:
             if name == "FG":
                 for key, arr, a, b in (("Fz", d.Fz, 0, NZ), ("Fw", d.Fw, NZ, NZ + NW),
                                        ("Gw", d.Gw, NZ + NW, NZ + NW + NV)):
-                    if np.shape(arr) != (N, NW, b - a):
+                    if getattr(arr, "shape", None) != (N, NW, b - a) and np.shape(arr) != (N, NW, b - a):
                         raise ValueError(f"StageData.{key} has shape {np.shape(arr)}, "
                                          f"the QP's Parameter {(N, NW, b - a)}")
                     view[:, :, a:b] = arr
                 continue
             val = getattr(d, name)
-            if np.shape(val) != view.shape:
+            if getattr(val, "shape", None) != view.shape and np.shape(val) != view.shape:
                 raise ValueError(f"StageData.{name} has shape {np.shape(val)}, "
                                  f"the QP's Parameter {view.shape}")
             view[...] = val

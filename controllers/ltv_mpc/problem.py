@@ -310,6 +310,7 @@ class MPCProblem:
         self.backend = BACKENDS[self.qp_path](self)
         self._fallback_backend = None
         self.n_backend_fallbacks = 0
+        self._verify_parts = None
 
     # ------------------------------------------------------------------ terms
     def term(self, name: str) -> Term:
@@ -446,7 +447,7 @@ class MPCProblem:
             return QPResult(False, "solver_failed", None, None, None, None, np.inf, raw.solver_status,
                             raw.iterations, np.nan, raw.t_update_s, raw.t_solve_s, raw.t_unpack_s, backend)
         t0 = time.perf_counter()
-        resid = self.verify(*raw.plan)
+        resid = self._verify_plan(raw.plan)
         t_ver = time.perf_counter() - t0
         ok = resid <= 1.0
         status = ("solved" if raw.accurate else "solved inaccurate") if ok else "stale"
@@ -462,6 +463,12 @@ class MPCProblem:
         every term's constraints). A value ≤ 1 accepts the plan."""
         plan = Plan(np.asarray(v, dtype=float), np.asarray(z, dtype=float), np.asarray(w, dtype=float),
                     None if slack_kpa is None else np.asarray(slack_kpa, dtype=float))
+        return self._verify_plan(plan)
+
+    def _verify_plan(self, plan: Plan) -> float:
+        """:meth:`verify` of a back-end's :class:`~controllers.ltv_mpc.verify.Plan` (float arrays)."""
+        if self._verify_parts is None:   # (the terms are fixed once the problem is built)
+            self._verify_parts = [p for p in (self._vars.parts[t.name] for t in self.terms)
+                                  if p.residual is not None or p.constraints]
         FG = self.datamap.stage_FG(self.data)
-        return self.verifier(plan, self.data, FG, [self._vars.parts[t.name] for t in self.terms],
-                             self._sync)
+        return self.verifier(plan, self.data, FG, self._verify_parts, self._sync)
