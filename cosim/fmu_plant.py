@@ -1006,13 +1006,46 @@ _VALIDATED: dict[tuple[str, int, int], list[str]] = {}
 
 
 def _validation_problems(path: Path) -> list[str]:
-    """``fmpy.validation.validate_fmu``'s problems (cached per file and modification time)."""
-    from fmpy.validation import validate_fmu
+    """``fmpy.validation.validate_fmu``'s problems (cached per file and modification time in the
+    process, and on disk by the archive's sha256 and fmpy's version: validating the variable names
+    takes ≈ 0.75 s, most of a warm ``prepare``)."""
     st = path.stat()
     key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
     if key not in _VALIDATED:
-        try:
-            _VALIDATED[key] = [str(p) for p in validate_fmu(str(path))]
-        except Exception as exc:  # fmpy raises for archives it cannot read at all
-            _VALIDATED[key] = [f"cannot be validated: {exc}"]
+        _VALIDATED[key] = _validated_on_disk(path)
     return list(_VALIDATED[key])
+
+
+def _validate(path: Path) -> list[str]:
+    from fmpy.validation import validate_fmu
+    try:
+        return [str(p) for p in validate_fmu(str(path))]
+    except Exception as exc:  # fmpy raises for archives it cannot read at all
+        return [f"cannot be validated: {exc}"]
+
+
+def _validated_on_disk(path: Path) -> list[str]:
+    """:func:`_validate` through ``controllers.cache`` (private, hash-recorded entries; the key is the
+    archive's content and fmpy's version, so an edited FMU or another fmpy is validated afresh)."""
+    import hashlib
+    import json
+
+    import fmpy
+
+    from controllers.cache import CacheError, load_data, store_data
+    try:
+        digest = hashlib.sha256(path.read_bytes() + f"\0fmpy {fmpy.__version__}".encode()).hexdigest()
+        name = f"fmu_validation_{digest[:32]}.json"
+        hit = load_data("fmu", name)
+        if hit is not None:
+            found = json.loads(hit.read_text(encoding="utf-8"))
+            if isinstance(found, list) and all(isinstance(p, str) for p in found):
+                return found
+    except (CacheError, OSError, ValueError):
+        return _validate(path)
+    found = _validate(path)
+    try:
+        store_data("fmu", name, lambda fh: fh.write(json.dumps(found).encode("utf-8")))
+    except CacheError:
+        pass
+    return found

@@ -167,3 +167,23 @@ def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_pat
     import json
     meta = json.loads((out / "metadata.json").read_text())
     assert meta["status"] == "crashed at step 9: SIGSEGV in native code" and meta["steps_completed"] == 9
+
+
+def test_fmpy_validation_is_kept_on_disk_by_the_archives_content(tmp_path, monkeypatch):
+    """A second process (here: an emptied in-process cache) reads the validation result back
+    instead of validating again; an edited archive is validated afresh."""
+    import cosim.fmu_plant as fp
+
+    monkeypatch.setenv("DISTRICTFR_CACHE", str(tmp_path / "cache"))
+    fmu = tmp_path / "x.fmu"
+    fmu.write_bytes(b"not a zip archive")
+    first = fp._validation_problems(fmu)
+    assert first and first[0].startswith("cannot be validated")
+    calls = []
+    real = fp._validate
+    monkeypatch.setattr(fp, "_validate", lambda p: calls.append(p) or real(p))
+    fp._VALIDATED.clear()
+    assert fp._validation_problems(fmu) == first and calls == []
+    fmu.write_bytes(b"another archive, not a zip either")
+    fp._VALIDATED.clear()
+    assert fp._validation_problems(fmu)[0].startswith("cannot be validated") and calls == [fmu]
