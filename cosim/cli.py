@@ -542,6 +542,11 @@ def _cmd_bench(args) -> int:
 def _cmd_robustness(args) -> int:
     from cosim import robustness as rb
 
+    try:
+        rb._order(rb.cases(0.0), args.case or None)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     day = args.day is not None
     base = Path(args.scenario) if args.scenario else Path(__file__).resolve().parents[1] / "scenarios" / "fig6.toml"
     overrides = list(args.set or [])

@@ -132,10 +132,23 @@ def plant_overrides(plant: str, estimator: str) -> list[str]:
     return [f"plant.kind={plant}"]
 
 
-def _selected(est: str, name: str, only, reference_only: bool) -> bool:
+def _order(table, only) -> list[str]:
+    """The cells' run order: that of ``only`` where given (unknown names are refused), else the
+    table's (the sweep engine starts the cells in this order)."""
+    if only is None:
+        return list(table)
+    unknown = [n for n in only if n not in table]
+    if unknown:
+        raise ValueError(f"unknown case(s) {', '.join(map(repr, unknown))}; cases: {', '.join(table)}")
+    return list(dict.fromkeys(only))
+
+
+def _names(est: str, table, only, reference_only: bool) -> list[str]:
+    """The cases run with estimator ``est``; ``reference_only``: the full-state run on the nominal
+    case only (the PJM reference), whatever ``only`` says."""
     if est == "perfect" and reference_only:
-        return name == "nominal"
-    return only is None or name in only
+        return ["nominal"]
+    return _order(table, only)
 
 
 def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimators=("ekf", "perfect"),
@@ -159,7 +172,7 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
     rows = []
     table = cases(mid)
     for est in estimators:
-        for name in [n for n in table if _selected(est, n, only, reference_only)]:
+        for name in _names(est, table, only, reference_only):
             ov = [*extra_overrides, *plant_overrides(plant, est), f"controller.estimator={est}", *table[name]]
             sc = dataclasses.replace(load_scenario(base, ov), figure=None)
             slug = f"{est}_" + "".join(c if c.isalnum() else {"+": "p", "-": "m"}.get(c, "_") for c in name)
@@ -198,9 +211,8 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
     table = cases(max(0.0, round(t_end / 2.0 / sc0.run.ts_s) * sc0.run.ts_s))
     labels, entries = [], []
     for est in estimators:
-        for name, ov in table.items():
-            if not _selected(est, name, only, reference_only):
-                continue
+        for name in _names(est, table, only, reference_only):
+            ov = table[name]
             e = {"controller.estimator": est}
             for item in plant_overrides(plant, est) + ov:
                 k, v = item.split("=", 1)
