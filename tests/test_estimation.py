@@ -108,3 +108,47 @@ def test_prior_from_the_readings_is_the_state_at_an_equilibrium():
     # a missing reading falls back to the nominal equilibrium's value for that state
     y.pop("p2_kpa")
     assert est.state_from_readings(y)[11] == pytest.approx(equilibrium(P=P)[0][11])
+
+
+def test_one_call_step_equals_the_numpy_predict_and_correct_and_an_outage_drops_its_rows():
+    """The generated one-call step (compiled C) against the filter's numpy path (predict, then
+    correct: covariance algebra in numpy) on the nonlinear plant with noisy readings; a reading
+    with a NaN entry takes the numpy path, which skips that row (its innovation stays NaN)."""
+    rng = np.random.default_rng(5)
+    truth = TwoSiteParams(Q_L2=5.5, k_e1=1.65)
+    plant = PythonPlant(truth)
+    fast, ref = TwoSiteEKF(), TwoSiteEKF()
+    fast.reset()
+    ref.reset()
+    sens = measured_signals_function()
+    u = equilibrium(P=truth)[1]
+    for k in range(25):
+        sig = dict(zip(SIGNAL_NAMES, np.asarray(sens(plant.x, truth.vector())).ravel()))
+        y = fast.readings(sig) + rng.normal(size=len(fast.sensors)) * fast.noise_std
+        a = fast.kf.step(u, y)
+        if k:
+            ref.kf.predict(u)
+        b = ref.kf.correct(y)
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fast.kf.P, ref.kf.P, rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(a.innovation, b.innovation, rtol=0, atol=1e-9)
+        u = np.clip(u + rng.normal(0, 0.02, 2), 0, 1)
+        plant.step(u, 2.0)
+    y[fast.sensors.index("p2_kpa")] = np.nan
+    out = fast.kf.step(u, y)
+    assert np.isnan(out.innovation[fast.sensors.index("p2_kpa")]) and np.all(np.isfinite(out.x))
+
+
+def test_steady_targets_function_equals_the_numpy_equilibrium_line_and_half_planes():
+    from models.twosite.equilibrium import (
+        equilibrium_heat_flow_mjps,
+        input_limit_halfplanes,
+        steady_targets_function,
+    )
+    f = steady_targets_function((0.05, 0.1), (0.95, 1.0), 1.1)
+    for P in (TwoSiteParams(), TwoSiteParams(Q_L2=5.5, k_e1=1.35, k_h2=5.4, lam=0.02, d=0.16)):
+        y2, ab, c = (np.asarray(v) for v in f(P.vector()))
+        hp = input_limit_halfplanes((0.05, 0.1), (0.95, 1.0), P)
+        assert y2.item() == pytest.approx(equilibrium_heat_flow_mjps(1.1, P), rel=1e-13)
+        np.testing.assert_allclose(ab, [[h.a, h.b] for h in hp], rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(c.ravel(), [h.c for h in hp], rtol=1e-13, atol=1e-15)

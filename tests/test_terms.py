@@ -99,6 +99,8 @@ def test_parametric_input_limits_update_without_rebuild_equal_a_rebuilt_problem(
     assert upd.verify(free.v, free.z, free.w, None) > 1.0
     with pytest.raises(KeyError, match="input_limits.rhs"):
         ref.set_parameter("input_limits.rhs", ref.hp_rhs)
+    with pytest.raises(ValueError, match="Invalid dimensions"):
+        upd.set_parameter("input_limits.rhs", ref.hp_rhs[:-1])
 
 
 def _nmpc_y2_plan(ctrl):

@@ -12,11 +12,16 @@ automatic differentiation), then the correction with C = ∂h/∂x:
 S = C P Cᵀ + R, K = P Cᵀ S⁻¹, x̂ += K (y − h(x̂)), P = (I − KC) P (I − KC)ᵀ + K R Kᵀ (Joseph form,
 symmetric and positive whatever the round-off).
 
-Prediction and measurement (values and Jacobians) are one generated-C function each, cached like the
-controller's code; the covariance algebra is a handful of small dense numpy products.
+One step (prediction, its Jacobian through the sub-steps, the covariance propagation, the
+measurement Jacobian, the gain and the Joseph-form update) is ONE generated-C function, cached like
+the controller's code and evaluated on fixed numpy buffers: a single native call per sampling
+instant. A reading with a non-finite entry (a sensor outage) takes the numpy path instead, which
+drops those rows; :meth:`ExtendedKalmanFilter.predict` / :meth:`~ExtendedKalmanFilter.correct` are
+that path's two halves.
 """
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -100,6 +105,44 @@ def measurement_map(h: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, [x, th], [y, ca.densify(ca.jacobian(y, x))], ["x", "th"], ["y", "C"])
 
 
+def kalman_update_function(h: ca.Function, name: str) -> ca.Function:
+    """``name(x⁻, P⁻, y, θ, R) -> (x⁺, P⁺, innovation, diag S)``: the correction of the module
+    docstring (S = C P Cᵀ + R, K = P Cᵀ S⁻¹, Joseph form, symmetrized) in SX, C = ∂h/∂x at x⁻."""
+    n, m = h.size1_in(0), h.size1_out(0)
+    x = ca.SX.sym("x", n)
+    P = ca.SX.sym("P", n, n)
+    y = ca.SX.sym("y", m)
+    th = ca.SX.sym("th", h.size1_in(1))
+    R = ca.SX.sym("R", m, m)
+    yh = h(x, th)
+    C = ca.jacobian(yh, x)
+    innov = y - yh
+    PCt = ca.mtimes(P, C.T)
+    S = ca.mtimes(C, PCt) + R
+    K = ca.solve(S, PCt.T).T        # S symmetric: K = P Cᵀ S⁻¹
+    IKC = ca.SX.eye(n) - ca.mtimes(K, C)
+    Pn = ca.mtimes(ca.mtimes(IKC, P), IKC.T) + ca.mtimes(ca.mtimes(K, R), K.T)
+    Pn = 0.5 * (Pn + Pn.T)
+    return ca.Function(name, [x, P, y, th, R],
+                       [x + ca.mtimes(K, innov), ca.densify(Pn), innov, ca.densify(ca.diag(S))],
+                       ["x", "P", "y", "th", "R"], ["x_post", "P_post", "innov", "S_diag"])
+
+
+def kalman_step_function(fmap: ca.Function, update: ca.Function, name: str) -> ca.Function:
+    """``name(x, P, u, y, θ, Q, R) -> (x⁺, P⁺, innovation, diag S)``: predict with ``fmap``
+    (:func:`discrete_map`: x⁻ = F(x, u, θ), P⁻ = A P Aᵀ + Q), then ``update``
+    (:func:`kalman_update_function`) — one function, so one native call per step."""
+    n, m = fmap.size1_in(0), update.size1_in(2)
+    X, P, U = ca.MX.sym("x", n), ca.MX.sym("P", n, n), ca.MX.sym("u", fmap.size1_in(1))
+    Y, TH = ca.MX.sym("y", m), ca.MX.sym("th", fmap.size1_in(2))
+    Q, R = ca.MX.sym("Q", n, n), ca.MX.sym("R", m, m)
+    xp, A = fmap(X, U, TH)
+    Pp = ca.mtimes(ca.mtimes(A, P), A.T) + Q
+    xn, Pn, innov, sd = update(xp, Pp, Y, TH, R)
+    return ca.Function(name, [X, P, U, Y, TH, Q, R], [xn, Pn, innov, sd],
+                       ["x", "P", "u", "y", "th", "Q", "R"], ["x_post", "P_post", "innov", "S_diag"])
+
+
 @dataclass
 class KalmanStep:
     """What one step produced: x̂_{k|k} (n,), the innovation y − h(x̂_{k|k−1}) (m,), its covariance
@@ -123,15 +166,41 @@ class ExtendedKalmanFilter:
     def __init__(self, f_sub: ca.Function, n_sub: int, h: ca.Function, theta, Q, R, x0, P0, *,
                  compiled: bool = True, name: str = "ekf") -> None:
         fmap, hmap = discrete_map(f_sub, n_sub, name + "_F"), measurement_map(h, name + "_H")
+        upd = kalman_update_function(h, name + "_upd")
+        stepf = kalman_step_function(fmap, upd, name + "_step")
         if compiled:
-            fmap, hmap = compile_function(fmap), compile_function(hmap)
+            fmap, hmap, upd, stepf = (compile_function(f) for f in (fmap, hmap, upd, stepf))
         self._F, self._H = BufferFunction(fmap), BufferFunction(hmap)
+        self._step, self._upd = BufferFunction(stepf), BufferFunction(upd)
         self.n, self.m = f_sub.size1_in(0), h.size1_out(0)
         self.theta = np.asarray(theta, dtype=float).copy()
-        self.Q = np.asarray(Q, dtype=float).reshape(self.n, self.n).copy()
-        self.R = np.asarray(R, dtype=float).reshape(self.m, self.m).copy()
+        self.Q, self.R = Q, R
         self._eye = np.eye(self.n)
         self.reset(x0, P0)
+
+    # Q and R are written into the one-call functions' buffers when set, not at every step.
+    @property
+    def Q(self) -> np.ndarray:
+        """Process-noise covariance per step (n, n); assign to change it."""
+        return self._Q
+
+    @Q.setter
+    def Q(self, value) -> None:
+        self._Q = np.asarray(value, dtype=float).reshape(self.n, self.n).copy()
+        self._Q.setflags(write=False)
+        self._step.inputs[5][:] = self._Q.ravel(order="F")
+
+    @property
+    def R(self) -> np.ndarray:
+        """Measurement-noise covariance (m, m); assign to change it."""
+        return self._R
+
+    @R.setter
+    def R(self, value) -> None:
+        self._R = np.asarray(value, dtype=float).reshape(self.m, self.m).copy()
+        self._R.setflags(write=False)
+        self._step.inputs[6][:] = self._R.ravel(order="F")
+        self._upd.inputs[4][:] = self._R.ravel(order="F")
 
     def reset(self, x0, P0) -> None:
         """Prior of the first reading: x̂ = ``x0`` (n,), P = ``P0`` (n, n)."""
@@ -177,12 +246,36 @@ class ExtendedKalmanFilter:
 
     def step(self, u_prev, y) -> KalmanStep:
         """One sampling instant: predict with the input applied since the last reading (skipped at
-        the first reading, whose prior is x0), then correct with ``y``."""
-        if self.first:
-            self.first = False
+        the first reading, whose prior is x0), then correct with ``y`` — one native call (a reading
+        with a non-finite entry: :meth:`predict` then :meth:`correct`, which skips those rows)."""
+        y = np.asarray(y, dtype=float)
+        predict = not self.first
+        self.first = False
+        if not math.isfinite(float(y.sum())):
+            if predict:
+                self.predict(u_prev)
+            return self.correct(y)
+        # P is symmetric: its C-order memory is its column-major (CasADi) memory
+        if predict:
+            f = self._step
+            ins = f.inputs
+            ins[0][:] = self.x
+            ins[1][:] = self.P.reshape(-1)
+            ins[2][:] = u_prev
+            ins[3][:] = y
+            ins[4][:] = self.theta
         else:
-            self.predict(u_prev)
-        return self.correct(y)
+            f = self._upd
+            ins = f.inputs
+            ins[0][:] = self.x
+            ins[1][:] = self.P.reshape(-1)
+            ins[2][:] = y
+            ins[3][:] = self.theta
+        f.call()
+        x, P, innov, s_diag = f.outputs
+        self.x = x.copy()
+        self.P = P.T.copy()       # P.T: the C-order view of the symmetric result (a plain copy)
+        return KalmanStep(self.x.copy(), innov.copy(), s_diag.copy(), self.P.diagonal().copy())
 
     def jacobians(self, x, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x_next, A, C) at (x, u) with the filter's θ (copies; for analyses such as observability)."""

@@ -185,6 +185,9 @@ class TwoSiteEKF:
         self._c_mean = D.p_r / 1e3 / 2.0
         self._i_p = (STATE_NAMES.index("p1"), STATE_NAMES.index("p2"))
         self.names = list(STATE_NAMES) + [f"d_{d}" for d in self.disturbances]
+        self._k_est = tuple(f"est_{n}" for n in self.names)
+        self._k_var = tuple(f"est_var_{n}" for n in self.names)
+        self._k_innov = tuple(f"innov_{s}" for s in self.sensors)
         self.info_keys = (["estimator", "est_sigma_pressure_kpa"]
                           + [f"est_{n}" for n in self.names]
                           + [f"est_var_{n}" for n in self.names]
@@ -282,19 +285,16 @@ class TwoSiteEKF:
     def _estimate(self, ks) -> Estimate:
         xa = ks.x
         nd = len(self.disturbances)
-        d = {n: float(v) for n, v in zip(self.disturbances, xa[NX:])}
+        d = dict(zip(self.disturbances, xa[NX:].tolist()))
         p = self._theta + self.E @ xa[NX:] if nd else self._theta.copy()
         i, j = self._i_p
         P = self.kf.P
-        var_mean = P[i, i] + P[j, j] + 2 * P[i, j]
+        var_mean = float(P[i, i] + P[j, j] + 2 * P[i, j])
         sigma = self._c_mean * math.sqrt(max(var_mean, 0.0))
         info: dict[str, Any] = {"estimator": self.name, "est_sigma_pressure_kpa": sigma}
-        for n, v in zip(self.names, xa):
-            info["est_" + n] = float(v)
-        for n, v in zip(self.names, ks.P_diag):
-            info["est_var_" + n] = float(v)
-        for s, v in zip(self.sensors, ks.innovation):
-            info["innov_" + s] = float(v)
+        info.update(zip(self._k_est, xa.tolist()))
+        info.update(zip(self._k_var, ks.P_diag.tolist()))
+        info.update(zip(self._k_innov, ks.innovation.tolist()))
         return Estimate(x=xa[:NX].copy(), d=d, params_vector=p, sigma_pressure_kpa=sigma, info=info)
 
 

@@ -18,7 +18,6 @@ import gc
 import math
 import time
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -43,6 +42,7 @@ from models.twosite.equilibrium import (
     equilibrium_heat_flow_mjps,
     input_limit_halfplanes,
     steady_output_map,
+    steady_targets_function,
 )
 from models.twosite.params import TwoSiteParams, derived, numeric_names
 
@@ -357,6 +357,17 @@ class LTVMPC:
         self._p_nominal = self._p.copy()
         self._param_names = numeric_names()
         self._y2_eq_nominal = equilibrium_heat_flow_mjps(self.nominal_y1_pu, self.params)
+        self._targets = None
+        if self.offset_free:
+            # y2 target and input-limit half-planes of the estimated model: one compiled call a step
+            from controllers.estimation.kalman import BufferFunction
+            self._targets = BufferFunction(compile_function(steady_targets_function(
+                tuple(self.u_min), tuple(self.u_max), self.nominal_y1_pu)))
+            self._targets.inputs[0][:] = self._p_nominal
+            self._targets.call()
+            self._y2_eq_nominal = float(self._targets.outputs[0][0])
+            # input_limit_halfplanes' order: u1 <= max, u1 >= min, u2 <= max, u2 >= min
+            self._hp_rows = [0, 2] if self.replication.upper_limits_only else [0, 1, 2, 3]
         self._y2_shift_mjps = 0.0
         self._backoff_now = self.backoff_kpa
         self.info_keys = tuple(type(self).info_keys) + tuple(self.estimator.info_keys) + (
@@ -374,30 +385,21 @@ class LTVMPC:
         self._inner_call.set_input(2, pv)
         if self._stage_average is not None:
             self._stage_average.set_input(2, pv)
-        # the estimated model as plain attributes (TwoSiteParams' validation costs 20 µs a step)
-        P_hat = SimpleNamespace(**dict(zip(self._param_names, pv.tolist())))
-        with np.errstate(all="ignore"):
-            try:
-                y2 = equilibrium_heat_flow_mjps(self.nominal_y1_pu, P_hat)
-            except (ValueError, ZeroDivisionError, np.linalg.LinAlgError):
-                y2 = float("nan")
-        if np.isfinite(y2):    # else an estimate outside the physical range: keep the last target
+        # y2 on the estimated equilibrium line and the estimated input-limit half-planes
+        # (models.twosite.equilibrium.steady_targets_function, generated C)
+        tg = self._targets
+        tg.inputs[0][:] = pv
+        tg.call()
+        y2 = float(tg.outputs[0][0])
+        if math.isfinite(y2):    # else an estimate outside the physical range: keep the last target
             self._y2_shift_mjps = y2 - self._y2_eq_nominal
         if self.halfplanes and "input_limits.rhs" in self.qp.term_parameters:
-            with np.errstate(all="ignore"):
-                try:
-                    hps = input_limit_halfplanes(tuple(self.u_min), tuple(self.u_max), P_hat)
-                except (ValueError, ZeroDivisionError, np.linalg.LinAlgError):
-                    hps = []
-            if self.replication.upper_limits_only:
-                hps = [h for h in hps if h.upper_limit]
-            if len(hps) == len(self.halfplanes):
-                q = self.units.q_unit_mjps
-                rows = np.array([[h.a, h.b * q] for h in hps])
-                rhs = np.array([h.c for h in hps])
-                if np.all(np.isfinite(rows)) and np.all(np.isfinite(rhs)):
-                    self.qp.set_parameter("input_limits.coef", rows)
-                    self.qp.set_parameter("input_limits.rhs", rhs)
+            rows = tg.outputs[1][self._hp_rows]
+            rows[:, 1] *= self.units.q_unit_mjps
+            rhs = tg.outputs[2][self._hp_rows]
+            if math.isfinite(float(rows.sum() + rhs.sum())):
+                self.qp.set_parameter("input_limits.coef", rows)
+                self.qp.set_parameter("input_limits.rhs", rhs)
 
     def _applied_before(self, measurement) -> np.ndarray:
         """The input applied over the last step: the measured one, else what this controller sent."""

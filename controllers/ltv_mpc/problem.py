@@ -331,7 +331,17 @@ class MPCProblem:
         :meth:`set_data`.)"""
         if name not in self.term_parameters:
             raise KeyError(f"no term Parameter {name!r} (have: {', '.join(self.term_parameters) or 'none'})")
-        self.term_parameters[name].value = value
+        par = self.term_parameters[name]
+        if any(par.attributes.values()):
+            par.value = value       # CVXPY validates the attribute (nonneg, PSD, …)
+        else:
+            # a plain Parameter: CVXPY's setter would only check the shape, at ~70 µs a call (the
+            # EKF moves the half-planes every step)
+            arr = np.array(value, dtype=float)
+            if arr.shape != par.shape:
+                raise ValueError(f"Invalid dimensions {arr.shape} for Parameter {name!r} value "
+                                 f"(need {par.shape})")
+            par.save_value(arr)
         self.datamap.filled_for = None
 
     # ------------------------------------------------------------------ CVXPY objects

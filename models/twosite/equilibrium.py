@@ -105,6 +105,44 @@ def input_limit_halfplanes(u_min=(0.0, 0.0), u_max=(1.0, 1.0),
     return out
 
 
+def steady_targets_function(u_min=(0.0, 0.0), u_max=(1.0, 1.0), y1_pu: float = 1.0):
+    """CasADi ``twosite_steady_targets(p[n_p]) -> (y2 [MJ/s], ab (4, 2), c (4,))``: what
+    :func:`equilibrium_heat_flow_mjps` (y2 on the equilibrium line at ``y1_pu``) and
+    :func:`input_limit_halfplanes` (rows a·y1 + b·y2 ≤ c, same order and scaling) compute, as one
+    function of the parameter vector (``TwoSiteParams.vector()`` order) — for a controller that
+    re-evaluates them at an estimated model every step. Same formulas, written on symbols (the
+    2×2 inverse by its adjugate); a singular map gives inf/NaN, not an exception."""
+    from types import SimpleNamespace
+
+    import casadi as ca
+
+    from .params import numeric_names
+
+    p = ca.SX.sym("p", len(numeric_names()))
+    P = SimpleNamespace(**{n: p[i] for i, n in enumerate(numeric_names())})
+    D = derived(P)
+    (q01, q11), (q02, q12) = _heat_gains(P)
+    w1, w2 = 1.0 / D.t_h1, 1.0 / D.t_h2
+    s = w1 + w2
+    M = [[P.k_e1, P.k_e2], [w1 * q11 / s, -w2 * q12 / s]]
+    c = [0.0, (w1 * (q01 - P.Q_L1) - w2 * (q02 - P.Q_L2)) / s]
+    det = M[0][0] * M[1][1] - M[0][1] * M[1][0]
+    Minv = [[M[1][1] / det, -M[0][1] / det], [-M[1][0] / det, M[0][0] / det]]
+    row = [q11 * Minv[0][0] + q12 * Minv[1][0], q11 * Minv[0][1] + q12 * Minv[1][1]]
+    rhs = P.Q_L1 + P.Q_L2 - q01 - q02 + (row[0] * c[0] + row[1] * c[1])
+    y2 = rhs / row[1] - (row[0] / row[1]) * y1_pu
+    ab, cc = [], []
+    for i in range(2):
+        for sense, lim in ((1.0, float(u_max[i])), (-1.0, float(u_min[i]))):
+            r = [sense * Minv[i][0], sense * Minv[i][1]]
+            rh = sense * lim + (r[0] * c[0] + r[1] * c[1])
+            scale = ca.if_else(ca.fabs(r[1]) > 1e-12, ca.fabs(r[1]), ca.fabs(r[0]))
+            ab.append(ca.horzcat(r[0] / scale, r[1] / scale))
+            cc.append(rh / scale)
+    return ca.Function("twosite_steady_targets", [p], [y2, ca.densify(ca.vertcat(*ab)), ca.vertcat(*cc)],
+                       ["p"], ["y2_mjps", "ab", "c"])
+
+
 def _solve_angles(Pm1: float, Pm2: float, P: TwoSiteParams, guess=(0.6, 0.4)) -> np.ndarray:
     """Rotor angles (δ1, δ2) [rad] of the synchronous equilibrium for mechanical powers P_m,i."""
     a10, a20, a12 = P.E1 * P.E0 * P.B10, P.E2 * P.E0 * P.B20, P.E1 * P.E2 * P.B12
