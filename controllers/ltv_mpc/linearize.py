@@ -92,9 +92,13 @@ DEFAULT_SENS_SUBSTEP_S = 0.1
 #: C compiler flags of the generated code: the host's vector instructions (FMA, AVX)
 NATIVE_FLAGS = ("-O2", "-march=native")
 PORTABLE_FLAGS = ("-O2",)
-#: the horizon function's flags (then without -march=native): -O3 measured 172 µs a call against
-#: 183 µs at -O2 (N = 5, one process, interleaved), outputs equal to 5e-16
-HORIZON_FLAGS = (("-O3", "-march=native"), ("-O3",))
+#: the horizon function's flags (then without -march=native). Measured (N = 5, one process,
+#: interleaved, µs a call): -O2 183, -O3 172, -O3 -fno-semantic-interposition 164 (the generated
+#: sub-functions are exported symbols of a shared library, so without it calls between them cannot
+#: be inlined), -funroll-loops or -fipa-pta nothing more; outputs equal to round-off (≤ 2e-15 of
+#: each output's largest entry, 2e-13 for z)
+HORIZON_FLAGS = (("-O3", "-march=native", "-fno-semantic-interposition"), ("-O3", "-fno-semantic-interposition"),
+                 ("-O3",))
 _NADJ = NW * NX + NW * NV   # adjoint state of a backward sweep: vec(λ) (4 × 13), vec(v̄) (4 × 2)
 
 
