@@ -225,26 +225,21 @@ def bisect_many(keys: Iterable[Hashable], lo: float, hi: float, tol: float,
     """Largest feasible x in [lo, hi] for each key, all keys bisected in lockstep.
 
     ``evaluate(points)`` gets a batch of (key, x) and returns {(key, x): bool feasible}; each round
-    asks one batch (round 0: both ends of the bracket). Feasibility is assumed monotone in x (true
-    up to the capacity, false above). Returns key → {"capacity": largest feasible x (0.0 if lo is
-    infeasible), "lo", "hi" (final bracket), "at_bracket_top": hi feasible, "evaluations": [(x, ok)…]}.
-    Stops when hi − lo ≤ tol.
+    asks one batch: the midpoint of every key's bracket until it is at most ``tol`` wide. The ends
+    of the bracket are asked last and only where needed — ``lo`` for a key none of whose midpoints
+    was feasible, ``hi`` for a key all of whose midpoints were — since in a study an end is the
+    costliest point to learn least from (a feasible run costs whole days, an infeasible one ends
+    early). Feasibility is assumed monotone in x (true up to the capacity, false above). Returns
+    key → {"capacity": largest feasible x (0.0 if lo is infeasible), "lo", "hi" (final bracket),
+    "at_bracket_top": hi feasible, "evaluations": [(x, ok)…] in the order asked}.
     """
     keys = list(keys)
     state = {k: {"lo": lo, "hi": hi, "evaluations": [], "capacity": 0.0, "at_bracket_top": False}
              for k in keys}
-    res = evaluate([(k, x) for k in keys for x in (lo, hi)])
-    active = []
-    for k in keys:
-        ok_lo, ok_hi = bool(res[(k, lo)]), bool(res[(k, hi)])
-        state[k]["evaluations"] += [(lo, ok_lo), (hi, ok_hi)]
-        if ok_hi:
-            state[k].update(capacity=hi, at_bracket_top=True)
-        elif ok_lo:
-            state[k]["capacity"] = lo
-            active.append(k)
+    lo_seen = dict.fromkeys(keys, False)   # a feasible point is known (the capacity is >= state lo)
+    hi_seen = dict.fromkeys(keys, False)   # an infeasible point is known
     while True:
-        active = [k for k in active if state[k]["hi"] - state[k]["lo"] > tol]
+        active = [k for k in keys if state[k]["hi"] - state[k]["lo"] > tol]
         if not active:
             break
         mids = {k: 0.5 * (state[k]["lo"] + state[k]["hi"]) for k in active}
@@ -254,8 +249,22 @@ def bisect_many(keys: Iterable[Hashable], lo: float, hi: float, tol: float,
             state[k]["evaluations"].append((mids[k], ok))
             if ok:
                 state[k]["lo"] = state[k]["capacity"] = mids[k]
+                lo_seen[k] = True
             else:
                 state[k]["hi"] = mids[k]
+                hi_seen[k] = True
+    ends = [(k, lo) for k in keys if not lo_seen[k]] + [(k, hi) for k in keys if not hi_seen[k]]
+    if ends:
+        res = evaluate(ends)
+        for k, x in ends:
+            ok = bool(res[(k, x)])
+            state[k]["evaluations"].append((x, ok))
+            if x == hi and ok:
+                state[k].update(capacity=hi, lo=hi, at_bracket_top=True)
+            elif x == lo and ok and not state[k]["at_bracket_top"]:
+                state[k]["capacity"] = lo
+            elif x == lo and not ok:
+                state[k].update(capacity=0.0, hi=lo)
     return state
 
 
@@ -481,8 +490,10 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
     try:
         from cosim.plots import save_figure
         from cosim.studyplots import plot_capability
-        fig, _ = save_figure(plot_capability(table, title=f"{study.name}: regulation capacity "
-                                             f"(PJM composite >= {study.min_score:g} on every day)"),
+        days = ", ".join(Path(d).stem.removeprefix("regd_pjm_").removesuffix("_2s") for d in study.days)
+        fig, _ = save_figure(plot_capability(table, title=(
+            f"{study.name}: largest regulation amplitude with each site within {study.band_tolerance_kpa:g} kPa "
+            f"of the band, no y2 reversal and PJM composite >= {study.min_score:g} on every day ({days})")),
                              out_dir / "capability")
     except Exception as exc:   # the table stands without the figure
         log(f"capability figure not drawn: {type(exc).__name__}: {exc}")

@@ -97,22 +97,29 @@ def plot_metric_curves(df: pd.DataFrame, metric: str, x: str, by: str | None = N
 
 def plot_capability(table: pd.DataFrame, *, title: str | None = None) -> Figure:
     """Regulation capacity [MW] against heat demand [% of nominal], one curve per formulation;
-    an open marker where the capacity is the top of the searched bracket (at least that much)."""
+    an open marker where the capacity is the top of the searched bracket (at least that much), a
+    down triangle at 0 where even the bracket's low end is infeasible (less than that)."""
     fig = _figure((6.4, 4.2))
     ax = fig.add_subplot()
     for i, (lab, g) in enumerate(table.groupby("formulation", sort=False)):
         g = g.sort_values("heat_level")
         c = RUN_COLORS[i % len(RUN_COLORS)]
         x = 100.0 * g["heat_level"].to_numpy(dtype=float)
-        ax.plot(x, g["capacity_mw"].to_numpy(dtype=float), marker="o", color=c, label=lab)
+        cap = g["capacity_mw"].to_numpy(dtype=float)
+        ax.plot(x, cap, marker="o", color=c, label=lab)
         top = g["at_bracket_top"].to_numpy(dtype=bool)
         if top.any():
-            ax.plot(x[top], g["capacity_mw"].to_numpy(dtype=float)[top], "o", mfc="white", mec=c, ms=9)
+            ax.plot(x[top], cap[top], "o", mfc="white", mec=c, ms=9)
+        below = cap <= 0
+        if below.any():
+            lo = float(g["bracket_hi_mw"].to_numpy(dtype=float)[below].max())
+            ax.plot(x[below], cap[below], "v", color=c, ms=9, label=f"{lab}: below {lo:g} MW")
     ax.set_xlabel("heat demand Q_L1, Q_L2 [% of nominal]")
     ax.set_ylabel("regulation capacity [MW]")
-    ax.set_ylim(bottom=0)
+    top_mw = float(np.nanmax(table["capacity_mw"].to_numpy(dtype=float), initial=0.0)) or 1.0
+    ax.set_ylim(bottom=-0.06 * top_mw, top=1.12 * top_mw)   # room for the triangles at 0
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=9, loc="best")
+    ax.legend(fontsize=8, loc="best")
     ax.set_title(textwrap.fill(title or "regulation capacity", 70), fontsize=10)
     return fig
 

@@ -36,11 +36,15 @@ def test_bisection_finds_each_threshold_of_a_monotone_toy_in_lockstep():
         assert r["hi"] - r["lo"] <= tol and not r["at_bracket_top"]
         # every evaluation agrees with the oracle
         assert all(ok == (x <= truth[k]) for x, ok in r["evaluations"])
-    assert res["low"]["capacity"] == 0.0 and len(res["low"]["evaluations"]) == 2   # infeasible at lo
-    assert res["top"]["capacity"] == 4.0 and res["top"]["at_bracket_top"]          # feasible at hi
-    # round 0 asks both ends for all keys at once, then one midpoint per active key per round
     n_rounds = math.ceil(math.log2(3.5 / tol))
-    assert batches[0] == 8 and batches[1:] == [2] * n_rounds
+    assert res["low"]["capacity"] == 0.0 and res["low"]["evaluations"][-1] == (0.5, False)  # infeasible at lo
+    assert res["top"]["capacity"] == 4.0 and res["top"]["at_bracket_top"]                 # feasible at hi
+    assert res["top"]["evaluations"][-1] == (4.0, True)
+    # one midpoint per key per round, all keys at once; then only the ends still unknown: lo of
+    # "low" (no feasible midpoint) and hi of "top" (no infeasible one), never an end of "a" or "b"
+    assert batches == [4] * n_rounds + [2]
+    for k in ("a", "b"):
+        assert not {0.5, 4.0} & {x for x, _ in res[k]["evaluations"]}
 
 
 def test_revenue_by_pjm_settlement_on_a_hand_computed_case(tmp_path):
