@@ -558,7 +558,12 @@ def _cmd_robustness(args) -> int:
         span = float(s.t_s[-1] - s.t_s[0]) + s.dt_s
         overrides = [f"signal.file={args.day}", f"run.duration_s={span}", *overrides]
     out = Path(args.out or ("robustness-day" if day else "robustness-fig6"))
-    ests = tuple(args.estimators.split(","))
+    ests = tuple(e.strip() for e in args.estimators.split(","))
+    bad = [e for e in ests if e not in rb.ESTIMATORS]
+    if bad:
+        print(f"error: --estimators: unknown {', '.join(map(repr, bad))}; choose from "
+              f"{', '.join(rb.ESTIMATORS)}", file=sys.stderr)
+        return 2
     print(f"robustness matrix on {base.name}{' with ' + args.day if day else ''}: "
           f"estimators {', '.join(ests)}; run directories in {out / 'runs'}")
     if args.workers:
@@ -666,7 +671,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run on this RegD day instead (e.g. regd_pjm_2020-07-17_2s.csv, the whole file)")
     rb.add_argument("--set", action="append", metavar="KEY=VALUE", help="override of the base scenario")
     rb.add_argument("--case", action="append", metavar="NAME", help="run only this case (repeatable)")
-    rb.add_argument("--estimators", default="ekf,perfect", help="comma-separated (default ekf,perfect)")
+    rb.add_argument("--estimators", default="ekf,perfect",
+                    help="comma-separated from ekf, perfect, known (default ekf,perfect); known: the full "
+                         "state with the true plant's parameters as the model, each cell's own reference")
     rb.add_argument("--reference-only", action="store_true",
                     help="run estimator 'perfect' on the nominal case only (the PJM reference), "
                          "not on every case")

@@ -13,6 +13,15 @@ marked met/missed against:
 * ``fallbacks``: no nominal restart and no step without a solved QP;
 * ``pjm``: the PJM composite at most 0.03 below the perfect-model run's (nominal plant, full state).
 
+Beside them, with ``known`` among the estimators: each case once more with the full state AND the
+true plant's parameters as the controller's model (``[model]`` = ``[plant.params]``; a mid-run
+change is not foreseen) — what the same controller achieves on that plant when it knows it. Its
+PJM is ``pjm_known`` and ``pjm_vs_known`` judges the EKF cell against it (again at most 0.03 below):
+a plant whose physics regulate worse (e.g. a lower turbine gain burns more fuel, hence moves more
+heat, per MW of regulation, and the pressure band binds more often) lowers both, and only a gap
+between them is the estimator's. ``band_active`` is the fraction of steps (t ≥ 0) whose plan
+touches the backed-off band.
+
 The case parameters are computed from the nominal model (``TwoSiteParams()``), never typed in.
 Writes ``robustness.csv`` and ``robustness.png`` in the output directory, one run directory per
 cell under ``runs/``, and prints the table.
@@ -86,11 +95,20 @@ def _cell_metrics(traj, metrics: dict, band=(730.0, 830.0)) -> dict:
     inactive = (t >= 0) & (p >= band[0] + INACTIVE_MARGIN_KPA) & (p <= band[1] - INACTIVE_MARGIN_KPA) \
         & (slack <= 1e-9)
     status = traj["status"].astype(str)
+    # the plan touches the backed-off band (within 0.05 kPa): the band limits the regulation there
+    active = math.nan
+    if "info_pred_pressure_min_kpa" in traj:
+        bo = traj["info_backoff_now_kpa"].to_numpy(float) if "info_backoff_now_kpa" in traj else 0.0
+        lo = np.nan_to_num(traj["info_pred_pressure_min_kpa"].to_numpy(float), nan=np.inf)
+        hi = np.nan_to_num(traj["info_pred_pressure_max_kpa"].to_numpy(float), nan=-np.inf)
+        on = (lo <= band[0] + bo + 0.05) | (hi >= band[1] - bo - 0.05)
+        active = float(on[t >= 0].mean()) if (t >= 0).any() else math.nan
     return {
         "band_excursion_kpa": float(metrics.get("pressure_max_excursion_kpa", math.nan)),
         "outside_band_s": float(metrics.get("pressure_outside_band_time_s", math.nan)),
         "y1_offset_mw": float(np.mean(e[inactive])) if inactive.any() else math.nan,
         "y1_rms_mw": float(metrics.get("y1_err_rms_mw", math.nan)),
+        "band_active": active,
         "restarts": int((status == "FALLBACK_NOMINAL_RESTART").sum()),
         "no_qp_steps": int(status.isin(["FALLBACK_NOMINAL_IRREGULAR", "FALLBACK_SOLVER_FAILED",
                                         "FALLBACK_STALE", "FALLBACK_INPUT_NONFINITE"]).sum()),
@@ -143,6 +161,26 @@ def _order(table, only) -> list[str]:
     return list(dict.fromkeys(only))
 
 
+#: what a cell's "estimator" column can say: the EKF, the full-state assumption on the nominal
+#: model, the full state with the true plant's parameters as the model
+ESTIMATORS = ("ekf", "perfect", "known")
+
+
+def known_model_overrides(case_overrides) -> list[str]:
+    """The case's true plant parameters as the controller's model (``plant.params.X`` → ``model.X``)."""
+    return [o.replace("plant.params.", "model.", 1) for o in case_overrides if o.startswith("plant.params.")]
+
+
+def cell_overrides(est: str, case_overrides, plant: str) -> list[str]:
+    """The scenario overrides of one cell: plant, estimator, the case (and for ``known`` its model)."""
+    if est not in ESTIMATORS:
+        raise ValueError(f"estimator {est!r}: choose from {', '.join(ESTIMATORS)}")
+    if est == "known":
+        return [*plant_overrides(plant, "perfect"), "controller.estimator=perfect", *case_overrides,
+                *known_model_overrides(case_overrides)]
+    return [*plant_overrides(plant, est), f"controller.estimator={est}", *case_overrides]
+
+
 def _names(est: str, table, only, reference_only: bool) -> list[str]:
     """The cases run with estimator ``est``; ``reference_only``: the full-state run on the nominal
     case only (the PJM reference), whatever ``only`` says."""
@@ -173,7 +211,7 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
     table = cases(mid)
     for est in estimators:
         for name in _names(est, table, only, reference_only):
-            ov = [*extra_overrides, *plant_overrides(plant, est), f"controller.estimator={est}", *table[name]]
+            ov = [*extra_overrides, *cell_overrides(est, table[name], plant)]
             sc = dataclasses.replace(load_scenario(base, ov), figure=None)
             slug = f"{est}_" + "".join(c if c.isalnum() else {"+": "p", "-": "m"}.get(c, "_") for c in name)
             run_dir = out_dir / "runs" / slug
@@ -212,9 +250,8 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
     labels, entries = [], []
     for est in estimators:
         for name in _names(est, table, only, reference_only):
-            ov = table[name]
-            e = {"controller.estimator": est}
-            for item in plant_overrides(plant, est) + ov:
+            e = {}
+            for item in cell_overrides(est, table[name], plant):
                 k, v = item.split("=", 1)
                 e[k.strip()] = _parse_value(v.strip())
             labels.append((name, est))
@@ -243,20 +280,28 @@ def _finish(df, out_dir: Path):
     for k in ("band", "offset", "fallbacks", "pjm"):
         df[k] = [m[k] for m in marks]
     df["pjm_reference"] = pjm_ref
+    known = dict(zip(df.case[df.estimator == "known"], df.pjm_composite[df.estimator == "known"]))
+    df["pjm_known"] = [known.get(c, math.nan) for c in df.case]
+    df["pjm_vs_known"] = ["n/a" if not math.isfinite(k) or e == "known" else
+                          ("met" if v >= k - PJM_TOL else "missed")
+                          for v, k, e in zip(df.pjm_composite, df.pjm_known, df.estimator)]
     df.to_csv(out_dir / "robustness.csv", index=False)
     return df
 
 
 def format_table(df) -> str:
     cols = ["case", "estimator", "band_excursion_kpa", "y1_offset_mw", "restarts", "no_qp_steps",
-            "pjm_composite", "band", "offset", "fallbacks", "pjm"]
+            "pjm_composite", "y1_rms_mw", "band_active", "pjm_known", "band", "offset", "fallbacks",
+            "pjm", "pjm_vs_known"]
     head = (f"{'case':26s} {'est':8s} {'band exc':>9s} {'y1 off':>8s} {'rst':>4s} {'noQP':>5s} "
-            f"{'PJM':>6s}  band   offset fallbk pjm")
+            f"{'PJM':>6s} {'y1 RMS':>6s} {'active':>6s} {'known':>6s}  band   offset fallbk pjm    vs known")
     lines = [head, "-" * len(head)]
-    for r in df[cols].to_dict("records"):
+    for r in df.reindex(columns=cols).to_dict("records"):
         lines.append(f"{r['case']:26s} {r['estimator']:8s} {r['band_excursion_kpa']:9.3f} "
                      f"{r['y1_offset_mw']:+8.4f} {r['restarts']:4d} {r['no_qp_steps']:5d} "
-                     f"{r['pjm_composite']:6.3f}  {r['band']:6s} {r['offset']:6s} {r['fallbacks']:6s} {r['pjm']}")
+                     f"{r['pjm_composite']:6.3f} {r['y1_rms_mw']:6.3f} {r['band_active']:6.3f} "
+                     f"{r['pjm_known']:6.3f}  {r['band']:6s} {r['offset']:6s} {r['fallbacks']:6s} "
+                     f"{r['pjm']:6s} {r['pjm_vs_known']}")
     return "\n".join(lines)
 
 

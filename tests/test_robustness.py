@@ -59,3 +59,22 @@ def test_reference_only_on_the_measured_only_fmu(tmp_path, fmu_path):
             for d in (out / "runs").iterdir()}
     assert fmus["ekf_nominal"].endswith("TwoSiteDHCMeasured.fmu")
     assert fmus["perfect_nominal"].endswith("TwoSiteDHC.fmu")
+
+
+def test_known_model_cells_give_the_controller_the_true_plant():
+    c = rb.cases(600.0)
+    ov = rb.cell_overrides("known", c["k_e -10%"], "python")
+    P = TwoSiteParams()
+    assert "controller.estimator=perfect" in ov and "plant.kind=python" in ov
+    assert f"model.k_e1={P.k_e1 * 0.9!r}" in ov and f"plant.params.k_e1={P.k_e1 * 0.9!r}" in ov
+    assert not any(o.startswith("model.") for o in rb.cell_overrides("known", c["Q_L2 step +10% mid-run"], "fmu"))
+    assert rb.cell_overrides("ekf", c["nominal"], "fmu-measured") == [
+        "plant.kind=fmu", "plant.fmu=fmus/TwoSiteDHCMeasured.fmu", "controller.estimator=ekf"]
+    df = pd.DataFrame([{"case": "x", "estimator": e, "pjm_composite": v, "band_excursion_kpa": 0.0,
+                        "y1_offset_mw": 0.0, "restarts": 0, "no_qp_steps": 0}
+                       for e, v in (("ekf", 0.70), ("known", 0.72), ("perfect", 0.80))])
+    import tempfile
+    from pathlib import Path
+    with tempfile.TemporaryDirectory() as d:
+        out = rb._finish(df, Path(d))
+    assert list(out.pjm_vs_known) == ["met", "n/a", "met"] and list(out.pjm) == ["missed", "missed", "missed"]
