@@ -335,8 +335,11 @@ def plot(df, path: Path, title: str):
         if col != "pjm_composite":
             ax.set_yscale("symlog", linthresh=tol / 10)
         else:
-            lo = np.nanmin(df[col].to_numpy(float)) if len(df) else 0.5
-            ax.set_ylim(max(0.0, min(lo, float(df.pjm_reference.iloc[0]) - PJM_TOL) - 0.05), 1.0)
+            # a short run has no PJM score (NaN): fall back to a fixed axis
+            vals = [v for v in df[col].to_numpy(float).tolist() + [float(df.pjm_reference.iloc[0]) - PJM_TOL]
+                    if math.isfinite(v)] if len(df) else []
+            lo = min(vals) if vals else 0.5
+            ax.set_ylim(max(0.0, lo - 0.05), 1.0)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, axis="y")
     axes[0].legend(loc="upper left", fontsize=8, ncol=3)
