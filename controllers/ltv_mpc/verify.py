@@ -49,30 +49,22 @@ def dynamics_residual_function(n_stages: int, compiled: bool = True):
     z0, w0, wt = ca.SX.sym("z0", NZ), ca.SX.sym("w0", NW), ca.SX.sym("wt", N * NW)
     F, G, tol = ca.SX.sym("F", NZ * NZ), ca.SX.sym("G", NZ * NV), ca.SX.sym("tol", 2)
     ta, tr = tol[0], tol[1]
-
-    def zw(l):
-        return [z[NZ * l + i] for i in range(NZ)] + [w[NW * l + i] for i in range(NW)]
-
-    res = []
-    for a, p in zip(zw(0), [z0[i] for i in range(NZ)] + [w0[i] for i in range(NW)]):
-        res.append(ca.fabs(a - p) / (ta + tr * ca.fabs(p)))
+    # C-order inputs as CasADi's column-major matrices: column l is stage l
+    Z, W, V = ca.reshape(z, NZ, N + 1), ca.reshape(w, NW, N + 1), ca.reshape(v, NV, N)
+    Fm, Gm, WT = ca.reshape(F, NZ, NZ).T, ca.reshape(G, NV, NZ).T, ca.reshape(wt, NW, N)
+    p0 = ca.vertcat(z0, w0)
+    res = [ca.fabs(ca.vertcat(Z[:, 0], W[:, 0]) - p0) / (ta + tr * ca.fabs(p0))]
+    Pz = ca.mtimes(Fm, Z[:, :N]) + ca.mtimes(Gm, V)
+    res.append(ca.vec(ca.fabs(Z[:, 1:] - Pz) / (ta + tr * (ca.fabs(Pz) + ca.fabs(Z[:, 1:])))))
     for l in range(N):
-        arg = zw(l) + [v[NV * l + j] for j in range(NV)]
-        nxt = zw(l + 1)
-        for i in range(NZ):
-            p = sum(F[NZ * i + j] * arg[j] for j in range(NZ)) + sum(G[NV * i + j] * arg[nzw + j]
-                                                                      for j in range(NV))
-            res.append(ca.fabs(nxt[i] - p) / (ta + tr * (ca.fabs(p) + ca.fabs(nxt[i]))))
-        for i in range(NW):
-            row = (nzw + NV) * (NW * l + i)
-            p = sum(FG[row + j] * arg[j] for j in range(nzw + NV)) + wt[NW * l + i]
-            a = nxt[NZ + i]
-            res.append(ca.fabs(a - p) / (ta + tr * (ca.fabs(p) + ca.fabs(a))))
-    worst = res[0]
-    for r in res[1:]:
-        worst = ca.fmax(worst, r)
+        B = ca.reshape(FG[NW * (nzw + NV) * l:NW * (nzw + NV) * (l + 1)], nzw + NV, NW).T
+        pw = ca.mtimes(B, ca.vertcat(Z[:, l], W[:, l], V[:, l])) + WT[:, l]
+        a = W[:, l + 1]
+        res.append(ca.fabs(a - pw) / (ta + tr * (ca.fabs(pw) + ca.fabs(a))))
+    r = ca.vertcat(*res)
+    worst, total = ca.mmax(r), ca.sum1(r)
     fun = ca.Function(f"ltv_verify_dynamics_n{N}", [z, w, v, FG, z0, w0, wt, F, G, tol],
-                      [worst, sum(res)])
+                      [worst, total])
     if compiled:
         from .linearize import compile_function
         fun = compile_function(fun)
