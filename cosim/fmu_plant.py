@@ -1046,6 +1046,6 @@ def _validated_on_disk(path: Path) -> list[str]:
     found = _validate(path)
     try:
         store_data("fmu", name, lambda fh: fh.write(json.dumps(found).encode("utf-8")))
-    except CacheError:
+    except (CacheError, OSError):   # (the cache is an optimization: never an error)
         pass
     return found

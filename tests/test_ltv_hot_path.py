@@ -226,3 +226,12 @@ def test_the_built_in_terms_residuals_on_floats_equal_the_array_formulas():
     wn[3, 3] = np.nan
     assert np.isnan(il(base._replace(z=zn), qp.data, ta, tr))
     assert np.isnan(band(base._replace(w=wn), qp.data, ta, tr))
+
+
+def test_an_unusable_cache_directory_only_costs_the_tabulation(tmp_path, monkeypatch):
+    """The data map cache is an optimization: a cache path that cannot be a directory gives the
+    same map, tabulated, and no error."""
+    (tmp_path / "afile").write_text("not a directory")
+    monkeypatch.setenv("DISTRICTFR_CACHE", str(tmp_path / "afile" / "sub"))
+    dm = LTVMPC(horizon=2, qp_path="direct", compiled=False).qp.datamap
+    assert not dm.from_cache and dm.M.shape[0] == len(dm.d)

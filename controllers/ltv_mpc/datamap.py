@@ -249,8 +249,8 @@ def _load_map(key, pattern, probes, on_pattern):
 
     try:
         path = load_data(CACHE_KIND, _cache_name(key))
-    except CacheError:
-        return None     # an untrusted cache directory: tabulate afresh (and do not write there)
+    except (CacheError, OSError):
+        return None     # an untrusted or unusable cache directory: tabulate afresh
     if path is None:
         return None
     try:
@@ -292,5 +292,5 @@ def _store_map(key, d, M) -> None:
                  M_shape=np.array(M.shape, dtype=np.int64))
     try:
         store_data(CACHE_KIND, _cache_name(key), write)
-    except CacheError:
+    except (CacheError, OSError):   # (the cache is an optimization: never an error)
         pass
