@@ -14,19 +14,26 @@ The terms below put both back as constraints:
 * ``pressure_recentering`` — a quadratic pull of the mean pressure to a centre (optional).
 
 **Site pressures in the QP.** The QP's coordinates are ξ (z, 9) and w = (P_gg1, ω1, δ1, p̃1 + p̃2)
-(:mod:`models.twosite.structure`); the pressure difference is not one of them but follows from the
-pipe's momentum equation t_h3·U̇ = (p̃1 − p̃2) − k_F·U² with y2 = k_Q·U (scaled), i.e.
+(:mod:`models.twosite.structure`); the pressure difference is not one of them but follows exactly from
+the pipe's momentum equation t_h3·U̇ = (p̃1 − p̃2) − k_F·U² with y2 = k_Q·U (scaled), i.e.
 
     Δ = p̃1 − p̃2 = k_F·(z₅/k_Q)² + t_h3·z₆/k_Q,      p̃1 = (w₄ + Δ)/2,  p̃2 = (w₄ − Δ)/2,
 
-z₅ = y2 and z₆ = ẏ2 in the QP's scaled units. Δ is convex in y2; over the admissible range
-[y2_lo, y2_hi] its secant bounds it from above (used where a large Δ is the danger: p1 ≤ hi, p2 ≥ lo —
-the conservative side, by at most k_F·(b−a)²/(4k_Q²) at mid-range) and its tangent at mid-range from
-below (p1 ≥ lo, p2 ≤ hi). Every row is linear, so the QP stays a QP and DPP.
+z₅ = y2 and z₆ = ẏ2 in the QP's scaled units: each site's pressure is an exact function of the
+predicted (z, w), nonlinear only through z₅². Δ is convex in y2, so its tangent at any ȳ is below it
+(k_F·(2ȳz₅ − ȳ²)/k_Q², exact at ȳ, short by k_F·(z₅ − ȳ)²/k_Q²). By default (``linearization =
+"nominal"``) ȳ_l is the nominal y2 of stage l (the trajectory the prediction model is linearized
+along, i.e. the previous plan shifted): successive linearization like everything else in the QP,
+exact to first order; the rows p1 ≤ hi, p2 ≥ lo (where a large Δ is the danger) may add the margin
+k_F·r²/k_Q² to Δ (``radius_mjps`` = r: the secant of Δ over [ȳ − r, ȳ + r], an upper bound while the
+plan's y2 stays within r of the nominal). ``linearization = "secant"`` uses the one secant over the
+whole y2 range [a, b] (an upper bound for any y2 in it, too high by up to k_F·(b − a)²/(4k_Q²) at
+mid-range) and the tangent at mid-range. Every row is linear, so the QP stays a QP and DPP.
 """
 from __future__ import annotations
 
 import cvxpy as cp
+import numpy as np
 
 from controllers.terms import Term, TermParts, register_term
 
@@ -45,11 +52,15 @@ def _band(band_kpa) -> tuple[float, float]:
 
 @register_term("site_pressure_band")
 def site_pressure_band(penalty_per_kpa: float = 100.0, band_kpa=None, y2_range_mjps=(0.3, 3.5),
+                       linearization: str = "nominal", radius_mjps: float = 0.0,
                        params=None) -> Term:
     """Each site's pressure p1, p2 [kPa] in ``band_kpa`` (default 730–830) at l = 1…N, soft with
     slacks s1, s2 ≥ 0 [kPa] and the exact penalty ``penalty_per_kpa``·Σ(s1 + s2) (exact: above the
-    largest multiplier the band holds whenever it can). ``y2_range_mjps`` the range of y2 [MJ/s] over
-    which Δ's secant is taken (give the ``heat_flow_range`` limits); ``params`` the model
+    largest multiplier the band holds whenever it can). Δ = p̃1 − p̃2 (module docstring) is
+    linearized along the nominal (``linearization = "nominal"``, its Parameters ``slope`` = 2ȳ and
+    ``ybar_sq`` = ȳ² (N,) in scaled units set every step) with the margin of ``radius_mjps`` [MJ/s]
+    on the upper rows, or bounded by the secant over ``y2_range_mjps`` [MJ/s] (``"secant"``; give
+    the ``heat_flow_range`` limits); ``params`` the model
     (:class:`models.twosite.params.TwoSiteParams`, given by the controller's factory).
     NMPC: the same band as hard rows on the predicted states p̃1, p̃2."""
     from models.twosite.params import TwoSiteParams, derived
@@ -61,30 +72,59 @@ def site_pressure_band(penalty_per_kpa: float = 100.0, band_kpa=None, y2_range_m
     ylo, yhi = (float(v) for v in y2_range_mjps)
     if not 0 <= ylo < yhi:
         raise ValueError(f"site_pressure_band: y2_range_mjps needs 0 <= lo < hi, got {[ylo, yhi]}")
+    if linearization not in ("nominal", "secant"):
+        raise ValueError(f"site_pressure_band: linearization must be 'nominal' or 'secant', "
+                         f"got {linearization!r}")
+    r_mjps = float(radius_mjps)
+    if not (r_mjps >= 0 and r_mjps < float("inf")):
+        raise ValueError(f"site_pressure_band: radius_mjps must be >= 0 and finite, got {radius_mjps!r}")
     P = params if params is not None else TwoSiteParams()
     D = derived(P)
     lo_s, hi_s = ((v * 1e3 - D.p_origin) / D.p_r for v in (lo, hi))   # band in scaled pressure
     kappa = 1e3 / D.p_r                                                   # scaled units per kPa
     a, b = ylo / D.q_unit_mjps, yhi / D.q_unit_mjps                      # in z₅ units
     c = 0.5 * (a + b)
+    r = r_mjps / D.q_unit_mjps
     kF, kQ, th3 = D.k_F, D.k_Q, D.t_h3
 
-    def qp(m):
+    def rows(m, d_lo, d_hi):
         N = m.n_stages
-        z5, z6, w4 = m.z[1:, 5], m.z[1:, 6], m.w[1:, 3]
+        w4 = m.w[1:, 3]
+        s = cp.Variable((N, 2), name="site_slack_kpa")
+        return s, [s >= 0,
+                   (w4 + d_hi) / 2 <= hi_s + kappa * s[:, 0], (w4 + d_lo) / 2 >= lo_s - kappa * s[:, 0],
+                   (w4 - d_lo) / 2 <= hi_s + kappa * s[:, 1], (w4 - d_hi) / 2 >= lo_s - kappa * s[:, 1]]
+
+    def qp_secant(m):
+        z5, z6 = m.z[1:, 5], m.z[1:, 6]
         d_hi = kF * ((a + b) * z5 - a * b) / kQ**2 + th3 * z6 / kQ       # ≥ Δ for y2 in [a, b]
         d_lo = kF * (2 * c * z5 - c * c) / kQ**2 + th3 * z6 / kQ         # ≤ Δ everywhere
-        s = cp.Variable((N, 2), name="site_slack_kpa")
-        cons = [s >= 0,
-                (w4 + d_hi) / 2 <= hi_s + kappa * s[:, 0], (w4 + d_lo) / 2 >= lo_s - kappa * s[:, 0],
-                (w4 - d_lo) / 2 <= hi_s + kappa * s[:, 1], (w4 - d_hi) / 2 >= lo_s - kappa * s[:, 1]]
+        s, cons = rows(m, d_lo, d_hi)
         return TermParts(cost=rho * cp.sum(s), constraints=cons, variables={"slack": s})
+
+    def qp_nominal(m):
+        N = m.n_stages
+        z5, z6 = m.z[1:, 5], m.z[1:, 6]
+        yn = np.full(N, c)      # until the first step's nominal arrives
+        slope = cp.Parameter(N, name="site_pressure_band.slope", value=2 * yn)
+        ybar_sq = cp.Parameter(N, name="site_pressure_band.ybar_sq", value=yn**2)
+        d_lo = kF * (cp.multiply(slope, z5) - ybar_sq) / kQ**2 + th3 * z6 / kQ   # tangent at ȳ ≤ Δ
+        d_hi = d_lo + kF * r * r / kQ**2                                            # secant on ȳ ± r
+        s, cons = rows(m, d_lo, d_hi)
+
+        def per_step(lin):
+            y = lin.z[1:, 5]
+            return {"slope": 2.0 * y, "ybar_sq": y * y}
+
+        return TermParts(cost=rho * cp.sum(s), constraints=cons, variables={"slack": s},
+                         parameters={"slope": slope, "ybar_sq": ybar_sq}, per_step=per_step)
 
     def nlp(m):
         return TermParts(constraints=[(x[i], lo_s, hi_s) for x in m.x for i in (10, 11)])
 
-    return Term("site_pressure_band", qp=qp, nlp=nlp,
-                settings={"penalty_per_kpa": rho, "band_kpa": [lo, hi], "y2_range_mjps": [ylo, yhi]})
+    return Term("site_pressure_band", qp=qp_nominal if linearization == "nominal" else qp_secant, nlp=nlp,
+                settings={"penalty_per_kpa": rho, "band_kpa": [lo, hi], "y2_range_mjps": [ylo, yhi],
+                          "linearization": linearization, "radius_mjps": r_mjps})
 
 
 @register_term("heat_flow_range")

@@ -20,6 +20,8 @@ A term carries up to two builders:
 Per-step values without a rebuild: a term's own Parameters (``TermParts.parameters``) are registered
 under ``"<term>.<name>"``; :meth:`controllers.ltv_mpc.problem.MPCProblem.set_parameter` writes a new
 value, which the next solve uses on every solving path (the data map is affine in every Parameter).
+A term whose rows depend on the operating point returns ``TermParts.per_step``: the LTV-MPC calls it
+with each step's nominal trajectory and writes the values it returns (``MPCProblem.term_step``).
 
 Registry: ``register_term("name")`` on a factory ``f(**settings) -> Term``;
 ``make_term("name", {settings})`` builds one (unknown names and bad settings are a
@@ -44,13 +46,19 @@ class TermParts:
     Parameters by short name; ``residual`` an optional fast check of a plan against this step's data,
     ``residual(plan, data, tol_abs, tol_rel) -> worst`` in units of the tolerance (≤ 1 accepts), used
     by the plan verification instead of CVXPY's ``violation()`` of ``constraints``; ``variables``
-    auxiliary CVXPY variables the term adds (e.g. a slack), by name."""
+    auxiliary CVXPY variables the term adds (e.g. a slack), by name; ``per_step`` an optional
+    ``per_step(lin) -> {name: value}`` the LTV-MPC calls every step with that step's nominal
+    (:class:`controllers.ltv_mpc.linearize.Linearization`: ``z`` (N+1, 9), ``w`` (N+1, 4) along the
+    horizon, ``V`` the plan it was computed for) before it sets the data: new values of the term's
+    own ``parameters`` by short name, for a term that is itself linearized along the nominal
+    (successive linearization, like the prediction model)."""
 
     cost: Any = None
     constraints: list = field(default_factory=list)
     parameters: dict[str, Any] = field(default_factory=dict)
     residual: Callable[..., float] | None = None
     variables: dict[str, Any] = field(default_factory=dict)
+    per_step: Callable[[Any], Mapping[str, Any]] | None = None
 
 
 @dataclass(frozen=True)

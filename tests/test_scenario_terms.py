@@ -79,3 +79,67 @@ def test_site_pressure_rows_bound_each_site_from_the_pipe_momentum_equation():
         true = D.k_F * (yy / D.k_Q) ** 2
         assert D.k_F * ((a + b) * yy - a * b) / D.k_Q**2 >= true - 1e-12
         assert D.k_F * (2 * c * yy - c * c) / D.k_Q**2 <= true + 1e-12
+
+
+def _band_controller(linearization, band):
+    """regulation_day's terms with each site's band ``band`` [kPa] (python plant, a short run)."""
+    terms = ('controller.terms=[{name = "heat_flow_range", min_mjps = 0.3, max_mjps = 3.5}, '
+             f'{{name = "site_pressure_band", band_kpa = {band}, linearization = "{linearization}"}}]')
+    prep = prepare(load_scenario(REPO / "scenarios" / "regulation_day.toml",
+                                 [*SHORT, "plant.kind=python", terms]))
+    prep.plant.close()
+    return prep.controller
+
+
+def _plan_against_the_model(ctrl, steps=4):
+    """Four closed-loop decisions at the equilibrium towards 6.5 MW; the QP's (z, w) at the last
+    one and the nonlinear trajectory of the model under the plan it returned."""
+    from models.contract import Measurement, Preview
+    from models.twosite.equilibrium import equilibrium
+
+    x, _ = equilibrium()
+    m = Measurement(k=0, t_s=0.0, x=x, y1_mw=5.0, y2_mjps=1.687, pressure_kpa=780.0)
+    n = ctrl.preview_length
+    ctrl.reset(m)
+    for k in range(steps):
+        pv = Preview(t_s=2.0 * k, dt_s=2.0, y1_mw=np.full(n, 6.5), y2_mjps=np.full(n, 1.687),
+                     regd=np.full(n, 0.75))
+        ctrl.decide(m, pv)
+    V = ctrl.qp.vars
+    return V.z.value.copy(), V.w.value.copy(), ctrl.lin(x, np.asarray(ctrl._plan)).X
+
+
+def test_site_pressures_are_exact_functions_of_the_predicted_states():
+    """Δ = k_F (z₅/k_Q)² + t_h3 z₆/k_Q equals p̃1 − p̃2 of the model's states along a nonlinear
+    trajectory on which y2 moves (U̇ ≠ 0), not only at the equilibrium."""
+    D = derived(TwoSiteParams())
+    ctrl = _band_controller("nominal", [770.0, 780.9])
+    _, _, X = _plan_against_the_model(ctrl)
+    lin = ctrl.lin(X[0], np.asarray(ctrl._plan))
+    z = lin.z
+    assert np.ptp(z[:, 5]) * D.q_unit_mjps > 0.1 and np.abs(z[:, 6]).max() > 1e-3   # y2 moves
+    delta = D.k_F * (z[:, 5] / D.k_Q) ** 2 + D.t_h3 * z[:, 6] / D.k_Q
+    np.testing.assert_allclose(delta, lin.X[:, 10] - lin.X[:, 11], rtol=0, atol=1e-9)
+
+
+def test_site_rows_linearized_along_the_nominal_hold_the_nonlinear_p1_at_the_edge():
+    """The upper site row active (site band top 780.9 kPa, just above p1 at the equilibrium): the
+    nonlinear model's p1 under the returned plan (states integrated by the model, not the row's
+    formula) stays within 0.05 kPa of the edge and of the row's own value (w₄ + Δ_lin)/2 with
+    Δ_lin the tangent at the nominal's y2; the fixed secant over [0.3, 3.5] MJ/s keeps it ≥ 0.2 kPa
+    below the edge (its conservatism, ≤ k_F (b − a)²/(4 k_Q²)/2 ≈ 0.6 kPa)."""
+    D = derived(TwoSiteParams())
+    kpa = lambda s: (D.p_origin + D.p_r * np.asarray(s)) / 1e3   # noqa: E731
+    hi = 780.9
+    ctrl = _band_controller("nominal", [770.0, hi])
+    z, w, X = _plan_against_the_model(ctrl)
+    p1_model = kpa(X[1:, 10])
+    slope = ctrl.qp.term_parameters["site_pressure_band.slope"].value
+    ybar_sq = ctrl.qp.term_parameters["site_pressure_band.ybar_sq"].value
+    d_lin = D.k_F * (slope * z[1:, 5] - ybar_sq) / D.k_Q**2 + D.t_h3 * z[1:, 6] / D.k_Q
+    p1_row = kpa((w[1:, 3] + d_lin) / 2)
+    assert p1_row.max() == pytest.approx(hi, abs=1e-3)          # the row is active
+    assert np.abs(p1_model - p1_row).max() < 0.05
+    assert p1_model.max() == pytest.approx(hi, abs=0.05)
+    _, _, Xs = _plan_against_the_model(_band_controller("secant", [770.0, hi]))
+    assert kpa(Xs[1:, 10]).max() < hi - 0.2

@@ -555,6 +555,7 @@ class LTVMPC:
         result = None
         t_upd = t_solve = 0.0
         if regular:
+            self.qp.term_step(lin)
             t_upd = self.qp.set_data(StageData(z0=lin.z[0], w0=lin.w[0], zd=zd, vd=vd, Fz=lin.Fz,
                                                Fw=lin.Fw, Gw=lin.Gw, wt=lin.w_tilde,
                                                w4_band=self.w4_band()))

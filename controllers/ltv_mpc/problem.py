@@ -289,6 +289,9 @@ class MPCProblem:
                 cost = parts.cost if cost is None else cost + parts.cost
             for pname, par in parts.parameters.items():
                 self.term_parameters[f"{t.name}.{pname}"] = par
+        #: (per_step, that term's Parameters by short name) of the terms linearized along the nominal
+        self._per_step = [(self._vars.parts[t.name].per_step, t.name)
+                          for t in self.terms if self._vars.parts[t.name].per_step is not None]
         #: the constraints of the user's terms (those not built in)
         self.extra_constraints: list[cp.Constraint] = [
             c for t in self.terms if not t.builtin for c in self._vars.parts[t.name].constraints]
@@ -343,6 +346,15 @@ class MPCProblem:
                                  f"(need {par.shape})")
             par.save_value(arr)
         self.datamap.filled_for = None
+
+    def term_step(self, lin) -> None:
+        """Give every term with a ``per_step`` (:class:`controllers.terms.TermParts`) this step's
+        nominal ``lin`` and write the Parameter values it returns (no-op without such terms)."""
+        if not self._per_step:
+            return
+        for fn, term in self._per_step:
+            for pname, value in fn(lin).items():
+                self.set_parameter(f"{term}.{pname}", value)
 
     # ------------------------------------------------------------------ CVXPY objects
     @property
