@@ -81,12 +81,12 @@ def test_site_pressure_rows_bound_each_site_from_the_pipe_momentum_equation():
         assert D.k_F * (2 * c * yy - c * c) / D.k_Q**2 <= true + 1e-12
 
 
-def _band_controller(linearization, band):
+def _band_controller(linearization, band, more=()):
     """regulation_day's terms with each site's band ``band`` [kPa] (python plant, a short run)."""
     terms = ('controller.terms=[{name = "heat_flow_range", min_mjps = 0.3, max_mjps = 3.5}, '
              f'{{name = "site_pressure_band", band_kpa = {band}, linearization = "{linearization}"}}]')
     prep = prepare(load_scenario(REPO / "scenarios" / "regulation_day.toml",
-                                 [*SHORT, "plant.kind=python", terms]))
+                                 [*SHORT, "plant.kind=python", terms, *more]))
     prep.plant.close()
     return prep.controller
 
@@ -104,8 +104,12 @@ def _plan_against_the_model(ctrl, steps=4):
     for k in range(steps):
         pv = Preview(t_s=2.0 * k, dt_s=2.0, y1_mw=np.full(n, 6.5), y2_mjps=np.full(n, 1.687),
                      regd=np.full(n, 0.75))
+        before = np.asarray(ctrl._plan).copy()
         ctrl.decide(m, pv)
     V = ctrl.qp.vars
+    # the nominal y2 of the last decision: the plan before it, shifted by one stage (copied: the
+    # linearizer's outputs are views of its buffers)
+    ctrl.last_nominal_y2 = ctrl.lin(x, np.concatenate((before[1:], before[-1:]))).z[1:, 5].copy()
     return V.z.value.copy(), V.w.value.copy(), ctrl.lin(x, np.asarray(ctrl._plan)).X
 
 
@@ -136,6 +140,9 @@ def test_site_rows_linearized_along_the_nominal_hold_the_nonlinear_p1_at_the_edg
     p1_model = kpa(X[1:, 10])
     slope = ctrl.qp.term_parameters["site_pressure_band.slope"].value
     ybar_sq = ctrl.qp.term_parameters["site_pressure_band.ybar_sq"].value
+    ybar = ctrl.last_nominal_y2                                 # linearized at this step's nominal
+    np.testing.assert_allclose(slope, 2 * ybar, rtol=1e-12)
+    np.testing.assert_allclose(ybar_sq, ybar**2, rtol=1e-12)
     d_lin = D.k_F * (slope * z[1:, 5] - ybar_sq) / D.k_Q**2 + D.t_h3 * z[1:, 6] / D.k_Q
     p1_row = kpa((w[1:, 3] + d_lin) / 2)
     assert p1_row.max() == pytest.approx(hi, abs=1e-3)          # the row is active
@@ -143,3 +150,15 @@ def test_site_rows_linearized_along_the_nominal_hold_the_nonlinear_p1_at_the_edg
     assert p1_model.max() == pytest.approx(hi, abs=0.05)
     _, _, Xs = _plan_against_the_model(_band_controller("secant", [770.0, hi]))
     assert kpa(Xs[1:, 10]).max() < hi - 0.2
+
+
+def test_rows_linearized_along_the_nominal_are_the_same_on_the_condensed_and_cvxpy_paths():
+    """The per-step Parameters (coefficients of z₅ in the site rows) reach the condensed QP (DAQP,
+    through the tabulated data map) as they reach CVXPY's own problem.solve: the same plans with
+    the row active."""
+    plans = {}
+    for path in ("condensed", "cvxpy"):
+        ctrl = _band_controller("nominal", [770.0, 780.9], [f'controller.qp_path="{path}"'])
+        _plan_against_the_model(ctrl)
+        plans[path] = np.asarray(ctrl._plan)
+    np.testing.assert_allclose(plans["condensed"], plans["cvxpy"], rtol=0, atol=1e-5)
