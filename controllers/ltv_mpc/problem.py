@@ -289,7 +289,7 @@ class MPCProblem:
                 cost = parts.cost if cost is None else cost + parts.cost
             for pname, par in parts.parameters.items():
                 self.term_parameters[f"{t.name}.{pname}"] = par
-        #: (per_step, that term's Parameters by short name) of the terms linearized along the nominal
+        #: (per_step, term name) of the terms linearized along the nominal
         self._per_step = [(self._vars.parts[t.name].per_step, t.name)
                           for t in self.terms if self._vars.parts[t.name].per_step is not None]
         #: the constraints of the user's terms (those not built in)
