@@ -10,7 +10,7 @@ interface name         causality    meaning
 ``y2_mjps``            output       heat flow site 1 → site 2 [MJ/s]
 ``pressure_kpa``       output       mean steam pressure [kPa]
 13 state names         output       ``models.twosite.equations.STATE_NAMES`` (normalized units),
-                                    optional: all 13 or none
+                                    optional: none of them, or all 13 (outputs or locals)
 measured signals       output       optional: ``models.twosite.sensors.SIGNAL_NAMES`` (pe1_mw,
                                     f1_dev_hz, p1_kpa, steam_velocity_mps, … in their units)
 =====================  ===========  =========================================================
@@ -21,12 +21,12 @@ the readings are computed from it with the plant's parameters, as for the Python
 declares none of them as outputs exposes only its inputs and measured outputs
 (``cosim fmu build --measured-only`` → ``fmus/TwoSiteDHCMeasured.fmu``, or any FMU with that
 interface): :attr:`FMUPlant.x` is None and :meth:`FMUPlant.measured_signals` reads the measured
-outputs; only a controller that estimates the state can run it. Some but not all 13 as outputs is
-refused (naming the missing ones); so is a variable map that names a state (then all 13 are needed,
-as outputs or locals). Start values: where all 13 state names exist as continuous variables that
-accept a start value (FMI: ``initial`` exact/approx, outputs or locals), the initial state is set
-by name before initialization, as for the full FMU; otherwise the FMU starts from its own start
-values and an explicit ``x0`` is refused.
+outputs; only a controller that estimates the state can run it. An FMU that declares some of them
+as outputs, or whose variable map names a state, is read as exposing its state: then all 13 are
+needed (as outputs or locals) and each missing one is named. Start values: where all 13 state names
+exist as continuous variables that accept a start value (FMI: ``initial`` exact/approx, outputs or
+locals), the initial state is set by name before initialization, as for the full FMU; otherwise the
+FMU starts from its own start values and an explicit ``x0`` is refused.
 
 ``variable_map`` maps interface names (and parameter names) to the FMU's own variable names, e.g.
 ``{"u1": "fuel_ref_gt1", "y1_mw": "P_grid"}``; names not in the map are looked up as they are.
@@ -310,8 +310,8 @@ def check_interface(model_description, variable_map: Mapping[str, str] | None = 
     ------
     FMUInterfaceError
         Listing every problem: not FMI 2.0, no co-simulation interface, unknown map keys, map targets
-        that do not exist, missing variables (some but not all 13 states), wrong type (not Real),
-        wrong causality, incompatible unit.
+        that do not exist, missing variables (a state missing where others are present), wrong
+        type (not Real), wrong causality, incompatible unit.
     """
     vmap = dict(variable_map or {})
     problems: list[str] = []
