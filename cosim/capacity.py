@@ -4,7 +4,7 @@ A **capacity study** (TOML)::
 
     name = "capability"
     days = ["regd_pjm_2020-07-16_2s.csv", "regd_pjm_2020-07-17_2s.csv"]   # signal.file of each day
-    heat_levels = [0.7, 0.85, 1.0, 1.15, 1.3]   # Q_L1 and Q_L2 scaled together (1.0: the scenario's)
+    heat_levels = [0.7, 0.85, 1.0, 1.15, 1.3]   # Q_L1 and Q_L2 scaled together, plant and model (1.0: the scenario's)
     amplitude_mw = [0.5, 4.0]     # the bracket searched [MW]
     tolerance_mw = 0.1            # bisection stops when the bracket is this narrow
     min_score = 0.75              # PJM composite required on every day (PJM's qualification: 0.75)
@@ -343,11 +343,15 @@ def stop_rules(study: CapacityStudy) -> dict:
 
 
 def _level_overrides(form: Formulation, level: float, sets) -> dict:
-    """Q_L1, Q_L2 of the formulation's scenario scaled by ``level``."""
+    """Q_L1, Q_L2 of the formulation's scenario scaled by ``level``, in the plant and in the
+    controller's model alike: the operator offering regulation knows the district's heat demand
+    (the model's equilibrium, hence the y2 reference and the predictions, follow it). Scaling the
+    plant only would measure a heat-demand mismatch the controller is not told about instead."""
     from cosim.scenario import load_scenario
     sc = load_scenario(form.scenario, [*sets, *form.sets])
-    P = sc.model_params()
-    return {"plant.params.Q_L1": round(level * P.Q_L1, 9), "plant.params.Q_L2": round(level * P.Q_L2, 9)}
+    P, M = sc.plant_params(), sc.model_params()
+    return {"plant.params.Q_L1": round(level * P.Q_L1, 9), "plant.params.Q_L2": round(level * P.Q_L2, 9),
+            "model.Q_L1": round(level * M.Q_L1, 9), "model.Q_L2": round(level * M.Q_L2, 9)}
 
 
 def _cases(study: CapacityStudy, points) -> tuple[list[Case], dict]:

@@ -134,6 +134,10 @@ scenario = "fig6.toml"
     P = TwoSiteParams()
     assert q.loc[1.1, "plant.params.Q_L1"] == pytest.approx(1.1 * P.Q_L1)
     assert q.loc[0.9, "plant.params.Q_L2"] == pytest.approx(0.9 * P.Q_L2)
+    # ... and the controller's model knows it
+    m = runs.groupby("heat_level")[["model.Q_L1", "model.Q_L2"]].first()
+    assert m.loc[1.1, "model.Q_L1"] == pytest.approx(1.1 * P.Q_L1)
+    assert m.loc[0.9, "model.Q_L2"] == pytest.approx(0.9 * P.Q_L2)
     assert (tmp_path / "out" / "capacity.csv").is_file() and res.figure.is_file()
     assert not pd.read_parquet(tmp_path / "out" / "runs.parquet").empty
 
