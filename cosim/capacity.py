@@ -231,20 +231,25 @@ def bisect_many(keys: Iterable[Hashable], lo: float, hi: float, tol: float,
     costliest point to learn least from (a feasible run costs whole days, an infeasible one ends
     early). Feasibility is assumed monotone in x (true up to the capacity, false above). Returns
     key → {"capacity": largest feasible x (0.0 if lo is infeasible), "lo", "hi" (final bracket),
-    "at_bracket_top": hi feasible, "evaluations": [(x, ok)…] in the order asked}.
+    "at_bracket_top": hi feasible, "evaluations": [(x, ok)…] in the order asked, "resolved"}.
+    ``evaluate`` may answer None for a point it cannot decide (e.g. a study read from an interrupted
+    journal): that key stops there, ``resolved`` False, its bracket what was learnt so far.
     """
     keys = list(keys)
-    state = {k: {"lo": lo, "hi": hi, "evaluations": [], "capacity": 0.0, "at_bracket_top": False}
-             for k in keys}
+    state = {k: {"lo": lo, "hi": hi, "evaluations": [], "capacity": 0.0, "at_bracket_top": False,
+                 "resolved": True} for k in keys}
     lo_seen = dict.fromkeys(keys, False)   # a feasible point is known (the capacity is >= state lo)
     hi_seen = dict.fromkeys(keys, False)   # an infeasible point is known
     while True:
-        active = [k for k in keys if state[k]["hi"] - state[k]["lo"] > tol]
+        active = [k for k in keys if state[k]["resolved"] and state[k]["hi"] - state[k]["lo"] > tol]
         if not active:
             break
         mids = {k: 0.5 * (state[k]["lo"] + state[k]["hi"]) for k in active}
         res = evaluate([(k, mids[k]) for k in active])
         for k in active:
+            if res[(k, mids[k])] is None:
+                state[k]["resolved"] = False
+                continue
             ok = bool(res[(k, mids[k])])
             state[k]["evaluations"].append((mids[k], ok))
             if ok:
@@ -253,10 +258,14 @@ def bisect_many(keys: Iterable[Hashable], lo: float, hi: float, tol: float,
             else:
                 state[k]["hi"] = mids[k]
                 hi_seen[k] = True
-    ends = [(k, lo) for k in keys if not lo_seen[k]] + [(k, hi) for k in keys if not hi_seen[k]]
+    ends = ([(k, lo) for k in keys if state[k]["resolved"] and not lo_seen[k]]
+            + [(k, hi) for k in keys if state[k]["resolved"] and not hi_seen[k]])
     if ends:
         res = evaluate(ends)
         for k, x in ends:
+            if res[(k, x)] is None:
+                state[k]["resolved"] = False
+                continue
             ok = bool(res[(k, x)])
             state[k]["evaluations"].append((x, ok))
             if x == hi and ok:
@@ -382,9 +391,13 @@ class CapacityResult:
 
 
 def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None, progress=None,
-                 log=print) -> CapacityResult:
+                 log=print, journal_only: bool = False) -> CapacityResult:
     """Bisect every (formulation, heat level) on the sweep machinery; write ``capacity.csv``,
-    ``runs.parquet`` and the capability figure into ``out_dir`` (runs journalled in ``sweep/``)."""
+    ``runs.parquet`` and the capability figure into ``out_dir`` (runs journalled in ``sweep/``).
+
+    ``journal_only``: run nothing, follow the bisection through the runs already journalled (an
+    interrupted study's state); a (formulation, heat level) whose next point has no verdict yet is
+    reported ``resolved`` False with the bracket learnt so far."""
     out_dir = Path(out_dir)
     sweep_dir = out_dir / "sweep"
     rows_by_point: dict[tuple, list[dict]] = {}
@@ -394,6 +407,30 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
 
     def ok_row(r) -> bool:
         return feasible(r, min_score=study.min_score, band_tolerance_kpa=study.band_tolerance_kpa)[0]
+
+    def from_journal(points):
+        pts = [(k[0], k[1], x) for k, x in points]
+        cases, per_point = _cases(study, pts)
+        usable = finished_ids(sweep_dir, cases, False, rules) if (sweep_dir / "cases").is_dir() else set()
+        df = read_results(sweep_dir, usable) if usable else pd.DataFrame()
+        df = df.set_index("case_id") if len(df) else df
+        out = {}
+        for (key, x), (lab, lv, amp) in zip(points, pts):
+            ids = per_point[(lab, lv, float(amp))]
+            day_rows = [df.loc[cid].to_dict() | {"case_id": cid, "day": day} for cid, day in ids if cid in df.index]
+            oks = [feasible(r, min_score=study.min_score, band_tolerance_kpa=study.band_tolerance_kpa)
+                   for r in day_rows]
+            for r, (ok, why) in zip(day_rows, oks):
+                r.update(formulation=lab, heat_level=lv, amplitude_mw=float(amp), feasible=ok, reason=why)
+            if day_rows:
+                rows_by_point[(lab, lv, float(amp))] = day_rows
+            if any(not ok for ok, _ in oks):
+                out[(key, x)] = False
+            elif len(day_rows) == len(ids):
+                out[(key, x)] = True
+            else:
+                out[(key, x)] = None
+        return out
 
     def evaluate(points):
         pts = [(k[0], k[1], x) for k, x in points]
@@ -449,20 +486,25 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
 
     keys = [(f.label, lv) for f in study.formulations for lv in study.heat_levels]
     lo, hi = study.bracket_mw
-    from cosim.sweep import open_client
-    client, closer = open_client(workers=workers, scheduler=scheduler)
-    try:
-        state = bisect_many(keys, lo, hi, study.tolerance_mw, evaluate)
-    finally:
-        closer()
+    if journal_only:
+        state = bisect_many(keys, lo, hi, study.tolerance_mw, from_journal)
+    else:
+        from cosim.sweep import open_client
+        client, closer = open_client(workers=workers, scheduler=scheduler)
+        try:
+            state = bisect_many(keys, lo, hi, study.tolerance_mw, evaluate)
+        finally:
+            closer()
     prices = load_prices(study.prices) if study.prices is not None else None
     rows = []
     for (lab, lv), s in state.items():
         cap = s["capacity"]
         day_rows = rows_by_point.get((lab, lv, float(cap)), []) if cap > 0 else []
         row = {"formulation": lab, "heat_level": lv, "capacity_mw": cap, "bracket_lo_mw": s["lo"],
-               "bracket_hi_mw": s["hi"], "at_bracket_top": s["at_bracket_top"],
+               "bracket_hi_mw": s["hi"], "at_bracket_top": s["at_bracket_top"], "resolved": s["resolved"],
                "n_evaluations": len(s["evaluations"])}
+        if not s["resolved"] and not any(ok for _, ok in s["evaluations"]):
+            row["bracket_lo_mw"] = 0.0   # no feasible amplitude known yet: anything below hi
         # what stopped it: the reason of the smallest infeasible amplitude tried
         bad = sorted(x for x, ok in s["evaluations"] if not ok)
         if bad:

@@ -6,7 +6,7 @@
               [--check] [--main-only]
     cosim report RUN_DIR [RUN_DIR …] [--out DIR] [--no-figures]
     cosim report SWEEP_DIR [--metric NAME …] [--x AXIS] [--y AXIS] [--out DIR]
-    cosim capacity CAPACITY.toml [--workers N | --scheduler ADDRESS] [--prices CSV] [--score S]
+    cosim capacity CAPACITY.toml [--workers N | --scheduler ADDRESS] [--prices CSV] [--score S] [--journal-only]
     cosim fmu build [--force] [--output PATH]
     cosim fmu info PATH
     cosim sweep STUDY.toml [--workers N | --scheduler ADDRESS] [--out DIR] [--set KEY=VALUE …]
@@ -471,7 +471,7 @@ def _cmd_capacity(args) -> int:
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
     try:
         res = run_capacity(study, out, workers=args.workers, scheduler=args.scheduler, progress=progress,
-                           log=log)
+                           log=log, journal_only=args.journal_only)
     except KeyboardInterrupt:
         print(f"interrupted: finished runs are kept in {out}/sweep/; rerun the same command to continue",
               file=sys.stderr)
@@ -634,6 +634,9 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--prices", metavar="CSV", help="hourly prices: hour, capability_usd_per_mwh, "
                                                   "performance_usd_per_mwh, mileage_ratio")
     cp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override for every formulation")
+    cp.add_argument("--journal-only", action="store_true",
+                    help="run nothing: the table and figure of the runs already in --out (an interrupted "
+                         "study: unresolved levels with the bracket learnt so far)")
     cp.add_argument("--quiet", action="store_true")
     cp.set_defaults(func=_cmd_capacity)
 

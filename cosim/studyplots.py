@@ -110,7 +110,12 @@ def plot_capability(table: pd.DataFrame, *, title: str | None = None) -> Figure:
         top = g["at_bracket_top"].to_numpy(dtype=bool)
         if top.any():
             ax.plot(x[top], cap[top], "o", mfc="white", mec=c, ms=9)
-        below = cap <= 0
+        open_ = ~g["resolved"].to_numpy(dtype=bool) if "resolved" in g else np.zeros(len(g), bool)
+        if open_.any():   # an interrupted study: the bracket learnt so far
+            ax.vlines(x[open_], g["bracket_lo_mw"].to_numpy(dtype=float)[open_],
+                      g["bracket_hi_mw"].to_numpy(dtype=float)[open_], color=c, lw=6, alpha=0.3,
+                      label=f"{lab}: not resolved, bracket so far")
+        below = (cap <= 0) & ~open_
         if below.any():
             lo = float(g["bracket_hi_mw"].to_numpy(dtype=float)[below].max())
             ax.plot(x[below], cap[below], "v", color=c, ms=9, label=f"{lab}: below {lo:g} MW")

@@ -47,6 +47,24 @@ def test_bisection_finds_each_threshold_of_a_monotone_toy_in_lockstep():
         assert not {0.5, 4.0} & {x for x, _ in res[k]["evaluations"]}
 
 
+def test_bisection_of_an_interrupted_study_keeps_what_was_learnt():
+    """A point without a verdict (its runs not in the journal) stops that key only: unresolved, with
+    the bracket of the points answered before; the other keys go on to their answer."""
+    truth = {"a": 1.37, "b": 2.905}
+    asked = []
+
+    def evaluate(points):
+        asked.append(points)
+        return {(k, x): (None if k == "b" and len(asked) == 2 else x <= truth[k]) for k, x in points}
+
+    res = bisect_many(truth, 0.5, 4.0, 0.1, evaluate)
+    assert res["a"]["resolved"] and res["a"]["capacity"] <= 1.37 < res["a"]["capacity"] + 0.1
+    b = res["b"]
+    assert not b["resolved"] and b["evaluations"] == [(2.25, True)]
+    assert (b["lo"], b["hi"], b["capacity"]) == (2.25, 4.0, 2.25)
+    assert all(k == "a" for batch in asked[2:] for k, _ in batch)
+
+
 def test_revenue_by_pjm_settlement_on_a_hand_computed_case(tmp_path):
     p = tmp_path / "prices.csv"
     p.write_text("hour,capability_usd_per_mwh,performance_usd_per_mwh,mileage_ratio\n"
