@@ -508,7 +508,8 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
         # what stopped it: the reason of the smallest infeasible amplitude tried
         bad = sorted(x for x, ok in s["evaluations"] if not ok)
         if bad:
-            why = [r["reason"] for r in rows_by_point.get((lab, lv, bad[0]), []) if not r["feasible"]]
+            why = [f"{bad[0]:g} MW, {_day_tag(r['day'])}: {r['reason']}"
+                   for r in rows_by_point.get((lab, lv, bad[0]), []) if not r["feasible"]]
             row["limited_by"] = "; ".join(sorted(set(why)))
         for r in day_rows:
             tag = Path(r["day"]).stem
@@ -536,7 +537,7 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
     try:
         from cosim.plots import save_figure
         from cosim.studyplots import plot_capability
-        days = ", ".join(Path(d).stem.removeprefix("regd_pjm_").removesuffix("_2s") for d in study.days)
+        days = ", ".join(_day_tag(d) for d in study.days)
         fig, _ = save_figure(plot_capability(table, title=(
             f"{study.name}: largest regulation amplitude with each site within {study.band_tolerance_kpa:g} kPa "
             f"of the band, no y2 reversal and PJM composite >= {study.min_score:g} on every day ({days})")),
@@ -544,6 +545,11 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
     except Exception as exc:   # the table stands without the figure
         log(f"capability figure not drawn: {type(exc).__name__}: {exc}")
     return CapacityResult(table=table, runs=runs, out_dir=out_dir, figure=fig)
+
+
+def _day_tag(day: str) -> str:
+    """``regd_pjm_2020-07-16_2s.csv`` → ``2020-07-16``."""
+    return Path(day).stem.removeprefix("regd_pjm_").removesuffix("_2s")
 
 
 def capacity_table(table: pd.DataFrame) -> str:
