@@ -121,10 +121,14 @@ def plot_capability(table: pd.DataFrame, *, title: str | None = None) -> Figure:
             ax.plot(x[below], cap[below], "v", color=c, ms=9, label=f"{lab}: below {lo:g} MW")
     ax.set_xlabel("heat demand Q_L1, Q_L2 [% of nominal]")
     ax.set_ylabel("regulation capacity [MW]")
-    top_mw = float(np.nanmax(table["capacity_mw"].to_numpy(dtype=float), initial=0.0)) or 1.0
-    ax.set_ylim(bottom=-0.06 * top_mw, top=1.12 * top_mw)   # room for the triangles at 0
+    shown = table["capacity_mw"].to_numpy(dtype=float)
+    if "resolved" in table:
+        shown = np.where(table["resolved"].to_numpy(dtype=bool), shown, table["bracket_hi_mw"].to_numpy(dtype=float))
+    top_mw = float(np.nanmax(shown, initial=0.0)) or 1.0
+    # room for the triangles at 0 and for the legend above the curves
+    ax.set_ylim(bottom=-0.06 * top_mw, top=1.55 * top_mw)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    ax.legend(fontsize=7, loc="upper left")
     ax.set_title(textwrap.fill(title or "regulation capacity", 70), fontsize=10)
     return fig
 
