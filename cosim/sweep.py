@@ -497,8 +497,11 @@ def run_case(payload: dict) -> dict:
                 stop = (_stop_check(rules, prep.plant, sc, prep.settings, cancel)
                         if rules or cancel else None)
                 try:
+                    # supervised as `cosim run` is: a case whose plant left its safe region
+                    # ends "tripped …", never "complete"
                     result = run(prep.plant, prep.controller, prep.reference, prep.settings, rec,
-                                 sensors=prep.sensors, events=prep.events, stop=stop)
+                                 sensors=prep.sensors, events=prep.events,
+                                 supervisor=prep.supervisor, stop=stop)
                 except _Verdict as exc:
                     verdict = str(exc)
             finally:

@@ -256,3 +256,28 @@ def test_early_stop_rules_end_a_case_at_the_first_check_that_breaks_one_and_canc
     mark.touch()
     r = run_case({**pay, "run_dir": None, "cancel_path": str(mark)})
     assert r["status"] == CANCELLED
+
+
+def test_a_case_whose_plant_left_its_safe_region_is_tripped_not_complete(tmp_path):
+    # the same start as the supervisor's CLI test: both site pressures moved so that the mean is
+    # 725.2 kPa, 19.8 kPa below the band (beyond the supervisor's 15-kPa margin): `cosim run` exits
+    # tripped there, and a sweep case of the same scenario must say so too
+    from models.twosite.equilibrium import equilibrium
+    from models.twosite.params import TwoSiteParams, derived
+
+    P = TwoSiteParams()
+    D = derived(P)
+    x = np.asarray(equilibrium(P=P)[0], float).copy()
+    shift = (725.2e3 - D.p_origin) / D.p_r - 0.5 * (x[10] + x[11])
+    x[10] += shift
+    x[11] += shift
+    x0 = ", ".join(repr(float(v)) for v in x)
+    (tmp_path / "off.toml").write_text(
+        f'name = "off"\n[plant]\nkind = "python"\ninitial_state = [{x0}]\n'
+        '[signal]\nfile = "regd_paper_40min_2s.csv"\n[run]\nt_start_s = 0.0\nduration_s = 20.0\n'
+        '[controller]\ntype = "ltv_mpc"\n')
+    p = _study(tmp_path, 'base = "off.toml"\n[grid]\n"signal.amplitude_mw" = [2.0]\n')
+    res = run_sweep(load_study(p), tmp_path / "out", workers=1)
+    row = res.results.iloc[0]
+    assert row["status"].startswith("tripped:"), row["status"]
+    assert "safe law" in row["status"]
