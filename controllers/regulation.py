@@ -36,11 +36,13 @@ import cvxpy as cp
 import numpy as np
 
 from controllers.terms import Term, TermParts, register_term
+from models.contract import PRESSURE_BAND_KPA
 
 __all__ = ["site_pressure_band", "heat_flow_range", "pressure_keep_out", "pressure_recentering"]
 
-#: the paper's supply-agreement band [kPa], the default of every band setting here
-DEFAULT_BAND_KPA = (730.0, 830.0)
+#: the paper's supply-agreement band [kPa] (its one owner is models.contract), the default of every
+#: band setting here
+DEFAULT_BAND_KPA = PRESSURE_BAND_KPA
 
 
 def _band(band_kpa) -> tuple[float, float]:
