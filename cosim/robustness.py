@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from models.contract import PRESSURE_BAND_KPA
 from models.twosite.params import TwoSiteParams
 
 if TYPE_CHECKING:  # the return annotation only
@@ -86,7 +87,7 @@ def cases(mid_run_s: float) -> dict[str, list[str]]:
     return out
 
 
-def _cell_metrics(traj, metrics: dict, band=(730.0, 830.0)) -> dict:
+def _cell_metrics(traj, metrics: dict, band=PRESSURE_BAND_KPA) -> dict:
     t = traj["t_s"].to_numpy(float)
     p = traj["pressure_kpa"].to_numpy(float)
     e = (traj["y1_mw"] - traj["y1_ref_mw"]).to_numpy(float)

@@ -14,6 +14,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from cosim.plots import RUN_COLORS
+from models.contract import PRESSURE_BAND_KPA
 
 __all__ = ["plot_heatmap", "plot_metric_curves", "plot_capability", "plot_site_pressures", "varying_axes"]
 
@@ -133,7 +134,7 @@ def plot_capability(table: pd.DataFrame, *, title: str | None = None) -> Figure:
     return fig
 
 
-def plot_site_pressures(trajs: dict, *, band_kpa=(730.0, 830.0), params=None, title: str | None = None,
+def plot_site_pressures(trajs: dict, *, band_kpa=PRESSURE_BAND_KPA, params=None, title: str | None = None,
                         hours: bool = True) -> Figure:
     """Runs side by side (label → trajectory): power y1 against its reference [MW], each site's
     pressure p1 (solid), p2 (dashed) [kPa] with the band, and the inter-site heat flow y2 [MJ/s]."""

@@ -41,6 +41,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from models.contract import PRESSURE_BAND_KPA, TS_S
+
 __all__ = ["SupervisorSettings", "SafeLaw", "Supervisor", "EXIT_TRIPPED", "SAFE_MODE_COLUMNS"]
 
 #: exit code of ``cosim run`` for a run during which the supervisor tripped at least once
@@ -104,7 +106,7 @@ class SafeLaw:
     ``gain`` K (2, 13), ``closed_loop_radius`` the spectral radius of A_d − B_d·K (< 1).
     """
 
-    def __init__(self, params=None, *, ts_s: float = 2.0, band_kpa=(730.0, 830.0), u_min=(0.0, 0.0),
+    def __init__(self, params=None, *, ts_s: float = TS_S, band_kpa=PRESSURE_BAND_KPA, u_min=(0.0, 0.0),
                  u_max=(1.0, 1.0), settings: SupervisorSettings = SupervisorSettings()) -> None:
         import casadi as ca
         import scipy.linalg
@@ -116,7 +118,7 @@ class SafeLaw:
         self.params = params if params is not None else TwoSiteParams()
         D = derived(self.params)
         self.u_min, self.u_max = np.asarray(u_min, float), np.asarray(u_max, float)
-        lo, hi = band_kpa if band_kpa is not None else (730.0, 830.0)
+        lo, hi = band_kpa if band_kpa is not None else PRESSURE_BAND_KPA
         mid_kpa = 0.5 * (lo + hi)
         self.x_eq, self.u_eq = (np.asarray(a, float) for a in equilibrium(mean_pressure_kpa=mid_kpa,
                                                                          P=self.params))
@@ -206,7 +208,7 @@ class Supervisor:
     """
 
     safe_law: SafeLaw
-    band_kpa: tuple[float, float] | None = (730.0, 830.0)
+    band_kpa: tuple[float, float] | None = PRESSURE_BAND_KPA
     y2_nominal_mjps: float = 1.687
     settings: SupervisorSettings = field(default_factory=SupervisorSettings)
     t_e: tuple[float, float] = (0.23, 0.23)
@@ -216,7 +218,7 @@ class Supervisor:
         self.reset()
 
     @classmethod
-    def for_model(cls, params=None, *, ts_s: float = 2.0, band_kpa=(730.0, 830.0), u_min=(0.0, 0.0),
+    def for_model(cls, params=None, *, ts_s: float = TS_S, band_kpa=PRESSURE_BAND_KPA, u_min=(0.0, 0.0),
                   u_max=(1.0, 1.0), settings: SupervisorSettings = SupervisorSettings()) -> "Supervisor":
         from models.twosite.equilibrium import equilibrium_heat_flow_mjps
         from models.twosite.params import TwoSiteParams
