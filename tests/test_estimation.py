@@ -8,7 +8,7 @@ from controllers.estimation import ExtendedKalmanFilter, ObservabilityError, Per
 from controllers.estimation.twosite import DEFAULT_SENSORS
 from models.twosite.equations import STATE_NAMES
 from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
+from models.twosite.params import TwoSiteParams, numeric_names
 from models.twosite.plant import PythonPlant
 from models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
 
@@ -58,6 +58,8 @@ def test_observability_check_names_what_cannot_be_estimated():
     assert "cannot be estimated: Q_L1, Q_L2, lam" in msg and "p1, p2" in msg
     with pytest.raises(ObservabilityError, match="cannot be estimated: Q_L2, k_h2;?"):
         TwoSiteEKF(disturbances=("Q_L2", "k_h2"), compiled=False)
+    with pytest.raises(ValueError, match="listed twice among disturbances and gains: k_h2"):
+        TwoSiteEKF(disturbances=("Q_L2", "k_h2"), gains=("k_h2",), compiled=False)
     total_only = ("y1_mw",) + tuple(s for s in DEFAULT_SENSORS if s not in ("pe1_mw", "pe2_mw"))
     with pytest.raises(ObservabilityError, match="cannot be estimated: k_e1, k_e2"):
         TwoSiteEKF(sensors=total_only, compiled=False)
@@ -65,15 +67,38 @@ def test_observability_check_names_what_cannot_be_estimated():
     with pytest.raises(ObservabilityError, match="lam"):
         TwoSiteEKF(sensors=no_flow, compiled=False)
     # the default instrument set estimates the default disturbances, and a k_h per site instead of Q_L
-    assert TwoSiteEKF(compiled=False).detectability.ok
-    assert TwoSiteEKF(disturbances=("k_h1", "Q_L2", "k_e1", "k_e2", "lam"), compiled=False).detectability.ok
+    ekf = TwoSiteEKF(compiled=False)
+    assert ekf.detectability.ok and ekf.identifiability.ok
+    alt = TwoSiteEKF(disturbances=("k_h1", "Q_L2", "k_e1", "k_e2", "lam"), compiled=False)
+    assert alt.detectability.ok and alt.gains == ("e1", "e2")
+    # a boiler gain beside its site's heat demand: aliased at rest, told apart while regulating
+    both = TwoSiteEKF(gains=("k_h1", "k_h2", "e1", "e2"), compiled=False)
+    assert both.detectability.ok and both.identifiability.ok
+
+
+def test_gains_need_the_plant_to_move(monkeypatch):
+    """At rest a storage coefficient multiplies dp/dt = 0 and a boiler gain aliases with its site's
+    heat demand (∂f/∂k_h ∝ ∂f/∂Q_L): with no excitation the information test must name exactly
+    these, and with the regulation-like swing it must pass."""
+    import controllers.estimation.twosite as ts
+    gains = ("k_h1", "k_h2", "e1", "e2")
+    monkeypatch.setattr(ts, "EXCITATION_PU", 0.0)
+    with pytest.raises(ObservabilityError, match="regulates") as e:
+        TwoSiteEKF(gains=gains, compiled=False)
+    assert str(e.value).split("p.u.): ")[1].startswith("Q_L1, Q_L2, k_h1, k_h2, e1, e2.")
+    with pytest.raises(ObservabilityError, match=r"p\.u\.\): e1, e2\."):
+        TwoSiteEKF(compiled=False)
+    monkeypatch.setattr(ts, "EXCITATION_PU", 0.05)
+    ident = TwoSiteEKF(gains=gains, compiled=False).identifiability
+    assert ident.ok and ident.least_learned > 0.1
+    assert all(ident.ratio[f"d_{g}"] < 0.7 for g in gains)
 
 
 def test_noise_free_estimate_converges_to_the_true_state_and_disturbances():
     truth = TwoSiteParams(Q_L2=5.5, k_e1=1.65, lam=0.018)
     plant = PythonPlant(truth)
     plant.reset(None, 0.0)
-    est = TwoSiteEKF()
+    est = TwoSiteEKF(gains=())       # the offsets alone: at rest they are the exact parameter errors
     est.reset()
     sens = measured_signals_function()
     u0 = equilibrium(y1_pu=1.05, P=truth)[1]
@@ -90,6 +115,42 @@ def test_noise_free_estimate_converges_to_the_true_state_and_disturbances():
     assert abs(e.d["Q_L1"]) < 1e-5 and abs(e.d["k_e2"]) < 1e-6
     assert 0 < e.sigma_pressure_kpa < 0.2
     assert len(e.info) == len(est.info_keys) and set(e.info) == set(est.info_keys)
+
+
+def test_storage_gains_converge_to_the_true_plant_while_it_regulates():
+    """Storage +20 % at site 1 and −20 % at site 2, heat demand +10 % at site 2; both valve commands
+    swing as in regulation (the gains are held for the first 30 s). The default gains are the two
+    storage coefficients: after 20 min each is within 3 % of its true error, the heat-demand offset
+    within 1 %, and the state tracked; at rest (no swing) the storage would not move."""
+    P0 = TwoSiteParams()
+    truth = TwoSiteParams(Q_L2=5.5, e1=1.2 * P0.e1, e2=0.8 * P0.e2)
+    sens = measured_signals_function()
+    for swing in (0.05, 0.0):
+        plant = PythonPlant(truth)
+        plant.reset(None, 0.0)
+
+        def reading(plant=plant):
+            return _M(dict(zip(SIGNAL_NAMES, np.asarray(sens(plant.x, truth.vector())).ravel())))
+
+        est = TwoSiteEKF()
+        assert est.gains == ("e1", "e2")
+        est.reset(reading())
+        u0 = equilibrium(P=truth)[1]
+        u_prev = u0
+        for k in range(600):
+            m, x_true = reading(), plant.x
+            e = est.update(m, u_prev)
+            u_prev = u0 + swing * np.sin(2 * np.pi * 2.0 * k / np.array([30.0, 46.0]))
+            plant.step(u_prev, 2.0)
+        if swing:
+            assert e.d["e1"] == pytest.approx(0.2 * P0.e1, rel=0.03)
+            assert e.d["e2"] == pytest.approx(-0.2 * P0.e2, rel=0.03)
+            assert e.d["Q_L2"] == pytest.approx(0.5, rel=0.01)
+            assert np.max(np.abs(e.x - x_true)) < 1e-3
+            assert e.params_vector[numeric_names().index("e1")] == pytest.approx(truth.e1, rel=0.01)
+        else:
+            assert abs(e.d["e1"]) < 1e-3 * P0.e1 and abs(e.d["e2"]) < 1e-3 * P0.e2
+            assert e.d["Q_L2"] == pytest.approx(0.5, rel=0.01)
 
 
 def test_perfect_estimator_reads_the_internal_state_and_says_what_it_needs():
@@ -129,7 +190,7 @@ def test_one_call_step_equals_the_numpy_predict_and_correct_and_an_outage_drops_
         if k:
             ref.kf.predict(u)
         b = ref.kf.correct(y)
-        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.x, b.x, rtol=1e-11, atol=1e-9)   # storage offsets are O(100)
         np.testing.assert_allclose(fast.kf.P, ref.kf.P, rtol=1e-9, atol=1e-14)
         np.testing.assert_allclose(a.innovation, b.innovation, rtol=0, atol=1e-9)
         u = np.clip(u + rng.normal(0, 0.02, 2), 0, 1)

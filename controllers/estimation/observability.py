@@ -104,3 +104,57 @@ def _slow_unobservable_basis(A, C, margin, rtol):
     Ar = V.conj().T @ A @ V
     T, Z, k = schur(Ar, output="complex", sort=lambda z: abs(z) >= 1.0 - margin)
     return V @ Z[:, :k]
+
+
+@dataclass
+class Identifiability:
+    """``ok`` whether the window teaches something about every direction of the parameters;
+    ``unidentified`` the names of the parameters taking part in a direction it does not;
+    ``ratio`` name -> posterior σ / prior σ after the window (1: nothing learned, 0: known
+    exactly); ``information`` the whitened, scaled information matrix (n, n); ``least_learned``
+    the smallest fraction of prior variance the window removes along any parameter direction
+    (the margin to ``learned``)."""
+
+    ok: bool
+    unidentified: list[str]
+    ratio: dict[str, float]
+    information: np.ndarray
+    least_learned: float
+
+
+def excited_identifiability(A_seq, C_seq, names, params, *, scale=None, learned: float = 0.01,
+                            involvement: float = 0.1) -> Identifiability:
+    """What a window of measurements along a trajectory teaches about the initial state.
+
+    For the linearization x_{k+1} = A_k x_k, y_k = C_k x_k (k = 0…K−1; C_k whitened by the noise)
+    the information matrix of x_0 is J = Σ_k Φ_kᵀ C_kᵀ C_k Φ_k with Φ_0 = I, Φ_{k+1} = A_k Φ_k, in
+    coordinates scaled by the prior standard deviations ``scale``, so that the prior covariance is
+    I and the posterior (J + I)⁻¹. Its block of the coordinates ``params`` (names), the states
+    marginalized, has eigenvalues 1 − (fraction of prior variance learned): a direction that
+    learns less than ``learned`` is not identified along the window, and a parameter takes part in
+    it when its component there is ≥ ``involvement``. ``ratio`` is the square root of the
+    posterior's diagonal.
+
+    A parameter held constant by its model (a random walk) that only shows when the plant moves
+    — a storage coefficient multiplying dp/dt, a boiler gain aliasing at rest with a heat demand —
+    fails the Hautus test at an equilibrium and passes here when the trajectory moves the
+    Jacobians it enters through."""
+    n = np.asarray(A_seq[0]).shape[0]
+    s = np.ones(n) if scale is None else np.asarray(scale, float)
+    Phi = np.diag(s)
+    J = np.zeros((n, n))
+    for A, C in zip(A_seq, C_seq):
+        M = np.asarray(C, float) @ Phi
+        J += M.T @ M
+        Phi = np.asarray(A, float) @ Phi
+    J = 0.5 * (J + J.T)
+    post = np.linalg.inv(J + np.eye(n))
+    idx = [names.index(p) for p in params]
+    w, V = np.linalg.eigh(0.5 * (post[np.ix_(idx, idx)] + post[np.ix_(idx, idx)].T))
+    blind = V[:, w > 1.0 - learned]
+    part = np.linalg.norm(blind, axis=1) if blind.size else np.zeros(len(idx))
+    unidentified = [p for p, a in zip(params, part) if a >= involvement]
+    ratio = np.sqrt(np.clip(np.diag(post), 0.0, None))
+    return Identifiability(ok=not unidentified, unidentified=unidentified,
+                           ratio=dict(zip(names, ratio.tolist())), information=J,
+                           least_learned=float(1.0 - w[-1]) if w.size else 1.0)

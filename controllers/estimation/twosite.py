@@ -2,7 +2,17 @@
 
 The estimator's model is the one symbolic model (``models.twosite.equations``) with the controller's
 parameters θ, augmented with disturbance states d that are *offsets of physical parameters*:
-θ_eff = θ + E·d, e.g. d = (ΔQ_L1 [MJ/s], ΔQ_L2 [MJ/s], Δk_e1, Δk_e2, Δλ). They follow random walks;
+θ_eff = θ + E·d. They are of two kinds, both random walks:
+
+* **offsets** (``disturbances``, default ΔQ_L1, ΔQ_L2 [MJ/s], Δk_e1, Δk_e2, Δλ): estimable with the
+  plant at rest; they make the control offset-free;
+* **gains** (``gains``, default the boiler gains Δk_h1, Δk_h2 and the storage coefficients Δe1, Δe2):
+  they set how strongly the pressures answer the fuel and flow swings of regulation, and show only
+  while the plant regulates (at rest a boiler gain aliases with the heat demand at its site, and a
+  storage coefficient multiplies dp/dt = 0). With them the prediction model learns the slope and the
+  storage of the true plant, so the band binds as often as on a model that knows the plant.
+
+The plant state follows RK4 at ``substep_s`` with the input held over Ts (the controller's
 the plant state follows RK4 at ``substep_s`` with the input held over Ts (the controller's
 prediction discretization). The readings are the physical signals of ``models.twosite.sensors``
 (powers [MW], speeds [Hz], valve and fuel [p.u.], pressures [kPa], steam velocity [m/s]) predicted
@@ -12,11 +22,13 @@ Because the disturbances are parameter offsets, ``Estimate.params_vector`` (θ_e
 straight into the controller's prediction model: the offset-free mechanism.
 
 Which disturbances can be estimated depends on the sensors: with the default instrument set the
-five above are detectable; a heat demand Q_L and a boiler gain k_h at the same site alias (only
-one of them per site), total power alone cannot separate the turbine gains, and the friction offset
-needs both p2 and the steam-flow meter. :meth:`TwoSiteEKF.check_observability` (run when the filter is
-built) applies the Hautus test to the augmented model linearized at the nominal equilibrium and
-sampling period and names what cannot be estimated.
+five offsets are detectable at rest; a heat demand Q_L and a boiler gain k_h at the same site alias
+at rest (only one of them per site among the offsets), total power alone cannot separate the turbine
+gains, and the friction offset needs both p2 and the steam-flow meter.
+:meth:`TwoSiteEKF.check_observability` (run when the filter is built) applies the Hautus test to the
+model augmented with the offsets, linearized at the nominal equilibrium and sampling period, and the
+information test of ``observability.excited_identifiability`` to the model augmented with offsets
+and gains along a regulating trajectory; it names what cannot be estimated.
 """
 from __future__ import annotations
 
@@ -34,9 +46,10 @@ from models.twosite.params import TwoSiteParams, derived, numeric_names
 from models.twosite.sensors import SIGNAL_NAMES, UNITS, signal_expressions
 
 from .kalman import ExtendedKalmanFilter
-from .observability import hautus
+from .observability import excited_identifiability, hautus
 
-#: disturbance states that can be chosen: parameter name -> (unit, random-walk σ per Ts, prior σ).
+#: disturbance states that can be chosen: parameter name -> (unit, random-walk σ per Ts, prior σ =
+#: the plausible error the observability tests judge on).
 #: Defaults from the tuning that worked on this plant (``../shared/spec/estimation.md``).
 DISTURBANCE_CHOICES: dict[str, tuple[str, float, float]] = {
     "Q_L1": ("MJ/s", 0.01, 0.5),
@@ -46,8 +59,24 @@ DISTURBANCE_CHOICES: dict[str, tuple[str, float, float]] = {
     "k_e1": ("1", 0.003, 0.15),
     "k_e2": ("1", 0.003, 0.06),
     "lam": ("1", 5e-4, 0.005),
+    "e1": ("1", 5.0, 800.0),
+    "e2": ("1", 5.0, 800.0),
 }
 DEFAULT_DISTURBANCES = ("Q_L1", "Q_L2", "k_e1", "k_e2", "lam")
+#: the gains estimated while the plant regulates (module docstring); a name listed among the
+#: offsets is left out of the default
+DEFAULT_GAINS = ("e1", "e2")
+#: the excitation of the identifiability test: ``EXCITATION_STEPS`` samples of both valve commands
+#: swinging by ``EXCITATION_PU`` about the equilibrium (two sines, periods 30 s and 46 s: the
+#: swings of regulation)
+EXCITATION_STEPS = 90
+EXCITATION_PU = 0.05
+#: the gains are held for this long after a reset [s] (their prior σ scaled by GAIN_HOLD) and then
+#: given their prior: the first corrections of a state started from noisy readings move the state
+#: far, and a gain free from the start would take up that transient (a storage coefficient moved
+#: by −45 % in 6 steps with 1-kPa pressure noise, the plant at rest)
+DEFAULT_GAIN_SETTLE_S = 30.0
+GAIN_HOLD = 1e-3
 #: the estimator's default readings (y1 and the derived heat flow / mean pressure add nothing)
 DEFAULT_SENSORS = ("pe1_mw", "pe2_mw", "f1_dev_hz", "f2_dev_hz", "valve1_pu", "valve2_pu",
                    "fuel1_pu", "fuel2_pu", "p1_kpa", "p2_kpa", "steam_velocity_mps")
@@ -134,57 +163,76 @@ class TwoSiteEKF:
     """EKF of the two-site plant, augmented with parameter-offset disturbances (module docstring).
 
     ``params`` the estimator's model (the controller's); ``ts_s`` the sampling period;
-    ``disturbances`` names of :data:`DISTURBANCE_CHOICES`; ``sensors`` names of
+    ``disturbances`` names of :data:`DISTURBANCE_CHOICES` estimated as offsets, ``gains`` as gains
+    (module docstring; default :data:`DEFAULT_GAINS` less the offsets); ``sensors`` names of
     ``models.twosite.sensors.SIGNAL_NAMES`` the filter reads; ``noise_std`` per-signal σ overrides
     (the unit of the signal); ``process_std`` per-disturbance random-walk σ overrides (per Ts);
-    ``state_std`` process σ on the normalized states; ``substep_s`` the RK4 step; ``check``: run
+    ``state_std`` process σ on the normalized states; ``substep_s`` the RK4 step;
+    ``prior_std`` per-disturbance prior σ overrides; ``gain_settle_s`` how long the gains are held
+    after a reset (:data:`DEFAULT_GAIN_SETTLE_S`); ``check``: run
     :meth:`check_observability` now (raises :class:`ObservabilityError`).
     """
 
     name = "ekf"
 
     def __init__(self, params: TwoSiteParams | None = None, ts_s: float = TS_S, *,
-                 disturbances=DEFAULT_DISTURBANCES, sensors=DEFAULT_SENSORS,
+                 disturbances=DEFAULT_DISTURBANCES, gains=None, sensors=DEFAULT_SENSORS,
                  noise_std: Mapping[str, float] | None = None,
                  process_std: Mapping[str, float] | None = None,
+                 prior_std: Mapping[str, float] | None = None,
                  state_std: float = DEFAULT_STATE_STD, substep_s: float = 0.05,
+                 gain_settle_s: float = DEFAULT_GAIN_SETTLE_S,
                  compiled: bool = True, check: bool = True) -> None:
         self.params = params if params is not None else TwoSiteParams()
         self.ts_s = float(ts_s)
         self.disturbances = tuple(disturbances)
+        self.gains = (tuple(g for g in DEFAULT_GAINS if g not in self.disturbances) if gains is None
+                      else tuple(gains))
+        #: every estimated parameter offset, in the augmented state's order: offsets, then gains
+        self.estimated = self.disturbances + self.gains
         self.sensors = tuple(sensors)
         bad = [f"disturbance {d!r} (choose from {', '.join(DISTURBANCE_CHOICES)})"
-               for d in self.disturbances if d not in DISTURBANCE_CHOICES]
+               for d in self.estimated if d not in DISTURBANCE_CHOICES]
         bad += [f"sensor {s!r} (choose from {', '.join(SIGNAL_NAMES)})"
                 for s in self.sensors if s not in SIGNAL_NAMES]
-        if len(set(self.disturbances)) != len(self.disturbances):
-            bad.append("a disturbance is listed twice")
+        if len(set(self.estimated)) != len(self.estimated):
+            twice = sorted({d for d in self.estimated if self.estimated.count(d) > 1})
+            bad.append(f"listed twice among disturbances and gains: {', '.join(twice)}")
         noise = dict(DEFAULT_NOISE_STD)
         noise.update(noise_std or {})
         rw = {k: v[1] for k, v in DISTURBANCE_CHOICES.items()}
         rw.update(process_std or {})
+        prior = {k: v[2] for k, v in DISTURBANCE_CHOICES.items()}
+        prior.update(prior_std or {})
         bad += [f"noise_std.{k} = {v!r} must be a positive number"
                 for k, v in noise.items() if not (isinstance(v, (int, float)) and v > 0)]
         if bad:
             raise ValueError("estimator settings: " + "; ".join(bad))
         n_sub = max(1, int(round(self.ts_s / float(substep_s))))
         self.substep_s = self.ts_s / n_sub
-        f_sub, h, self.E = _augmented_functions(self.disturbances, self.sensors, self.substep_s)
-        nd = len(self.disturbances)
+        f_sub, h, self.E = _augmented_functions(self.estimated, self.sensors, self.substep_s)
+        nd = len(self.estimated)
         self.noise_std = np.array([noise[s] for s in self.sensors])
-        q = np.concatenate([np.full(NX, float(state_std)), [rw[d] for d in self.disturbances]])
-        self.prior_std = np.concatenate([np.full(NX, 1e-3), [DISTURBANCE_CHOICES[d][2]
-                                                            for d in self.disturbances]])
+        q = np.concatenate([np.full(NX, float(state_std)), [rw[d] for d in self.estimated]])
+        self.prior_std = np.concatenate([np.full(NX, 1e-3), [prior[d] for d in self.estimated]])
+        # the tests judge on the table's plausible errors, whatever prior the filter starts from
+        self._check_scale = np.concatenate([np.full(NX, 1e-3), [DISTURBANCE_CHOICES[d][2]
+                                                                for d in self.estimated]])
         self._theta = np.asarray(self.params.vector(), dtype=float)
+        if not (isinstance(gain_settle_s, (int, float)) and gain_settle_s >= 0):
+            raise ValueError(f"estimator settings: gain_settle_s = {gain_settle_s!r} must be >= 0")
+        self._gain_idx = np.arange(NX + len(self.disturbances), NX + nd)
+        self._settle_steps = int(math.ceil(float(gain_settle_s) / self.ts_s - 1e-9))
+        self._steps = 0
         x0 = np.concatenate([equilibrium(P=self.params)[0], np.zeros(nd)])
         self.kf = ExtendedKalmanFilter(f_sub, n_sub, h, self._theta, np.diag(q ** 2),
-                                       np.diag(self.noise_std ** 2), x0, np.diag(self.prior_std ** 2),
+                                       np.diag(self.noise_std ** 2), x0, self._prior_cov(),
                                        compiled=compiled, name=f"twosite_ekf_{n_sub}_{nd}_{len(self.sensors)}")
         D = derived(self.params)
         # mean pressure [kPa] = p_origin/1e3 + c·(x11 + x12)
         self._c_mean = D.p_r / 1e3 / 2.0
         self._i_p = (STATE_NAMES.index("p1"), STATE_NAMES.index("p2"))
-        self.names = list(STATE_NAMES) + [f"d_{d}" for d in self.disturbances]
+        self.names = list(STATE_NAMES) + [f"d_{d}" for d in self.estimated]
         self._k_est = tuple(f"est_{n}" for n in self.names)
         self._k_var = tuple(f"est_var_{n}" for n in self.names)
         self._k_innov = tuple(f"innov_{s}" for s in self.sensors)
@@ -193,31 +241,66 @@ class TwoSiteEKF:
                           + [f"est_var_{n}" for n in self.names]
                           + [f"innov_{s}" for s in self.sensors])
         self.detectability = None
+        self.identifiability = None
         if check:
             self.check_observability()
 
     def check_observability(self, u=None):
-        """Hautus test of the augmented model at the nominal equilibrium and Ts; raises
-        :class:`ObservabilityError` naming every disturbance (and state) that cannot be estimated."""
+        """Both tests of the module docstring; raises :class:`ObservabilityError` naming every
+        disturbance (and state) that cannot be estimated.
+
+        1. At rest: the Hautus test of the model augmented with the offsets (gains held at the
+           model's value) at the nominal equilibrium and Ts.
+        2. While regulating: :func:`~.observability.excited_identifiability` of the model
+           augmented with offsets and gains, linearized along :data:`EXCITATION_STEPS` samples of
+           both valve commands swinging by :data:`EXCITATION_PU` (two sines) from the equilibrium:
+           a direction of the parameters the window's information does not see names the
+           parameters in it. Run only when there are gains (and the first test passed)."""
         x_eq, u_eq = equilibrium(P=self.params)
-        xa = np.concatenate([x_eq, np.zeros(len(self.disturbances))])
-        _, A, C = self.kf.jacobians(xa, u_eq if u is None else u)
-        det = hautus(A, C / self.noise_std[:, None], self.names, scale=self.prior_std)
+        u_eq = np.asarray(u_eq if u is None else u, dtype=float)
+        xa = np.concatenate([x_eq, np.zeros(len(self.estimated))])
+        _, A, C = self.kf.jacobians(xa, u_eq)
+        n_rest = NX + len(self.disturbances)
+        Cw = C / self.noise_std[:, None]
+        det = hautus(A[:n_rest, :n_rest], Cw[:, :n_rest], self.names[:n_rest],
+                     scale=self._check_scale[:n_rest])
         self.detectability = det
+        problems = []
         if not det.ok:
             dist = [n[2:] for n in det.unobservable if n.startswith("d_")]
             states = [n for n in det.unobservable if not n.startswith("d_")]
-            parts = []
             if dist:
-                parts.append("these disturbances cannot be estimated: " + ", ".join(dist))
+                problems.append("these disturbances cannot be estimated: " + ", ".join(dist))
             if states:
-                parts.append("these states take part in an unobservable mode: " + ", ".join(states))
+                problems.append("these states take part in an unobservable mode: " + ", ".join(states))
+        if self.gains and det.ok:
+            A_seq, C_seq = [], []
+            x = xa
+            for k in range(EXCITATION_STEPS):
+                t = k * self.ts_s
+                uk = u_eq + EXCITATION_PU * np.array([math.sin(2 * math.pi * t / 30.0),
+                                                      math.sin(2 * math.pi * t / 46.0)])
+                x_next, A_k, C_k = self.kf.jacobians(x, uk)
+                A_seq.append(A_k)
+                C_seq.append(C_k / self.noise_std[:, None])
+                x = x_next
+            ident = excited_identifiability(A_seq, C_seq, self.names, self.names[NX:],
+                                            scale=self._check_scale)
+            self.identifiability = ident
+            if not ident.ok:
+                problems.append("these parameters cannot be told apart even while the plant "
+                                f"regulates ({EXCITATION_STEPS} samples of both valve commands "
+                                f"swinging by {EXCITATION_PU} p.u.): "
+                                + ", ".join(n[2:] for n in ident.unidentified))
+        if problems:
             raise ObservabilityError(
-                f"with the sensors {', '.join(self.sensors)} and the disturbances "
-                f"{', '.join(self.disturbances) or '(none)'}, " + "; ".join(parts)
+                f"with the sensors {', '.join(self.sensors)}, the disturbances "
+                f"{', '.join(self.disturbances) or '(none)'} and the gains "
+                f"{', '.join(self.gains) or '(none)'}: " + "; ".join(problems)
                 + ". Add a sensor (each generator's power separates the turbine gains; p2 and the "
-                "steam-flow meter the pipe friction; the pressures the heat balance) or drop a "
-                "disturbance (a heat demand and a boiler gain at one site alias: keep one).")
+                "steam-flow meter the pipe friction; the pressures the heat balance, the boiler "
+                "gains and the storage) or drop a disturbance (a heat demand and a boiler gain at "
+                "one site alias at rest: keep one among the disturbances, the other as a gain).")
         return det
 
     # ----------------------------------------------------------------- estimator protocol
@@ -230,8 +313,25 @@ class TwoSiteEKF:
             x = self.state_from_readings(measurement.signals)
         else:
             x = equilibrium(P=self.params)[0]
-        self.kf.reset(np.concatenate([x, np.zeros(len(self.disturbances))]),
-                      np.diag(self.prior_std ** 2))
+        self.kf.reset(np.concatenate([x, np.zeros(len(self.estimated))]), self._prior_cov())
+        self._steps = 0
+
+    def _prior_cov(self) -> np.ndarray:
+        """The prior covariance at a reset: the gains held (σ·GAIN_HOLD) unless they settle at once."""
+        sd = self.prior_std.copy()
+        if self._settle_steps > 0:
+            sd[self._gain_idx] *= GAIN_HOLD
+        return np.diag(sd ** 2)
+
+    def _release_gains(self) -> None:
+        """The gains' prior, now that the state has settled: their covariance block set to the
+        prior, uncorrelated with the rest (the estimate learned nothing about them while held)."""
+        g = self._gain_idx
+        P = self.kf.P.copy()
+        P[g, :] = 0.0
+        P[:, g] = 0.0
+        P[g, g] = self.prior_std[g] ** 2
+        self.kf.P = P
 
     def state_from_readings(self, signals: Mapping[str, float]) -> np.ndarray:
         """The state (13,) the readings imply in the model's units, assuming a steady plant for
@@ -280,12 +380,15 @@ class TwoSiteEKF:
         """Predict over the last step with ``u_prev`` (the input applied over it) and correct with
         ``measurement.signals`` (physical units)."""
         ks = self.kf.step(np.asarray(u_prev, dtype=float), self.readings(measurement.signals))
+        self._steps += 1
+        if self._steps == self._settle_steps and self._gain_idx.size:
+            self._release_gains()
         return self._estimate(ks)
 
     def _estimate(self, ks) -> Estimate:
         xa = ks.x
-        nd = len(self.disturbances)
-        d = dict(zip(self.disturbances, xa[NX:].tolist()))
+        nd = len(self.estimated)
+        d = dict(zip(self.estimated, xa[NX:].tolist()))
         p = self._theta + self.E @ xa[NX:] if nd else self._theta.copy()
         i, j = self._i_p
         P = self.kf.P

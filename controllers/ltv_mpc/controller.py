@@ -226,7 +226,8 @@ class LTVMPC:
     **What it measures.** ``estimator = "perfect"`` (default, the paper's assumption) reads the
     plant's internal state from the measurement; ``"ekf"`` estimates the state and the parameter-
     offset disturbances from the physical readings (:class:`~controllers.estimation.TwoSiteEKF`,
-    ``estimator_settings`` its keywords: sensors, disturbances, noise_std, process_std). With the
+    ``estimator_settings`` its keywords: sensors, disturbances, gains, noise_std, process_std,
+    prior_std, gain_settle_s, state_std). With the
     EKF and ``offset_free`` (default) each step writes the estimated parameters θ + E·d̂ into the
     prediction model (linearization, inner law), moves the y2 set-point by the estimated model's
     equilibrium shift (y2 on the estimated equilibrium line at ``nominal_y1_pu`` minus the nominal

@@ -31,7 +31,8 @@ _AUTHORS_KEYS = {"authors_input_weight_sign": "input_weight_sign",
 
 
 #: the keys of ``estimator_settings`` (the EKF's table)
-ESTIMATOR_KEYS = ("disturbances", "noise_std", "process_std", "sensors", "state_std")
+ESTIMATOR_KEYS = ("disturbances", "gains", "gain_settle_s", "noise_std", "process_std", "prior_std",
+                  "sensors", "state_std")
 
 
 def _authors_consistent(values: dict, path: str) -> list[str]:
@@ -69,10 +70,10 @@ def _estimator_settings_check(es: dict) -> str | None:
     out = []
     for k in sorted(set(es) - set(ESTIMATOR_KEYS)):
         out.append(f"estimator_settings.{k}: unknown key (known: {', '.join(ESTIMATOR_KEYS)})")
-    for k in ("sensors", "disturbances"):
+    for k in ("sensors", "disturbances", "gains"):
         if k in es and not (isinstance(es[k], list) and all(isinstance(a, str) for a in es[k])):
             out.append(f"estimator_settings.{k} must be a list of names, got {es[k]!r}")
-    for k in ("noise_std", "process_std"):
+    for k in ("noise_std", "process_std", "prior_std"):
         if k in es and not (isinstance(es[k], dict) and all(_is_positive(v) for v in es[k].values())):
             out.append(f"estimator_settings.{k} must be a table of positive numbers, got {es[k]!r}")
     return "; ".join(out) if out else None
@@ -132,9 +133,11 @@ class LTVMPCSettings:
                                  "estimates state and disturbances from the physical readings")
     estimator_settings: dict | None = setting(
         None, "table", check=_estimator_settings_check,
-        doc="table for the EKF (estimator = \"ekf\"): sensors (signal names), disturbances (parameter names: "
-            "Q_L1, Q_L2, k_h1, k_h2, k_e1, k_e2, lam), noise_std (signal -> σ in its unit), process_std "
-            "(disturbance -> random-walk σ per Ts), state_std")
+        doc="table for the EKF (estimator = \"ekf\"): sensors (signal names), disturbances (offsets "
+            "estimable at rest, parameter names: Q_L1, Q_L2, k_h1, k_h2, k_e1, k_e2, lam), gains (estimated "
+            "while the plant regulates, default e1, e2), noise_std (signal -> σ in its unit), process_std "
+            "(disturbance -> random-walk σ per Ts), prior_std (disturbance -> prior σ), gain_settle_s "
+            "(gains held after a reset [s]), state_std")
     backoff_sigma: float | None = setting(None, "float", unit="σ", min=0.0,
                                           doc="band tightening in σ of the estimated mean pressure, added to "
                                               "backoff_kpa (default 3 with the EKF, 0 otherwise)")
@@ -189,7 +192,7 @@ class LTVMPCSettings:
         kw = {"backoff_sigma": self.backoff_sigma, "nominal_y1_pu": self.nominal_y1_pu}
         if self.estimator == "ekf":
             est = dict(self.estimator_settings or {})
-            for k in ("sensors", "disturbances"):
+            for k in ("sensors", "disturbances", "gains"):
                 if k in est:
                     est[k] = tuple(est[k])
             kw.update(estimator="ekf", estimator_settings=est, offset_free=self.offset_free)
