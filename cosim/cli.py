@@ -674,9 +674,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run on this RegD day instead (e.g. regd_pjm_2020-07-17_2s.csv, the whole file)")
     rb.add_argument("--set", action="append", metavar="KEY=VALUE", help="override of the base scenario")
     rb.add_argument("--case", action="append", metavar="NAME", help="run only this case (repeatable)")
-    rb.add_argument("--estimators", default="ekf,perfect",
-                    help="comma-separated from ekf, perfect, known (default ekf,perfect); known: the full "
-                         "state with the true plant's parameters as the model, each cell's own reference")
+    rb.add_argument("--estimators", default="ekf,known,perfect",
+                    help="comma-separated from ekf, perfect, known (default all three); known: the full "
+                         "state with the true plant's parameters (and its mid-run changes) as the model, "
+                         "each cell's own perfect-model reference")
     rb.add_argument("--reference-only", action="store_true",
                     help="run estimator 'perfect' on the nominal case only (the PJM reference), "
                          "not on every case")

@@ -28,6 +28,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
+import math
+
 import numpy as np
 import pandas as pd
 
@@ -419,7 +421,7 @@ def compute_metrics(
         out["n_status_not_ok"] = int((~status.isin(ok)).sum())
 
     if regd is None:
-        signal = (cols["y1_ref_mw"] - nominal_mw) / amplitude_mw
+        signal = (cols["y1_ref_mw"] - nominal_mw) / (amplitude_mw or math.nan)
     elif isinstance(regd, RegDSignal):
         signal = np.asarray(regd.value_at(t), dtype=float)
     else:
@@ -427,8 +429,12 @@ def compute_metrics(
         if arr.size != len(traj):
             raise ValueError(f"regd has {arr.size} samples, trajectory has {len(traj)} rows")
         signal = arr[mask]
-    response = (cols["y1_mw"] - nominal_mw) / amplitude_mw
-    n_win = int((n * dt) // _PJM_WINDOW_S) if dt <= _PJM_SAMPLE_S else 0
+    if not amplitude_mw:     # no regulation offered: nothing to score against the signal
+        n_win = 0
+        response = signal = None
+    else:
+        response = (cols["y1_mw"] - nominal_mw) / amplitude_mw
+        n_win = int((n * dt) // _PJM_WINDOW_S) if dt <= _PJM_SAMPLE_S else 0
     out["pjm_n_windows"] = 0
     if n_win > 0:
         try:

@@ -11,15 +11,17 @@ marked met/missed against:
 * ``offset``: when the band is not active, the mean y1 tracking error is at most 0.02 MW (steps at
   t ≥ 0 whose true pressure is ≥ 2 kPa inside the band and whose soft-band slack is zero);
 * ``fallbacks``: no nominal restart and no step without a solved QP;
-* ``pjm``: the PJM composite at most 0.03 below the perfect-model run's (nominal plant, full state).
+* ``pjm``: the PJM composite at most 0.03 below the perfect-model run's: the cell's own ``known``
+  run (below) when it ran, else the full-state run on the nominal plant (``pjm_reference_run``
+  says which); ``pjm_vs_nominal`` judges against the nominal full-state run in every cell.
 
 Beside them, with ``known`` among the estimators: each case once more with the full state AND the
-true plant's parameters as the controller's model (``[model]`` = ``[plant.params]``; a mid-run
-change is not foreseen) — what the same controller achieves on that plant when it knows it. Its
-PJM is ``pjm_known`` and ``pjm_vs_known`` judges the EKF cell against it (again at most 0.03 below):
-a plant whose physics regulate worse (e.g. a lower turbine gain burns more fuel, hence moves more
-heat, per MW of regulation, and the pressure band binds more often) lowers both, and only a gap
-between them is the estimator's. ``band_active`` is the fraction of steps (t ≥ 0) whose plan
+true plant's parameters as the controller's model (``[model]`` = ``[plant.params]``, and a mid-run
+change told to the model when the plant takes it, ``[disturbances] told = true``) — what the same
+controller achieves on that plant when it knows it. Its
+PJM is ``pjm_known``, the reference of ``pjm``: a plant whose physics regulate worse (e.g. a lower
+turbine gain burns more fuel, hence moves more heat, per MW of regulation, and the pressure band
+binds more often) lowers both, and only a gap between them is the estimator's. ``band_active`` is the fraction of steps (t ≥ 0) whose plan
 touches the backed-off band.
 
 The case parameters are computed from the nominal model (``TwoSiteParams()``), never typed in.
@@ -178,8 +180,9 @@ def cell_overrides(est: str, case_overrides, plant: str) -> list[str]:
     if est not in ESTIMATORS:
         raise ValueError(f"estimator {est!r}: choose from {', '.join(ESTIMATORS)}")
     if est == "known":
+        told = ["disturbances.told=true"] if any(o.startswith("disturbances.") for o in case_overrides) else []
         return [*plant_overrides(plant, "perfect"), "controller.estimator=perfect", *case_overrides,
-                *known_model_overrides(case_overrides)]
+                *known_model_overrides(case_overrides), *told]
     return [*plant_overrides(plant, est), f"controller.estimator={est}", *case_overrides]
 
 
@@ -284,34 +287,40 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
 
 
 def _finish(df, out_dir: Path):
+    """Judge every cell (module docstring) and write ``robustness.csv``. PJM reference of a cell:
+    its own perfect-model run (``known`` of the same case) when that ran, else the full-state run
+    on the nominal plant; ``pjm_vs_nominal`` judges every cell against the latter as well."""
     ref = df[(df.case == "nominal") & (df.estimator == "perfect")]
-    pjm_ref = float(ref.pjm_composite.iloc[0]) if len(ref) else math.nan
-    marks = [judge(r, pjm_ref) for r in df.to_dict("records")]
-    for k in ("band", "offset", "fallbacks", "pjm"):
-        df[k] = [m[k] for m in marks]
-    df["pjm_reference"] = pjm_ref
+    if not len(ref):
+        ref = df[(df.case == "nominal") & (df.estimator == "known")]   # the same scenario
+    pjm_nominal = float(ref.pjm_composite.iloc[0]) if len(ref) else math.nan
     known = dict(zip(df.case[df.estimator == "known"], df.pjm_composite[df.estimator == "known"]))
     df["pjm_known"] = [known.get(c, math.nan) for c in df.case]
-    df["pjm_vs_known"] = ["n/a" if not math.isfinite(k) or e == "known" else
-                          ("met" if v >= k - PJM_TOL else "missed")
-                          for v, k, e in zip(df.pjm_composite, df.pjm_known, df.estimator)]
+    own = [e != "known" and c in known for e, c in zip(df.estimator, df.case)]
+    df["pjm_reference"] = [k if o else pjm_nominal for k, o in zip(df.pjm_known, own)]
+    df["pjm_reference_run"] = ["known" if o else "nominal full state" for o in own]
+    marks = [judge(r, r["pjm_reference"]) for r in df.to_dict("records")]
+    for k in ("band", "offset", "fallbacks", "pjm"):
+        df[k] = [m[k] for m in marks]
+    df["pjm_nominal"] = pjm_nominal
+    df["pjm_vs_nominal"] = [judge(r, pjm_nominal)["pjm"] for r in df.to_dict("records")]
     df.to_csv(out_dir / "robustness.csv", index=False)
     return df
 
 
 def format_table(df) -> str:
     cols = ["case", "estimator", "band_excursion_kpa", "y1_offset_mw", "restarts", "no_qp_steps",
-            "pjm_composite", "y1_rms_mw", "band_active", "pjm_known", "band", "offset", "fallbacks",
-            "pjm", "pjm_vs_known"]
+            "pjm_composite", "y1_rms_mw", "band_active", "pjm_reference", "band", "offset", "fallbacks",
+            "pjm", "pjm_vs_nominal"]
     head = (f"{'case':26s} {'est':8s} {'band exc':>9s} {'y1 off':>8s} {'rst':>4s} {'noQP':>5s} "
-            f"{'PJM':>6s} {'y1 RMS':>6s} {'active':>6s} {'known':>6s}  band   offset fallbk pjm    vs known")
+            f"{'PJM':>6s} {'y1 RMS':>6s} {'active':>6s} {'ref':>6s}  band   offset fallbk pjm    vs nominal")
     lines = [head, "-" * len(head)]
     for r in df.reindex(columns=cols).to_dict("records"):
         lines.append(f"{r['case']:26s} {r['estimator']:8s} {r['band_excursion_kpa']:9.3f} "
                      f"{r['y1_offset_mw']:+8.4f} {r['restarts']:4d} {r['no_qp_steps']:5d} "
                      f"{r['pjm_composite']:6.3f} {r['y1_rms_mw']:6.3f} {r['band_active']:6.3f} "
-                     f"{r['pjm_known']:6.3f}  {r['band']:6s} {r['offset']:6s} {r['fallbacks']:6s} "
-                     f"{r['pjm']:6s} {r['pjm_vs_known']}")
+                     f"{r['pjm_reference']:6.3f}  {r['band']:6s} {r['offset']:6s} {r['fallbacks']:6s} "
+                     f"{r['pjm']:6s} {r['pjm_vs_nominal']}")
     return "\n".join(lines)
 
 
@@ -340,13 +349,17 @@ def plot(df, path: Path, title: str):
         if tol is not None:
             ax.axhline(tol, ls="--", color="k", lw=1, label="criterion")
         if col == "pjm_composite" and len(df):
-            ref = float(df.pjm_reference.iloc[0])
-            ax.axhline(ref - PJM_TOL, ls="--", color="k", lw=1, label="perfect-model run − 0.03")
+            # each case's threshold: its perfect-model run (own known run, else nominal) − 0.03
+            ekf = df[df.estimator == ests[0]].set_index("case").reindex(names)
+            thr = ekf.pjm_reference.to_numpy(float) - PJM_TOL
+            ax.step(np.r_[x - 0.5, x[-1] + 0.5], np.r_[thr, thr[-1]], where="post", ls="--",
+                    color="k", lw=1, label="perfect-model run − 0.03")
         if col != "pjm_composite":
             ax.set_yscale("symlog", linthresh=tol / 10)
         else:
             # a short run has no PJM score (NaN): fall back to a fixed axis
-            vals = [v for v in df[col].to_numpy(float).tolist() + [float(df.pjm_reference.iloc[0]) - PJM_TOL]
+            vals = [v for v in df[col].to_numpy(float).tolist()
+                    + (df.pjm_reference.to_numpy(float) - PJM_TOL).tolist()
                     if math.isfinite(v)] if len(df) else []
             lo = min(vals) if vals else 0.5
             ax.set_ylim(max(0.0, lo - 0.05), 1.0)

@@ -31,6 +31,8 @@ the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
                                        #   bias = 0.1; quantum = 0.1 (quantization step)
 
     [disturbances]                     # changes of the true plant's parameters during the run
+    [disturbances]
+    told = false                       # true: the controller's model takes each change too (a reference)
     [[disturbances.events]]            # a step (or a ramp over ramp_s) at run time t_s
     param = "Q_L2"                     #   any TwoSiteParams field (heat demands Q_L1, Q_L2, …)
     t_s = 1200.0
@@ -246,6 +248,7 @@ class DisturbancesSpec:
 
     events: tuple = ()
     profiles: tuple = ()
+    told: bool = False
 
 
 @dataclass(frozen=True)
@@ -532,7 +535,10 @@ MODEL = Section("model", _model_fields(),
 SENSORS = Section("sensors", (
     Field("seed", "int", 0, min=0, doc="the same seed gives the same run bit for bit"),
 ), sections=_sensor_sections(), doc="imperfect readings (models.twosite.sensors names), per signal")
-DISTURBANCES = Section("disturbances", (), sections=(
+DISTURBANCES = Section("disturbances", (
+    Field("told", "bool", False, doc="the controller's model takes each change when the plant does: a "
+                                     "perfect-model reference (a real controller is not told)"),
+), sections=(
     Section("events", (
         Field("param", "str", REQUIRED, check=_model_parameter, doc="a TwoSiteParams field, e.g. Q_L2"),
         Field("t_s", "float", REQUIRED, unit="s", doc="run time of the change"),
@@ -711,7 +717,7 @@ def _parse_disturbances(ds: dict, raw_ds, chk: _Checker, base: Path | None) -> D
                 profiles.append(ParamProfile.from_csv(e["param"], fp, e["column"], e["time_column"]))
             except (OSError, ValueError) as exc:
                 chk.bad(path + "file", str(exc))
-    return DisturbancesSpec(events=tuple(events), profiles=tuple(profiles))
+    return DisturbancesSpec(events=tuple(events), profiles=tuple(profiles), told=bool(ds["told"]))
 
 
 def _parse_supervisor(sv: dict, chk: _Checker):
@@ -882,7 +888,8 @@ def resolve(scenario: Scenario) -> dict:
         "model": {k: v for k, v in vars(scenario.model_params()).items()},
         "sensors": {"seed": scenario.sensors.seed,
                     **{k: vars(v) for k, v in scenario.sensors.noise.items()}},
-        "disturbances": {"events": [vars(e) for e in scenario.disturbances.events],
+        "disturbances": {"told": scenario.disturbances.told,
+                         "events": [vars(e) for e in scenario.disturbances.events],
                          "profiles": [{"param": p.param, "t_s": p.t.tolist(), "value": p.value.tolist()}
                                       for p in scenario.disturbances.profiles]},
         "supervisor": _supervisor_dict(scenario),
@@ -1070,8 +1077,15 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
     events = None
     if d.events or d.profiles:
         truth = sc.plant_params()
+        tell = None
+        if d.told:
+            tell = getattr(controller, "set_model_params", None)
+            if not callable(tell):
+                raise ScenarioError(str(sc.source), [f"disturbances.told: controller type "
+                                                     f"{sc.controller.type!r} cannot be told the "
+                                                     "plant's changes (no set_model_params)"])
         events = PlantEvents({n: getattr(truth, n) for n in {e.param for e in d.events}
-                              | {p.param for p in d.profiles}}, d.events, d.profiles)
+                              | {p.param for p in d.profiles}}, d.events, d.profiles, tell=tell)
     sv = sc.supervisor or SupervisorSettings()
     supervisor = (Supervisor.for_model(params, ts_s=sc.run.ts_s, band_kpa=c.pressure_band_kpa,
                                        u_min=c.u_min, u_max=c.u_max, settings=sv)

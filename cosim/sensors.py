@@ -120,7 +120,9 @@ class PlantEvents:
     differ from what the plant has now (``plant.set_params``). ``base`` the parameters at the start
     (name -> value)."""
 
-    def __init__(self, base: Mapping[str, float], events=(), profiles=()) -> None:
+    def __init__(self, base: Mapping[str, float], events=(), profiles=(), tell=None) -> None:
+        #: ``tell(changed)`` is called with every change the plant takes (``[disturbances] told``)
+        self.tell = tell
         self.base = {k: float(v) for k, v in base.items()}
         self.events = sorted(events, key=lambda e: e.t_s)
         self.profiles = list(profiles)
@@ -152,4 +154,6 @@ class PlantEvents:
         changed = {n: v for n, v in vals.items() if self._now.get(n) != v}
         if changed:
             plant.set_params(**changed)
+            if self.tell is not None:
+                self.tell(dict(changed))
             self._now.update(changed)

@@ -37,15 +37,17 @@ def test_command_writes_table_and_figure(tmp_path, capsys):
     assert rc == 0
     df = pd.read_csv(out / "robustness.csv")
     assert sorted(zip(df.case, df.estimator)) == sorted(
-        [("nominal", "ekf"), ("Q_L2 +10%", "ekf"), ("nominal", "perfect"), ("Q_L2 +10%", "perfect")])
+        [(c, e) for c in ("nominal", "Q_L2 +10%") for e in ("ekf", "known", "perfect")])
     assert set(df.band) <= {"met", "missed"} and (out / "robustness.png").stat().st_size > 1000
+    assert list(df.pjm_reference_run[df.estimator == "ekf"]) == ["known", "known"]
     assert (out / "runs" / "ekf_Q_L2_p10_").is_dir()
     assert "Q_L2 +10%" in capsys.readouterr().out
 
 
 def test_reference_only_on_the_measured_only_fmu(tmp_path, fmu_path):
     """--plant fmu-measured: the EKF cells run the FMU that exposes only measured signals, the
-    full-state reference (the only perfect cell with --reference-only) the FMU that exposes its state."""
+    full-state cells (the known-model runs, and the only perfect cell with --reference-only) the FMU
+    that exposes its state."""
     import json
     out = tmp_path / "rb"
     rc = main(["robustness", "--case", "nominal", "--case", "Q_L2 +10%", "--reference-only",
@@ -54,11 +56,13 @@ def test_reference_only_on_the_measured_only_fmu(tmp_path, fmu_path):
     assert rc == 0
     df = pd.read_csv(out / "robustness.csv")
     assert sorted(zip(df.case, df.estimator)) == sorted(
-        [("nominal", "ekf"), ("Q_L2 +10%", "ekf"), ("nominal", "perfect")])
+        [("nominal", "ekf"), ("Q_L2 +10%", "ekf"), ("nominal", "known"), ("Q_L2 +10%", "known"),
+         ("nominal", "perfect")])
     fmus = {d.name: json.loads((d / "metadata.json").read_text())["plant"]["fmu"]
             for d in (out / "runs").iterdir()}
     assert fmus["ekf_nominal"].endswith("TwoSiteDHCMeasured.fmu")
     assert fmus["perfect_nominal"].endswith("TwoSiteDHC.fmu")
+    assert fmus["known_Q_L2_p10_"].endswith("TwoSiteDHC.fmu")
 
 
 def test_known_model_cells_give_the_controller_the_true_plant():
@@ -70,11 +74,15 @@ def test_known_model_cells_give_the_controller_the_true_plant():
     assert not any(o.startswith("model.") for o in rb.cell_overrides("known", c["Q_L2 step +10% mid-run"], "fmu"))
     assert rb.cell_overrides("ekf", c["nominal"], "fmu-measured") == [
         "plant.kind=fmu", "plant.fmu=fmus/TwoSiteDHCMeasured.fmu", "controller.estimator=ekf"]
-    df = pd.DataFrame([{"case": "x", "estimator": e, "pjm_composite": v, "band_excursion_kpa": 0.0,
+    df = pd.DataFrame([{"case": "nominal", "estimator": e, "pjm_composite": v, "band_excursion_kpa": 0.0,
                         "y1_offset_mw": 0.0, "restarts": 0, "no_qp_steps": 0}
                        for e, v in (("ekf", 0.70), ("known", 0.72), ("perfect", 0.80))])
     import tempfile
     from pathlib import Path
     with tempfile.TemporaryDirectory() as d:
         out = rb._finish(df, Path(d))
-    assert list(out.pjm_vs_known) == ["met", "n/a", "met"] and list(out.pjm) == ["missed", "missed", "missed"]
+    # each cell against its own known-model run; the known run itself against the nominal reference
+    assert list(out.pjm_reference_run) == ["known", "nominal full state", "known"]
+    assert list(out.pjm) == ["met", "missed", "met"] and list(out.pjm_vs_nominal) == ["missed", "missed", "met"]
+    told = rb.cell_overrides("known", c["Q_L2 step +10% mid-run"], "python")
+    assert "disturbances.told=true" in told and "disturbances.told=true" not in ov

@@ -134,3 +134,34 @@ delta = 0.3
     assert trajs[0].equals(trajs[1])
     assert not trajs[0].equals(trajs[2])
     assert res.metadata["scenario"]["sensors"]["seed"] == 12
+
+
+def test_a_told_model_takes_the_plants_changes_and_keeps_the_heat_balance(tmp_path):
+    """``[disturbances] told = true``: the perfect-model reference of a run with a mid-run change.
+    A +10 % heat-demand step at site 2 (0.5 MJ/s) under the full-state controller, no regulation
+    (constant y1 reference). Untold, its
+    nominal model keeps the nominal y2 target, so the steam network loses the step's heat and the
+    mean pressure falls (by more than 2 kPa over the last 200 s, on its way to the band). Told,
+    the model takes Q_L2 = 5.5 at the step, the y2 target moves to that model's equilibrium and the
+    pressure holds (within 0.3 kPa over the same 200 s)."""
+    from cosim.recording import load_run
+    text = BASE.replace('estimator = "ekf"', 'estimator = "perfect"').replace(
+        "duration_s = 40.0", "duration_s = 500.0")
+    drift = {}
+    for told in (False, True):
+        sc = load_scenario(_write(tmp_path, text + f"""
+[signal]
+amplitude_mw = 0.0
+[disturbances]
+told = {str(told).lower()}
+[[disturbances.events]]
+param = "Q_L2"
+t_s = 100.0
+scale = 1.1
+""", f"s{told}.toml"))
+        assert resolve(sc)["disturbances"]["told"] is told
+        res = run_scenario(sc, run_dir=tmp_path / f"run{told}", figures=False)
+        traj = load_run(res.run_dir)[0]
+        p = traj.set_index("t_s").pressure_kpa
+        drift[told] = float(p.loc[480.0:].mean() - p.loc[280.0:300.0].mean())
+    assert drift[False] < -2.0 and abs(drift[True]) < 0.3, drift

@@ -381,7 +381,26 @@ class LTVMPC:
             self._backoff_now = min(self._backoff_now, 0.25 * (self.band_kpa[1] - self.band_kpa[0]))
         if not self.offset_free or est.params_vector is None:
             return
-        pv = est.params_vector
+        self._write_model(est.params_vector)
+
+    def set_model_params(self, changed) -> None:
+        """The prediction model's parameters ``changed`` (name -> value) take new values now, as
+        the plant's do: the perfect-model reference of a run with ``[disturbances] told = true`` (a
+        real controller is not told; it estimates them)."""
+        import dataclasses as _dc
+
+        from controllers.estimation.kalman import BufferFunction
+        self.params = _dc.replace(self.params, **{k: float(v) for k, v in changed.items()})
+        self._p[:] = self.params.vector()
+        if self._targets is None:
+            self._targets = BufferFunction(compile_function(steady_targets_function(
+                tuple(self.u_min), tuple(self.u_max), self.nominal_y1_pu)))
+            self._hp_rows = [0, 2] if self.replication.upper_limits_only else [0, 1, 2, 3]
+        self._write_model(self._p)
+
+    def _write_model(self, pv) -> None:
+        """Parameters ``pv`` (n_p,) into the prediction (linearization, inner law), the y2 target
+        (the equilibrium line of that model) and the input-limit half-planes."""
         self.lin.p[:] = pv
         self._inner_call.set_input(2, pv)
         if self._stage_average is not None:
