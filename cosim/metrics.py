@@ -25,10 +25,9 @@ duration is (number of samples) · dt.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from typing import Any
-
-import math
 
 import numpy as np
 import pandas as pd

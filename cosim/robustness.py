@@ -18,11 +18,11 @@ marked met/missed against:
 Beside them, with ``known`` among the estimators: each case once more with the full state AND the
 true plant's parameters as the controller's model (``[model]`` = ``[plant.params]``, and a mid-run
 change told to the model when the plant takes it, ``[disturbances] told = true``) — what the same
-controller achieves on that plant when it knows it. Its
-PJM is ``pjm_known``, the reference of ``pjm``: a plant whose physics regulate worse (e.g. a lower
-turbine gain burns more fuel, hence moves more heat, per MW of regulation, and the pressure band
-binds more often) lowers both, and only a gap between them is the estimator's. ``band_active`` is the fraction of steps (t ≥ 0) whose plan
-touches the backed-off band.
+controller achieves on that plant when it knows it. Its PJM is ``pjm_known``, the reference of
+``pjm``: a plant whose physics regulate worse (e.g. a lower turbine gain burns more fuel, hence
+moves more heat, per MW of regulation, and the pressure band binds more often) lowers both, and
+only a gap between them is the estimator's. ``band_active`` is the fraction of steps (t ≥ 0)
+whose plan touches the backed-off band.
 
 The case parameters are computed from the nominal model (``TwoSiteParams()``), never typed in.
 Writes ``robustness.csv`` and ``robustness.png`` in the output directory, one run directory per
