@@ -119,7 +119,7 @@ def test_noise_free_estimate_converges_to_the_true_state_and_disturbances():
 
 def test_storage_gains_converge_to_the_true_plant_while_it_regulates():
     """Storage +20 % at site 1 and −20 % at site 2, heat demand +10 % at site 2; both valve commands
-    swing as in regulation (the gains are held for the first 30 s). The default gains are the two
+    swing as in regulation (the gains are held for the first 2 min). The default gains are the two
     storage coefficients: after 20 min each is within 3 % of its true error, the heat-demand offset
     within 1 %, and the state tracked; at rest (no swing) the storage would not move."""
     P0 = TwoSiteParams()

@@ -72,10 +72,12 @@ DEFAULT_GAINS = ("e1", "e2")
 EXCITATION_STEPS = 90
 EXCITATION_PU = 0.05
 #: the gains are held for this long after a reset [s] (their prior σ scaled by GAIN_HOLD) and then
-#: given their prior: the first corrections of a state started from noisy readings move the state
-#: far, and a gain free from the start would take up that transient (a storage coefficient moved
-#: by −45 % in 6 steps with 1-kPa pressure noise, the plant at rest)
-DEFAULT_GAIN_SETTLE_S = 30.0
+#: given their prior: while the state and the offsets converge (≈ 1–2 min from readings far from
+#: the model's equilibrium) the model's dp/dt is not zero, and a free storage coefficient takes up
+#: that transient as if the plant moved (−45 % in 6 steps with 1-kPa pressure noise, the plant at
+#: rest). Measured on the all-+ robustness cell (40 min): held 0 / 30 / 60 / 120 s → PJM 0.72 /
+#: 0.871 / 0.882 / 0.884 against 0.901 for the controller that knows the plant.
+DEFAULT_GAIN_SETTLE_S = 120.0
 GAIN_HOLD = 1e-3
 #: the estimator's default readings (y1 and the derived heat flow / mean pressure add nothing)
 DEFAULT_SENSORS = ("pe1_mw", "pe2_mw", "f1_dev_hz", "f2_dev_hz", "valve1_pu", "valve2_pu",
