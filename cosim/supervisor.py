@@ -1,8 +1,9 @@
 """The safety supervisor: between the controller's decision and the plant (measure → decide →
 supervise → apply), independent of the controller.
 
-It watches the measured (or estimated) signals at every step and *trips* when the plant leaves its
-safe region:
+It watches the plant's state — or, for a plant that exposes only measured signals, the state its
+readings imply (no filter, no controller in between) — at every step and *trips* when the plant
+leaves its safe region:
 
 * **loss of synchronism**: a generator's rotor angle beyond the static stability limit π/2 (the
   synchronizing power ∝ cos δ of its tie vanishes there) or its speed deviation beyond
@@ -240,10 +241,26 @@ class Supervisor:
         self.n_trips = self.n_recoveries = self.n_safe_steps = 0
 
     # ------------------------------------------------------------------ checks
+    def state(self, m) -> np.ndarray | None:
+        """The state (13,) the supervisor acts on: the plant's own (``m.x``), else — a plant that
+        exposes only measured signals — the static reconstruction from its readings
+        (:func:`models.twosite.sensors.state_from_readings`: measured speeds, valve and fuel
+        positions, pressures and steam velocity; rotor angles from the electrical powers, which
+        only the stable branch explains, so there the speed limit is what detects a slipping
+        pole), else None."""
+        if m.x is not None:
+            return np.asarray(m.x, float)
+        sig = getattr(m, "signals", None)
+        if not sig:
+            return None
+        from models.twosite.sensors import state_from_readings
+        return state_from_readings(sig, self.safe_law.params)
+
     def trip_reason(self, m) -> str | None:
         """Why the plant at measurement ``m`` is outside its safe region, or None."""
         s = self.settings
-        x = np.full(13, 0.0) if m.x is None else np.asarray(m.x, float)   # no states: outputs only
+        x = self.state(m)
+        x = np.full(13, 0.0) if x is None else x        # neither state nor readings: outputs only
         for i, (di, wi) in enumerate(zip(_DELTA, _OMEGA)):
             f_hz = abs(x[wi]) / (2 * math.pi * self.t_e[i])
             if not math.isfinite(f_hz) or f_hz > s.max_speed_dev_hz:
@@ -278,7 +295,8 @@ class Supervisor:
 
     def _recovery_ok(self, m) -> bool:
         s = self.settings
-        x = np.full(13, 0.0) if m.x is None else np.asarray(m.x, float)
+        x = self.state(m)
+        x = np.full(13, 0.0) if x is None else x
         lo, hi = self.band_kpa or (-math.inf, math.inf)
         p = float(m.pressure_kpa)
         if not (lo + s.recover_margin_kpa <= p <= hi - s.recover_margin_kpa):
@@ -335,8 +353,9 @@ class Supervisor:
                                          f"controller decisions: control handed back"))
         if self.tripped:
             self.n_safe_steps += 1
-            # without a state (a plant exposing only measured signals) the equilibrium input
-            u = law(m.x) if m.x is not None else np.clip(law.u_eq, law.u_min, law.u_max)
+            # a plant exposing only measured signals: the law on the state its readings imply
+            x = self.state(m)
+            u = law(x) if x is not None else np.clip(law.u_eq, law.u_min, law.u_max)
             self._u_hist.append(u)
         else:
             u = u_cmd

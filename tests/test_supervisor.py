@@ -184,3 +184,26 @@ def test_supervisor_settings_are_validated(tmp_path):
     text = str(e.value)
     assert "supervisor.max_speed_dev_hz" in text and "supervisor.chatter_window" in text
     assert "supervisor.bogus" in text
+
+
+def test_a_plant_without_state_is_supervised_on_what_its_readings_imply():
+    """A plant exposing only measured signals (Measurement.x is None): the supervisor reconstructs
+    the state from the readings. At a steady point that is the true state, so the safe law gives
+    the input it gives on the true state; a generator's measured speed deviation beyond the limit
+    trips on loss of synchronism (the old zero-state check could not see it)."""
+    from types import SimpleNamespace
+
+    from models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
+    sv = Supervisor.for_model(P)
+    x = start_at(790.0)
+    x[0] += 0.02                                  # a valve off its steady value: the law acts on it
+    x[1] = x[2] = x[0]                            # ... with the fuel states settled there
+    sig = dict(zip(SIGNAL_NAMES, np.asarray(measured_signals_function()(x, P.vector())).ravel()))
+    m = SimpleNamespace(x=None, signals=sig, pressure_kpa=sig["pressure_kpa"], y2_mjps=sig["y2_mjps"], k=0, t_s=0.0)
+    assert np.allclose(sv.state(m)[[0, 1, 2, 3, 4, 5, 7, 9, 10, 11, 12]],
+                       x[[0, 1, 2, 3, 4, 5, 7, 9, 10, 11, 12]], atol=1e-12)
+    np.testing.assert_allclose(sv.safe_law(sv.state(m)), sv.safe_law(x), atol=1e-6)
+    assert sv.trip_reason(m) is None
+    fast = dict(sig, f1_dev_hz=1.5 * SupervisorSettings().max_speed_dev_hz)
+    reason = sv.trip_reason(SimpleNamespace(**{**vars(m), "signals": fast}))
+    assert reason is not None and reason.startswith("loss of synchronism: generator 1 speed deviation")

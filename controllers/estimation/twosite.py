@@ -43,7 +43,7 @@ from models.contract import TS_S
 from models.twosite.equations import NX, STATE_NAMES, rhs_function, rk4_expr
 from models.twosite.equilibrium import equilibrium
 from models.twosite.params import TwoSiteParams, derived, numeric_names
-from models.twosite.sensors import SIGNAL_NAMES, UNITS, signal_expressions
+from models.twosite.sensors import SIGNAL_NAMES, UNITS, signal_expressions, state_from_readings
 
 from .kalman import ExtendedKalmanFilter
 from .observability import excited_identifiability, hautus
@@ -336,43 +336,12 @@ class TwoSiteEKF:
         self.kf.P = P
 
     def state_from_readings(self, signals: Mapping[str, float]) -> np.ndarray:
-        """The state (13,) the readings imply in the model's units, assuming a steady plant for
-        what is not measured (compressor-discharge lag = fuel flow; rotor angles from the two
-        electrical powers); nominal-equilibrium values where a reading is missing. Starting the
-        filter there instead of at the model's nominal point spares its first steps the whole
-        plant-model difference (a large mismatch otherwise shows as a first estimate far off)."""
-        P, D = self.params, derived(self.params)
-        x = equilibrium(P=P)[0].copy()
-
-        def get(name):
-            v = signals.get(name, math.nan)
-            return float(v) if v is not None and math.isfinite(float(v)) else None
-
-        for i, site in ((0, "1"), (3, "2")):
-            v, f = get("valve" + site + "_pu"), get("fuel" + site + "_pu")
-            if v is not None:
-                x[i] = v
-            if f is not None:
-                x[i + 1] = x[i + 2] = f
-        for i, site, te in ((7, "1", P.t_e1), (9, "2", P.t_e2)):
-            f = get(f"f{site}_dev_hz")
-            if f is not None:
-                x[i] = f * 2 * math.pi * te
-        for i, name in ((10, "p1_kpa"), (11, "p2_kpa")):
-            p = get(name)
-            if p is not None:
-                x[i] = (p * 1e3 - D.p_origin) / D.p_r
-        v = get("steam_velocity_mps")
-        if v is not None:
-            x[12] = v / D.w_r
-        pe1, pe2 = get("pe1_mw"), get("pe2_mw")
-        if pe1 is not None and pe2 is not None:
-            from models.twosite.equilibrium import _solve_angles
-            try:
-                x[6], x[8] = _solve_angles(pe1 / P.base_mw, pe2 / P.base_mw, P, guess=(x[6], x[8]))
-            except ValueError:      # readings without a synchronous solution: keep the nominal angles
-                pass
-        return x
+        """The state (13,) the readings imply in the model's units
+        (:func:`models.twosite.sensors.state_from_readings` with the estimator's parameters).
+        Starting the filter there instead of at the model's nominal point spares its first steps
+        the whole plant-model difference (a large mismatch otherwise shows as a first estimate far
+        off)."""
+        return state_from_readings(signals, self.params)
 
     def readings(self, signals: Mapping[str, float]) -> np.ndarray:
         """The filter's reading vector from a mapping signal name -> value (missing: NaN)."""

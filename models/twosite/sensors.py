@@ -152,3 +152,49 @@ def _params_vector(params):
     if dc is not None and dc.frozen:
         _last_params[0], _last_params[1] = params, vec
     return vec
+
+
+def state_from_readings(signals, params=None):
+    """The state (13,) that the readings ``signals`` (name -> value in the units of
+    :data:`UNITS`) imply in the units of ``params`` (a TwoSiteParams; default nominal), assuming a
+    steady plant for what is not measured: the compressor-discharge lags equal the fuel flows, the
+    rotor angles are the stable solution for the two electrical powers; a missing or non-finite
+    reading takes the nominal equilibrium's value. A static reconstruction, no filter: the EKF
+    starts from it and the safety supervisor acts on it for a plant that exposes no state."""
+    import numpy as np
+
+    from .equilibrium import _solve_angles, equilibrium
+    from .params import TwoSiteParams, derived
+
+    P = params if params is not None else TwoSiteParams()
+    D = derived(P)
+    x = np.array(equilibrium(P=P)[0], dtype=float)
+
+    def get(name):
+        v = signals.get(name, math.nan)
+        return float(v) if v is not None and math.isfinite(float(v)) else None
+
+    for i, site in ((0, "1"), (3, "2")):
+        v, f = get("valve" + site + "_pu"), get("fuel" + site + "_pu")
+        if v is not None:
+            x[i] = v
+        if f is not None:
+            x[i + 1] = x[i + 2] = f
+    for i, site, te in ((7, "1", P.t_e1), (9, "2", P.t_e2)):
+        f = get(f"f{site}_dev_hz")
+        if f is not None:
+            x[i] = f * 2 * math.pi * te
+    for i, name in ((10, "p1_kpa"), (11, "p2_kpa")):
+        p = get(name)
+        if p is not None:
+            x[i] = (p * 1e3 - D.p_origin) / D.p_r
+    v = get("steam_velocity_mps")
+    if v is not None:
+        x[12] = v / D.w_r
+    pe1, pe2 = get("pe1_mw"), get("pe2_mw")
+    if pe1 is not None and pe2 is not None:
+        try:
+            x[6], x[8] = _solve_angles(pe1 / P.base_mw, pe2 / P.base_mw, P, guess=(x[6], x[8]))
+        except ValueError:      # readings without a synchronous solution: keep the nominal angles
+            pass
+    return x
