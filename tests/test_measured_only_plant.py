@@ -95,3 +95,26 @@ def test_the_full_state_assumption_is_refused_for_a_plant_without_state(tmp_path
     msg = str(exc.value)
     assert 'controller.estimator = "perfect"' in msg and "exposes no state" in msg
     assert 'estimator = \\"ekf\\"' not in msg and 'controller.estimator = "ekf"' in msg
+
+
+def test_the_measured_only_fmi3_fmu_reads_as_the_fmi2_one(measured_fmu, tmp_path):
+    """``cosim fmu build --measured-only --fmi-version 3``: fmpy validates it, it exposes no state,
+    and 30 steps of varied inputs give the same readings as the FMI 2.0 measured-only FMU (==)."""
+    from fmpy.validation import validate_fmu
+
+    from cosim.fmu_plant import FMUPlant
+    from fmus.build import default_spec, ensure_fmu
+    path = ensure_fmu(tmp_path / "TwoSiteDHCMeasured-fmi3.fmu", fmi_version=3,
+                      spec=default_spec(measured_only=True))
+    if path is None:
+        pytest.skip("no C compiler to build the measured-only FMU")
+    assert validate_fmu(str(path)) == []
+    rng = np.random.default_rng(3)
+    with FMUPlant(measured_fmu) as f2, FMUPlant(path) as f3:
+        assert not f3.description.exposes_state and f3.x is None
+        assert f3.description.outputs == f2.description.outputs
+        for _ in range(30):
+            u = np.clip([0.5, 0.42] + rng.normal(0, 0.05, 2), 0, 1)
+            f2.step(u, 2.0)
+            f3.step(u, 2.0)
+            assert f3.measured_signals() == f2.measured_signals()
