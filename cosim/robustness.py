@@ -3,9 +3,9 @@
 A matrix of cases — each a true plant that differs from the controller's nominal model (parameter
 errors of ±10 % or ±20 %, a heat-demand step at mid-run, sensor noise, all at once in two sign
 combinations) — is run on a base scenario (the paper's Fig. 6 case, 40 min; or a 24-h RegD day)
-with the state estimator and offset-free targets (``estimator = "ekf"``) and, for comparison, with
-the paper's full-state assumption (``estimator = "perfect"``, nominal model). Each EKF cell is
-marked met/missed against:
+with the state estimator and offset-free targets (``estimator = "ekf"``), with the controller that
+knows the plant (``known``, below: each case's perfect-model run) and with the paper's full-state
+assumption (``estimator = "perfect"``, nominal model). Each EKF cell is marked met/missed against:
 
 * ``band``: the TRUE mean pressure leaves the band by at most 0.5 kPa;
 * ``offset``: when the band is not active, the mean y1 tracking error is at most 0.02 MW (steps at

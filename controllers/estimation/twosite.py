@@ -6,14 +6,15 @@ parameters θ, augmented with disturbance states d that are *offsets of physical
 
 * **offsets** (``disturbances``, default ΔQ_L1, ΔQ_L2 [MJ/s], Δk_e1, Δk_e2, Δλ): estimable with the
   plant at rest; they make the control offset-free;
-* **gains** (``gains``, default the boiler gains Δk_h1, Δk_h2 and the storage coefficients Δe1, Δe2):
-  they set how strongly the pressures answer the fuel and flow swings of regulation, and show only
-  while the plant regulates (at rest a boiler gain aliases with the heat demand at its site, and a
-  storage coefficient multiplies dp/dt = 0). With them the prediction model learns the slope and the
-  storage of the true plant, so the band binds as often as on a model that knows the plant.
+* **gains** (``gains``, default the storage coefficients Δe1, Δe2 [J/Pa]; the boiler gains Δk_h1,
+  Δk_h2 may be chosen too): they set how far the pressures move for the fuel and flow swings of
+  regulation, and show only while the plant regulates (a storage coefficient multiplies dp/dt,
+  which is zero at rest; at rest a boiler gain aliases with the heat demand at its site). With them
+  the prediction model learns the storage of the true plant — and, through the ratio k_h/e that the
+  fuel swings see, most of a boiler-gain error — so the band binds as often as on a model that knows
+  the plant. They are held for :data:`DEFAULT_GAIN_SETTLE_S` after a reset.
 
 The plant state follows RK4 at ``substep_s`` with the input held over Ts (the controller's
-the plant state follows RK4 at ``substep_s`` with the input held over Ts (the controller's
 prediction discretization). The readings are the physical signals of ``models.twosite.sensors``
 (powers [MW], speeds [Hz], valve and fuel [p.u.], pressures [kPa], steam velocity [m/s]) predicted
 with θ_eff, so every normalization uses the estimator's own model, never the plant's.
@@ -59,8 +60,8 @@ DISTURBANCE_CHOICES: dict[str, tuple[str, float, float]] = {
     "k_e1": ("1", 0.003, 0.15),
     "k_e2": ("1", 0.003, 0.06),
     "lam": ("1", 5e-4, 0.005),
-    "e1": ("1", 5.0, 800.0),
-    "e2": ("1", 5.0, 800.0),
+    "e1": ("J/Pa", 5.0, 800.0),
+    "e2": ("J/Pa", 5.0, 800.0),
 }
 DEFAULT_DISTURBANCES = ("Q_L1", "Q_L2", "k_e1", "k_e2", "lam")
 #: the gains estimated while the plant regulates (module docstring); a name listed among the
