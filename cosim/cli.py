@@ -578,7 +578,11 @@ def _cmd_robustness(args) -> int:
     title = f"robustness: {base.stem}" + (f" on {Path(args.day).name}" if day else "")
     fig = rb.plot(df, out / "robustness.png", title)
     print(f"table: {out / 'robustness.csv'}; figure: {fig}")
-    return 0
+    met, n, missed = rb.summary(df)
+    if n:
+        print(f"EKF cells meeting every criterion: {met} of {n}"
+              + (f"; missed: {', '.join(missed)}" if missed else ""))
+    return 1 if missed else 0
 
 
 # --------------------------------------------------------------------------------------------- main
@@ -667,8 +671,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     rb = sub.add_parser("robustness", help="the controller on a plant that is not its model: the mismatch matrix",
                         description="Run the robustness matrix (parameter errors, a heat step, sensor noise, "
-                                    "all at once) with the EKF and with the full-state assumption; "
-                                    "table (CSV + printed) and one figure, each cell met/missed.")
+                                    "all at once) with the EKF, with the controller that knows each plant "
+                                    "(its perfect-model run) and with the full-state assumption; table "
+                                    "(CSV + printed) and one figure, each cell met/missed. Exit 0 when every "
+                                    "EKF cell meets every criterion, 1 when one misses, 2 on bad options.")
     rb.add_argument("scenario", nargs="?", help="base scenario (default scenarios/fig6.toml, 40 min)")
     rb.add_argument("--day", metavar="SIGNAL_CSV",
                     help="run on this RegD day instead (e.g. regd_pjm_2020-07-17_2s.csv, the whole file)")

@@ -126,16 +126,28 @@ def _cell_metrics(traj, metrics: dict, band=PRESSURE_BAND_KPA) -> dict:
 
 
 def judge(row: dict, pjm_ref: float) -> dict:
-    """met / missed of one cell against the four criteria (module docstring)."""
+    """met / missed of one cell against the four criteria (module docstring); "not judged" where
+    the run gives nothing to judge on (no band-inactive step, no PJM score: too short). Not "n/a",
+    which pandas reads back as NaN."""
     off = row["y1_offset_mw"]
     return {
         "band": "met" if row["band_excursion_kpa"] <= BAND_TOL_KPA else "missed",
         "offset": "met" if (math.isfinite(off) and abs(off) <= OFFSET_TOL_MW) else
-                  ("n/a" if not math.isfinite(off) else "missed"),
+                  ("not judged" if not math.isfinite(off) else "missed"),
         "fallbacks": "met" if row["restarts"] == 0 and row["no_qp_steps"] == 0 else "missed",
-        # "within 0.03 of the perfect-model run": not worse by more than that (a better score is met)
-        "pjm": "met" if row["pjm_composite"] >= pjm_ref - PJM_TOL else "missed",
+        # "within 0.03 of the perfect-model run": not worse by more than that (a better score is met);
+        # a run too short for a PJM score (or without its reference) cannot be judged on it
+        "pjm": ("not judged" if not (math.isfinite(row["pjm_composite"]) and math.isfinite(pjm_ref)) else
+                "met" if row["pjm_composite"] >= pjm_ref - PJM_TOL else "missed"),
     }
+
+
+def summary(df) -> tuple[int, int, list[str]]:
+    """(EKF cells meeting every criterion, EKF cells, names of those missing one)."""
+    ekf = df[df.estimator == "ekf"]
+    crit = ["band", "offset", "fallbacks", "pjm"]
+    missed = [str(c) for c, *marks in zip(ekf.case, *(ekf[k] for k in crit)) if "missed" in marks]
+    return len(ekf) - len(missed), len(ekf), missed
 
 
 #: ``--plant`` choices: the Python model, the FMU exposing its state, the FMU exposing only its

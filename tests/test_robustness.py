@@ -26,22 +26,26 @@ def test_judge_marks_each_criterion():
     assert rb.judge(row, 0.82) == {"band": "met", "offset": "met", "fallbacks": "met", "pjm": "met"}
     bad = dict(row, band_excursion_kpa=0.6, y1_offset_mw=0.03, restarts=1, pjm_composite=0.78)
     assert set(rb.judge(bad, 0.82).values()) == {"missed"}
-    assert rb.judge(dict(row, y1_offset_mw=math.nan), 0.82)["offset"] == "n/a"
+    assert rb.judge(dict(row, y1_offset_mw=math.nan), 0.82)["offset"] == "not judged"
     assert rb.judge(dict(row, pjm_composite=0.90), 0.82)["pjm"] == "met"     # better is not a miss
+    assert rb.judge(dict(row, pjm_composite=math.nan), 0.82)["pjm"] == "not judged"  # too short to score
 
 
 def test_command_writes_table_and_figure(tmp_path, capsys):
     out = tmp_path / "rb"
     rc = main(["robustness", "--case", "nominal", "--case", "Q_L2 +10%", "--set", "run.duration_s=40",
                "--set", "run.t_start_s=-20", "--out", str(out)])
-    assert rc == 0
     df = pd.read_csv(out / "robustness.csv")
+    met, n, missed = rb.summary(df)
+    assert n == 2 and rc == (1 if missed else 0)     # exit 1 when an EKF cell misses a criterion
     assert sorted(zip(df.case, df.estimator)) == sorted(
         [(c, e) for c in ("nominal", "Q_L2 +10%") for e in ("ekf", "known", "perfect")])
     assert set(df.band) <= {"met", "missed"} and (out / "robustness.png").stat().st_size > 1000
     assert list(df.pjm_reference_run[df.estimator == "ekf"]) == ["known", "known"]
+    assert set(df.pjm) == {"not judged"}                 # 40 s: no PJM window, nothing to judge it on
+    printed = capsys.readouterr().out
+    assert "Q_L2 +10%" in printed and f"EKF cells meeting every criterion: {met} of 2" in printed
     assert (out / "runs" / "ekf_Q_L2_p10_").is_dir()
-    assert "Q_L2 +10%" in capsys.readouterr().out
 
 
 def test_reference_only_on_the_measured_only_fmu(tmp_path, fmu_path):
@@ -53,8 +57,8 @@ def test_reference_only_on_the_measured_only_fmu(tmp_path, fmu_path):
     rc = main(["robustness", "--case", "nominal", "--case", "Q_L2 +10%", "--reference-only",
                "--plant", "fmu-measured", "--set", "run.duration_s=20", "--set", "run.t_start_s=-10",
                "--out", str(out)])
-    assert rc == 0
     df = pd.read_csv(out / "robustness.csv")
+    assert rc == (1 if rb.summary(df)[2] else 0)
     assert sorted(zip(df.case, df.estimator)) == sorted(
         [("nominal", "ekf"), ("Q_L2 +10%", "ekf"), ("nominal", "known"), ("Q_L2 +10%", "known"),
          ("nominal", "perfect")])
@@ -84,5 +88,8 @@ def test_known_model_cells_give_the_controller_the_true_plant():
     # each cell against its own known-model run; the known run itself against the nominal reference
     assert list(out.pjm_reference_run) == ["known", "nominal full state", "known"]
     assert list(out.pjm) == ["met", "missed", "met"] and list(out.pjm_vs_nominal) == ["missed", "missed", "met"]
+    assert rb.summary(out) == (1, 1, [])
+    out.loc[out.estimator == "ekf", "band"] = "missed"
+    assert rb.summary(out) == (0, 1, ["nominal"])
     told = rb.cell_overrides("known", c["Q_L2 step +10% mid-run"], "python")
     assert "disturbances.told=true" in told and "disturbances.told=true" not in ov
