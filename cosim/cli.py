@@ -580,8 +580,11 @@ def _cmd_robustness(args) -> int:
     print(f"table: {out / 'robustness.csv'}; figure: {fig}")
     met, n, missed = rb.summary(df)
     if n:
+        unjudged = int((df.pjm[df.estimator == "ekf"] == "not judged").sum())
         print(f"EKF cells meeting every criterion: {met} of {n}"
-              + (f"; missed: {', '.join(missed)}" if missed else ""))
+              + (f"; missed: {', '.join(missed)}" if missed else "")
+              + (f"; PJM not judged in {unjudged} (no perfect-model run to compare with, or too short "
+                 "for a score)" if unjudged else ""))
     return 1 if missed else 0
 
 
