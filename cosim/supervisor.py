@@ -231,6 +231,7 @@ class Supervisor:
                    settings=settings, t_e=(params.t_e1, params.t_e2))
 
     def reset(self) -> None:
+        self._x_missing = None
         self.tripped = False
         self.events = []
         self._u_hist: list[np.ndarray] = []      # applied inputs
@@ -253,13 +254,17 @@ class Supervisor:
         sig = getattr(m, "signals", None)
         if not sig:
             return None
+        from models.twosite.equilibrium import equilibrium
         from models.twosite.sensors import state_from_readings
-        return state_from_readings(sig, self.safe_law.params)
+        if self._x_missing is None:     # what a missing reading stands for: solved once
+            self._x_missing = np.asarray(equilibrium(P=self.safe_law.params)[0], float)
+        return state_from_readings(sig, self.safe_law.params, default=self._x_missing)
 
-    def trip_reason(self, m) -> str | None:
-        """Why the plant at measurement ``m`` is outside its safe region, or None."""
+    def trip_reason(self, m, x=None) -> str | None:
+        """Why the plant at measurement ``m`` is outside its safe region, or None; ``x`` the state
+        of :meth:`state` when the caller has it already."""
         s = self.settings
-        x = self.state(m)
+        x = self.state(m) if x is None else x
         x = np.full(13, 0.0) if x is None else x        # neither state nor readings: outputs only
         for i, (di, wi) in enumerate(zip(_DELTA, _OMEGA)):
             f_hz = abs(x[wi]) / (2 * math.pi * self.t_e[i])
@@ -293,9 +298,8 @@ class Supervisor:
                         f"{s.chatter_jump:g} of its range in {len(d)} steps")
         return None
 
-    def _recovery_ok(self, m) -> bool:
+    def _recovery_ok(self, m, x) -> bool:
         s = self.settings
-        x = self.state(m)
         x = np.full(13, 0.0) if x is None else x
         lo, hi = self.band_kpa or (-math.inf, math.inf)
         p = float(m.pressure_kpa)
@@ -331,9 +335,11 @@ class Supervisor:
             elif rate <= s.fallback_rate and self._fb_high:
                 self._fb_high = False
         self._cmd_hist = self._cmd_hist[-s.chatter_window:] + [u_cmd]
+        # once a step: for a plant without exposed state a reconstruction (an angle solve) each
+        x = self.state(m)
         if not self.tripped:
             self._u_hist.append(u_cmd)
-            reason = self.trip_reason(m) or self._chattering(self._u_hist, u_range)
+            reason = self.trip_reason(m, x) or self._chattering(self._u_hist, u_range)
             if reason is not None:
                 self.tripped = True
                 self.n_trips += 1
@@ -341,7 +347,7 @@ class Supervisor:
                 notes.append(self._event(m, "trip", reason))
         else:
             # sane: no fallback, and the commands it would have applied do not chatter either
-            sane = (not is_fallback and self._recovery_ok(m)
+            sane = (not is_fallback and self._recovery_ok(m, x)
                     and self._chattering(self._cmd_hist, u_range) is None)
             self._calm = self._calm + 1 if sane else 0
             if self._calm >= s.recover_steps:
@@ -354,7 +360,6 @@ class Supervisor:
         if self.tripped:
             self.n_safe_steps += 1
             # a plant exposing only measured signals: the law on the state its readings imply
-            x = self.state(m)
             u = law(x) if x is not None else np.clip(law.u_eq, law.u_min, law.u_max)
             self._u_hist.append(u)
         else:

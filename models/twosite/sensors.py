@@ -154,13 +154,15 @@ def _params_vector(params):
     return vec
 
 
-def state_from_readings(signals, params=None):
+def state_from_readings(signals, params=None, default=None):
     """The state (13,) that the readings ``signals`` (name -> value in the units of
     :data:`UNITS`) imply in the units of ``params`` (a TwoSiteParams; default nominal), assuming a
     steady plant for what is not measured: the compressor-discharge lags equal the fuel flows, the
     rotor angles are the stable solution for the two electrical powers; a missing or non-finite
-    reading takes the nominal equilibrium's value. A static reconstruction, no filter: the EKF
-    starts from it and the safety supervisor acts on it for a plant that exposes no state."""
+    reading takes the value of ``default`` (13,), by default the nominal equilibrium of ``params``
+    (a caller reconstructing every step passes it once computed). A static reconstruction, no
+    filter: the EKF starts from it and the safety supervisor acts on it for a plant that exposes no
+    state."""
     import numpy as np
 
     from .equilibrium import _solve_angles, equilibrium
@@ -168,7 +170,7 @@ def state_from_readings(signals, params=None):
 
     P = params if params is not None else TwoSiteParams()
     D = derived(P)
-    x = np.array(equilibrium(P=P)[0], dtype=float)
+    x = np.array(equilibrium(P=P)[0] if default is None else default, dtype=float)
 
     def get(name):
         v = signals.get(name, math.nan)
