@@ -360,15 +360,10 @@ class LTVMPC:
         self._y2_eq_nominal = equilibrium_heat_flow_mjps(self.nominal_y1_pu, self.params)
         self._targets = None
         if self.offset_free:
-            # y2 target and input-limit half-planes of the estimated model: one compiled call a step
-            from controllers.estimation.kalman import BufferFunction
-            self._targets = BufferFunction(compile_function(steady_targets_function(
-                tuple(self.u_min), tuple(self.u_max), self.nominal_y1_pu)))
-            self._targets.inputs[0][:] = self._p_nominal
-            self._targets.call()
-            self._y2_eq_nominal = float(self._targets.outputs[0][0])
-            # input_limit_halfplanes' order: u1 <= max, u1 >= min, u2 <= max, u2 >= min
-            self._hp_rows = [0, 2] if self.replication.upper_limits_only else [0, 1, 2, 3]
+            tg = self._ensure_targets()
+            tg.inputs[0][:] = self._p_nominal
+            tg.call()
+            self._y2_eq_nominal = float(tg.outputs[0][0])
         self._y2_shift_mjps = 0.0
         self._backoff_now = self.backoff_kpa
         self.info_keys = tuple(type(self).info_keys) + tuple(self.estimator.info_keys) + (
@@ -389,14 +384,21 @@ class LTVMPC:
         real controller is not told; it estimates them)."""
         import dataclasses as _dc
 
-        from controllers.estimation.kalman import BufferFunction
         self.params = _dc.replace(self.params, **{k: float(v) for k, v in changed.items()})
         self._p[:] = self.params.vector()
+        self._ensure_targets()
+        self._write_model(self._p)
+
+    def _ensure_targets(self):
+        """The y2 target and input-limit half-planes of a parameter vector, one compiled call
+        (:func:`models.twosite.equilibrium.steady_targets_function`), built on first need."""
         if self._targets is None:
+            from controllers.estimation.kalman import BufferFunction
             self._targets = BufferFunction(compile_function(steady_targets_function(
                 tuple(self.u_min), tuple(self.u_max), self.nominal_y1_pu)))
+            # input_limit_halfplanes' order: u1 <= max, u1 >= min, u2 <= max, u2 >= min
             self._hp_rows = [0, 2] if self.replication.upper_limits_only else [0, 1, 2, 3]
-        self._write_model(self._p)
+        return self._targets
 
     def _write_model(self, pv) -> None:
         """Parameters ``pv`` (n_p,) into the prediction (linearization, inner law), the y2 target
