@@ -51,15 +51,21 @@ def _heat_gains(P: TwoSiteParams):
     return out
 
 
-def steady_output_map(P: TwoSiteParams = TwoSiteParams()) -> tuple[np.ndarray, np.ndarray]:
-    """(M, c) with (y1 [p.u.], y2 [MJ/s]) = M @ u + c for quasi-steady flows."""
+def _steady_map_entries(P):
+    """(M, c) of :func:`steady_output_map` as nested lists of plain arithmetic, so that the same
+    formulas serve numbers and CasADi symbols (:func:`steady_targets_function`)."""
     D = derived(P)
     (q01, q11), (q02, q12) = _heat_gains(P)
     w1, w2 = 1.0 / D.t_h1, 1.0 / D.t_h2
     s = w1 + w2
-    M = np.array([[P.k_e1, P.k_e2], [w1 * q11 / s, -w2 * q12 / s]])
-    c = np.array([0.0, (w1 * (q01 - P.Q_L1) - w2 * (q02 - P.Q_L2)) / s])
-    return M, c
+    return ([[P.k_e1, P.k_e2], [w1 * q11 / s, -w2 * q12 / s]],
+            [0.0, (w1 * (q01 - P.Q_L1) - w2 * (q02 - P.Q_L2)) / s])
+
+
+def steady_output_map(P: TwoSiteParams = TwoSiteParams()) -> tuple[np.ndarray, np.ndarray]:
+    """(M, c) with (y1 [p.u.], y2 [MJ/s]) = M @ u + c for quasi-steady flows."""
+    M, c = _steady_map_entries(P)
+    return np.array(M), np.array(c)
 
 
 def equilibrium_heat_flow_mjps(y1_pu: float = 1.0, P: TwoSiteParams = TwoSiteParams()) -> float:
@@ -120,12 +126,8 @@ def steady_targets_function(u_min=(0.0, 0.0), u_max=(1.0, 1.0), y1_pu: float = 1
 
     p = ca.SX.sym("p", len(numeric_names()))
     P = SimpleNamespace(**{n: p[i] for i, n in enumerate(numeric_names())})
-    D = derived(P)
     (q01, q11), (q02, q12) = _heat_gains(P)
-    w1, w2 = 1.0 / D.t_h1, 1.0 / D.t_h2
-    s = w1 + w2
-    M = [[P.k_e1, P.k_e2], [w1 * q11 / s, -w2 * q12 / s]]
-    c = [0.0, (w1 * (q01 - P.Q_L1) - w2 * (q02 - P.Q_L2)) / s]
+    M, c = _steady_map_entries(P)
     det = M[0][0] * M[1][1] - M[0][1] * M[1][0]
     Minv = [[M[1][1] / det, -M[0][1] / det], [-M[1][0] / det, M[0][0] / det]]
     row = [q11 * Minv[0][0] + q12 * Minv[1][0], q11 * Minv[0][1] + q12 * Minv[1][1]]
