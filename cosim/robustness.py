@@ -31,7 +31,6 @@ cell under ``runs/``, and prints the table.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
@@ -279,15 +278,11 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
     res = run_sweep(study, out_dir / "sweep", workers=workers, progress=SweepProgress(sys.stderr))
     by_index = {int(r["case_index"]): r for r in res.results.to_dict("records")}
     # the study keeps once the cells resolving to one scenario (the full-state nominal run is the
-    # nominal plant's known-model run): each label finds its case by its overrides
-    by_overrides = {json.dumps(c.overrides, sort_keys=True, default=str): c for c in study.cases}
+    # nominal plant's known-model run): each label finds its case by its entry's position
+    case_of = {pos: c for c in study.cases for pos in c.sources}
     rows = []
-    for entry, est in zip(entries, labels):
-        case = by_overrides.get(json.dumps(entry, sort_keys=True, default=str))
-        if case is None:     # kept under another cell's overrides: the same scenario, so its id
-            one = parse_study({"name": "robustness", "base": str(Path(base).resolve()),
-                               "set": list(extra_overrides), "cases": [entry]})
-            case = next(c for c in study.cases if c.id == one.cases[0].id)
+    for pos, est in enumerate(labels):
+        case = case_of[pos]
         r = by_index.get(int(case.index))
         if r is None or r.get("status") == "failed":
             progress(f"  {est[1]:8s} {est[0]:26s} FAILED: {None if r is None else r.get('error')}")

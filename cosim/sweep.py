@@ -48,6 +48,7 @@ the cases without a row (``retry_failed`` also reruns failed ones).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import datetime as _dt
 import hashlib
 import itertools
@@ -87,13 +88,16 @@ class StudyError(ScenarioError):
 @dataclass(frozen=True)
 class Case:
     """One case: its ``index`` in the study, its ``overrides`` (dotted path → value), the
-    validated ``scenario``, the ``raw`` scenario table it was parsed from and its ``id``."""
+    validated ``scenario``, the ``raw`` scenario table it was parsed from and its ``id``;
+    ``sources`` the positions in the expansion (list entry × grid combination, in that order) that
+    resolved to this scenario — more than one where several are the same run, kept once."""
 
     index: int
     overrides: dict
     scenario: Scenario
     raw: dict
     id: str
+    sources: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -264,10 +268,11 @@ def expand_cases(base_raw: dict, base_path: Path, axes: dict[str, list],
     problems: dict[Any, None] = {}
     traced: dict[tuple[str, str], list[str]] = {}
     cases: list[Case] = []
-    seen: set[str] = set()
+    seen: dict[str, int] = {}       # case id -> its index
     index = 0
     for ei, entry in enumerate(entry_list):
-        for combo in combos:
+        for ci, combo in enumerate(combos):
+            pos = ei * len(combos) + ci
             over = {**entry, **dict(zip(names, combo))}
             origin = {a: f"grid.{a}" for a in names}
             origin.update({k: f"cases[{ei}].{k}" for k in entry})
@@ -299,9 +304,11 @@ def expand_cases(base_raw: dict, base_path: Path, axes: dict[str, list],
                 continue
             cid = case_id(sc)
             if cid in seen:
+                j = seen[cid]
+                cases[j] = dataclasses.replace(cases[j], sources=cases[j].sources + (pos,))
                 continue
-            seen.add(cid)
-            cases.append(Case(index=index, overrides=over, scenario=sc, raw=raw, id=cid))
+            seen[cid] = index
+            cases.append(Case(index=index, overrides=over, scenario=sc, raw=raw, id=cid, sources=(pos,)))
             index += 1
     out = []
     for item in problems:

@@ -86,6 +86,7 @@ base = "fig6.toml"
     st = load_study(p)
     assert [c.overrides["signal.amplitude_mw"] for c in st.cases] == [2, 3.0]
     assert [c.index for c in st.cases] == [0, 1]
+    assert [c.sources for c in st.cases] == [(0, 1), (2,)]     # the grid points each case stands for
 
 
 def test_failed_case_is_a_row_and_the_sweep_goes_on_then_resume_skips_finished(tmp_path):
