@@ -68,10 +68,11 @@ DEFAULT_DISTURBANCES = ("Q_L1", "Q_L2", "k_e1", "k_e2", "lam")
 #: offsets is left out of the default
 DEFAULT_GAINS = ("e1", "e2")
 #: the excitation of the identifiability test: ``EXCITATION_STEPS`` samples of both valve commands
-#: swinging by ``EXCITATION_PU`` about the equilibrium (two sines, periods 30 s and 46 s: the
-#: swings of regulation)
+#: swinging by ``EXCITATION_PU`` about the equilibrium, sines of the periods
+#: ``EXCITATION_PERIODS_S`` (u1, u2; the swings of regulation)
 EXCITATION_STEPS = 90
 EXCITATION_PU = 0.05
+EXCITATION_PERIODS_S = (30.0, 46.0)
 #: the gains are held for this long after a reset [s] (their prior σ scaled by GAIN_HOLD) and then
 #: given their prior: while the state and the offsets converge (≈ 1–2 min from readings far from
 #: the model's equilibrium) the model's dp/dt is not zero, and a free storage coefficient takes up
@@ -239,10 +240,8 @@ class TwoSiteEKF:
         self._k_est = tuple(f"est_{n}" for n in self.names)
         self._k_var = tuple(f"est_var_{n}" for n in self.names)
         self._k_innov = tuple(f"innov_{s}" for s in self.sensors)
-        self.info_keys = (["estimator", "est_sigma_pressure_kpa"]
-                          + [f"est_{n}" for n in self.names]
-                          + [f"est_var_{n}" for n in self.names]
-                          + [f"innov_{s}" for s in self.sensors])
+        self.info_keys = ["estimator", "est_sigma_pressure_kpa", *self._k_est, *self._k_var,
+                          *self._k_innov]
         self.detectability = None
         self.identifiability = None
         if check:
@@ -280,9 +279,7 @@ class TwoSiteEKF:
             A_seq, C_seq = [], []
             x = xa
             for k in range(EXCITATION_STEPS):
-                t = k * self.ts_s
-                uk = u_eq + EXCITATION_PU * np.array([math.sin(2 * math.pi * t / 30.0),
-                                                      math.sin(2 * math.pi * t / 46.0)])
+                uk = u_eq + EXCITATION_PU * np.sin(2 * np.pi * k * self.ts_s / np.array(EXCITATION_PERIODS_S))
                 x_next, A_k, C_k = self.kf.jacobians(x, uk)
                 A_seq.append(A_k)
                 C_seq.append(C_k / self.noise_std[:, None])
