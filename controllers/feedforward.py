@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.contract import Decision, Measurement, Preview, SolveStatus
-from models.schema import Field, parse_settings, setting
-from models.twosite.params import TwoSiteParams
+from districtfr.core.contract import Decision, Measurement, Preview, SolveStatus
+from districtfr.core.schema import Field, parse_settings, setting
+from districtfr.models.twosite.params import TwoSiteParams
 
 AUTHORS_U_NOM = (0.499278, 0.41847)
 AUTHORS_GAIN = 0.666
@@ -40,7 +40,7 @@ class FeedForward:
     def from_model(cls, params, *, gain: float | None = None) -> "FeedForward":
         """The law with this model's exact nominal inputs and, unless given, gain 1/k_e1
         (quasi-steady: y1 = k_e1·u1 + k_e2·u2, so Δu1 = Δy1/k_e1)."""
-        from models.twosite.equilibrium import equilibrium
+        from districtfr.models.twosite.equilibrium import equilibrium
         return cls(u_nom=equilibrium(P=params)[1], gain=1.0 / params.k_e1 if gain is None else gain,
                    base_mw=params.base_mw)
 

@@ -11,15 +11,16 @@ At each sampling instant t_k the controller solves, with CasADi + IPOPT (exact H
 and applies u_0 for the whole step (zero-order hold).
 
 * ``F`` is ``n_substeps`` classical RK4 steps of Ts/n_substeps of the plant's one symbolic right-hand
-  side (:func:`models.twosite.equations.rhs_function`, through :func:`~models.twosite.equations.rk4_expr`).
-* ξ(x) (9,) are the Lie-derivative coordinates of (y1, y2) (:func:`models.twosite.structure.structure`),
+  side (:func:`districtfr.models.twosite.equations.rhs_function`, through
+  :func:`~districtfr.models.twosite.equations.rk4_expr`).
+* ξ(x) (9,) are the Lie-derivative coordinates of (y1, y2) (:func:`districtfr.models.twosite.structure.structure`),
   so the state cost is the proposed controller's cost (paper Eq. (cost_function)) evaluated on the
   nonlinear prediction instead of the linearized one. The l = 0 term is a constant and is dropped.
 * P (9×9) is the proposed controller's terminal weight: the DARE solution of the ZOH-discretized inner
   closed-loop chain (:func:`terminal_weight`).
 * **Input term.** The proposed controller penalizes v − v_d, v being the inner loop's output set-point;
   the NMPC has no v. Its natural equivalent is the set-point that the held input u would settle at,
-  the quasi-steady outputs (y1, y2) = M u + c (:func:`models.twosite.equilibrium.steady_output_map`):
+  the quasi-steady outputs (y1, y2) = M u + c (:func:`districtfr.models.twosite.equilibrium.steady_output_map`):
   in steady state v = (y1, y2) = M u + c, so the two terms agree at every equilibrium, and the term
   weights the same quantity (in p.u. and units of Q_r) with the same R.
 * p(x) is the mean pressure in kPa from the model's physical output map (y_phys[2]); the slack σ_l is in
@@ -59,12 +60,19 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from districtfr.controllers.terms import NLPVariables, Term, make_term
+from districtfr.controllers.tracking import (  # noqa: F401
+    DEFAULT_Q_Z,
+    DEFAULT_R,
+    default_penalty_per_kpa,
+    reference_trajectory,
+    terminal_weight,
+)
+
 # the tracking cost (reference construction, default weights, terminal weight) is the proposed
 # controller's, from the shared tracking module; the cost is built from the same terms
-from controllers.cache import build_shared
-from controllers.terms import NLPVariables, Term, make_term
-from controllers.tracking import DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa, reference_trajectory, terminal_weight  # noqa: F401
-from models.contract import (
+from districtfr.core.cache import build_shared
+from districtfr.core.contract import (
     TS_S,
     Constraints,
     ControllerContext,
@@ -74,12 +82,12 @@ from models.contract import (
     SolveStatus,
     check_preview_spacing,
 )
-from models.schema import array_of_tables, setting, settings_section
-from models.schema import parse_settings as parse_schema_settings
-from models.twosite.equations import NU, NX, outputs_function, rhs_function, rk4_expr
-from models.twosite.equilibrium import steady_output_map
-from models.twosite.params import TwoSiteParams, derived
-from models.twosite.structure import structure
+from districtfr.core.schema import array_of_tables, setting, settings_section
+from districtfr.core.schema import parse_settings as parse_schema_settings
+from districtfr.models.twosite.equations import NU, NX, outputs_function, rhs_function, rk4_expr
+from districtfr.models.twosite.equilibrium import steady_output_map
+from districtfr.models.twosite.params import TwoSiteParams, derived
+from districtfr.models.twosite.structure import structure
 
 NZ = 9
 #: the Figs. 4–5 weights (authors' script): on z = ξ, and R on v
@@ -108,8 +116,8 @@ def rk4_amplification(params: TwoSiteParams, step_s: float) -> float:
     Above 1 the prediction's RK4 step h = ``step_s`` [s] amplifies a mode the plant damps (the
     −20 1/s gas-turbine lags need h < 0.139 s, i.e. n_substeps ≥ 15 at Ts = 2 s).
     """
-    from models.twosite.equations import symbolic_model
-    from models.twosite.equilibrium import equilibrium
+    from districtfr.models.twosite.equations import symbolic_model
+    from districtfr.models.twosite.equilibrium import equilibrium
     m = symbolic_model()
     x_eq, u_eq = equilibrium(P=params)
     jac = ca.Function("nmpc_jac", [m.x, m.u, m.p], [ca.jacobian(m.xdot, m.x)])
@@ -132,8 +140,8 @@ def _compile_choice(v) -> str | None:
 class NMPCSettings:
     """Settings of :class:`NMPC` (scenario ``[controller]`` keys are the field names).
 
-    The weight names follow the proposed controller's (``controllers.ltv_mpc``); each field is
-    declared once with its kind, bounds and meaning (:mod:`models.schema`), which is what
+    The weight names follow the proposed controller's (``districtfr.controllers.ltv_mpc``); each field is
+    declared once with its kind, bounds and meaning (:mod:`districtfr.core.schema`), which is what
     :func:`parse_settings` validates and the key table of the docs lists.
     """
 
@@ -191,7 +199,7 @@ COMPILE_FLAGS = ("-O1",)
 def _compile_nlp(probe: ca.Function) -> str | None:
     """Generate C for the NLP functions of solver ``probe``, build a shared library; its path or None.
 
-    The library is cached by the hash of its C source and flags (:func:`controllers.cache.build_shared`),
+    The library is cached by the hash of its C source and flags (:func:`districtfr.core.cache.build_shared`),
     so a formulation is compiled once per machine (gcc -O1 on the full-Hessian code takes minutes).
     None if no compiler or the build failed.
     """
@@ -230,7 +238,7 @@ class NMPC:
     ``params`` the prediction model's :class:`TwoSiteParams`; ``ts_s`` the sampling period [s];
     ``constraints`` the input box and optional pressure band [kPa]; ``base_mw`` the power base [MW]
     (default: the model's P_base);
-    ``terms`` user terms (:class:`controllers.terms.Term` with an NLP builder, e.g.
+    ``terms`` user terms (:class:`districtfr.controllers.terms.Term` with an NLP builder, e.g.
     ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), added after the built-in ``tracking``,
     ``terminal`` and ``input`` terms (the same terms as the proposed controller's cost).
     The heat-flow reference comes from the preview. Call :meth:`reset` (or :meth:`set_state`) before
@@ -525,7 +533,7 @@ def from_settings(settings: dict, ctx: ControllerContext) -> NMPC:
     params = ctx.params if ctx.params is not None else TwoSiteParams()
     terms = ()
     if entries is not None:
-        from controllers.regulation import scenario_terms
+        from districtfr.controllers.regulation import scenario_terms
         made, problems = scenario_terms(entries, params=params, band_kpa=ctx.constraints.pressure_band_kpa)
         made_names = [t.name for t in made if t.nlp is None]
         problems += [f"term {n!r} has no NMPC form" for n in made_names]

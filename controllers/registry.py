@@ -2,7 +2,7 @@
 
 Each entry names a factory ``from_settings(settings: dict, ctx: ControllerContext) -> Controller``
 that validates its settings (unknown keys and wrong types are errors that list every problem); the
-factory's module exposes ``SETTINGS``, the settings dataclass declared with :mod:`models.schema`,
+factory's module exposes ``SETTINGS``, the settings dataclass declared with :mod:`districtfr.core.schema`,
 which the scenario parser validates ``[controller]`` against in the same pass as every other section.
 Imports are lazy so that a scenario using one controller does not load the others' solvers.
 """
@@ -11,13 +11,13 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from models.contract import Controller, ControllerContext
+from districtfr.core.contract import Controller, ControllerContext
 
 REGISTRY = {
-    "feedforward": "controllers.feedforward:from_settings",
-    "ltv_mpc": "controllers.ltv_mpc:from_settings",
-    "nmpc": "controllers.nmpc:from_settings",
-    "dompc": "controllers.peers.dompc:from_settings",   # optional extra [peers] (do-mpc)
+    "feedforward": "districtfr.controllers.feedforward:from_settings",
+    "ltv_mpc": "districtfr.controllers.ltv_mpc:from_settings",
+    "nmpc": "districtfr.controllers.nmpc:from_settings",
+    "dompc": "districtfr.controllers.peers.dompc:from_settings",   # optional extra [peers] (do-mpc)
 }
 
 

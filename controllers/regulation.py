@@ -14,7 +14,7 @@ The terms below put both back as constraints:
 * ``pressure_recentering`` — a quadratic pull of the mean pressure to a centre (optional).
 
 **Site pressures in the QP.** The QP's coordinates are ξ (z, 9) and w = (P_gg1, ω1, δ1, p̃1 + p̃2)
-(:mod:`models.twosite.structure`); the pressure difference is not one of them but follows exactly from
+(:mod:`districtfr.models.twosite.structure`); the pressure difference is not one of them but follows exactly from
 the pipe's momentum equation t_h3·U̇ = (p̃1 − p̃2) − k_F·U² with y2 = k_Q·U (scaled), i.e.
 
     Δ = p̃1 − p̃2 = k_F·(z₅/k_Q)² + t_h3·z₆/k_Q,      p̃1 = (w₄ + Δ)/2,  p̃2 = (w₄ − Δ)/2,
@@ -35,12 +35,12 @@ from __future__ import annotations
 import cvxpy as cp
 import numpy as np
 
-from controllers.terms import Term, TermParts, register_term
-from models.contract import PRESSURE_BAND_KPA
+from districtfr.controllers.terms import Term, TermParts, register_term
+from districtfr.core.contract import PRESSURE_BAND_KPA
 
 __all__ = ["site_pressure_band", "heat_flow_range", "pressure_keep_out", "pressure_recentering"]
 
-#: the paper's supply-agreement band [kPa] (its one owner is models.contract), the default of every
+#: the paper's supply-agreement band [kPa] (its one owner is districtfr.core.contract), the default of every
 #: band setting here
 DEFAULT_BAND_KPA = PRESSURE_BAND_KPA
 
@@ -63,9 +63,9 @@ def site_pressure_band(penalty_per_kpa: float = 100.0, band_kpa=None, y2_range_m
     ``ybar_sq`` = ȳ² (N,) in scaled units set every step) with the margin of ``radius_mjps`` [MJ/s]
     on the upper rows, or bounded by the secant over ``y2_range_mjps`` [MJ/s] (``"secant"``; give
     the ``heat_flow_range`` limits); ``params`` the model
-    (:class:`models.twosite.params.TwoSiteParams`, given by the controller's factory).
+    (:class:`districtfr.models.twosite.params.TwoSiteParams`, given by the controller's factory).
     NMPC: the same band as hard rows on the predicted states p̃1, p̃2."""
-    from models.twosite.params import TwoSiteParams, derived
+    from districtfr.models.twosite.params import TwoSiteParams, derived
 
     lo, hi = _band(band_kpa)
     rho = float(penalty_per_kpa)
@@ -187,14 +187,14 @@ def pressure_recentering(weight: float = 3e-3, center_kpa: float | None = None, 
 def scenario_terms(entries, *, params=None, band_kpa=None) -> tuple[list[Term], list[str]]:
     """Terms from a scenario's ``[[controller.terms]]`` tables, and the problems found.
 
-    Each entry: ``name`` a registered term (:func:`controllers.terms.term_names`) or ``import``
+    Each entry: ``name`` a registered term (:func:`districtfr.controllers.terms.term_names`) or ``import``
     "package.module:factory" (a user's own factory returning a :class:`Term`), plus the factory's
     settings. A factory that declares ``params`` / ``band_kpa`` gets the controller's model and
     pressure band unless the entry sets them. Problems name the entry (``terms[i]``)."""
     import importlib
     import inspect
 
-    from controllers.terms import make_term, term_names
+    from districtfr.controllers.terms import make_term, term_names
 
     terms, problems = [], []
     if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
@@ -247,5 +247,5 @@ def scenario_terms(entries, *, params=None, band_kpa=None) -> tuple[list[Term], 
 
 
 def _registered(name):
-    from controllers import terms as _t
+    from districtfr.controllers import terms as _t
     return _t._REGISTRY[name]

@@ -7,7 +7,7 @@ which are not terms). The built-in terms are made exactly like user terms (:func
 
 A term carries up to two builders:
 
-* ``qp(m)`` for the LTV-MPC: ``m`` is :class:`controllers.ltv_mpc.problem.MPCVariables` (CVXPY
+* ``qp(m)`` for the LTV-MPC: ``m`` is :class:`districtfr.controllers.ltv_mpc.problem.MPCVariables` (CVXPY
   variables ``v`` (N,2), ``z`` (N+1,9), ``w`` (N+1,4), the physical expressions ``y1_mw``, ``y2_mjps``,
   ``pressure_kpa`` over l = 1…N, the Parameters ``m.params``); it returns :class:`TermParts`
   (a scalar CVXPY cost, CVXPY constraints, named Parameters of its own). The problem must stay DPP:
@@ -18,7 +18,7 @@ A term carries up to two builders:
   ``None`` where the term has no meaning for the NMPC (it then refuses the term by name).
 
 Per-step values without a rebuild: a term's own Parameters (``TermParts.parameters``) are registered
-under ``"<term>.<name>"``; :meth:`controllers.ltv_mpc.problem.MPCProblem.set_parameter` writes a new
+under ``"<term>.<name>"``; :meth:`districtfr.controllers.ltv_mpc.problem.MPCProblem.set_parameter` writes a new
 value, which the next solve uses on every solving path (the data map is affine in every Parameter).
 A term whose rows depend on the operating point returns ``TermParts.per_step``: the LTV-MPC calls it
 with each step's nominal trajectory and writes the values it returns (``MPCProblem.term_step``).
@@ -48,7 +48,7 @@ class TermParts:
     by the plan verification instead of CVXPY's ``violation()`` of ``constraints``; ``variables``
     auxiliary CVXPY variables the term adds (e.g. a slack), by name; ``per_step`` an optional
     ``per_step(lin) -> {name: value}`` the LTV-MPC calls every step with that step's nominal
-    (:class:`controllers.ltv_mpc.linearize.Linearization`: ``z`` (N+1, 9), ``w`` (N+1, 4) along the
+    (:class:`districtfr.controllers.ltv_mpc.linearize.Linearization`: ``z`` (N+1, 9), ``w`` (N+1, 4) along the
     horizon, ``V`` the plan it was computed for) before it sets the data: new values of the term's
     own ``parameters`` by short name, for a term that is itself linearized along the nominal
     (successive linearization, like the prediction model)."""
@@ -190,7 +190,8 @@ def tracking(Q_z) -> Term:
 
 @register_term("terminal")
 def terminal(P_z) -> Term:
-    """‖z_N − z_d,N‖²_{P_z}, ``P_z`` (9,9) the DARE terminal weight (:func:`controllers.tracking.terminal_weight`)."""
+    """‖z_N − z_d,N‖²_{P_z}, ``P_z`` (9,9) the DARE terminal weight
+    (:func:`districtfr.controllers.tracking.terminal_weight`)."""
     P = np.asarray(P_z, dtype=float)
     Lp = np.linalg.cholesky(P).T   # Lpᵀ Lp = P_z
 
@@ -229,7 +230,7 @@ def input_weight(R, authors_sign: bool = False) -> Term:
 @register_term("input_limits")
 def input_limits(halfplanes, parametric: bool = False) -> Term:
     """The input limits mapped to half-planes a·y1[p.u.] + b·y2[MJ/s] ≤ c at l = 1…N (paper Eq. (14e);
-    ``halfplanes`` :class:`models.twosite.equilibrium.HalfPlane` objects; exact lines, hard).
+    ``halfplanes`` :class:`districtfr.models.twosite.equilibrium.HalfPlane` objects; exact lines, hard).
 
     ``parametric``: the rows' coefficients and right-hand sides become this term's Parameters
     ``coef`` (n, 2) (in the QP's units: a, b·q_unit) and ``rhs`` (n,), updated per step with
@@ -239,7 +240,7 @@ def input_limits(halfplanes, parametric: bool = False) -> Term:
     hps = list(halfplanes)
 
     def qp(m):
-        from controllers.tracking import NZ
+        from districtfr.controllers.tracking import NZ
         rows = np.array([[h.a, h.b * m.units.q_unit_mjps] for h in hps]).reshape(-1, 2)
         rhs = np.array([h.c for h in hps], dtype=float)
         if not len(hps):
@@ -330,7 +331,7 @@ def pressure_band(penalty_per_kpa: float | None = None, soft: bool = True) -> Te
 def min_heat_flow(floor_mjps: float) -> Term:
     """y2[k+l|k] ≥ ``floor_mjps`` [MJ/s] for l = 1…N (hard; on the linear z-dynamics in the QP, on the
     nonlinear prediction in the NMPC). It can only conflict with the input-limit half-planes
-    (:func:`models.twosite.equilibrium.input_limit_halfplanes`): with u1 ≤ 0.6, for example,
+    (:func:`districtfr.models.twosite.equilibrium.input_limit_halfplanes`): with u1 ≤ 0.6, for example,
     y2 ≤ 6.351 − 3.85·y1[p.u.], so a floor of 1.4 MJ/s caps y1 at 1.29 p.u. — choose the floor with
     the limits in view. (The paper names steam stagnation and water hammer as the risk of a small
     inter-site flow.)"""

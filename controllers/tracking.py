@@ -1,7 +1,7 @@
 """The tracking cost both MPCs minimize (paper Eq. (9)): reference, weights, terminal weight.
 
-One definition for the proposed LTV-MPC (:mod:`controllers.ltv_mpc`) and the NMPC baseline
-(:mod:`controllers.nmpc`), so that "the same cost" is true by construction:
+One definition for the proposed LTV-MPC (:mod:`districtfr.controllers.ltv_mpc`) and the NMPC baseline
+(:mod:`districtfr.controllers.nmpc`), so that "the same cost" is true by construction:
 
 * the **reference** z_d (N+1, 9) and v_d (N, 2) from the preview (:func:`reference_trajectory`,
   ``shared/spec/controller.md`` step 5);
@@ -22,8 +22,8 @@ from math import comb
 import numpy as np
 import scipy.linalg
 
-from models.contract import TS_S
-from models.twosite.structure import structure
+from districtfr.core.contract import TS_S
+from districtfr.models.twosite.structure import structure
 
 NZ, NW, NV = 9, 4, 2
 #: default inner-loop poles [1/s]: (s+5)⁵ for ξ_e and (s+1)⁴ for ξ_h (the authors' choice)

@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cosim.signals import RegDSignal
-from models.contract import AMPLITUDE_MW, NOMINAL_MW, PRESSURE_BAND_KPA
+from districtfr.core.contract import AMPLITUDE_MW, NOMINAL_MW, PRESSURE_BAND_KPA
+from districtfr.cosim.market.pjm import RegDSignal
 
 __all__ = ["compute_metrics", "pjm_performance_score", "REQUIRED_COLUMNS"]
 
@@ -321,7 +321,7 @@ def compute_metrics(
         Regulation amplitude and nominal power [MW] used to normalize y1 for the PJM score.
     ok_status : iterable of str, optional
         ``status`` values (case-insensitive) that count as a successful decision; default: the
-        names of the :class:`models.contract.SolveStatus` members that are not fallbacks, as the
+        names of the :class:`districtfr.core.contract.SolveStatus` members that are not fallbacks, as the
         master records them.
 
     Returns
@@ -413,7 +413,7 @@ def compute_metrics(
         out["deadline_misses"] = int(sel["deadline_missed"].fillna(False).astype(bool).sum())
     if "status" in sel.columns:
         if ok_status is None:
-            from models.contract import SolveStatus
+            from districtfr.core.contract import SolveStatus
             ok_status = [m.name for m in SolveStatus if not m.is_fallback]
         ok = {s.lower() for s in ok_status}
         status = sel["status"].astype(str).str.lower()

@@ -4,7 +4,7 @@ thin lines, legend, grid.
 Everything here builds :class:`matplotlib.figure.Figure` objects with an Agg canvas attached, and
 never touches pyplot's global state or the process-wide backend: importing this module does not
 change how a user's own plots behave, and figures render headless. Inputs are trajectory DataFrames
-in the format of :mod:`cosim.metrics`. The module is model-free: lines in the (y1, y2) portrait are
+in the format of :mod:`districtfr.cosim.metrics`. The module is model-free: lines in the (y1, y2) portrait are
 passed in by the caller.
 """
 
@@ -25,7 +25,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from models.contract import PRESSURE_BAND_KPA
+from districtfr.core.contract import PRESSURE_BAND_KPA
 
 __all__ = ["plot_run", "plot_comparison", "plot_portrait", "save_figure", "RUN_COLORS"]
 
@@ -221,7 +221,7 @@ def plot_run(
     the band ``band_kpa`` (dashed; ``None`` hides it), (d) inputs u1, u2 [-] (held per step), and
     (e) solve time per step [ms], log scale, if ``traj`` has ``solve_time_s``.
 
-    ``traj`` is a trajectory DataFrame (see :mod:`cosim.metrics`); ``label`` names the run in the
+    ``traj`` is a trajectory DataFrame (see :mod:`districtfr.cosim.metrics`); ``label`` names the run in the
     legend (default "run"); ``figsize`` in inches (default 7 in wide, double column).
     """
     return _stacked({label or "run": traj}, title=title, band_kpa=band_kpa, single=True, figsize=figsize)

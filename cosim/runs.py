@@ -1,7 +1,7 @@
 """Running a scenario end to end: prepare, run, record, score, draw (what ``cosim run`` and
-``cosim report`` do on top of the loop in :mod:`cosim.master`).
+``cosim report`` do on top of the loop in :mod:`districtfr.cosim.loop.master`).
 
-Resolve once, carry forward: a scenario is resolved once (:func:`cosim.scenario.resolve`, every
+Resolve once, carry forward: a scenario is resolved once (:func:`districtfr.cosim.scenario.resolve`, every
 default filled in, the dict that ``metadata.json`` stores); scoring and figures take their limits,
 reference scale and model from that dict through :func:`run_settings`, both right after a run and
 when ``cosim report`` redraws a saved one, so the three cannot disagree.
@@ -18,15 +18,20 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.master import OK_STATUSES, Checkpoint, RunResult, run
-from cosim.metrics import compute_metrics
-from cosim.plots import plot_comparison, plot_portrait, plot_run, save_figure
-from cosim.recording import RunDirError, RunRecorder, default_run_dir, load_run
-from cosim.scenario import Scenario, load_scenario, prepare, resolve
-from models.contract import AMPLITUDE_MW, NOMINAL_MW, PRESSURE_BAND_KPA
-from models.twosite.equations import outputs_function
-from models.twosite.equilibrium import equilibrium, equilibrium_at_input, equilibrium_line, input_limit_halfplanes
-from models.twosite.params import TwoSiteParams
+from districtfr.core.contract import AMPLITUDE_MW, NOMINAL_MW, PRESSURE_BAND_KPA
+from districtfr.cosim.loop.master import OK_STATUSES, Checkpoint, RunResult, run
+from districtfr.cosim.loop.recording import RunDirError, RunRecorder, default_run_dir, load_run
+from districtfr.cosim.metrics import compute_metrics
+from districtfr.cosim.plots import plot_comparison, plot_portrait, plot_run, save_figure
+from districtfr.cosim.scenario import Scenario, load_scenario, prepare, resolve
+from districtfr.models.twosite.equations import outputs_function
+from districtfr.models.twosite.equilibrium import (
+    equilibrium,
+    equilibrium_at_input,
+    equilibrium_line,
+    input_limit_halfplanes,
+)
+from districtfr.models.twosite.params import TwoSiteParams
 
 __all__ = ["run_scenario", "score", "draw_figures", "portrait", "run_figure", "run_settings",
            "figure_run_slug", "figure_runs_on_disk", "draw_paper_figure",
@@ -40,7 +45,7 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
     ``run_dir``: the run directory (must not hold a previous run; default
     ``<run.output_dir>/<name>-<UTC timestamp>``); ``plant_kind`` overrides ``plant.kind``;
     ``figures=False`` skips the figures. Writes trajectory.csv/.parquet, metadata.json,
-    metrics.json and figures/ (see :mod:`cosim.recording`). On an exception the recording is
+    metrics.json and figures/ (see :mod:`districtfr.cosim.loop.recording`). On an exception the recording is
     finished as interrupted (every completed step kept) and the exception propagates.
     """
     prep = prepare(scenario, plant_kind=plant_kind)
@@ -82,9 +87,9 @@ SCORED_BAND_KPA = PRESSURE_BAND_KPA
 
 def score(traj, scenario=None, *, band_kpa=PRESSURE_BAND_KPA, u_min=(0.0, 0.0), u_max=(1.0, 1.0),
           nominal_mw: float = NOMINAL_MW, amplitude_mw: float = AMPLITUDE_MW) -> dict:
-    """Metrics of a trajectory (``cosim.metrics.compute_metrics`` over t ≥ 0, PJM score from the
+    """Metrics of a trajectory (``districtfr.cosim.metrics.compute_metrics`` over t ≥ 0, PJM score from the
     recorded ``regd``); limits and reference scale from ``scenario`` (a resolved scenario dict or a
-    :class:`~cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the keywords
+    :class:`~districtfr.cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the keywords
     (``band_kpa=None``: no pressure band). A scenario whose controller does not enforce a band is
     still scored against :data:`SCORED_BAND_KPA`, the band promised to customers, so that runs with
     and without the constraint compare on one yardstick (paper Fig. 5 vs 6). An empty dict with a
@@ -107,7 +112,7 @@ def draw_figures(traj, fig_dir: Path, scenario=None, *, label: str | None = None
     """The run figure (outputs with references and the pressure band, inputs, solve times) and
     the (y1, y2) portrait with the equilibrium and input-limit lines (paper Fig. 9), PNG and PDF in
     ``fig_dir`` (``run.*``, ``portrait.*``). Limits and model from ``scenario`` (resolved dict or
-    :class:`~cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the
+    :class:`~districtfr.cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the
     keywords (``params``: a TwoSiteParams, default the model's defaults)."""
     if scenario is not None:
         kw = run_settings(scenario)
@@ -217,8 +222,8 @@ def draw_paper_figure(trajs: Mapping, resolved: Mapping, fig_dir: Path) -> list[
 
 
 def run_settings(scenario) -> dict:
-    """What scoring and figures need from a resolved scenario (the dict :func:`cosim.scenario.resolve`
-    returns and ``metadata["scenario"]`` stores; a :class:`~cosim.scenario.Scenario` is resolved
+    """What scoring and figures need from a resolved scenario (the dict :func:`districtfr.cosim.scenario.resolve`
+    returns and ``metadata["scenario"]`` stores; a :class:`~districtfr.cosim.scenario.Scenario` is resolved
     first): ``band_kpa`` (the enforced band, else :data:`SCORED_BAND_KPA`), ``u_min``, ``u_max``,
     ``nominal_mw``, ``amplitude_mw``, ``params`` (TwoSiteParams of the model fields of
     ``plant.params``), ``name``. Missing entries (a run directory from an older version) take the

@@ -24,7 +24,7 @@ the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
                                        #   with the plant's friction_law), NOT [plant.params]: the
                                        #   plant's parameters are the truth, unknown to the controller
 
-    [sensors]                          # imperfect readings (models.twosite.sensors names)
+    [sensors]                          # imperfect readings (districtfr.models.twosite.sensors names)
     seed = 0                           # the same seed gives the same run bit for bit
     [sensors.p1_kpa]                   # per signal, all optional (the signal's unit):
     std = 1.0                          #   noise σ; rel_std = 0.005 (σ relative to the reading);
@@ -46,7 +46,7 @@ the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
 
     [signal]
     file = "regd_paper_40min_2s.csv"   # relative to the scenario file, the repository, or the
-                                       #   shared data directory (cosim.signals.shared_data_dir())
+                                       #   shared data directory (districtfr.cosim.market.pjm.shared_data_dir())
     column = "regd"
     nominal_mw = 5.0                   # y1_ref = nominal_mw + amplitude_mw·regd
     amplitude_mw = 2.0
@@ -69,14 +69,14 @@ the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
     u_max = [1.0, 1.0]
 
     [controller]                       # required
-    type = "feedforward"               # a name in controllers.registry.REGISTRY
+    type = "feedforward"               # a name in districtfr.controllers.registry.REGISTRY
     # … every other key is the controller's setting, validated by its factory
 
-    [supervisor]                       # the safety supervisor (cosim.supervisor), on by default
+    [supervisor]                       # the safety supervisor (districtfr.cosim.loop.supervisor), on by default
     enabled = true
     pressure_margin_kpa = 15.0         # trip when the pressure leaves the band by more than this
     max_speed_dev_hz = 0.05            # trip on a generator speed deviation above this
-    # … every field of cosim.supervisor.SupervisorSettings
+    # … every field of districtfr.cosim.loop.supervisor.SupervisorSettings
 
     [figure]                           # optional: the paper's overlay figure of several runs
     title = "Fig. 6"
@@ -92,7 +92,7 @@ pass and raised as one :class:`ScenarioError` that lists every problem with its 
 Command-line overrides ``section.key=value`` (value in TOML syntax; a bare word is a string) are
 applied before validation.
 
-Keys (``controller.*`` beyond ``type``: see the controller's module, e.g. :mod:`controllers.ltv_mpc`):
+Keys (``controller.*`` beyond ``type``: see the controller's module, e.g. :mod:`districtfr.controllers.ltv_mpc`):
 
 """
 from __future__ import annotations
@@ -107,21 +107,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from controllers.registry import REGISTRY, make_controller, settings_class
-from cosim.fmu_plant import _MAPPABLE, FMUInterfaceError, FMUPlant
-from cosim.master import MasterSettings, check_sampling_time
-from cosim.signals import (
-    SHARED_DATA_ENV,
-    RegDReference,
-    SignalError,
-    clip_text,
-    load_regd,
-    require_duration,
-    shared_data_dir,
-)
-from cosim.supervisor import Supervisor, SupervisorSettings
-from fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH, MEASURED_FMU_PATH
-from models.contract import (
+from districtfr.controllers.registry import REGISTRY, make_controller, settings_class
+from districtfr.core.contract import (
     AMPLITUDE_MW,
     NOMINAL_MW,
     PRESSURE_BAND_KPA,
@@ -130,18 +117,31 @@ from models.contract import (
     ControllerContext,
     SamplingTimeMismatch,
 )
-from models.schema import REQUIRED, Field, Section, parse_settings
-from models.twosite.equations import NX
-from models.twosite.equilibrium import equilibrium_heat_flow_mjps, max_stable_rk4_step_s
-from models.twosite.params import TwoSiteParams
-from models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
+from districtfr.core.paths import REPO
+from districtfr.core.schema import REQUIRED, Field, Section, parse_settings
+from districtfr.cosim.loop.master import MasterSettings, check_sampling_time
+from districtfr.cosim.loop.supervisor import Supervisor, SupervisorSettings
+from districtfr.cosim.market.pjm import (
+    SHARED_DATA_ENV,
+    RegDReference,
+    SignalError,
+    clip_text,
+    load_regd,
+    require_duration,
+    shared_data_dir,
+)
+from districtfr.cosim.plants.fmu import _MAPPABLE, FMUInterfaceError, FMUPlant
+from districtfr.fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH, MEASURED_FMU_PATH
+from districtfr.models.twosite.equations import NX
+from districtfr.models.twosite.equilibrium import equilibrium_heat_flow_mjps, max_stable_rk4_step_s
+from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
 
 __all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", "SignalSpec", "RunSpec",
            "ControllerSpec",
            "load_scenario", "parse_scenario", "apply_overrides", "resolve", "prepare", "Prepared",
            "REPO", "DEFAULT_FMU", "default_scenario_path", "scenarios_dir", "find_scenario"]
 
-REPO = Path(__file__).resolve().parents[1]
 #: the package's own plant FMUs (FMI 2.0, 3.0), built on demand (in fmus/ of a checkout, else in the
 #: user cache)
 DEFAULT_FMU = DEFAULT_FMU_PATH
@@ -235,7 +235,7 @@ class FigureSpec:
 
 @dataclass(frozen=True)
 class SensorsSpec:
-    """``[sensors]``: ``seed`` and per-signal noise (name -> cosim.sensors.SignalNoise)."""
+    """``[sensors]``: ``seed`` and per-signal noise (name -> districtfr.cosim.loop.sensors.SignalNoise)."""
 
     seed: int = 0
     noise: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
@@ -243,8 +243,8 @@ class SensorsSpec:
 
 @dataclass(frozen=True)
 class DisturbancesSpec:
-    """``[disturbances]``: ``events`` (cosim.sensors.ParamEvent) and ``profiles``
-    (cosim.sensors.ParamProfile)."""
+    """``[disturbances]``: ``events`` (districtfr.cosim.loop.sensors.ParamEvent) and ``profiles``
+    (districtfr.cosim.loop.sensors.ParamProfile)."""
 
     events: tuple = ()
     profiles: tuple = ()
@@ -265,7 +265,7 @@ class Scenario:
     model: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     sensors: SensorsSpec = SensorsSpec()
     disturbances: DisturbancesSpec = DisturbancesSpec()
-    supervisor: Any = None     # cosim.supervisor.SupervisorSettings (None: the defaults)
+    supervisor: Any = None     # districtfr.cosim.loop.supervisor.SupervisorSettings (None: the defaults)
 
     def plant_params(self):
         """The true plant's ``TwoSiteParams`` (defaults with the ``[plant.params]`` fields that are
@@ -276,7 +276,7 @@ class Scenario:
     def model_params(self):
         """The controller's prediction model: the nominal ``TwoSiteParams`` (with the plant's
         friction law, a modelling choice) overridden by ``[model]``."""
-        from models.twosite.params import TwoSiteParams
+        from districtfr.models.twosite.params import TwoSiteParams
         kw = {"friction_law": self.plant.params.get("friction_law", "authors")}
         kw.update(self.model)
         return TwoSiteParams(**kw)
@@ -453,10 +453,10 @@ CONSTRAINTS = Section("constraints", (
 
 CONTROLLER = Section("controller", (
     Field("type", "str", REQUIRED, check=_known_controller,
-          doc="a name in controllers.registry.REGISTRY (" + ", ".join(sorted(REGISTRY)) + ")"),
+          doc="a name in districtfr.controllers.registry.REGISTRY (" + ", ".join(sorted(REGISTRY)) + ")"),
 ), extra=True, required=True,
     doc="needs at least type = one of " + ", ".join(sorted(REGISTRY)) + "; every other key is the "
-        "controller's setting, validated against its settings class (controllers.registry.settings_class)")
+        "controller's setting, validated against its settings class (districtfr.controllers.registry.settings_class)")
 
 FIGURE = Section("figure", (
     Field("title", "str", None, doc="title of the paper's overlay figure"),
@@ -471,7 +471,7 @@ FIGURE = Section("figure", (
 #: the scenario file's schema: add a section to ``SECTIONS`` (and read it in :func:`parse_scenario`)
 def _model_fields() -> tuple[Field, ...]:
     """One field per TwoSiteParams field (unit, positivity and doc from its own declaration)."""
-    from models.twosite.params import FRICTION_LAWS, TwoSiteParams
+    from districtfr.models.twosite.params import FRICTION_LAWS, TwoSiteParams
     out = []
     for f in fields(TwoSiteParams):
         if f.name == "friction_law":
@@ -485,14 +485,14 @@ def _model_fields() -> tuple[Field, ...]:
 
 
 def _model_parameter(v) -> str | None:
-    from models.twosite.params import TwoSiteParams
+    from districtfr.models.twosite.params import TwoSiteParams
     if v in {f.name for f in fields(TwoSiteParams)} and v != "friction_law":
         return None
     return f"unknown model parameter {v!r}"
 
 
 def _sensor_sections() -> tuple[Section, ...]:
-    from models.twosite.sensors import UNITS
+    from districtfr.models.twosite.sensors import UNITS
     return tuple(Section(name, (
         Field("std", "float", 0.0, unit=unit, min=0.0, doc="noise σ"),
         Field("rel_std", "float", 0.0, unit="1", min=0.0, doc="noise σ relative to the reading"),
@@ -534,7 +534,7 @@ MODEL = Section("model", _model_fields(),
                     "with the plant's friction_law), NOT [plant.params] (the truth)")
 SENSORS = Section("sensors", (
     Field("seed", "int", 0, min=0, doc="the same seed gives the same run bit for bit"),
-), sections=_sensor_sections(), doc="imperfect readings (models.twosite.sensors names), per signal")
+), sections=_sensor_sections(), doc="imperfect readings (districtfr.models.twosite.sensors names), per signal")
 DISTURBANCES = Section("disturbances", (
     Field("told", "bool", False, doc="the controller's model takes each change when the plant does: a "
                                      "perfect-model reference (a real controller is not told)"),
@@ -555,7 +555,7 @@ DISTURBANCES = Section("disturbances", (
     ), array=True, doc="a time profile of a true plant parameter from a CSV (sample and hold)"),
 ), doc="changes of the true plant's parameters during the run")
 SUPERVISOR = Section("supervisor", _supervisor_fields(),
-                     doc="the safety supervisor (cosim.supervisor.SupervisorSettings), on by default")
+                     doc="the safety supervisor (districtfr.cosim.loop.supervisor.SupervisorSettings), on by default")
 SECTIONS = (PLANT, SIGNAL, RUN, CONSTRAINTS, CONTROLLER, FIGURE, MODEL, SENSORS, DISTURBANCES, SUPERVISOR)
 SCENARIO_SCHEMA = Section("", (
     Field("name", "str", None, doc="default: the file's stem"),
@@ -609,7 +609,7 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
             model_kw[k] = val
         elif kind == "python":
             chk.bad(f"plant.params.{k}", "unknown model parameter (the Python plant has the fields of "
-                                         "models.twosite.params.TwoSiteParams)")
+                                         "districtfr.models.twosite.params.TwoSiteParams)")
     try:
         TwoSiteParams(**model_kw)
     except ValueError as exc:
@@ -670,7 +670,7 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
 
 def _parse_model(md: dict, chk: _Checker) -> Mapping[str, Any]:
     """``[model]`` (already checked against :data:`MODEL`): the given fields, checked together."""
-    from models.twosite.params import TwoSiteParams
+    from districtfr.models.twosite.params import TwoSiteParams
 
     kw = {k: val for k, val in md.items() if val is not None}
     try:
@@ -682,7 +682,7 @@ def _parse_model(md: dict, chk: _Checker) -> Mapping[str, Any]:
 
 def _parse_sensors(sn: dict, raw_sn) -> SensorsSpec:
     """``[sensors]`` (already checked against :data:`SENSORS`): a noise model for the signals given."""
-    from cosim.sensors import SignalNoise
+    from districtfr.cosim.loop.sensors import SignalNoise
 
     given = raw_sn if isinstance(raw_sn, dict) else {}
     noise = {name: SignalNoise(**sn[name]) for name in given
@@ -693,7 +693,7 @@ def _parse_sensors(sn: dict, raw_sn) -> SensorsSpec:
 def _parse_disturbances(ds: dict, raw_ds, chk: _Checker, base: Path | None) -> DisturbancesSpec:
     """``[disturbances]`` (already checked against :data:`DISTURBANCES`): one change per event, the
     profile files read."""
-    from cosim.sensors import ParamEvent, ParamProfile
+    from districtfr.cosim.loop.sensors import ParamEvent, ParamProfile
 
     raw_events = raw_ds.get("events") if isinstance(raw_ds, dict) else None
     raw_events = raw_events if isinstance(raw_events, list) else []
@@ -915,7 +915,7 @@ def _plain(m):
 
 @dataclass
 class Prepared:
-    """Everything ``cosim.master.run`` needs, built from a scenario, and the scenario resolved once
+    """Everything ``districtfr.cosim.loop.master.run`` needs, built from a scenario, and the scenario resolved once
     (``resolved``: :func:`resolve`'s dict, what the run's metadata stores and scoring and figures use)."""
 
     plant: Any
@@ -927,11 +927,11 @@ class Prepared:
     resolved: dict = field(default_factory=dict)
     sensors: Any = None
     events: Any = None
-    supervisor: Any = None   # cosim.supervisor.Supervisor, or None when disabled
+    supervisor: Any = None   # districtfr.cosim.loop.supervisor.Supervisor, or None when disabled
 
 
 def _measured_spec():
-    from fmus.build import default_spec
+    from districtfr.fmus.build import default_spec
     return default_spec(measured_only=True)
 
 
@@ -942,7 +942,7 @@ def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str])
         path = sc.plant.fmu or DEFAULT_FMU
         if path in (DEFAULT_FMU, DEFAULT_FMU3, MEASURED_FMU):
             try:
-                from fmus.build import ensure_fmu
+                from districtfr.fmus.build import ensure_fmu
             except ImportError:
                 ensure_fmu = None
             reason = "no C compiler to build it"
@@ -1071,7 +1071,7 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
                               u_max=c.u_max if sc.run.clip_inputs else None)
     reference = RegDReference(signal, nominal_mw=sc.signal.nominal_mw, amplitude_mw=sc.signal.amplitude_mw,
                               y2_ref_mjps=sc.y2_ref_mjps(), start_offset_s=sc.signal.start_offset_s)
-    from cosim.sensors import PlantEvents, SensorModel
+    from districtfr.cosim.loop.sensors import PlantEvents, SensorModel
     sensors = SensorModel(dict(sc.sensors.noise), sc.sensors.seed) if sc.sensors.noise else None
     d = sc.disturbances
     events = None
@@ -1101,9 +1101,9 @@ def _estimator_noise(sc: Scenario, params) -> dict:
     settings = _plain(sc.controller.settings)
     if settings.get("estimator") != "ekf" or not sc.sensors.noise:
         return settings
-    from controllers.estimation.twosite import DEFAULT_NOISE_STD
-    from models.twosite.equilibrium import equilibrium
-    from models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
+    from districtfr.controllers.estimation.twosite import DEFAULT_NOISE_STD
+    from districtfr.models.twosite.equilibrium import equilibrium
+    from districtfr.models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
 
     nominal = dict(zip(SIGNAL_NAMES, np.asarray(
         measured_signals_function()(equilibrium(P=params)[0], params.vector())).ravel()))

@@ -1,9 +1,10 @@
 """Build any CasADi model as an FMU (FMI 2.0 or 3.0; Co-Simulation and Model Exchange in one archive).
 
-The model is a :class:`fmus.model.ModelSpec` (named states, inputs, outputs and parameters with
-units; CasADi functions for the right-hand side, the outputs and the co-simulation sub-step). The
-two-site plant (``fmus.twosite``) is the default; ``--model fmus.vanderpol:model`` builds another
-model with the same command. The FMU is layered as the Modelica Reference FMUs are:
+The model is a :class:`districtfr.core.model.ModelSpec` (named states, inputs, outputs and parameters
+with units; CasADi functions for the right-hand side, the outputs and the co-simulation sub-step). The
+two-site plant (``districtfr.models.twosite.fmu``) is the default; ``--model
+districtfr.fmus.vanderpol:model`` builds another model with the same command. The FMU is layered as the
+Modelica Reference FMUs are:
 
 * generic, hand-written and model-independent: ``fmus/src/fmi_core.c`` (state machine, value
   access, fixed-step integration, Jacobian) and the API layers ``fmus/src/fmi2Functions.c`` and
@@ -31,10 +32,10 @@ locals, in declaration order) in consecutive blocks; parameters from the next mu
 ``time`` (the independent variable) at the last value reference of the 32-bit range.
 
 Fallback: :func:`ensure_fmu` returns ``None`` with a warning when the FMU must be (re)built and no C
-compiler exists; callers then use ``models.twosite.plant.PythonPlant``, the same model in Python.
+compiler exists; callers then use ``districtfr.models.twosite.plant.PythonPlant``, the same model in Python.
 
-Usage: ``python -m fmus.build build [--model MODULE:FUNCTION] [--fmi-version 2|3] [--measured-only]
-[--force] [-o PATH]`` or ``python -m fmus.build info PATH``.
+Usage: ``python -m districtfr.fmus.build build [--model MODULE:FUNCTION] [--fmi-version 2|3] [--measured-only]
+[--force] [-o PATH]`` or ``python -m districtfr.fmus.build info PATH``.
 """
 from __future__ import annotations
 
@@ -53,6 +54,8 @@ import zipfile
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
+from districtfr.core.paths import REPO, is_checkout
+
 __all__ = ["MODEL_IDENTIFIER", "DEFAULT_FMU_PATH", "DEFAULT_FMU3_PATH", "build_fmu", "ensure_fmu",
            "fmu_info", "find_compiler", "stale_reason", "generate_sources", "default_path", "main",
            "layout", "UNITS", "VR_STATE0", "VR_DER0", "VR_U0", "VR_YPHYS0", "VR_YSCALED0", "VR_P0",
@@ -60,7 +63,6 @@ __all__ = ["MODEL_IDENTIFIER", "DEFAULT_FMU_PATH", "DEFAULT_FMU3_PATH", "build_f
 
 MODEL_IDENTIFIER = "TwoSiteDHC"
 FMUS_DIR = Path(__file__).resolve().parent
-REPO_DIR = FMUS_DIR.parent
 SRC_DIR = FMUS_DIR / "src"
 
 
@@ -68,9 +70,9 @@ def _build_home() -> Path:
     """Where the FMUs are built: ``fmus/`` of a source checkout (beside its sources, git-ignored),
     else, for an installed package (whose directory may be read-only and is shared by its users),
     the user cache (``$DISTRICTFR_CACHE``/``$XDG_CACHE_HOME``/``~/.cache``, ``districtfr/fmu``)."""
-    if (REPO_DIR / "pyproject.toml").is_file():
+    if is_checkout():
         return FMUS_DIR
-    from controllers.cache import cache_dir
+    from districtfr.core.cache import cache_dir
     return cache_dir("fmu")
 
 
@@ -79,7 +81,7 @@ DEFAULT_FMU_PATH = _build_home() / f"{MODEL_IDENTIFIER}.fmu"
 DEFAULT_FMU3_PATH = _build_home() / f"{MODEL_IDENTIFIER}-fmi3.fmu"
 #: the plant exposing only its inputs and measured outputs (``--measured-only``)
 MEASURED_FMU_PATH = _build_home() / f"{MODEL_IDENTIFIER}Measured.fmu"
-CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"  # cosim.fmu_archive.CHECKSUMS_PATH
+CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"  # districtfr.cosim.plants.archive.CHECKSUMS_PATH
 VR_TIME3 = 0xFFFFFFFF  # FMI 3.0 'time': a value reference no block of the layout can reach
 
 # Unit definitions (FMI 2.0 §2.2.2, FMI 3.0 §2.4.3): SI exponents and factor of each unit string.
@@ -119,9 +121,9 @@ def layout(nx: int, nu: int, ny: int, n_p: int) -> dict[str, int]:
 
 
 def _twosite_layout() -> dict[str, int]:
-    from fmus.twosite import OUTPUTS, SCALED
-    from models.twosite.equations import NU, NX
-    from models.twosite.params import numeric_names
+    from districtfr.models.twosite.equations import NU, NX
+    from districtfr.models.twosite.fmu import OUTPUTS, SCALED
+    from districtfr.models.twosite.params import numeric_names
     return layout(NX, NU, len(OUTPUTS) + len(SCALED), len(numeric_names()))
 
 
@@ -132,7 +134,7 @@ VR_P0, VR_SUBSTEP = _L["P0"], _L["SUBSTEP"]
 
 
 def default_spec(measured_only: bool = False):
-    from fmus.twosite import model
+    from districtfr.models.twosite.fmu import model
     return model(measured_only=measured_only)
 
 
@@ -170,7 +172,7 @@ def _model_functions(spec):
     exactly theirs; the Jacobian is built from the spec's rhs and outputs."""
     import casadi as ca
 
-    from fmus.model import rk4_step
+    from districtfr.core.model import rk4_step
     nx, nu, n_p = spec.nx, spec.nu, spec.np
     x, u, p, h = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("p", n_p), ca.MX.sym("h")
     step = spec.step if spec.step is not None else rk4_step(spec.rhs)
@@ -277,7 +279,7 @@ def _dependencies(spec) -> tuple[list[list[int]], list[list[int]]]:
 def _unit_definitions(used: set[str], indent: str = "    ") -> str:
     unknown = sorted(used - set(UNITS))
     if unknown:
-        raise ValueError(f"units {unknown} are not in fmus.build.UNITS: add their SI definition there")
+        raise ValueError(f"units {unknown} are not in districtfr.fmus.build.UNITS: add their SI definition there")
     xml = []
     for u in sorted(used):
         exps = " ".join(f'{k}="{v:g}"' for k, v in UNITS[u].items())
@@ -641,7 +643,7 @@ def stale_reason(path: Path | str | None = None, *, guid: str | None = None, spe
     newer = [f for f in _model_source_files(spec) if f.stat().st_mtime > mtime]
     if newer:
         f = newer[0]
-        return f"{path} is older than {f.relative_to(REPO_DIR) if REPO_DIR in f.parents else f}"
+        return f"{path} is older than {f.relative_to(REPO) if REPO in f.parents else f}"
     if guid is None:
         guid = generate_sources(spec, fmi_version)[0]
     if stored != guid:
@@ -692,7 +694,7 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
             p.write_bytes(data)
         binary = _platform_binary(spec.identifier, fmi_version)
         _compile(root / "sources", root / binary, compiler, fmi_version)
-        # the binary's hash, checked by stale_reason and before loading (cosim.fmu_archive)
+        # the binary's hash, checked by stale_reason and before loading (districtfr.cosim.plants.archive)
         digest = hashlib.sha256((root / binary).read_bytes()).hexdigest()
         (root / CHECKSUMS_PATH).parent.mkdir(parents=True, exist_ok=True)
         (root / CHECKSUMS_PATH).write_text(f"{digest}  {binary}\n")
@@ -721,7 +723,7 @@ def ensure_fmu(path: Path | str | None = None, fmi_version: int = 2, spec=None) 
 
     Fallback: if it must be built and no C compiler exists, warn ("no C compiler found: falling
     back to the Python plant") and return None; the caller then runs
-    ``models.twosite.plant.PythonPlant``, which integrates the same equations with the same RK4.
+    ``districtfr.models.twosite.plant.PythonPlant``, which integrates the same equations with the same RK4.
     An up-to-date FMU is returned without needing a compiler.
     """
     path = Path(path) if path is not None else default_path(fmi_version)
@@ -791,22 +793,22 @@ def fmu_info(path: Path | str) -> str:
 
 
 def add_build_arguments(b: argparse.ArgumentParser) -> None:
-    """The build options, shared by ``python -m fmus.build build`` and ``cosim fmu build``."""
+    """The build options, shared by ``python -m districtfr.fmus.build build`` and ``cosim fmu build``."""
     b.add_argument("-o", "--output", type=Path, default=None,
                    help=f"where to write the FMU (default {DEFAULT_FMU_PATH.name} / "
                         f"{DEFAULT_FMU3_PATH.name} in fmus/ for the plant, fmus/<identifier>.fmu otherwise)")
     b.add_argument("--force", action="store_true", help="rebuild even if up to date")
     b.add_argument("--cc", default=None, help="C compiler (default: $CC, gcc, cc, clang)")
     b.add_argument("--fmi-version", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
-    b.add_argument("--model", default="fmus.twosite:model", metavar="MODULE:FUNCTION",
-                   help="the model spec to export (default: the two-site plant, fmus.twosite:model)")
+    b.add_argument("--model", default="districtfr.models.twosite.fmu:model", metavar="MODULE:FUNCTION",
+                   help="the model spec to export (default: the two-site plant, districtfr.models.twosite.fmu:model)")
     b.add_argument("--measured-only", action="store_true",
                    help="declare the states as locals: the FMU's interface is inputs and measured outputs")
 
 
 def run_build(args) -> int:
     """Build from parsed :func:`add_build_arguments` options; print what happened; exit code."""
-    from fmus.model import load_spec
+    from districtfr.core.model import load_spec
     try:
         kw = {"measured_only": True} if args.measured_only else {}
         spec = load_spec(args.model, **kw)
@@ -831,8 +833,8 @@ def run_build(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m fmus.build build [options]`` | ``info PATH``."""
-    ap = argparse.ArgumentParser(prog="python -m fmus.build", description=__doc__.splitlines()[0])
+    """``python -m districtfr.fmus.build build [options]`` | ``info PATH``."""
+    ap = argparse.ArgumentParser(prog="python -m districtfr.fmus.build", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
     add_build_arguments(sub.add_parser("build", help="build (or refresh) an FMU"))
     i = sub.add_parser("info", help="print an FMU's interface")

@@ -2,14 +2,14 @@
 
     x1' = x2,   x2' = mu (1 - x1²) x2 - x1 + u,   y = x1
 
-Build it as any model: ``cosim fmu build --model fmus.vanderpol:model -o VanDerPol.fmu``.
+Build it as any model: ``cosim fmu build --model districtfr.fmus.vanderpol:model -o VanDerPol.fmu``.
 Start values (x1, x2) = (2, 0) and mu = 1 as in the Modelica Reference FMU ``VanDerPol``.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from fmus.model import ModelSpec, Param, Var
+from districtfr.core.model import ModelSpec, Param, Var
 
 __all__ = ["model"]
 

@@ -9,7 +9,7 @@ import pytest
 @pytest.fixture(scope="session")
 def fmu_path() -> Path:
     """The plant FMU at its default place (``fmus/TwoSiteDHC.fmu``), built if missing or stale."""
-    from fmus.build import ensure_fmu
+    from districtfr.fmus.build import ensure_fmu
 
     path = ensure_fmu()
     if path is None:  # the documented fallback: no C compiler on this machine
@@ -20,7 +20,7 @@ def fmu_path() -> Path:
 @pytest.fixture(scope="session")
 def fmu3_path() -> Path:
     """The plant as an FMI 3.0 FMU (``fmus/TwoSiteDHC-fmi3.fmu``), built if missing or stale."""
-    from fmus.build import ensure_fmu
+    from districtfr.fmus.build import ensure_fmu
 
     path = ensure_fmu(fmi_version=3)
     if path is None:

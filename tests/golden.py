@@ -12,10 +12,10 @@ import functools
 import numpy as np
 import pandas as pd
 
-from cosim.signals import shared_data_dir
-from models.twosite.equations import outputs_function, rk4_step_function
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
+from districtfr.cosim.market.pjm import shared_data_dir
+from districtfr.models.twosite.equations import outputs_function, rk4_step_function
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
 
 DT_S = 2.0
 T0_S = -180.0

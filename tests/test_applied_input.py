@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from controllers.ltv_mpc import LTVMPC, from_settings
-from controllers.ltv_mpc.transform import inner_loop_symbols, outer_model, stage_average_law_function
-from cosim.master import run
-from cosim.runs import score
-from cosim.scenario import REPO, load_scenario, prepare
-from models.contract import ControllerContext
-from models.twosite.equations import outputs_function
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
+from districtfr.controllers.ltv_mpc import LTVMPC, from_settings
+from districtfr.controllers.ltv_mpc.transform import inner_loop_symbols, outer_model, stage_average_law_function
+from districtfr.core.contract import ControllerContext
+from districtfr.cosim.loop.master import run
+from districtfr.cosim.runs import score
+from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.models.twosite.equations import outputs_function
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
 
 P0 = TwoSiteParams()
 p0 = np.array(P0.vector())

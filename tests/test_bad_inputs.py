@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.cli import main
-from cosim.signals import SignalError, load_regd
+from districtfr.cosim.cli.main import main
+from districtfr.cosim.market.pjm import SignalError, load_regd
 
 REPO = Path(__file__).resolve().parents[1]
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
@@ -105,8 +105,8 @@ def test_horizon_and_substep_bounds_are_exit_2_before_building(capsys):
 def test_the_stable_step_bound_is_where_the_plant_diverges():
     """Oracle: the plant's RK4 from a perturbed equilibrium stays bounded just below the bound and
     diverges at 1.5× it."""
-    from models.twosite.equilibrium import equilibrium, max_stable_rk4_step_s
-    from models.twosite.plant import PythonPlant
+    from districtfr.models.twosite.equilibrium import equilibrium, max_stable_rk4_step_s
+    from districtfr.models.twosite.plant import PythonPlant
     h = max_stable_rk4_step_s()
     x, u = equilibrium()
     ok = PythonPlant(substep_s=0.95 * h)
@@ -137,5 +137,5 @@ def test_osqp_settings_are_checked_so_check_agrees_with_the_run(table, what, tmp
 
 
 def test_valid_osqp_settings_pass():
-    from controllers.ltv_mpc.osqp_settings import osqp_problems
+    from districtfr.controllers.ltv_mpc.osqp_settings import osqp_problems
     assert osqp_problems({"eps_abs": 1e-6, "max_iter": 100, "polishing": False, "alpha": 1.6}) == []

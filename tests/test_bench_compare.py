@@ -12,10 +12,10 @@ import json
 import numpy as np
 import pytest
 
-from controllers.ltv_mpc.problem import QP_PATHS
-from controllers.peers.dompc import dompc_available
-from cosim.bench.compare import TARGETS, latency_ms, verdicts
-from cosim.cli import main as cli_main
+from districtfr.controllers.ltv_mpc.problem import QP_PATHS
+from districtfr.controllers.peers.dompc import dompc_available
+from districtfr.cosim.bench.compare import TARGETS, latency_ms, verdicts
+from districtfr.cosim.cli.main import main as cli_main
 
 DURATION_S = 20.0   # t = −180 … 20 s
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from controllers.cache import CacheError, build_shared, entry_path, file_sha256
+from districtfr.core.cache import CacheError, build_shared, entry_path, file_sha256
 
 REPO = Path(__file__).resolve().parents[1]
 needs_cc = pytest.mark.skipif(shutil.which(os.environ.get("CC", "gcc")) is None and shutil.which("cc") is None,
@@ -20,7 +20,7 @@ LOAD = r"""
 import sys
 sys.path.insert(0, {repo!r})
 import casadi as ca
-from controllers.ltv_mpc.linearize import compile_function
+from districtfr.controllers.ltv_mpc.linearize import compile_function
 x = ca.SX.sym("x", 2)
 f = ca.Function("cache_probe", [x], [ca.sin(x[0]) * x[1] + 3.0])
 g = compile_function(f, flags=("-O1",))
@@ -113,12 +113,12 @@ def test_the_key_covers_source_flags_and_platform(tmp_path, monkeypatch):
 
 
 def test_cli_reports_an_unsafe_cache_with_exit_2(tmp_path, monkeypatch, capsys):
-    from cosim.cli import main
+    from districtfr.cosim.cli.main import main
     cache = tmp_path / "c"
     (cache / "districtfr").mkdir(parents=True)
     (cache / "districtfr").chmod(0o777)
     monkeypatch.setenv("DISTRICTFR_CACHE", str(cache))
-    from controllers.ltv_mpc import linearize
+    from districtfr.controllers.ltv_mpc import linearize
     linearize.horizon_function.cache_clear()
     try:
         rc = main(["run", str(REPO / "scenarios" / "fig6.toml"), "--plant", "python", "--check"])

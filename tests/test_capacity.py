@@ -8,7 +8,7 @@ import math
 import pandas as pd
 import pytest
 
-from cosim.capacity import (
+from districtfr.cosim.studies.capacity import (
     bisect_many,
     feasible,
     load_capacity_study,
@@ -17,7 +17,7 @@ from cosim.capacity import (
     revenue,
     run_capacity,
 )
-from cosim.sweep import StudyError
+from districtfr.cosim.studies.sweep import StudyError
 
 
 def test_bisection_finds_each_threshold_of_a_monotone_toy_in_lockstep():
@@ -148,7 +148,7 @@ scenario = "fig6.toml"
         assert row["total_usd_per_day"] == pytest.approx(cap * 16.0 * sum(s0) / 2)
     # heat demand scaled together at each level
     q = runs.groupby("heat_level")[["plant.params.Q_L1", "plant.params.Q_L2"]].first()
-    from models.twosite.params import TwoSiteParams
+    from districtfr.models.twosite.params import TwoSiteParams
     P = TwoSiteParams()
     assert q.loc[1.1, "plant.params.Q_L1"] == pytest.approx(1.1 * P.Q_L1)
     assert q.loc[0.9, "plant.params.Q_L2"] == pytest.approx(0.9 * P.Q_L2)
@@ -161,8 +161,8 @@ scenario = "fig6.toml"
 
 
 def test_sweep_report_draws_heat_map_and_curves(tmp_path, capsys):
-    from cosim.cli import main
-    from cosim.sweep import CASES_DIR
+    from districtfr.cosim.cli.main import main
+    from districtfr.cosim.studies.sweep import CASES_DIR
     d = tmp_path / "sw"
     (d / CASES_DIR).mkdir(parents=True)
     i = 0

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers import registry
-from cosim.cli import available_benchmarks, main
-from cosim.recording import load_run
-from cosim.scenario import REPO
-from models.contract import Decision
+from districtfr.controllers import registry
+from districtfr.core.contract import Decision
+from districtfr.cosim.cli.main import available_benchmarks, main
+from districtfr.cosim.loop.recording import load_run
+from districtfr.cosim.scenario import REPO
 
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
 SHORT = ["--set", "run.duration_s=420", "--quiet"]  # t = −180 … 420 s
@@ -128,7 +128,7 @@ def test_report_tabulates_and_compares(tmp_path, capsys):
 
 
 def test_fmu_info_and_build(capsys, tmp_path):
-    from fmus.build import ensure_fmu
+    from districtfr.fmus.build import ensure_fmu
 
     path = ensure_fmu()
     if path is None:
@@ -151,7 +151,7 @@ def test_bench_dispatch(capsys):
 
 
 def test_console_script_entry_point(tmp_path):
-    """The installed ``cosim`` command (pyproject: cosim.cli:main) runs and reports errors plainly."""
+    """The installed ``cosim`` command (pyproject: districtfr.cosim.cli.main:main) runs and reports errors plainly."""
     exe = Path(sys.executable).with_name("cosim")
     if not exe.exists():
         pytest.skip("console script not installed in this environment")
@@ -165,7 +165,7 @@ def test_console_script_entry_point(tmp_path):
 
 def make_half_ts_nmpc(settings, ctx):
     """An NMPC discretized for half the run's sampling period (a factory that ignores ctx.ts_s)."""
-    from controllers.nmpc import NMPC
+    from districtfr.controllers.nmpc import NMPC
     return NMPC(ts_s=ctx.ts_s / 2, params=ctx.params, constraints=ctx.constraints)
 
 

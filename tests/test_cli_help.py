@@ -9,10 +9,10 @@ import re
 
 import pytest
 
-from cosim.cli import available_benchmarks, build_parser, main
-from cosim.progress import ProgressBar
-from cosim.recording import load_run
-from cosim.scenario import REPO, ScenarioError, find_scenario, load_scenario, scenarios_dir
+from districtfr.cosim.cli.main import available_benchmarks, build_parser, main
+from districtfr.cosim.loop.progress import ProgressBar
+from districtfr.cosim.loop.recording import load_run
+from districtfr.cosim.scenario import REPO, ScenarioError, find_scenario, load_scenario, scenarios_dir
 
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
 
@@ -62,7 +62,7 @@ def test_progress_names_its_run_and_shows_no_nan_in_the_lead_in():
 
 
 def test_steam_flow_reversal_is_a_warning(capsys):
-    from cosim.cli import _reversal_warning
+    from districtfr.cosim.cli.main import _reversal_warning
 
     _reversal_warning("fig8", {"y2_reversal_time_s": 26.0, "y2_min_mjps": -0.05})
     _reversal_warning("fig6", {"y2_reversal_time_s": 0.0, "y2_min_mjps": 1.56})
@@ -71,7 +71,7 @@ def test_steam_flow_reversal_is_a_warning(capsys):
 
 
 def test_compiling_says_so(tmp_path, monkeypatch, caplog):
-    from controllers.cache import build_shared
+    from districtfr.core.cache import build_shared
 
     monkeypatch.setenv("DISTRICTFR_CACHE", str(tmp_path))
     with caplog.at_level(logging.INFO, logger="districtfr"):

@@ -11,14 +11,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.ltv_mpc import LTVMPC, from_settings
-from controllers.ltv_mpc.condensed import CONDENSED_SOLVERS, CondensingError
-from controllers.terms import min_heat_flow
-from models.contract import ControllerContext, Measurement, Preview, SolveStatus
-from models.twosite.equations import outputs_function
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
-from models.twosite.plant import PythonPlant
+from districtfr.controllers.ltv_mpc import LTVMPC, from_settings
+from districtfr.controllers.ltv_mpc.condensed import CONDENSED_SOLVERS, CondensingError
+from districtfr.controllers.terms import min_heat_flow
+from districtfr.core.contract import ControllerContext, Measurement, Preview, SolveStatus
+from districtfr.models.twosite.equations import outputs_function
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.plant import PythonPlant
 
 PV = TwoSiteParams().vector()
 Y2 = 1.6866666666666668
@@ -119,7 +119,7 @@ def test_settings_select_path_and_solver():
 def test_a_term_with_an_undetermined_variable_cannot_be_condensed():
     import cvxpy as cp
 
-    from controllers.terms import Term, TermParts
+    from districtfr.controllers.terms import Term, TermParts
 
     def qp(m):
         a, b = cp.Variable(name="a"), cp.Variable(name="b")

@@ -14,19 +14,19 @@ import pytest
 
 pytest.importorskip("do_mpc")
 
-from controllers.nmpc import FIG5_Q_DIAG, FIG5_R_DIAG, NMPC, NMPCSettings
-from controllers.peers.dompc import DoMPC, DoMPCSettings, parse_settings
-from controllers.registry import make_controller
-from models.contract import (
+from districtfr.controllers.nmpc import FIG5_Q_DIAG, FIG5_R_DIAG, NMPC, NMPCSettings
+from districtfr.controllers.peers.dompc import DoMPC, DoMPCSettings, parse_settings
+from districtfr.controllers.registry import make_controller
+from districtfr.core.contract import (
     Constraints,
     ControllerContext,
     Measurement,
     Preview,
     SolveStatus,
 )
-from models.twosite.equations import outputs_function
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.equations import outputs_function
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
 
 TOL_U = 5e-4
 

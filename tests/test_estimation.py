@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
-from controllers.estimation import ExtendedKalmanFilter, ObservabilityError, PerfectEstimator, TwoSiteEKF
-from controllers.estimation.twosite import DEFAULT_SENSORS
-from models.twosite.equations import STATE_NAMES
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams, numeric_names
-from models.twosite.plant import PythonPlant
-from models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
+from districtfr.controllers.estimation import ExtendedKalmanFilter, ObservabilityError, PerfectEstimator, TwoSiteEKF
+from districtfr.controllers.estimation.twosite import DEFAULT_SENSORS
+from districtfr.models.twosite.equations import STATE_NAMES
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams, numeric_names
+from districtfr.models.twosite.plant import PythonPlant
+from districtfr.models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
 
 
 class _M:
@@ -80,7 +80,7 @@ def test_gains_need_the_plant_to_move(monkeypatch):
     """At rest a storage coefficient multiplies dp/dt = 0 and a boiler gain aliases with its site's
     heat demand (∂f/∂k_h ∝ ∂f/∂Q_L): with no excitation the information test must name exactly
     these, and with the regulation-like swing it must pass."""
-    import controllers.estimation.twosite as ts
+    import districtfr.controllers.estimation.twosite as ts
     gains = ("k_h1", "k_h2", "e1", "e2")
     monkeypatch.setattr(ts, "EXCITATION_PU", 0.0)
     with pytest.raises(ObservabilityError, match="regulates") as e:
@@ -201,7 +201,7 @@ def test_one_call_step_equals_the_numpy_predict_and_correct_and_an_outage_drops_
 
 
 def test_steady_targets_function_equals_the_numpy_equilibrium_line_and_half_planes():
-    from models.twosite.equilibrium import (
+    from districtfr.models.twosite.equilibrium import (
         equilibrium_heat_flow_mjps,
         input_limit_halfplanes,
         steady_targets_function,

@@ -4,9 +4,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from cosim.cli import main
-from cosim.recording import load_run
-from cosim.scenario import REPO, ScenarioError, load_scenario
+from districtfr.cosim.cli.main import main
+from districtfr.cosim.loop.recording import load_run
+from districtfr.cosim.scenario import REPO, ScenarioError, load_scenario
 
 SCENARIOS = REPO / "scenarios"
 

@@ -3,7 +3,7 @@
 The FMU is built once per test session (tests/conftest.py) and driven through fmpy: the
 low-level ``FMU2Slave`` / ``FMU2Model`` API for co-simulation and the FMI calls themselves, and
 ``fmpy.simulate_fmu`` with CVode for model exchange. The references are
-``models.twosite.plant.PythonPlant`` (same equations, same RK4: agreement to round-off), the authors'
+``districtfr.models.twosite.plant.PythonPlant`` (same equations, same RK4: agreement to round-off), the authors'
 Simulink run ``shared/data/authors_open_loop.csv`` (``tests.golden``) and the spec's equilibria.
 """
 from __future__ import annotations
@@ -29,11 +29,11 @@ from fmpy.fmi2 import (
     fmi2CallbackLoggerTYPE,
 )
 
-from fmus import build as fb
-from models.twosite.equations import NX, STATE_DESCRIPTIONS, STATE_NAMES, rhs_function
-from models.twosite.equilibrium import equilibrium, residual
-from models.twosite.params import TwoSiteParams, describe, numeric_names
-from models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
+from districtfr.fmus import build as fb
+from districtfr.models.twosite.equations import NX, STATE_DESCRIPTIONS, STATE_NAMES, rhs_function
+from districtfr.models.twosite.equilibrium import equilibrium, residual
+from districtfr.models.twosite.params import TwoSiteParams, describe, numeric_names
+from districtfr.models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
 from tests.golden import DT_S, T0_S, golden, golden_inputs
 
 VR_X = list(range(fb.VR_STATE0, fb.VR_STATE0 + NX))
@@ -55,7 +55,7 @@ def unzipdir(fmu_path, tmp_path_factory) -> str:
 
 # fmpy's native logger proxy forwards every FMU message in the process to the Python logger
 # registered last; a freed Log would leave it pointing at freed memory, so every Log lives as long
-# as the process (cosim.fmu_plant solves the same problem with one routing logger).
+# as the process (districtfr.cosim.plants.fmu solves the same problem with one routing logger).
 _ALIVE: list["Log"] = []
 
 
@@ -732,7 +732,7 @@ def test_guid_is_deterministic_and_tracks_content():
 
 
 def test_fmu_info_lists_the_interface(fmu_path, capsys):
-    """fmu_info (and `python -m fmus.build info`) shows every variable with causality, unit and start,
+    """fmu_info (and `python -m districtfr.fmus.build info`) shows every variable with causality, unit and start,
     and the capabilities."""
     text = fb.fmu_info(fmu_path)
     for n in list(STATE_NAMES) + ["u1", "u2", "y1_mw", "y2_mjps", "pressure_kpa", "substep_s"] + list(numeric_names()):

@@ -17,12 +17,12 @@ from fmpy.fmi1 import FMICallException
 from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
 
-from cosim.fmu_plant import FMUPlant
-from cosim.master import run
-from cosim.scenario import REPO, load_scenario, prepare
-from fmus import build as fb
-from models.twosite.equations import STATE_NAMES
-from models.twosite.plant import PythonPlant
+from districtfr.cosim.loop.master import run
+from districtfr.cosim.plants.fmu import FMUPlant
+from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.fmus import build as fb
+from districtfr.models.twosite.equations import STATE_NAMES
+from districtfr.models.twosite.plant import PythonPlant
 from tests.golden import DT_S, T0_S, golden, golden_inputs
 
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from cosim import fmu_archive
-from cosim.fmu_archive import FMUArchiveError, safe_extract
-from cosim.fmu_plant import FMUInterfaceError, FMUPlant
-from fmus import build as fb
+from districtfr.cosim.plants import archive as fmu_archive
+from districtfr.cosim.plants.archive import FMUArchiveError, safe_extract
+from districtfr.cosim.plants.fmu import FMUInterfaceError, FMUPlant
+from districtfr.fmus import build as fb
 
 BINARY = fb._platform_binary()
 
@@ -119,8 +119,8 @@ def test_zip_bomb_is_refused_by_declared_and_by_counted_size(fmu_path, tmp_path,
 
 
 def test_a_broken_fmu_in_a_scenario_is_exit_2_with_the_path(fmu_path, tmp_path, capsys):
-    from cosim.cli import main
-    from cosim.scenario import REPO
+    from districtfr.cosim.cli.main import main
+    from districtfr.cosim.scenario import REPO
     bad = rewrite(fmu_path, tmp_path / "Trunc.fmu", replace={BINARY: _read(fmu_path, BINARY)[:5000]})
     rc = main(["run", str(REPO / "scenarios" / "open_loop.toml"), "--set", f"plant.fmu={bad}",
                "--set", "run.duration_s=10", "--quiet", "--out", str(tmp_path / "run")])
@@ -151,15 +151,16 @@ def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_pat
     crash = rewrite(fmu_path, tmp_path / "Crash.fmu", replace={BINARY: (src / BINARY).read_bytes(),
                                                                fb.CHECKSUMS_PATH: None})
     out = tmp_path / "run"
-    from cosim.scenario import REPO
-    proc = subprocess.run([sys.executable, "-m", "cosim.cli", "run", str(REPO / "scenarios" / "open_loop.toml"),
+    from districtfr.cosim.scenario import REPO
+    proc = subprocess.run([sys.executable, "-m", "districtfr.cosim.cli", "run",
+                           str(REPO / "scenarios" / "open_loop.toml"),
                            "--set", f"plant.fmu={crash}", "--set", "run.duration_s=60", "--quiet",
                            "--no-figures", "--out", str(out)],
                           capture_output=True, text=True, timeout=300, cwd=str(REPO),
                           env={k: v for k, v in __import__("os").environ.items() if k != "COSIM_NO_GUARD"})
     assert proc.returncode == 139, proc.stderr[-3000:]
     err = proc.stderr
-    assert "killed by SIGSEGV inside native code" in err and "fmu_plant.py" in err, err
+    assert "killed by SIGSEGV inside native code" in err and "fmi.py" in err, err
     assert "Traceback" not in err
     rows = (out / "trajectory.csv").read_text().splitlines()
     assert len(rows) - 1 == 9
@@ -172,7 +173,7 @@ def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_pat
 def test_fmpy_validation_is_kept_on_disk_by_the_archives_content(tmp_path, monkeypatch):
     """A second process (here: an emptied in-process cache) reads the validation result back
     instead of validating again; an edited archive is validated afresh."""
-    import cosim.fmu_plant as fp
+    import districtfr.cosim.plants.fmi as fp
 
     monkeypatch.setenv("DISTRICTFR_CACHE", str(tmp_path / "cache"))
     fmu = tmp_path / "x.fmu"

@@ -1,6 +1,6 @@
 """The generic FMU builder: any CasADi model spec exports with the same command.
 
-A second model (the Van der Pol oscillator, ``fmus.vanderpol``) is built with ``cosim fmu build
+A second model (the Van der Pol oscillator, ``districtfr.fmus.vanderpol``) is built with ``cosim fmu build
 --model``, passes ``fmpy validate``, and its co-simulation and model-exchange runs match an
 independent integration (SciPy's DOP853 at tight tolerances) and the Modelica Reference FMU
 ``VanDerPol`` (same equations, written by the FMI project). The plant's measured-only variant
@@ -16,8 +16,8 @@ from fmpy import read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
-from cosim.cli import main
-from models.twosite.equations import STATE_NAMES
+from districtfr.cosim.cli.main import main
+from districtfr.models.twosite.equations import STATE_NAMES
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"
 
@@ -25,7 +25,7 @@ REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"
 @pytest.fixture(scope="module")
 def vdp_fmu(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("vdp") / "VanDerPolCasADi.fmu"
-    assert main(["fmu", "build", "--model", "fmus.vanderpol:model", "--output", str(out)]) == 0
+    assert main(["fmu", "build", "--model", "districtfr.fmus.vanderpol:model", "--output", str(out)]) == 0
     return out
 
 
@@ -42,7 +42,7 @@ def test_a_second_model_builds_with_the_same_command_and_validates(vdp_fmu, caps
     assert [v.name for v in md.modelVariables if v.causality == "input"] == ["u"]
     assert len(md.derivatives) == 2
     # the same command, again: up to date
-    assert main(["fmu", "build", "--model", "fmus.vanderpol:model", "--output", str(vdp_fmu)]) == 0
+    assert main(["fmu", "build", "--model", "districtfr.fmus.vanderpol:model", "--output", str(vdp_fmu)]) == 0
     assert "up to date" in capsys.readouterr().out
 
 
@@ -67,8 +67,8 @@ def test_second_model_cs_and_me_match_an_independent_integration(vdp_fmu):
 def test_two_generated_fmus_in_one_process_do_not_share_symbols(vdp_fmu, fmu_path):
     """Both binaries define model_rhs etc. internally; with only FMI symbols exported each FMU runs
     its own model (a clash would make one run the other's equations)."""
-    from cosim.fmu_plant import FMUPlant
-    from models.twosite.plant import PythonPlant
+    from districtfr.cosim.plants.fmu import FMUPlant
+    from districtfr.models.twosite.plant import PythonPlant
     vdp = simulate_fmu(str(vdp_fmu), fmi_type="CoSimulation", stop_time=1.0, output_interval=0.1,
                        output=["y"])
     with FMUPlant(fmu_path) as plant:
@@ -88,7 +88,7 @@ def test_measured_only_variant_exposes_inputs_and_measured_outputs(tmp_path):
     outputs = [v.name for v in md.modelVariables if v.causality == "output"]
     inputs = [v.name for v in md.modelVariables if v.causality == "input"]
     try:  # the instrument set of a real site, where the model defines it
-        from models.twosite.sensors import SIGNAL_NAMES
+        from districtfr.models.twosite.sensors import SIGNAL_NAMES
         expected = list(SIGNAL_NAMES)
     except ImportError:
         expected = ["y1_mw", "y2_mjps", "pressure_kpa"]
@@ -97,18 +97,18 @@ def test_measured_only_variant_exposes_inputs_and_measured_outputs(tmp_path):
     assert len(md.derivatives) == 13  # still a model-exchange FMU with its 13 (local) states
     res = simulate_fmu(str(out), fmi_type="CoSimulation", stop_time=20.0, output_interval=2.0,
                        output=["pressure_kpa"])
-    from models.twosite.plant import PythonPlant
+    from districtfr.models.twosite.plant import PythonPlant
     assert abs(res["pressure_kpa"][-1] - PythonPlant().outputs()["pressure_kpa"]) <= 1e-9
 
 
 def test_a_bad_model_reference_is_exit_2(capsys):
-    assert main(["fmu", "build", "--model", "fmus.nothing:model"]) == 2
-    assert "fmus.nothing" in capsys.readouterr().err
+    assert main(["fmu", "build", "--model", "districtfr.fmus.nothing:model"]) == 2
+    assert "districtfr.fmus.nothing" in capsys.readouterr().err
 
 
 def test_second_model_as_fmi3_validates_and_equals_its_fmi2_build(vdp_fmu, tmp_path):
     out = tmp_path / "VanDerPolCasADi-fmi3.fmu"
-    assert main(["fmu", "build", "--model", "fmus.vanderpol:model", "--fmi-version", "3",
+    assert main(["fmu", "build", "--model", "districtfr.fmus.vanderpol:model", "--fmi-version", "3",
                  "--output", str(out)]) == 0
     assert validate_fmu(str(out)) == []
     a = simulate_fmu(str(vdp_fmu), fmi_type="CoSimulation", stop_time=5.0, output_interval=0.1, output=["y"])

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.fmu_plant import FMUInterfaceError, FMUPlant, FMUStepError, check_interface
-from models.contract import Plant
-from models.twosite.equations import STATE_NAMES
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
-from models.twosite.plant import PythonPlant
+from districtfr.core.contract import Plant
+from districtfr.cosim.plants.fmu import FMUInterfaceError, FMUPlant, FMUStepError, check_interface
+from districtfr.models.twosite.equations import STATE_NAMES
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.plant import PythonPlant
 from tests.data.renamed_fmu import RENAMES, make_renamed_fmu
 
 
@@ -225,7 +225,7 @@ def test_a_closed_plant_leaves_no_dangling_fmu_logger(fmu_path):
 import gc, numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
-from cosim.fmu_plant import FMUPlant
+from districtfr.cosim.plants.fmu import FMUPlant
 p = FMUPlant({str(fmu_path)!r}); p.step([0.5, 0.4], 2.0); p.close(); del p; gc.collect()
 md = read_model_description({str(fmu_path)!r})
 f = FMU2Slave(guid=md.guid, unzipDirectory=extract({str(fmu_path)!r}),

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.fmu_archive import safe_extract, verify_checksums
-from cosim.fmu_plant import EXPECTED_UNITS, OUTPUT_NAMES, REQUIRED_NAMES, FMUInterfaceError, FMUPlant
-from models.twosite.equations import STATE_NAMES
+from districtfr.cosim.plants.archive import safe_extract, verify_checksums
+from districtfr.cosim.plants.fmu import EXPECTED_UNITS, OUTPUT_NAMES, REQUIRED_NAMES, FMUInterfaceError, FMUPlant
+from districtfr.models.twosite.equations import STATE_NAMES
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"
 REFERENCE_FMUS = sorted(REF.glob("fmi*/*.fmu")) if REF.is_dir() else []
@@ -131,8 +131,8 @@ def test_an_invalid_fmu_is_refused_unless_allowed(fmu_path, tmp_path, capsys):
     """A model description whose unit MW is used but not defined: fmpy's validation reports it and
     the plant is refused with that problem and the way out; plant.allow_invalid_fmu = true loads it
     (the unit is still known by name) and keeps the problems on the plant; the scenario key works."""
-    from cosim.cli import main
-    from cosim.scenario import REPO
+    from districtfr.cosim.cli.main import main
+    from districtfr.cosim.scenario import REPO
     bad = _variant(fmu_path, tmp_path / "Invalid.fmu",
                    lambda x: re.sub(r'\s*<Unit name="MW">\s*<BaseUnit[^>]*/>\s*</Unit>', "", x))
     with pytest.raises(FMUInterfaceError) as exc:
@@ -188,7 +188,7 @@ def test_an_independent_importer_reproduces_the_golden_run_with_both_fmus(fmu_pa
 def _bouncing_ball(version: str):
     import ctypes
 
-    from cosim.fmu_plant import FMUInstance
+    from districtfr.cosim.plants.fmi import FMUInstance
     inst = FMUInstance.open(REF / version / "BouncingBall.fmu", instance_name=f"bb-{version}")
     vr = {v.name: v.valueReference for v in inst.model_description.modelVariables}
     vrs, buf = (ctypes.c_uint * 2)(vr["h"], vr["v"]), (ctypes.c_double * 2)()
@@ -245,7 +245,7 @@ def test_reference_fmu_errors_reach_the_adapter_with_the_fmus_own_message(versio
     restored and the run goes on."""
     import ctypes
 
-    from cosim.fmu_plant import FMUStepError
+    from districtfr.cosim.plants.fmu import FMUStepError
     inst, read = _bouncing_ball(version)
     try:
         inst.start(0.0, stop_s=1.0)

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from cosim.signals import shared_data_dir
+from districtfr.cosim.market.pjm import shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
-_TREE = ("pyproject.toml", "README.md", "cosim", "models", "controllers", "fmus", "scenarios")
+_TREE = ("pyproject.toml", "README.md", "core", "cosim", "models", "controllers", "fmus", "scenarios")
 _SKIP = shutil.ignore_patterns("__pycache__", "*.pyc", "*.fmu", "build", "*.so", "*.egg-info")
 
 
@@ -42,6 +42,10 @@ def test_pip_install_then_cosim_run_from_a_foreign_directory(tmp_path):
     _sh([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-index", "--no-build-isolation", "-q",
          "-w", tmp_path / "dist", src])
     (wheel,) = (tmp_path / "dist").glob("districtfr-*.whl")
+    import zipfile
+    with zipfile.ZipFile(wheel) as zf:   # one import namespace: nothing named models, cosim, … at the top
+        tops = {n.split("/")[0] for n in zf.namelist()}
+    assert {t for t in tops if not t.startswith("districtfr-")} == {"districtfr"}, sorted(tops)
 
     venv = tmp_path / "venv"
     _sh([sys.executable, "-m", "venv", "--without-pip", venv])
@@ -57,7 +61,8 @@ def test_pip_install_then_cosim_run_from_a_foreign_directory(tmp_path):
     cwd.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "COSIM_TRACEBACK")}
     env.update(DISTRICTFR_CACHE=str(cache), DISTRICTFR_SHARED_DATA=str(shared_data_dir()))
-    where = _sh([py, "-c", "import cosim, fmus.build as b; print(cosim.__file__); print(b.DEFAULT_FMU_PATH)"],
+    where = _sh([py, "-c", "import districtfr.cosim, districtfr.fmus.build as b; "
+                      "print(districtfr.cosim.__file__); print(b.DEFAULT_FMU_PATH)"],
                 cwd=cwd, env=env).stdout.split()
     assert Path(where[0]).is_relative_to(venv), where   # the installed copy, not the source tree
     assert Path(where[1]) == cache / "districtfr" / "fmu" / "TwoSiteDHC.fmu"

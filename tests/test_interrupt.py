@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 _CHILD = """
 import signal, sys
 signal.signal(signal.SIGINT, signal.default_int_handler)
-from cosim.cli import main
+from districtfr.cosim.cli.main import main
 raise SystemExit(main(sys.argv[1:]))
 """
 
@@ -84,7 +84,7 @@ class _Swallowing:
     def reset(self, measurement) -> None: ...
 
     def decide(self, m, pv):
-        from models.contract import Decision, SolveStatus
+        from districtfr.core.contract import Decision, SolveStatus
         if m.k == self.at_step:
             try:
                 os.kill(os.getpid(), signal.SIGINT)
@@ -98,9 +98,9 @@ class _Swallowing:
 def test_a_swallowed_interrupt_stops_the_loop_before_the_decision_is_applied():
     import numpy as np
 
-    from cosim.master import MasterSettings, run
-    from cosim.signals import RegDReference, RegDSignal
-    from models.twosite.plant import PythonPlant
+    from districtfr.cosim.loop.master import MasterSettings, run
+    from districtfr.cosim.market.pjm import RegDReference, RegDSignal
+    from districtfr.models.twosite.plant import PythonPlant
 
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:

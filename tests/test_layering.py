@@ -1,11 +1,31 @@
-"""The layering of the house: physics ← contract ← controllers and plants ← the loop ← the application.
+"""The layering of the house: each floor is a package, and no import points up.
 
-Two checks that can fail independently:
+    core                       the contract, schema, errors, units, cache, native calls
+      ↑
+    models, cosim.market       plant packages (physics + their description objects); markets
+      ↑
+    controllers, fmus,         decide u; export a model as an FMU; drive an FMU as a plant
+    cosim.plants
+      ↑
+    cosim.loop                 measure → estimate → decide → supervise → apply → advance → record
+      ↑
+    cosim                      one run: scenario files, preparation, scoring, figures
+      ↑
+    cosim.studies              many runs: sweeps, capacity, robustness
+      ↑
+    cosim.bench                the speed figures (of runs and of studies)
+      ↑
+    cosim.cli                  the ``cosim`` command
+
+Checks that can fail independently:
 
 * every module imports alone, in an interpreter where no other module of the project has been
   imported before it (so no module works only because another one happened to load first);
 * the static import graph (every ``import``, at module level and inside functions) has no arrow from
-  a lower layer to a higher one and no cycle.
+  a lower floor to a higher one, none between packages of one floor, and no cycle;
+* only model packages and controllers know a concrete plant (``districtfr.models.<plant>``);
+* every import names the installed namespace (``districtfr.…``), never a folder of the checkout;
+* ``pyproject.toml`` lists every package of the tree.
 """
 from __future__ import annotations
 
@@ -13,42 +33,101 @@ import ast
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("models", "controllers", "cosim", "fmus")
+NS = "districtfr"
+#: the top-level folders and the name each has in the installed namespace
+FOLDERS = ("core", "models", "controllers", "fmus", "cosim")
 
-#: layer of each module (lower imports nothing above it); the first matching prefix wins
-LAYERS = (
-    ("models.contract", 1),
-    ("models.schema", 1),
-    ("models.twosite.plant", 2),       # a plant
-    ("models", 0),                      # physics
-    ("controllers", 2),
-    ("fmus", 2),                        # builds the plant FMU from the physics
-    ("cosim.fmu_plant", 2),            # a plant
-    ("cosim.fmu_archive", 2),          # what the FMU plant reads its archive with
-    ("cosim.interfaces", 1),           # re-export of the contract
-    ("cosim.master", 3),                # the loop
-    ("cosim", 4),                       # the application: scenarios, runs, recording, figures, CLI
-)
-LAYER_NAMES = {0: "physics", 1: "contract", 2: "controllers/plants", 3: "loop", 4: "application"}
+#: floor of each package; a module is on the floor of the longest package name that contains it
+FLOORS = {
+    "districtfr.core": 0,
+    "districtfr.models": 1,
+    "districtfr.cosim.market": 1,
+    "districtfr.controllers": 2,
+    "districtfr.fmus": 2,
+    "districtfr.cosim.plants": 2,
+    "districtfr.cosim.loop": 3,
+    "districtfr.cosim": 4,
+    "districtfr.cosim.studies": 5,
+    "districtfr.cosim.bench": 6,
+    "districtfr.cosim.cli": 7,
+}
+#: packages that may import a concrete plant package (``districtfr.models.<plant>``)
+KNOWS_PLANTS = ("districtfr.models", "districtfr.controllers")
+#: imports still to move behind the plant description and the market seam (the following
+#: commits empty this set; a pair that no longer occurs fails the test, so it only shrinks)
+_NOT_YET = {
+    ("districtfr.core.contract", "districtfr.models.twosite.params"),
+    ("districtfr.cosim.bench.fmu", "districtfr.models.twosite.equations"),
+    ("districtfr.cosim.bench.fmu", "districtfr.models.twosite.plant"),
+    ("districtfr.cosim.bench.plant", "districtfr.models.twosite.plant"),
+    ("districtfr.cosim.loop.master", "districtfr.models.twosite.equations"),
+    ("districtfr.cosim.loop.master", "districtfr.models.twosite.sensors"),
+    ("districtfr.cosim.loop.recording", "districtfr.models.twosite.equations"),
+    ("districtfr.cosim.loop.supervisor", "districtfr.models.twosite.equations"),
+    ("districtfr.cosim.loop.supervisor", "districtfr.models.twosite.equilibrium"),
+    ("districtfr.cosim.loop.supervisor", "districtfr.models.twosite.params"),
+    ("districtfr.cosim.loop.supervisor", "districtfr.models.twosite.sensors"),
+    ("districtfr.cosim.market.pjm", "districtfr.models.twosite.equilibrium"),
+    ("districtfr.cosim.market.pjm", "districtfr.models.twosite.params"),
+    ("districtfr.cosim.plants.fmu", "districtfr.fmus.build"),
+    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.equations"),
+    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.equilibrium"),
+    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.params"),
+    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.plant"),
+    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.sensors"),
+    ("districtfr.cosim.runs", "districtfr.models.twosite.equations"),
+    ("districtfr.cosim.runs", "districtfr.models.twosite.equilibrium"),
+    ("districtfr.cosim.runs", "districtfr.models.twosite.params"),
+    ("districtfr.cosim.scenario", "districtfr.models.twosite.equations"),
+    ("districtfr.cosim.scenario", "districtfr.models.twosite.equilibrium"),
+    ("districtfr.cosim.scenario", "districtfr.models.twosite.params"),
+    ("districtfr.cosim.scenario", "districtfr.models.twosite.plant"),
+    ("districtfr.cosim.scenario", "districtfr.models.twosite.sensors"),
+    ("districtfr.cosim.studies.plots", "districtfr.models.twosite.params"),
+    ("districtfr.cosim.studies.robustness", "districtfr.models.twosite.params"),
+    ("districtfr.cosim.studies.sweep", "districtfr.models.twosite.equations"),
+    ("districtfr.cosim.studies.sweep", "districtfr.models.twosite.params"),
+    ("districtfr.fmus.build", "districtfr.models.twosite.equations"),
+    ("districtfr.fmus.build", "districtfr.models.twosite.fmu"),
+    ("districtfr.fmus.build", "districtfr.models.twosite.params"),
+}
 
 
-def layer(module: str) -> int:
-    for prefix, n in LAYERS:
-        if module == prefix or module.startswith(prefix + "."):
-            return n
-    raise AssertionError(f"{module}: no layer assigned (add it to LAYERS)")
+def package_of(module: str) -> str:
+    best = max((p for p in FLOORS if module == p or module.startswith(p + ".")), key=len, default=None)
+    assert best is not None, f"{module}: on no floor (add its package to FLOORS)"
+    return best
 
 
 def project_modules() -> dict[str, Path]:
     mods = {}
-    for top in PACKAGES:
+    for top in FOLDERS:
         for p in sorted((REPO / top).rglob("*.py")):
-            name = ".".join(p.relative_to(REPO).with_suffix("").parts)
+            if "build" in p.relative_to(REPO / top).parts:
+                continue
+            name = ".".join((NS,) + p.relative_to(REPO).with_suffix("").parts)
             mods[name.removesuffix(".__init__")] = p
     return mods
+
+
+def _imports(m: str, p: Path):
+    """(line, imported dotted name) of every import in module ``m`` (file ``p``), relative ones resolved."""
+    pkg = m if p.name == "__init__.py" else m.rpartition(".")[0]
+    for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                yield node.lineno, a.name
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
+                base = ".".join(parts + ([base] if base else []))
+            for a in node.names:
+                yield node.lineno, f"{base}.{a.name}"
 
 
 def import_graph(mods: dict[str, Path]) -> dict[str, set[str]]:
@@ -61,34 +140,49 @@ def import_graph(mods: dict[str, Path]) -> dict[str, set[str]]:
 
     graph: dict[str, set[str]] = {m: set() for m in mods}
     for m, p in mods.items():
-        pkg = m if p.name == "__init__.py" else m.rpartition(".")[0]
-        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                base = node.module or ""
-                if node.level:
-                    parts = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
-                    base = ".".join(parts + ([base] if base else []))
-                names = [f"{base}.{a.name}" for a in node.names]
-            else:
-                continue
-            for n in names:
-                r = resolve(n)
-                if r is not None and r != m:
-                    graph[m].add(r)
+        for _, n in _imports(m, p):
+            r = resolve(n)
+            if r is not None and r != m:
+                graph[m].add(r)
     return graph
 
 
-def test_no_import_points_up_the_layers_and_controllers_never_import_cosim():
+def test_every_package_has_a_floor_and_the_floors_hold():
     mods = project_modules()
     graph = import_graph(mods)
-    up = [f"{m} ({LAYER_NAMES[layer(m)]}) imports {d} ({LAYER_NAMES[layer(d)]})"
-          for m, deps in sorted(graph.items()) for d in sorted(deps) if layer(d) > layer(m)]
-    assert not up, "imports against the layering:\n" + "\n".join(up)
-    from_controllers = [f"{m} imports {d}" for m, deps in graph.items() if m.startswith("controllers")
-                        for d in deps if d.split(".")[0] == "cosim"]
-    assert not from_controllers, from_controllers
+    bad = []
+    for m, deps in sorted(graph.items()):
+        pm = package_of(m)
+        for d in sorted(deps):
+            pd = package_of(d)
+            if pd == pm or pm.startswith(pd + ".") or (m, d) in _NOT_YET:
+                continue    # within a package, or a package's module using its own parent package
+            if FLOORS[pd] > FLOORS[pm]:
+                bad.append(f"{m} (floor {FLOORS[pm]}) imports {d} (floor {FLOORS[pd]}): points up")
+            elif FLOORS[pd] == FLOORS[pm]:
+                bad.append(f"{m} imports {d}: two packages of floor {FLOORS[pm]}")
+    assert not bad, "imports against the floors:\n" + "\n".join(bad)
+
+
+def test_only_models_and_controllers_know_a_concrete_plant():
+    mods = project_modules()
+    plants = {m for m in mods if m.count(".") >= 2 and m.startswith("districtfr.models.")}
+    graph = import_graph(mods)
+    bad = [f"{m} imports {d}" for m, deps in sorted(graph.items())
+           if not m.startswith(KNOWS_PLANTS) for d in sorted(deps) if d in plants and (m, d) not in _NOT_YET]
+    assert not bad, "\n".join(bad)
+    gone = sorted(p for p in _NOT_YET if p[1] not in graph.get(p[0], ()))
+    assert not gone, f"no longer imported, strike from _NOT_YET: {gone}"
+
+
+def test_imports_name_the_installed_namespace():
+    """``import cosim`` would work from the top of a checkout and nowhere else."""
+    bad = []
+    for m, p in project_modules().items():
+        for line, n in _imports(m, p):
+            if n.split(".")[0] in FOLDERS:
+                bad.append(f"{p.relative_to(REPO)}:{line}: {n}")
+    assert not bad, "\n".join(bad)
 
 
 def test_no_import_cycle():
@@ -114,14 +208,20 @@ def test_no_import_cycle():
     assert not cycles, "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
 
 
+def test_pyproject_lists_every_package():
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    on_disk = {m for m, p in project_modules().items() if p.name == "__init__.py"}
+    assert listed == on_disk, (f"missing from pyproject: {sorted(on_disk - listed)}; "
+                               f"listed but not on disk: {sorted(listed - on_disk)}")
+
+
 _IMPORT_EACH_ALONE = r"""
 import importlib, json, sys, traceback
 names = json.loads(sys.argv[1])
-project = tuple(json.loads(sys.argv[2]))
 failed = {}
 for name in names:
     # forget every module of the project: the next one is imported as if it were the first
-    for loaded in [k for k in sys.modules if k.split(".")[0] in project]:
+    for loaded in [k for k in sys.modules if k == "districtfr" or k.startswith("districtfr.")]:
         del sys.modules[loaded]
     try:
         importlib.import_module(name)
@@ -133,10 +233,11 @@ print(json.dumps(failed))
 
 def test_every_module_imports_alone():
     """One interpreter for all modules (third-party libraries stay loaded, which is what keeps it
-    fast); before each import every module of the project is removed from ``sys.modules``."""
-    names = sorted(project_modules())
-    out = subprocess.run([sys.executable, "-c", _IMPORT_EACH_ALONE, json.dumps(names), json.dumps(PACKAGES)],
-                         cwd=REPO, capture_output=True, text=True, timeout=600)
+    fast); before each import every module of the project is removed from ``sys.modules``. Run from
+    outside the checkout, so that only the installed namespace can be imported."""
+    names = sorted(n for n in project_modules() if not n.endswith("__main__"))
+    out = subprocess.run([sys.executable, "-c", _IMPORT_EACH_ALONE, json.dumps(names)],
+                         cwd=REPO.parent, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     failed = json.loads(out.stdout.strip().splitlines()[-1])
     assert not failed, "\n".join(f"{k}:\n{v}" for k, v in failed.items())

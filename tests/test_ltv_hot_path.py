@@ -8,15 +8,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.ltv_mpc.controller import LTVMPC, _reference_maps, reference_trajectory
-from controllers.ltv_mpc.linearize import (
+from districtfr.controllers.ltv_mpc.controller import LTVMPC, _reference_maps, reference_trajectory
+from districtfr.controllers.ltv_mpc.linearize import (
     DEFAULT_SENS_SUBSTEP_S,
     HorizonLinearizer,
     substep_counts,
 )
-from controllers.ltv_mpc.transform import outer_model
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
+from districtfr.controllers.ltv_mpc.transform import outer_model
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
 
 TS = 2.0
 PV = np.asarray(TwoSiteParams().vector())
@@ -88,7 +88,7 @@ def test_reference_maps_equal_padding_and_differences(L):
 
 
 def test_controller_uses_coarse_sensitivities_and_its_references_equal_the_plain_ones():
-    from cosim.interfaces import Preview
+    from districtfr.core.contract import Preview
     c = LTVMPC(compiled=False)
     assert DEFAULT_SENS_SUBSTEP_S is not None and c.lin.fun.name().endswith("_s20")
     rng = np.random.default_rng(1)
@@ -104,7 +104,7 @@ def test_controller_uses_coarse_sensitivities_and_its_references_equal_the_plain
 
 # ------------------------------------------------------------------ plan verification, compiled
 def _solved_problem():
-    from controllers.ltv_mpc.problem import StageData
+    from districtfr.controllers.ltv_mpc.problem import StageData
 
     ctl = LTVMPC(horizon=5, qp_path="condensed")
     x0, V = _point(7)
@@ -119,7 +119,7 @@ def _solved_problem():
 
 
 def _preview(ctl, x0):
-    from models.contract import Preview
+    from districtfr.core.contract import Preview
     n = ctl.preview_length
     return Preview(t_s=0.0, dt_s=TS, y1_mw=np.linspace(5.0, 5.6, n), y2_mjps=np.full(n, 1.7),
                    regd=np.zeros(n))
@@ -128,7 +128,7 @@ def _preview(ctl, x0):
 def test_compiled_dynamics_residual_equals_the_numpy_one():
     """The verifier's compiled residual against its numpy reference: the solved plan, perturbed
     plans (residuals from 1e-3 to 1e3 tolerances), and a NaN anywhere is never accepted."""
-    from controllers.ltv_mpc.verify import Plan
+    from districtfr.controllers.ltv_mpc.verify import Plan
     qp, res = _solved_problem()
     ver = qp.verifier
     assert ver._fun is not None
@@ -193,13 +193,13 @@ def test_the_built_in_terms_residuals_on_floats_equal_the_array_formulas():
     """The input-limit and band residuals (plain-float loops) against the array formulas of the
     rows they check, on perturbed plans (violations from none to large), with CVXPY's own
     violation() of the same constraints as a sign check; NaN anywhere gives NaN."""
-    from controllers.tracking import NZ
+    from districtfr.controllers.tracking import NZ
     qp, res = _solved_problem()
     il, band = qp.parts("input_limits").residual, qp.parts("pressure_band").residual
     A, c, kappa, ta, tr = qp.hp_rows, qp.hp_rhs, qp.units.w4_per_kpa, 1e-4, 1e-4
     lo, hi = qp.data.w4_band
     rng = np.random.default_rng(4)
-    from controllers.ltv_mpc.verify import Plan
+    from districtfr.controllers.ltv_mpc.verify import Plan
     base = Plan(res.v, res.z, res.w, res.slack_kpa)
     for i in range(200):
         s = 10 ** rng.uniform(-8, 0)

@@ -10,11 +10,16 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from controllers.ltv_mpc import linearize as L
-from controllers.ltv_mpc.linearize import HorizonLinearizer
-from controllers.ltv_mpc.transform import inner_loop_symbols, outer_model, phi_jacobian_function, selection_matrix
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
+from districtfr.controllers.ltv_mpc import linearize as L
+from districtfr.controllers.ltv_mpc.linearize import HorizonLinearizer
+from districtfr.controllers.ltv_mpc.transform import (
+    inner_loop_symbols,
+    outer_model,
+    phi_jacobian_function,
+    selection_matrix,
+)
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
 
 TS = 2.0
 PV = np.asarray(TwoSiteParams().vector())

@@ -17,15 +17,21 @@ import pytest
 import scipy.linalg
 from scipy.integrate import solve_ivp
 
-from controllers.ltv_mpc import LTVMPC, ReplicationOptions, from_settings
-from controllers.ltv_mpc.controller import reference_trajectory
-from controllers.ltv_mpc.linearize import HorizonLinearizer
-from controllers.ltv_mpc.problem import MPCProblem, QPSettings, StageData
-from controllers.ltv_mpc.transform import dare, inner_loop_symbols, outer_model, phi_jacobian_function, selection_matrix
-from models.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
-from models.twosite.plant import PythonPlant
+from districtfr.controllers.ltv_mpc import LTVMPC, ReplicationOptions, from_settings
+from districtfr.controllers.ltv_mpc.controller import reference_trajectory
+from districtfr.controllers.ltv_mpc.linearize import HorizonLinearizer
+from districtfr.controllers.ltv_mpc.problem import MPCProblem, QPSettings, StageData
+from districtfr.controllers.ltv_mpc.transform import (
+    dare,
+    inner_loop_symbols,
+    outer_model,
+    phi_jacobian_function,
+    selection_matrix,
+)
+from districtfr.core.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.plant import PythonPlant
 
 TS = 2.0
 P0 = TwoSiteParams()
@@ -34,7 +40,7 @@ Y2 = 1.6866666666666668
 
 
 def measurement(x, k=0, t=0.0, params=P0):
-    from models.twosite.equations import outputs_function
+    from districtfr.models.twosite.equations import outputs_function
     y = np.asarray(outputs_function()(x, params.vector())[1]).ravel()
     return Measurement(k, t, np.asarray(x, float), y[0], y[1], y[2])
 
@@ -253,7 +259,7 @@ def test_resolve_with_new_parameters_equals_a_fresh_problem_and_cvxpy_standard_p
     (both solvers at ≤ 1e-7 tolerances; the QP is well conditioned in v; measured 1e-15 against the
     fresh problem, 5e-11 against Clarabel)."""
     rng = np.random.default_rng(4)
-    from models.twosite.equilibrium import input_limit_halfplanes
+    from districtfr.models.twosite.equilibrium import input_limit_halfplanes
     hps = input_limit_halfplanes((0, 0), (0.6, 1.0))
     qp, _, _ = _qp(band=True, halfplanes=hps)
     qp.set_data(_random_data(rng, 1.2))
@@ -435,7 +441,7 @@ def test_from_settings_validates_and_builds():
 
 def test_extension_hook_min_heat_flow_binds():
     """The worked extension y2 ≥ floor holds on the whole prediction (tolerance: solver accuracy)."""
-    from controllers.ltv_mpc import min_heat_flow
+    from districtfr.controllers.ltv_mpc import min_heat_flow
     floor = 1.75        # above the set-point 1.6867, so that it must bind
     c = LTVMPC(extra_constraints=[min_heat_flow(floor)])
     x = equilibrium()[0]

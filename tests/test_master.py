@@ -12,15 +12,22 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from controllers.feedforward import FeedForward
-from cosim.master import Checkpoint, ControllerError, MasterSettings, check_sampling_time, run, trajectory_columns
-from cosim.recording import _EXACT_FLOATS, RunDirError, RunRecorder, load_run, resume_point
-from cosim.runs import run_scenario
-from cosim.scenario import REPO, load_scenario, prepare
-from cosim.signals import RegDReference, RegDSignal
-from models.contract import Decision, SamplingTimeMismatch, SolveStatus
-from models.twosite.equations import STATE_NAMES
-from models.twosite.plant import PythonPlant
+from districtfr.controllers.feedforward import FeedForward
+from districtfr.core.contract import Decision, SamplingTimeMismatch, SolveStatus
+from districtfr.cosim.loop.master import (
+    Checkpoint,
+    ControllerError,
+    MasterSettings,
+    check_sampling_time,
+    run,
+    trajectory_columns,
+)
+from districtfr.cosim.loop.recording import _EXACT_FLOATS, RunDirError, RunRecorder, load_run, resume_point
+from districtfr.cosim.market.pjm import RegDReference, RegDSignal
+from districtfr.cosim.runs import run_scenario
+from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.models.twosite.equations import STATE_NAMES
+from districtfr.models.twosite.plant import PythonPlant
 
 OPEN_LOOP = REPO / "scenarios" / "open_loop.toml"
 # columns that are wall-clock measurements, not results
@@ -102,7 +109,7 @@ def test_open_loop_fmu_equals_python_plant(open_loop_runs):
 
 def test_open_loop_record_reproduces_the_authors_inputs(open_loop_runs):
     """The recorded inputs are the authors' law on the held-then-RegD reference; t from −180 s."""
-    from cosim.signals import load_regd, shared_data_dir
+    from districtfr.cosim.market.pjm import load_regd, shared_data_dir
 
     _, traj, meta = open_loop_runs["fmu"]
     t = traj["t_s"].to_numpy()
@@ -246,8 +253,8 @@ def test_pause_and_resume_in_process_equals_one_run(plant_kind, tmp_path):
     def make():
         if plant_kind == "python":
             return PythonPlant()
-        from cosim.fmu_plant import FMUPlant
-        from fmus.build import ensure_fmu
+        from districtfr.cosim.plants.fmu import FMUPlant
+        from districtfr.fmus.build import ensure_fmu
         path = ensure_fmu()
         if path is None:
             pytest.skip("no C compiler: no FMU")
@@ -434,7 +441,7 @@ def test_a_controller_built_for_another_sampling_time_is_refused_before_anything
     """An NMPC discretized for Ts = 1 s in a run at Ts = 2 s would predict with the wrong model and
     read its preview at the wrong times for the whole run: the master refuses it, naming both
     periods, before resetting the plant or writing a row; at equal Ts the same controller is let in."""
-    from controllers.nmpc import NMPC
+    from districtfr.controllers.nmpc import NMPC
 
     ctrl = NMPC(ts_s=1.0)
     plant = PythonPlant()
@@ -450,8 +457,8 @@ def test_a_controller_built_for_another_sampling_time_is_refused_before_anything
 
 def test_a_preview_sampled_at_another_period_is_refused_by_the_controllers():
     """Driven outside the master, the MPCs check ``Preview.dt_s`` against the Ts they were built for."""
-    from controllers.nmpc import NMPC
-    from models.contract import Measurement, Preview
+    from districtfr.controllers.nmpc import NMPC
+    from districtfr.core.contract import Measurement, Preview
 
     x = PythonPlant().x
     m = Measurement(k=0, t_s=0.0, x=x, y1_mw=5.0, y2_mjps=1.7, pressure_kpa=780.0)

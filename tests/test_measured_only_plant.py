@@ -7,10 +7,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cosim.recording import load_run
-from cosim.robustness import noise_overrides
-from cosim.runs import run_scenario
-from cosim.scenario import MEASURED_FMU, ScenarioError, load_scenario, prepare
+from districtfr.cosim.loop.recording import load_run
+from districtfr.cosim.runs import run_scenario
+from districtfr.cosim.scenario import MEASURED_FMU, ScenarioError, load_scenario, prepare
+from districtfr.cosim.studies.robustness import noise_overrides
 
 BASE = """
 [plant]
@@ -30,7 +30,7 @@ estimator = "{estimator}"
 
 @pytest.fixture(scope="module")
 def measured_fmu():
-    from fmus.build import default_spec, ensure_fmu
+    from districtfr.fmus.build import default_spec, ensure_fmu
     path = ensure_fmu(MEASURED_FMU, spec=default_spec(measured_only=True))
     if path is None:
         pytest.skip("no C compiler to build the measured-only FMU")
@@ -46,8 +46,8 @@ def _scenario(tmp_path, fmu, estimator="ekf", name="s"):
 
 
 def test_the_measured_only_fmu_describes_itself_without_state(measured_fmu):
-    from cosim.fmu_plant import FMUPlant
-    from models.twosite.sensors import SIGNAL_NAMES
+    from districtfr.cosim.plants.fmu import FMUPlant
+    from districtfr.models.twosite.sensors import SIGNAL_NAMES
     with FMUPlant(measured_fmu) as plant:
         d = plant.description
         assert not d.exposes_state and plant.x is None
@@ -68,7 +68,7 @@ def test_closed_loop_through_the_measured_only_fmu_equals_the_full_fmu(tmp_path,
         runs[name] = load_run(res.run_dir)[0]
     full, meas = runs["full"], runs["measured"]
     assert len(full) == len(meas) == 40
-    from models.twosite.equations import STATE_NAMES
+    from districtfr.models.twosite.equations import STATE_NAMES
     assert full[list(STATE_NAMES)].notna().all().all()        # the full FMU's states are recorded
     assert meas[list(STATE_NAMES)].isna().all().all()         # the measured-only one has none
     readings = [c for c in full.columns if c.startswith("meas_")]
@@ -102,8 +102,8 @@ def test_the_measured_only_fmi3_fmu_reads_as_the_fmi2_one(measured_fmu, tmp_path
     and 30 steps of varied inputs give the same readings as the FMI 2.0 measured-only FMU (==)."""
     from fmpy.validation import validate_fmu
 
-    from cosim.fmu_plant import FMUPlant
-    from fmus.build import default_spec, ensure_fmu
+    from districtfr.cosim.plants.fmu import FMUPlant
+    from districtfr.fmus.build import default_spec, ensure_fmu
     path = ensure_fmu(tmp_path / "TwoSiteDHCMeasured-fmi3.fmu", fmi_version=3,
                       spec=default_spec(measured_only=True))
     if path is None:

@@ -1,4 +1,4 @@
-"""Tests of cosim.metrics.
+"""Tests of districtfr.cosim.metrics.
 
 The PJM score is checked on the paper's RegD signal with responses whose scores follow from the
 definition by hand (perfect, delayed by 30 s, scaled by 0.8, flat); compute_metrics on synthetic
@@ -11,8 +11,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cosim.metrics import compute_metrics, pjm_performance_score
-from cosim.signals import load_regd, shared_data_dir
+from districtfr.cosim.market.pjm import load_regd, shared_data_dir
+from districtfr.cosim.metrics import compute_metrics, pjm_performance_score
 
 PAPER = shared_data_dir() / "regd_paper_40min_2s.csv"
 needs_data = pytest.mark.skipif(not PAPER.is_file(), reason=f"{PAPER} not found")
@@ -356,7 +356,7 @@ def test_compute_metrics_pjm_from_reference_and_from_signal():
 def test_the_shifted_correlations_at_once_equal_the_one_window_function():
     """All delays of a window in one product give what _window_correlation gives row by row:
     random, perfectly correlated, anti-correlated and flat responses (0 there, never NaN)."""
-    from cosim.metrics import _shifted_correlations, _window_correlation
+    from districtfr.cosim.metrics import _shifted_correlations, _window_correlation
 
     rng = np.random.default_rng(11)
     s = np.cumsum(rng.standard_normal(30)) * 0.1

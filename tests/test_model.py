@@ -10,8 +10,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from models.twosite.equations import outputs_function, rhs_function, symbolic_model
-from models.twosite.equilibrium import (
+from districtfr.models.twosite.equations import outputs_function, rhs_function, symbolic_model
+from districtfr.models.twosite.equilibrium import (
     equilibrium,
     equilibrium_at_input,
     equilibrium_line,
@@ -19,8 +19,8 @@ from models.twosite.equilibrium import (
     residual,
     steady_output_map,
 )
-from models.twosite.params import TwoSiteParams, derived, numeric_names
-from models.twosite.structure import structure
+from districtfr.models.twosite.params import TwoSiteParams, derived, numeric_names
+from districtfr.models.twosite.structure import structure
 
 P0 = TwoSiteParams()
 p0 = P0.vector()
@@ -185,7 +185,7 @@ def test_lie_derivatives_are_output_derivatives():
     Both outputs have relative degree ≥ 2, so their first derivatives do not depend on u. The chord
     over [0, dt] equals the derivative at dt/2 up to O(dt²) ≈ 1e-6 relative for dt = 1 ms.
     """
-    from models.twosite.plant import PythonPlant
+    from districtfr.models.twosite.plant import PythonPlant
     s = structure()
     x, u = equilibrium()
     x = x + np.r_[np.zeros(6), 0.05, 0.02, -0.03, 0.01, 0, 0, 0.01]

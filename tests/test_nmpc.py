@@ -11,13 +11,13 @@ import functools
 import numpy as np
 import pytest
 
-from controllers.feedforward import FeedForward
-from controllers.nmpc import FIG5_Q_DIAG, NMPC, from_settings, reference_trajectory, terminal_weight
-from controllers.tracking import outer_model
-from models.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus
-from models.twosite.equations import outputs_function
-from models.twosite.params import TwoSiteParams
-from models.twosite.plant import PythonPlant
+from districtfr.controllers.feedforward import FeedForward
+from districtfr.controllers.nmpc import FIG5_Q_DIAG, NMPC, from_settings, reference_trajectory, terminal_weight
+from districtfr.controllers.tracking import outer_model
+from districtfr.core.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus
+from districtfr.models.twosite.equations import outputs_function
+from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.plant import PythonPlant
 from tests.golden import shared_data_dir
 
 TS = 2.0
@@ -343,7 +343,7 @@ def test_state_round_trip_resumes_the_same_decision(fig5_run):
 def test_fig4_scenario_builds_the_nmpc_with_the_fig5_settings():
     from pathlib import Path
 
-    from cosim.scenario import load_scenario, prepare
+    from districtfr.cosim.scenario import load_scenario, prepare
     sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "fig4_nmpc.toml")
     assert sc.controller.type == "nmpc"
     assert sc.constraints.pressure_band_kpa is None and tuple(sc.constraints.u_max) == (1.0, 1.0)
@@ -369,7 +369,7 @@ def test_compiled_nlp_gives_the_same_decisions(fig5_run, tmp_path, monkeypatch):
     """
     import shutil as _sh
 
-    import controllers.nmpc as nmpc_mod
+    import districtfr.controllers.nmpc as nmpc_mod
     if _sh.which("gcc") is None and _sh.which("cc") is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("DISTRICTFR_CACHE", str(tmp_path))  # the first place cache_dir looks

@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from controllers.ltv_mpc import LTVMPC
-from cosim.master import MasterSettings, run
-from models.twosite.equilibrium import equilibrium_heat_flow_mjps
-from models.twosite.params import TwoSiteParams
-from models.twosite.plant import PythonPlant
+from districtfr.controllers.ltv_mpc import LTVMPC
+from districtfr.cosim.loop.master import MasterSettings, run
+from districtfr.models.twosite.equilibrium import equilibrium_heat_flow_mjps
+from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.plant import PythonPlant
 
 Y1_MW = 5.0
 

@@ -18,11 +18,11 @@ import functools
 import numpy as np
 import pytest
 
-from cosim.master import run
-from cosim.scenario import REPO, load_scenario, prepare
-from models.twosite.equations import outputs_function
-from models.twosite.equilibrium import equilibrium, equilibrium_at_input
-from models.twosite.params import TwoSiteParams
+from districtfr.cosim.loop.master import run
+from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.models.twosite.equations import outputs_function
+from districtfr.models.twosite.equilibrium import equilibrium, equilibrium_at_input
+from districtfr.models.twosite.params import TwoSiteParams
 
 SCEN = REPO / "scenarios"
 BAND = (730.0, 830.0)

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
-from models.twosite.plant import PythonPlant, simulate_inputs, substeps
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.plant import PythonPlant, simulate_inputs, substeps
 from tests.golden import golden, golden_inputs, replay
 
 
@@ -102,8 +102,8 @@ def test_time_from_integer_step_count():
 
 
 def test_feedforward_law_on_the_paper_reference_reproduces_the_golden_inputs():
-    """The authors' open-loop law (controllers.feedforward) on the paper's RegD reference built by
+    """The authors' open-loop law (districtfr.controllers.feedforward) on the paper's RegD reference built by
     the master's reference (held at nominal before t = 0) gives the inputs recorded in their
     Simulink run, 1,290 steps, to round-off: the open-loop scenario is their run."""
-    from cosim.bench.plant import open_loop_inputs
+    from districtfr.cosim.bench.plant import open_loop_inputs
     np.testing.assert_allclose(open_loop_inputs(), golden_inputs(), rtol=0, atol=1e-12)

@@ -1,4 +1,4 @@
-"""Tests of cosim.plots: every figure builds from a small synthetic trajectory and saves as PNG and
+"""Tests of districtfr.cosim.plots: every figure builds from a small synthetic trajectory and saves as PNG and
 PDF; the portrait draws exactly the lines it is given; no pyplot state is created."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from matplotlib.figure import Figure
 
-from cosim.plots import RUN_COLORS, plot_comparison, plot_portrait, plot_run, save_figure
+from districtfr.cosim.plots import RUN_COLORS, plot_comparison, plot_portrait, plot_run, save_figure
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -23,14 +23,14 @@ import functools
 import numpy as np
 import pytest
 
-from controllers.ltv_mpc import LTVMPC, from_settings
-from controllers.ltv_mpc.backends import QPDataLengthError
-from cosim.master import run
-from cosim.scenario import REPO, load_scenario, prepare
-from models.contract import ControllerContext, Measurement, Preview, SolveStatus
-from models.twosite.equations import outputs_function
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams
+from districtfr.controllers.ltv_mpc import LTVMPC, from_settings
+from districtfr.controllers.ltv_mpc.backends import QPDataLengthError
+from districtfr.core.contract import ControllerContext, Measurement, Preview, SolveStatus
+from districtfr.cosim.loop.master import run
+from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.models.twosite.equations import outputs_function
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams
 
 SCEN = REPO / "scenarios" / "fig6.toml"
 K_START = 300          # t = −180 + 2·300 = 420 s

@@ -3,7 +3,7 @@ import re
 
 import pytest
 
-from cosim.scenario import REPO
+from districtfr.cosim.scenario import REPO
 
 README = (REPO / "README.md").read_text(encoding="utf-8")
 SNIPPETS = re.findall(r"```python\n(.*?)```", README, flags=re.S)
@@ -34,7 +34,7 @@ def test_readme_python_snippets_run(tmp_path, monkeypatch, capsys):
     printed = re.search(r"min y2 over t = 1300-1500 s: ([0-9.]+) MJ/s", capsys.readouterr().out)
     assert printed and float(printed.group(1)) == pytest.approx(1.65, abs=2e-5)
     # the load snippet on a run directory written by the CLI
-    from cosim.cli import main
+    from districtfr.cosim.cli.main import main
     run_dir = tmp_path / "run"
     assert main(["run", "scenarios/open_loop.toml", "--set", "run.t_start_s=0", "--set", "run.duration_s=20",
                  "--out", str(run_dir),

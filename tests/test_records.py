@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers.feedforward import FeedForward
-from cosim.cli import main
-from cosim.master import MasterSettings, run, trajectory_columns
-from cosim.recording import RecordingError, RunDirError, RunRecorder, load_run
-from cosim.signals import RegDReference, load_regd, shared_data_dir
+from districtfr.controllers.feedforward import FeedForward
+from districtfr.cosim.cli.main import main
+from districtfr.cosim.loop.master import MasterSettings, run, trajectory_columns
+from districtfr.cosim.loop.recording import RecordingError, RunDirError, RunRecorder, load_run
+from districtfr.cosim.market.pjm import RegDReference, load_regd, shared_data_dir
 
 REPO = Path(__file__).resolve().parents[1]
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
@@ -31,13 +31,13 @@ def _reference():
 
 
 def _run_into(out: Path, n: int = 6, **kw):
-    from models.twosite.plant import PythonPlant
+    from districtfr.models.twosite.plant import PythonPlant
     rec = RunRecorder(out, metadata={"scenario": {"name": "t", "run": {"n": n}}}, **kw)
     return rec, run(PythonPlant(), FeedForward(), _reference(), MasterSettings(n_steps=n), rec)
 
 
 def _cosim(*args, **kw):
-    return subprocess.Popen([*PY, "-m", "cosim.cli", *args], env=ENV, stdout=subprocess.PIPE,
+    return subprocess.Popen([*PY, "-m", "districtfr.cosim.cli", *args], env=ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=kw.get("cwd", REPO))
 
 
@@ -165,7 +165,7 @@ class _FullDisk:
 
 
 def test_a_full_disk_reports_the_steps_on_disk_and_keeps_metadata_consistent(tmp_path, monkeypatch):
-    from models.twosite.plant import PythonPlant
+    from districtfr.models.twosite.plant import PythonPlant
     out = tmp_path / "run"
     rec = RunRecorder(out)
     begin = rec.begin

@@ -4,9 +4,9 @@ import math
 
 import pandas as pd
 
-from cosim import robustness as rb
-from cosim.cli import main
-from models.twosite.params import TwoSiteParams
+from districtfr.cosim.cli.main import main
+from districtfr.cosim.studies import robustness as rb
+from districtfr.models.twosite.params import TwoSiteParams
 
 
 def test_cases_are_computed_from_the_nominal_model():

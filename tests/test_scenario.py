@@ -6,9 +6,17 @@ from pathlib import Path
 
 import pytest
 
-from cosim.scenario import REPO, ScenarioError, apply_overrides, load_scenario, parse_scenario, prepare, resolve
-from cosim.signals import shared_data_dir
-from models.contract import Constraints
+from districtfr.core.contract import Constraints
+from districtfr.cosim.market.pjm import shared_data_dir
+from districtfr.cosim.scenario import (
+    REPO,
+    ScenarioError,
+    apply_overrides,
+    load_scenario,
+    parse_scenario,
+    prepare,
+    resolve,
+)
 
 SCENARIOS = sorted((REPO / "scenarios").glob("*.toml"))
 
@@ -63,7 +71,7 @@ def test_defaults(tmp_path):
     # y2 reference: the model's equilibrium at nominal power, the spec's 1.686667 MJ/s
     assert sc.y2_ref_mjps() == pytest.approx(1.686667, abs=1e-6)
     # duration from the signal: its last sample (t = 2400 s) is used by the last decision
-    from cosim.signals import load_regd
+    from districtfr.cosim.market.pjm import load_regd
     assert sc.n_steps(load_regd(sc.signal.file)) == (2400 - (-180)) // 2 + 1
 
 
@@ -261,14 +269,14 @@ def test_no_compiler_falls_back_to_the_python_plant_with_a_warning(monkeypatch):
     """The documented fallback: ensure_fmu() warns and returns None where no C compiler exists."""
     import warnings
 
-    import fmus.build
-    from models.twosite.plant import PythonPlant
+    import districtfr.fmus.build
+    from districtfr.models.twosite.plant import PythonPlant
 
     def no_compiler(path=None):
         warnings.warn("no C compiler found: falling back to the Python plant", RuntimeWarning, stacklevel=2)
         return None
 
-    monkeypatch.setattr(fmus.build, "ensure_fmu", no_compiler)
+    monkeypatch.setattr(districtfr.fmus.build, "ensure_fmu", no_compiler)
     sc = load_scenario(REPO / "scenarios" / "open_loop.toml")
     with pytest.warns(RuntimeWarning, match="falling back to the Python plant"):
         prep = prepare(sc)
@@ -281,7 +289,7 @@ def test_no_compiler_falls_back_to_the_python_plant_with_a_warning(monkeypatch):
 
 
 def test_default_scenario_is_fig6_when_it_exists():
-    from cosim.scenario import default_scenario_path
+    from districtfr.cosim.scenario import default_scenario_path
 
     fig6 = REPO / "scenarios" / "fig6.toml"
     assert default_scenario_path() == (fig6 if fig6.is_file() else REPO / "scenarios" / "open_loop.toml")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cosim.scenario import REPO, ScenarioError, load_scenario, prepare
-from models.twosite.params import TwoSiteParams, derived
+from districtfr.cosim.scenario import REPO, ScenarioError, load_scenario, prepare
+from districtfr.models.twosite.params import TwoSiteParams, derived
 
 FIG6 = REPO / "scenarios" / "fig6.toml"
 SHORT = ["run.t_start_s=0", "run.duration_s=20"]
@@ -33,8 +33,8 @@ def test_named_and_imported_terms_reach_the_cvxpy_problem():
 def test_a_named_term_changes_the_plan():
     """y2 ≤ 1.6 MJ/s below the nominal 1.687: the plan the QP returns obeys the ceiling, the same
     scenario without the term does not."""
-    from models.contract import Measurement, Preview
-    from models.twosite.equilibrium import equilibrium
+    from districtfr.core.contract import Measurement, Preview
+    from districtfr.models.twosite.equilibrium import equilibrium
 
     def first_plan(ctrl):
         x, _ = equilibrium()
@@ -66,7 +66,7 @@ def test_bad_term_names_and_settings_are_listed():
 def test_site_pressure_rows_bound_each_site_from_the_pipe_momentum_equation():
     """Δ = p̃1 − p̃2 = k_F U² + t_h3 U̇ at the nominal equilibrium (U̇ = 0) against the states; the
     secant bound is above Δ and the tangent below it over the y2 range."""
-    from models.twosite.equilibrium import equilibrium
+    from districtfr.models.twosite.equilibrium import equilibrium
     P = TwoSiteParams()
     D = derived(P)
     x, _ = equilibrium()
@@ -94,8 +94,8 @@ def _band_controller(linearization, band, more=()):
 def _plan_against_the_model(ctrl, steps=4):
     """Four closed-loop decisions at the equilibrium towards 6.5 MW; the QP's (z, w) at the last
     one and the nonlinear trajectory of the model under the plan it returned."""
-    from models.contract import Measurement, Preview
-    from models.twosite.equilibrium import equilibrium
+    from districtfr.core.contract import Measurement, Preview
+    from districtfr.models.twosite.equilibrium import equilibrium
 
     x, _ = equilibrium()
     m = Measurement(k=0, t_s=0.0, x=x, y1_mw=5.0, y2_mjps=1.687, pressure_kpa=780.0)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cosim.runs import run_scenario
-from cosim.scenario import ScenarioError, load_scenario, resolve
-from cosim.sensors import ParamEvent, PlantEvents, SensorModel, SignalNoise
+from districtfr.cosim.loop.sensors import ParamEvent, PlantEvents, SensorModel, SignalNoise
+from districtfr.cosim.runs import run_scenario
+from districtfr.cosim.scenario import ScenarioError, load_scenario, resolve
 
 BASE = """
 [plant]
@@ -144,7 +144,7 @@ def test_a_told_model_takes_the_plants_changes_and_keeps_the_heat_balance(tmp_pa
     mean pressure falls (by more than 2 kPa over the last 200 s, on its way to the band). Told,
     the model takes Q_L2 = 5.5 at the step, the y2 target moves to that model's equilibrium and the
     pressure holds (within 0.3 kPa over the same 200 s)."""
-    from cosim.recording import load_run
+    from districtfr.cosim.loop.recording import load_run
     text = BASE.replace('estimator = "ekf"', 'estimator = "perfect"').replace(
         "duration_s = 40.0", "duration_s = 500.0")
     drift = {}

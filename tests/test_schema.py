@@ -14,14 +14,14 @@ import tomllib
 import numpy as np
 import pytest
 
-import controllers.ltv_mpc
-import cosim.scenario
-from controllers import registry
-from controllers.ltv_mpc import LTVMPC, LTVMPCSettings
-from cosim.scenario import SCENARIO_SCHEMA, ScenarioError, parse_scenario
-from models.contract import Constraints, ControllerContext
-from models.schema import REQUIRED, Field, Section, parse_settings
-from models.twosite.params import TwoSiteParams
+import districtfr.controllers.ltv_mpc
+import districtfr.cosim.scenario
+from districtfr.controllers import registry
+from districtfr.controllers.ltv_mpc import LTVMPC, LTVMPCSettings
+from districtfr.core.contract import Constraints, ControllerContext
+from districtfr.core.schema import REQUIRED, Field, Section, parse_settings
+from districtfr.cosim.scenario import SCENARIO_SCHEMA, ScenarioError, parse_scenario
+from districtfr.models.twosite.params import TwoSiteParams
 
 
 def documented_keys(doc: str) -> list[str]:
@@ -87,7 +87,7 @@ def test_a_settings_dataclass_is_its_own_schema():
 # ---- documented keys == parsed keys ---------------------------------------------------------------
 
 def test_the_scenario_docstring_lists_exactly_the_keys_the_parser_accepts():
-    documented = documented_keys(cosim.scenario.__doc__)
+    documented = documented_keys(districtfr.cosim.scenario.__doc__)
     assert documented == SCENARIO_SCHEMA.keys()
     # each documented key is accepted by the parser (no unknown-key problem when it is given) …
     for key in documented:
@@ -102,7 +102,7 @@ def test_the_scenario_docstring_lists_exactly_the_keys_the_parser_accepts():
         except ScenarioError as exc:
             assert not [q for q in exc.problems if "unknown key" in q], (key, exc.problems)
     # … and the example at the top of the docstring uses only documented keys
-    example = cosim.scenario.__doc__.split("::", 1)[1].split("\n\n", 2)[1]
+    example = districtfr.cosim.scenario.__doc__.split("::", 1)[1].split("\n\n", 2)[1]
     raw = tomllib.loads("\n".join(line[4:] for line in example.splitlines()))
     problems: list[str] = []
     SCENARIO_SCHEMA.parse(raw, "", problems)
@@ -141,13 +141,13 @@ def test_ltv_mpc_settings_build_the_same_controller_as_its_keyword_arguments():
     P = TwoSiteParams()
     ctx = ControllerContext(params=P, constraints=Constraints(pressure_band_kpa=(740.0, 820.0),
                                                               u_min=(0.0, 0.1), u_max=(0.6, 1.0)))
-    via_settings = controllers.ltv_mpc.from_settings(
+    via_settings = districtfr.controllers.ltv_mpc.from_settings(
         {"horizon": 4, "R": 0.02, "backoff_kpa": 2.0, "penalty_per_kpa": 50.0, "compiled": False,
          "y2_min_mjps": 1.2, "authors_upper_limits_only": True}, ctx)
     direct = LTVMPC(P, horizon=4, R=0.02, pressure_band_kpa=(740.0, 820.0), backoff_kpa=2.0,
                     penalty_per_kpa=50.0, u_min=(0.0, 0.1), u_max=(0.6, 1.0), compiled=False,
-                    terms=[controllers.ltv_mpc.min_heat_flow(1.2)],
-                    replication=controllers.ltv_mpc.ReplicationOptions(upper_limits_only=True))
+                    terms=[districtfr.controllers.ltv_mpc.min_heat_flow(1.2)],
+                    replication=districtfr.controllers.ltv_mpc.ReplicationOptions(upper_limits_only=True))
     for attr in ("N", "ts_s", "band_kpa", "backoff_kpa", "penalty_per_kpa", "det_min", "applied_input"):
         assert getattr(via_settings, attr) == getattr(direct, attr), attr
     for attr in ("Q_z", "R", "u_min", "u_max", "P_z"):
@@ -155,6 +155,6 @@ def test_ltv_mpc_settings_build_the_same_controller_as_its_keyword_arguments():
     assert via_settings.replication == direct.replication
     assert len(via_settings.halfplanes) == len(direct.halfplanes)
     # the context's band and limits are the defaults; false switches the band off
-    assert controllers.ltv_mpc.from_settings({"compiled": False}, ctx).band_kpa == (740.0, 820.0)
-    assert controllers.ltv_mpc.from_settings({"compiled": False, "pressure_band_kpa": False},
+    assert districtfr.controllers.ltv_mpc.from_settings({"compiled": False}, ctx).band_kpa == (740.0, 820.0)
+    assert districtfr.controllers.ltv_mpc.from_settings({"compiled": False, "pressure_band_kpa": False},
                                              ctx).band_kpa is None

@@ -1,4 +1,4 @@
-"""Tests of cosim.signals: the shared RegD files load with the properties their README states,
+"""Tests of districtfr.cosim.market.pjm: the shared RegD files load with the properties their README states,
 malformed files fail with the file and line named, and preview / hold behave as documented."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.signals import (
+from districtfr.cosim.market.pjm import (
     RegDSignal,
     SignalError,
     load_regd,

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from controllers.ltv_mpc import LTVMPC
-from cosim.master import MasterSettings, run
-from cosim.signals import RegDReference, load_regd, shared_data_dir
-from cosim.supervisor import EXIT_TRIPPED, SafeLaw, Supervisor, SupervisorSettings
-from models.contract import Decision, SolveStatus
-from models.twosite.equations import rhs_function
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams, derived
-from models.twosite.plant import PythonPlant
+from districtfr.controllers.ltv_mpc import LTVMPC
+from districtfr.core.contract import Decision, SolveStatus
+from districtfr.cosim.loop.master import MasterSettings, run
+from districtfr.cosim.loop.supervisor import EXIT_TRIPPED, SafeLaw, Supervisor, SupervisorSettings
+from districtfr.cosim.market.pjm import RegDReference, load_regd, shared_data_dir
+from districtfr.models.twosite.equations import rhs_function
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams, derived
+from districtfr.models.twosite.plant import PythonPlant
 
 P = TwoSiteParams()
 D = derived(P)
@@ -160,7 +160,7 @@ def test_a_high_fallback_rate_is_an_event_not_a_trip(reference):
 
 
 def test_cli_run_that_tripped_exits_with_its_code(tmp_path):
-    from cosim.cli import main
+    from districtfr.cosim.cli.main import main
 
     x0 = ", ".join(repr(float(v)) for v in start_at(725.2))
     sc = tmp_path / "off.toml"
@@ -174,7 +174,7 @@ def test_cli_run_that_tripped_exits_with_its_code(tmp_path):
 
 
 def test_supervisor_settings_are_validated(tmp_path):
-    from cosim.scenario import ScenarioError, load_scenario
+    from districtfr.cosim.scenario import ScenarioError, load_scenario
 
     sc = tmp_path / "s.toml"
     sc.write_text('[supervisor]\nmax_speed_dev_hz = nan\nchatter_window = 0\nbogus = 1\n'
@@ -193,7 +193,7 @@ def test_a_plant_without_state_is_supervised_on_what_its_readings_imply():
     trips on loss of synchronism (the old zero-state check could not see it)."""
     from types import SimpleNamespace
 
-    from models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
+    from districtfr.models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
     sv = Supervisor.for_model(P)
     x = start_at(790.0)
     x[0] += 0.02                                  # a valve off its steady value: the law acts on it

@@ -16,11 +16,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cosim.scenario import REPO, load_scenario
-from cosim.sweep import StudyError, case_id, load_study, parse_study, read_results, run_sweep
+from districtfr.cosim.scenario import REPO, load_scenario
+from districtfr.cosim.studies.sweep import StudyError, case_id, load_study, parse_study, read_results, run_sweep
 
 PY = sys.executable
-COSIM = [PY, "-m", "cosim.cli"]
+COSIM = [PY, "-m", "districtfr.cosim.cli"]
 SHORT = ["run.t_start_s=0", "run.duration_s=20"]
 
 
@@ -225,8 +225,8 @@ def test_early_stop_rules_end_a_case_at_the_first_check_that_breaks_one_and_canc
     """A case with stop rules ends at the first checked step (every 3rd, from t = 0) whose site
     pressure, as the full run recorded it, is beyond the band tolerance; its row is kept only by a
     sweep with the same rules; a case whose cancel file exists ends at once without a result."""
-    from cosim.sweep import CANCELLED, STOPPED, finished_ids, run_case
-    from models.twosite.params import TwoSiteParams, derived
+    from districtfr.cosim.studies.sweep import CANCELLED, STOPPED, finished_ids, run_case
+    from districtfr.models.twosite.params import TwoSiteParams, derived
 
     st = parse_study({"name": "s", "base": "fig6.toml", "set": ["run.t_start_s=-10", "run.duration_s=60"]})
     c = st.cases[0]
@@ -247,7 +247,7 @@ def test_early_stop_rules_end_a_case_at_the_first_check_that_breaks_one_and_canc
     assert r["status"].startswith(f"{STOPPED}: p") and r["status"].endswith(f"at t = {t_ref:.0f} s")
     assert "pjm_composite" not in r
     # journalled: it counts as finished for the same rules only
-    from cosim.sweep import _write_row
+    from districtfr.cosim.studies.sweep import _write_row
     (tmp_path / "sw" / "cases").mkdir(parents=True)
     _write_row(tmp_path / "sw", r, {})
     assert finished_ids(tmp_path / "sw", [c], False, rules) == {c.id}
@@ -263,8 +263,8 @@ def test_a_case_whose_plant_left_its_safe_region_is_tripped_not_complete(tmp_pat
     # the same start as the supervisor's CLI test: both site pressures moved so that the mean is
     # 725.2 kPa, 19.8 kPa below the band (beyond the supervisor's 15-kPa margin): `cosim run` exits
     # tripped there, and a sweep case of the same scenario must say so too
-    from models.twosite.equilibrium import equilibrium
-    from models.twosite.params import TwoSiteParams, derived
+    from districtfr.models.twosite.equilibrium import equilibrium
+    from districtfr.models.twosite.params import TwoSiteParams, derived
 
     P = TwoSiteParams()
     D = derived(P)

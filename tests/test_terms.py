@@ -9,15 +9,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.ltv_mpc import LTVMPC
-from controllers.ltv_mpc.problem import MPCProblem, QPSettings, StageData
-from controllers.nmpc import NMPC, NMPCSettings
-from controllers.terms import Term, TermParts, make_term, min_heat_flow, term_names
-from controllers.tracking import dare, outer_model, reference_trajectory
-from models.contract import Measurement, Preview, SolveStatus
-from models.twosite.equations import NU, NX, outputs_function
-from models.twosite.equilibrium import equilibrium, input_limit_halfplanes
-from models.twosite.params import TwoSiteParams
+from districtfr.controllers.ltv_mpc import LTVMPC
+from districtfr.controllers.ltv_mpc.problem import MPCProblem, QPSettings, StageData
+from districtfr.controllers.nmpc import NMPC, NMPCSettings
+from districtfr.controllers.terms import Term, TermParts, make_term, min_heat_flow, term_names
+from districtfr.controllers.tracking import dare, outer_model, reference_trajectory
+from districtfr.core.contract import Measurement, Preview, SolveStatus
+from districtfr.models.twosite.equations import NU, NX, outputs_function
+from districtfr.models.twosite.equilibrium import equilibrium, input_limit_halfplanes
+from districtfr.models.twosite.params import TwoSiteParams
 
 TS, Y2 = 2.0, 1.6866666666666668
 PV = TwoSiteParams().vector()

@@ -1,12 +1,12 @@
 """State and disturbance estimation: what the controller knows of the plant from its measurements.
 
-* :class:`~controllers.estimation.twosite.TwoSiteEKF` — extended Kalman filter on the symbolic
+* :class:`~districtfr.controllers.estimation.twosite.TwoSiteEKF` — extended Kalman filter on the symbolic
   model, augmented with parameter-offset disturbances (offset-free control), observability checked
   when it is built;
-* :class:`~controllers.estimation.twosite.PerfectEstimator` — the paper's full-state assumption
+* :class:`~districtfr.controllers.estimation.twosite.PerfectEstimator` — the paper's full-state assumption
   (reads the plant's internal state), explicit and labelled;
-* :mod:`~controllers.estimation.kalman` — the generic EKF on compiled CasADi functions;
-* :mod:`~controllers.estimation.observability` — the Hautus detectability test.
+* :mod:`~districtfr.controllers.estimation.kalman` — the generic EKF on compiled CasADi functions;
+* :mod:`~districtfr.controllers.estimation.observability` — the Hautus detectability test.
 """
 from .kalman import ExtendedKalmanFilter
 from .observability import hautus

@@ -30,7 +30,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from controllers.cache import build_shared
+from districtfr.core.cache import build_shared
 
 NATIVE_FLAGS = ("-O2", "-march=native")
 PORTABLE_FLAGS = ("-O2",)

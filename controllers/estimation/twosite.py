@@ -1,6 +1,6 @@
 """State and disturbance estimation for the two-site plant from its measured signals.
 
-The estimator's model is the one symbolic model (``models.twosite.equations``) with the controller's
+The estimator's model is the one symbolic model (``districtfr.models.twosite.equations``) with the controller's
 parameters θ, augmented with disturbance states d that are *offsets of physical parameters*:
 θ_eff = θ + E·d. They are of two kinds, both random walks:
 
@@ -15,7 +15,7 @@ parameters θ, augmented with disturbance states d that are *offsets of physical
   the plant. They are held for :data:`DEFAULT_GAIN_SETTLE_S` after a reset.
 
 The plant state follows RK4 at ``substep_s`` with the input held over Ts (the controller's
-prediction discretization). The readings are the physical signals of ``models.twosite.sensors``
+prediction discretization). The readings are the physical signals of ``districtfr.models.twosite.sensors``
 (powers [MW], speeds [Hz], valve and fuel [p.u.], pressures [kPa], steam velocity [m/s]) predicted
 with θ_eff, so every normalization uses the estimator's own model, never the plant's.
 
@@ -40,11 +40,11 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
-from models.contract import TS_S
-from models.twosite.equations import NX, STATE_NAMES, rhs_function, rk4_expr
-from models.twosite.equilibrium import equilibrium
-from models.twosite.params import TwoSiteParams, derived, numeric_names
-from models.twosite.sensors import SIGNAL_NAMES, UNITS, signal_expressions, state_from_readings
+from districtfr.core.contract import TS_S
+from districtfr.models.twosite.equations import NX, STATE_NAMES, rhs_function, rk4_expr
+from districtfr.models.twosite.equilibrium import equilibrium
+from districtfr.models.twosite.params import TwoSiteParams, derived, numeric_names
+from districtfr.models.twosite.sensors import SIGNAL_NAMES, UNITS, signal_expressions, state_from_readings
 
 from .kalman import ExtendedKalmanFilter
 from .observability import excited_identifiability, hautus
@@ -169,7 +169,7 @@ class TwoSiteEKF:
     ``params`` the estimator's model (the controller's); ``ts_s`` the sampling period;
     ``disturbances`` names of :data:`DISTURBANCE_CHOICES` estimated as offsets, ``gains`` as gains
     (module docstring; default :data:`DEFAULT_GAINS` less the offsets); ``sensors`` names of
-    ``models.twosite.sensors.SIGNAL_NAMES`` the filter reads; ``noise_std`` per-signal σ overrides
+    ``districtfr.models.twosite.sensors.SIGNAL_NAMES`` the filter reads; ``noise_std`` per-signal σ overrides
     (the unit of the signal); ``process_std`` per-disturbance random-walk σ overrides (per Ts);
     ``state_std`` process σ on the normalized states; ``substep_s`` the RK4 step;
     ``prior_std`` per-disturbance prior σ overrides; ``gain_settle_s`` how long the gains are held
@@ -335,7 +335,7 @@ class TwoSiteEKF:
 
     def state_from_readings(self, signals: Mapping[str, float]) -> np.ndarray:
         """The state (13,) the readings imply in the model's units
-        (:func:`models.twosite.sensors.state_from_readings` with the estimator's parameters).
+        (:func:`districtfr.models.twosite.sensors.state_from_readings` with the estimator's parameters).
         Starting the filter there instead of at the model's nominal point spares its first steps
         the whole plant-model difference (a large mismatch otherwise shows as a first estimate far
         off)."""

@@ -1,8 +1,8 @@
 """The proposed controller: feedback linearization + successive linearization + CVXPY LTV-MPC.
 
-Modules: :mod:`.transform` (Φ, inner loop; F, G and the DARE from :mod:`controllers.tracking`),
+Modules: :mod:`.transform` (Φ, inner loop; F, G and the DARE from :mod:`districtfr.controllers.tracking`),
 :mod:`.linearize` (nominal and sensitivities, one compiled CasADi function), :mod:`.problem` (the QP:
-the prediction model plus named terms, :mod:`controllers.terms`, built once, DPP), :mod:`.datamap`
+the prediction model plus named terms, :mod:`districtfr.controllers.terms`, built once, DPP), :mod:`.datamap`
 (the QP data as an affine map of the Parameters), :mod:`.backends` (solving paths), :mod:`.verify`
 (plan verification), :mod:`.controller` (the step), :mod:`.extensions` (formulation experiments).
 

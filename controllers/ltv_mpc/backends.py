@@ -1,6 +1,6 @@
 """Solver back-ends of the LTV-MPC QP, behind one interface (:class:`Backend`).
 
-A back-end solves the problem an :class:`~controllers.ltv_mpc.problem.MPCProblem` holds at this
+A back-end solves the problem an :class:`~districtfr.controllers.ltv_mpc.problem.MPCProblem` holds at this
 step's data and returns a :class:`RawSolution` in the formulation's variables; the problem then
 verifies the plan (:mod:`.verify`) the same way for every back-end and decides ok / stale / failed.
 
@@ -62,7 +62,7 @@ class RawSolution:
 class Backend:
     """Interface: ``name``; ``solve(fault) -> RawSolution`` at the problem's current data.
 
-    ``problem`` is the :class:`~controllers.ltv_mpc.problem.MPCProblem` the back-end solves (its
+    ``problem`` is the :class:`~districtfr.controllers.ltv_mpc.problem.MPCProblem` the back-end solves (its
     ``datamap``, ``data``, ``settings``, ``plan_from_x``; not imported here: the problem owns its
     back-ends)."""
 

@@ -32,7 +32,7 @@ Back-ends (``qp_path = "condensed"``, ``qp_solver`` one of :data:`CONDENSED_SOLV
 ProxQP, warm-started from the previous primal-dual solution), ``piqp`` (dense interior point),
 ``clarabel`` (interior point, the condensed QP as sparse data), ``osqp`` (ADMM with polishing on the
 condensed QP, warm-started). A failed solve falls back to the direct OSQP path (the problem does
-that, :class:`~controllers.ltv_mpc.problem.MPCProblem`), and is recorded.
+that, :class:`~districtfr.controllers.ltv_mpc.problem.MPCProblem`), and is recorded.
 """
 from __future__ import annotations
 

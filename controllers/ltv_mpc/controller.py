@@ -5,9 +5,9 @@ Each decision at t_k:
 1. reference preview → z_d,i (i = 0…N) and v_d,i (i = 0…N−1) (:func:`reference_trajectory`);
 2. the previous plan shifted by one (last element repeated; v_d at the first step) is the nominal
    plan; integrate the plant with the inner loop from x_k and linearize w along it
-   (:class:`~controllers.ltv_mpc.linearize.HorizonLinearizer`); a non-finite nominal or one on which
+   (:class:`~districtfr.controllers.ltv_mpc.linearize.HorizonLinearizer`); a non-finite nominal or one on which
    Φ loses regularity (|det A| below ``det_min``) is restarted from x_k with v_d, and counted;
-3. solve the QP (:class:`~controllers.ltv_mpc.problem.MPCProblem`) and verify the plan;
+3. solve the QP (:class:`~districtfr.controllers.ltv_mpc.problem.MPCProblem`) and verify the plan;
 4. apply u = A(x_k)⁻¹(−b(x_k) + s(z_k, v̂[k|k])), held for Ts and saturated to [u_min, u_max], as
    the authors apply it. A failed or unverifiable solve applies the shifted previous plan instead.
 """
@@ -21,14 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.tracking import (  # noqa: F401
+from districtfr.controllers.tracking import (  # noqa: F401
     DEFAULT_Q_Z,
     DEFAULT_R,
     _difference_operator,
     default_penalty_per_kpa,
     reference_trajectory,
 )
-from models.contract import (
+from districtfr.core.contract import (
     PRESSURE_BAND_KPA,
     TS_S,
     Decision,
@@ -37,14 +37,14 @@ from models.contract import (
     SolveStatus,
     check_preview_spacing,
 )
-from models.twosite.equilibrium import (
+from districtfr.models.twosite.equilibrium import (
     equilibrium,
     equilibrium_heat_flow_mjps,
     input_limit_halfplanes,
     steady_output_map,
     steady_targets_function,
 )
-from models.twosite.params import TwoSiteParams, derived, numeric_names
+from districtfr.models.twosite.params import TwoSiteParams, derived, numeric_names
 
 from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
 from .problem import MPCProblem, QPSettings, StageData, Units
@@ -109,11 +109,11 @@ def settings_problems(params, *, ts_s, horizon, Q_z, R, poles_e, poles_h, pressu
     """Every problem of the controller's numeric settings (NaN and ±inf never pass, whatever the
     comparison), the horizon bound :data:`MAX_HORIZON`, the prediction sub-step bound (at most Ts
     and at most the model's stable RK4 step,
-    :func:`~models.twosite.equilibrium.max_stable_rk4_step_s`) and the OSQP settings
-    (:func:`~controllers.ltv_mpc.osqp_settings.osqp_problems`)."""
+    :func:`~districtfr.models.twosite.equilibrium.max_stable_rk4_step_s`) and the OSQP settings
+    (:func:`~districtfr.controllers.ltv_mpc.osqp_settings.osqp_problems`)."""
     import math
 
-    from models.twosite.equilibrium import max_stable_rk4_step_s
+    from districtfr.models.twosite.equilibrium import max_stable_rk4_step_s
 
     from .osqp_settings import osqp_problems
 
@@ -205,27 +205,27 @@ class LTVMPC:
     or None; ``backoff_kpa`` tightens the band on the prediction (a margin for the plant's ZOH input);
     ``penalty_per_kpa`` ρ of the soft band (default 10·max diag Q_z per kPa); ``u_min``, ``u_max``;
     ``replication`` (:class:`ReplicationOptions`); ``extra_cost``, ``extra_constraints`` (hook
-    callables or :class:`~controllers.terms.Term` objects) and ``terms`` (user terms, e.g.
-    ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), see :mod:`controllers.terms` and
-    :mod:`controllers.ltv_mpc.problem`; ``parametric_limits`` makes the input-limit half-planes
+    callables or :class:`~districtfr.controllers.terms.Term` objects) and ``terms`` (user terms, e.g.
+    ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), see :mod:`districtfr.controllers.terms` and
+    :mod:`districtfr.controllers.ltv_mpc.problem`; ``parametric_limits`` makes the input-limit half-planes
     Parameters (``qp.set_parameter("input_limits.coef"/".rhs", …)`` per step); ``substep_s`` the
     prediction's RK4 step; ``sens_substep_s`` the RK4 step of its sensitivities;
     ``det_min`` the regularity threshold on |det A| (default 1 % of its value at the nominal point);
     ``qp_path`` how the QP is solved: ``"condensed"`` (the default: predicted states eliminated,
-    ``qp_solver`` = ``"daqp"`` with a warm active set, :mod:`controllers.ltv_mpc.condensed`; a
+    ``qp_solver`` = ``"daqp"`` with a warm active set, :mod:`districtfr.controllers.ltv_mpc.condensed`; a
     failed solve is repeated on the direct path), ``"direct"`` (OSQP driven directly on CVXPY's
     tabulated data map), ``"cvxpy"`` (``problem.solve``) or ``"sparse"`` (the full QP on
-    ``qp_solver``), see :mod:`controllers.ltv_mpc.problem`; ``solver_settings`` the condensed /
+    ``qp_solver``), see :mod:`districtfr.controllers.ltv_mpc.problem`; ``solver_settings`` the condensed /
     sparse solver's options; ``osqp`` OSQP settings (the same on both OSQP paths); ``applied_input``
     how the held input is formed
     from v[k|k]: ``"sampled"`` (default, as the paper's authors apply it: the inner law at the sampled
     state) or ``"stage_average"`` (its mean over the step along the predicted continuous inner loop,
-    :func:`~controllers.ltv_mpc.transform.stage_average_law_function`, which the held input follows
+    :func:`~districtfr.controllers.ltv_mpc.transform.stage_average_law_function`, which the held input follows
     much more closely; both saturated to [u_min, u_max]).
 
     **What it measures.** ``estimator = "perfect"`` (default, the paper's assumption) reads the
     plant's internal state from the measurement; ``"ekf"`` estimates the state and the parameter-
-    offset disturbances from the physical readings (:class:`~controllers.estimation.TwoSiteEKF`,
+    offset disturbances from the physical readings (:class:`~districtfr.controllers.estimation.TwoSiteEKF`,
     ``estimator_settings`` its keywords: sensors, disturbances, gains, noise_std, process_std,
     prior_std, gain_settle_s, state_std). With the
     EKF and ``offset_free`` (default) each step writes the estimated parameters θ + E·d̂ into the
@@ -334,7 +334,7 @@ class LTVMPC:
     # ----------------------------------------------------------------- estimation
     def _setup_estimator(self, estimator, settings, backoff_sigma, offset_free, nominal_y1_pu,
                          substep_s, compiled) -> None:
-        from controllers.estimation import ESTIMATORS, PerfectEstimator, TwoSiteEKF
+        from districtfr.controllers.estimation import ESTIMATORS, PerfectEstimator, TwoSiteEKF
 
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
@@ -391,9 +391,9 @@ class LTVMPC:
 
     def _ensure_targets(self):
         """The y2 target and input-limit half-planes of a parameter vector, one compiled call
-        (:func:`models.twosite.equilibrium.steady_targets_function`), built on first need."""
+        (:func:`districtfr.models.twosite.equilibrium.steady_targets_function`), built on first need."""
         if self._targets is None:
-            from controllers.estimation.kalman import BufferFunction
+            from districtfr.controllers.estimation.kalman import BufferFunction
             self._targets = BufferFunction(compile_function(steady_targets_function(
                 tuple(self.u_min), tuple(self.u_max), self.nominal_y1_pu)))
             # input_limit_halfplanes' order: u1 <= max, u1 >= min, u2 <= max, u2 >= min
@@ -408,7 +408,7 @@ class LTVMPC:
         if self._stage_average is not None:
             self._stage_average.set_input(2, pv)
         # y2 on the estimated equilibrium line and the estimated input-limit half-planes
-        # (models.twosite.equilibrium.steady_targets_function, generated C)
+        # (districtfr.models.twosite.equilibrium.steady_targets_function, generated C)
         tg = self._targets
         tg.inputs[0][:] = pv
         tg.call()

@@ -14,7 +14,7 @@ Every solving path that does not go through ``problem.solve`` reads the QP from 
 (built-in or the user's, with its own Parameters) reaches every such path without further code.
 
 Tabulating probes CVXPY once per Parameter entry (≈ 400 calls, ≈ 2 s for the N = 5 problem). The map
-is kept on disk (``controllers.cache``, kind ``datamap``: private, hash-recorded, atomic), keyed by
+is kept on disk (``districtfr.core.cache``, kind ``datamap``: private, hash-recorded, atomic), keyed by
 the problem's full QP data at two random Parameter values (which every probe-built map needs anyway
 for A's pattern); a copy is used only if it reproduces the data at both of them (to 1e-9 of their
 scale), so a later build of the same problem costs the two probes.
@@ -42,7 +42,7 @@ class DataMap:
     """The tabulated map θ ↦ (q, A values, l, u) of ``problem`` (built once, :meth:`__init__`).
 
     ``own`` maps the names of the problem's built-in Parameters (those filled from
-    :class:`~controllers.ltv_mpc.problem.StageData` by :meth:`fill`) to the Parameters; any other
+    :class:`~districtfr.controllers.ltv_mpc.problem.StageData` by :meth:`fill`) to the Parameters; any other
     Parameter (a term's own) contributes its current ``value`` at every :meth:`fill`.
 
     Attributes: ``theta`` the θ buffer (reused every step); ``Pt`` P's upper triangle (csc, int32
@@ -162,7 +162,7 @@ class DataMap:
 
     def fill(self, d) -> np.ndarray:
         """θ (the Parameter values stacked in CVXPY's order, each raveled in C order) from the
-        :class:`~controllers.ltv_mpc.problem.StageData` ``d``; other Parameters (terms') contribute
+        :class:`~districtfr.controllers.ltv_mpc.problem.StageData` ``d``; other Parameters (terms') contribute
         their current values. Shapes are checked here, as CVXPY's value setter would.
 
         θ is written in place into one buffer (its slices are views shaped like the Parameters, ``FG``
@@ -211,7 +211,7 @@ class DataMap:
 
 
 # ----------------------------------------------------------------------------- on-disk copy
-#: cache subdirectory of the tabulated maps (``controllers.cache``: private, hash-recorded)
+#: cache subdirectory of the tabulated maps (``districtfr.core.cache``: private, hash-recorded)
 CACHE_KIND = "datamap"
 
 
@@ -245,7 +245,7 @@ def _load_map(key, pattern, probes, on_pattern):
     (to 1e-9 of their scale, infinities in the same places); else None."""
     import warnings
 
-    from controllers.cache import CacheError, load_data
+    from districtfr.core.cache import CacheError, load_data
 
     try:
         path = load_data(CACHE_KIND, _cache_name(key))
@@ -283,7 +283,7 @@ def _load_map(key, pattern, probes, on_pattern):
 
 
 def _store_map(key, d, M) -> None:
-    from controllers.cache import CacheError, store_data
+    from districtfr.core.cache import CacheError, store_data
 
     M = sp.csr_matrix(M)
 

@@ -71,8 +71,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from controllers.cache import build_shared
-from models.contract import TS_S
+from districtfr.core.cache import build_shared
+from districtfr.core.contract import TS_S
 
 from .transform import NV, NW, NZ, inner_loop_symbols, phi_jacobian_function, selection_matrix
 
@@ -450,8 +450,8 @@ def benchmark(n_calls: int = 1000, n_stages: int = 5, ts_s: float = TS_S,
     (default parameters and inner-loop poles). A shared machine: compare ratios in one process."""
     import time
 
-    from models.twosite.equilibrium import equilibrium
-    from models.twosite.params import TwoSiteParams
+    from districtfr.models.twosite.equilibrium import equilibrium
+    from districtfr.models.twosite.params import TwoSiteParams
 
     from .transform import outer_model
 

@@ -16,10 +16,10 @@ Problem (paper Eq. (9) and (14), with the spec's corrections)::
          w4_lo − κ s_l ≤ w_4,l ≤ w4_hi + κ s_l,  s_l ≥ 0, l = 1…N  (Eq. (14f), softened)
 
 The prediction model (the first three rows) is the problem's own; everything else is a **term**
-(:mod:`controllers.terms`), in this order: ``tracking``, ``terminal``, ``input`` (the three cost sums),
+(:mod:`districtfr.controllers.terms`), in this order: ``tracking``, ``terminal``, ``input`` (the three cost sums),
 ``input_limits`` (Eq. (14e)), ``pressure_band`` (Eq. (14f) with ρ Σ s_l), then the user's terms — the
 ``extra_constraints`` and ``extra_cost`` hooks (callables receiving :class:`MPCVariables`, e.g.
-``extra_constraints=[lambda m: [m.y2_mjps >= 1.0]]``) and ``terms`` (:class:`controllers.terms.Term`,
+``extra_constraints=[lambda m: [m.y2_mjps >= 1.0]]``) and ``terms`` (:class:`districtfr.controllers.terms.Term`,
 e.g. ``make_term("min_heat_flow", {"floor_mjps": 1.0})``). Terms may create their own Parameters
 (updated per step with :meth:`MPCProblem.set_parameter`); the problem must stay DPP (checked when it
 is built). The l = 0 state term of the paper's sum is a constant and is left out. κ converts kPa to
@@ -51,8 +51,8 @@ from typing import Any, Callable, Sequence
 import cvxpy as cp
 import numpy as np
 
-from controllers.terms import Term, TermParts, as_terms, make_term
-from controllers.tracking import NV, NW, NZ, default_penalty_per_kpa  # noqa: F401  (re-export)
+from districtfr.controllers.terms import Term, TermParts, as_terms, make_term
+from districtfr.controllers.tracking import NV, NW, NZ, default_penalty_per_kpa  # noqa: F401  (re-export)
 
 from .backends import BACKENDS, OSQPDirect, QPDataLengthError  # noqa: F401  (re-export)
 from .condensed import CONDENSED_SOLVERS  # noqa: F401  (registers the "condensed" path)
@@ -99,7 +99,7 @@ class MPCVariables:
     predicted instants l = 1…N: ``y1_pu``, ``y1_mw``, ``y2_mjps``, ``pressure_kpa`` (N,). ``params``
     maps names to the problem's Parameters (``z0``, ``w0``, ``zd`` (N+1,9), ``vd`` (N,2), ``FG``
     (4N, 15) = [F_z,l F_w,l G_w,l] stacked over l, ``wt`` (N,4), ``w4_band`` (2,) = (lo, hi) in w4
-    units). ``parts`` the :class:`controllers.terms.TermParts` of the terms built so far, by name.
+    units). ``parts`` the :class:`districtfr.controllers.terms.TermParts` of the terms built so far, by name.
     """
 
     v: cp.Variable
@@ -122,11 +122,11 @@ class QPSettings:
     """Options of :class:`MPCProblem` (all keyword, all with the paper's / spec's defaults).
 
     ``Q_z`` (9,) and ``R`` (2,) diagonal weights; ``P_z`` (9,9) the terminal weight (DARE);
-    ``halfplanes`` input-limit half-planes (:class:`models.twosite.equilibrium.HalfPlane`, y1 in p.u.,
+    ``halfplanes`` input-limit half-planes (:class:`districtfr.models.twosite.equilibrium.HalfPlane`, y1 in p.u.,
     y2 in MJ/s); ``parametric_limits`` makes their coefficients Parameters (see
-    :func:`controllers.terms.input_limits`); ``pressure_band`` True to include the band rows;
+    :func:`districtfr.controllers.terms.input_limits`); ``pressure_band`` True to include the band rows;
     ``soft_band`` False for the authors' hard band; ``penalty_per_kpa`` ρ (None:
-    :func:`~controllers.tracking.default_penalty_per_kpa`); ``authors_input_weight_sign`` replaces
+    :func:`~districtfr.controllers.tracking.default_penalty_per_kpa`); ``authors_input_weight_sign`` replaces
     ‖v − v_d‖²_R by ‖v + v_d‖²_R (their +2·v_dᵀR̄ linear term; equal up to a constant);
     ``extra_cost``, ``extra_constraints`` hook callables, ``terms`` user terms (after the hooks).
     """
@@ -159,7 +159,7 @@ class QPSettings:
     verify_abs: float = 1e-4
     verify_rel: float = 1e-4
     #: the solving path (:data:`QP_PATHS`); on ``"condensed"`` the dense solver ``qp_solver``
-    #: (:data:`~controllers.ltv_mpc.condensed.CONDENSED_SOLVERS`) with ``solver_settings`` (its own
+    #: (:data:`~districtfr.controllers.ltv_mpc.condensed.CONDENSED_SOLVERS`) with ``solver_settings`` (its own
     #: options, None: the module's defaults), the condensing compiled to C (``compiled_condensing``)
     qp_path: str = "condensed"
     qp_solver: str | None = None          # None: the path's default (daqp / clarabel)
@@ -227,7 +227,7 @@ class QPResult:
 class MPCProblem:
     """The QP of paper Eq. (14), built once. ``set_data`` then ``solve`` every step.
 
-    ``terms`` (the built problem's :class:`~controllers.terms.Term` list, in order) and
+    ``terms`` (the built problem's :class:`~districtfr.controllers.terms.Term` list, in order) and
     :meth:`term` / :meth:`parts` look them up by name; :meth:`set_parameter` updates a term's
     Parameter; ``backend`` solves (:mod:`.backends`).
     """
@@ -348,7 +348,7 @@ class MPCProblem:
         self.datamap.filled_for = None
 
     def term_step(self, lin) -> None:
-        """Give every term with a ``per_step`` (:class:`controllers.terms.TermParts`) this step's
+        """Give every term with a ``per_step`` (:class:`districtfr.controllers.terms.TermParts`) this step's
         nominal ``lin`` and write the Parameter values it returns (no-op without such terms)."""
         if not self._per_step:
             return
@@ -481,14 +481,14 @@ class MPCProblem:
     # ------------------------------------------------------------------ verification
     def verify(self, v, z, w, slack_kpa) -> float:
         """Largest residual of the plan against *this step's* data, in units of its tolerance
-        (:class:`~controllers.ltv_mpc.verify.PlanVerifier`: initial conditions, both dynamics and
+        (:class:`~districtfr.controllers.ltv_mpc.verify.PlanVerifier`: initial conditions, both dynamics and
         every term's constraints). A value ≤ 1 accepts the plan."""
         plan = Plan(np.asarray(v, dtype=float), np.asarray(z, dtype=float), np.asarray(w, dtype=float),
                     None if slack_kpa is None else np.asarray(slack_kpa, dtype=float))
         return self._verify_plan(plan)
 
     def _verify_plan(self, plan: Plan) -> float:
-        """:meth:`verify` of a back-end's :class:`~controllers.ltv_mpc.verify.Plan` (float arrays)."""
+        """:meth:`verify` of a back-end's :class:`~districtfr.controllers.ltv_mpc.verify.Plan` (float arrays)."""
         if self._verify_parts is None:   # (the terms are fixed once the problem is built)
             self._verify_parts = [p for p in (self._vars.parts[t.name] for t in self.terms)
                                   if p.residual is not None or p.constraints]

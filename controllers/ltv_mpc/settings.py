@@ -1,15 +1,15 @@
-"""The LTV-MPC's scenario settings, declared once (:mod:`models.schema`): kind, default, unit, doc.
+"""The LTV-MPC's scenario settings, declared once (:mod:`districtfr.core.schema`): kind, default, unit, doc.
 
 ``[controller] type = "ltv_mpc"`` tables are validated against :class:`LTVMPCSettings` (in the same
 pass as the rest of the scenario); :meth:`LTVMPCSettings.build` makes the controller. Python users may
-keep calling :class:`~controllers.ltv_mpc.controller.LTVMPC` with keyword arguments.
+keep calling :class:`~districtfr.controllers.ltv_mpc.controller.LTVMPC` with keyword arguments.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
-from models.schema import array_of_tables, parse_settings, setting, settings_section
+from districtfr.core.schema import array_of_tables, parse_settings, setting, settings_section
 
 from .condensed import CONDENSED_SOLVERS
 from .controller import DEFAULT_Q_Z, DEFAULT_R, LTVMPC, MAX_HORIZON, ReplicationOptions
@@ -127,7 +127,7 @@ class LTVMPCSettings:
     terms: tuple | None = setting(None, "any", check=array_of_tables,
                                   doc="formulation terms, [[controller.terms]] tables: name (a registered "
                                       "term) or import (\"module:factory\") + its settings; see "
-                                      "controllers.regulation.scenario_terms")
+                                      "districtfr.controllers.regulation.scenario_terms")
     estimator: str = setting("perfect", "str", choices=("perfect", "ekf"),
                              doc="perfect: reads the plant's internal state (the paper's assumption); ekf: "
                                  "estimates state and disturbances from the physical readings")
@@ -150,7 +150,7 @@ class LTVMPCSettings:
 
     @classmethod
     def section(cls):
-        """The schema of these settings (:class:`models.schema.Section`)."""
+        """The schema of these settings (:class:`districtfr.core.schema.Section`)."""
         return settings_section(cls)
 
     @classmethod
@@ -170,7 +170,7 @@ class LTVMPCSettings:
         R = self.R[0] if len(self.R) == 1 else list(self.R)
         terms = [min_heat_flow(self.y2_min_mjps)] if self.y2_min_mjps is not None else []
         if self.terms is not None:
-            from controllers.regulation import scenario_terms
+            from districtfr.controllers.regulation import scenario_terms
             named, problems = scenario_terms(list(self.terms), params=ctx.params,
                                              band_kpa=band if band is not None else c.pressure_band_kpa)
             if problems:

@@ -1,7 +1,7 @@
 """Coordinates, inner loop and the linear outer model of the proposed controller (paper Sec. III-A/B).
 
 * Φ: x ↦ (z, w), z = ξ = (ξ_e, ξ_h) ∈ R⁹ (Lie derivatives of y1 and y2, paper Eq. (4)), w ∈ R⁴ the
-  internal state (x3, x8, x7, x11 + x12); from :func:`models.twosite.structure.structure`.
+  internal state (x3, x8, x7, x11 + x12); from :func:`districtfr.models.twosite.structure.structure`.
 * Inner loop (``../shared/spec/controller.md`` step 2):
   u = A(x)⁻¹ (−b(x) + s(z, v)) with s₁ = −Σ_j c_e,j (ξ_e,j+1 − δ_j0 v₁), s₂ likewise, where
   sʳ + c_{r−1}sʳ⁻¹ + … + c₀ is the characteristic polynomial of the chosen poles ((s+5)⁵ and (s+1)⁴
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from models.twosite.equations import symbolic_model
-from models.twosite.structure import INTERNAL_STATE_SPEC, structure
+from districtfr.models.twosite.equations import symbolic_model
+from districtfr.models.twosite.structure import INTERNAL_STATE_SPEC, structure
 
 from ..tracking import (  # noqa: F401
     DEFAULT_POLES_E,

@@ -144,7 +144,7 @@ class PlanVerifier:
     def __call__(self, plan: Plan, data, FG: np.ndarray, parts: Sequence,
                  sync: Callable[[], None]) -> float:
         """The worst residual over the dynamics and every term in ``parts``
-        (:class:`controllers.terms.TermParts`). ``sync`` writes the plan into the CVXPY variables
+        (:class:`districtfr.controllers.terms.TermParts`). ``sync`` writes the plan into the CVXPY variables
         (called once, only if a term without its own residual has constraints)."""
         ta, tr = self.tol_abs, self.tol_rel
         worst = self.dynamics(plan, data, FG)

@@ -1,20 +1,20 @@
 """The NMPC baseline's problem written as a do-mpc MPC (orthogonal collocation + IPOPT).
 
 do-mpc (https://www.do-mpc.com) is the Python MPC framework of this field: CasADi models, orthogonal
-collocation on finite elements, IPOPT. This module states :mod:`controllers.nmpc`'s problem in it,
+collocation on finite elements, IPOPT. This module states :mod:`districtfr.controllers.nmpc`'s problem in it,
 so that both tools are measured on one problem, in one process (``cosim bench compare``). Needs the
 optional extra: ``pip install -e '.[peers]'``.
 
 The same problem as the NMPC (its module docstring):
 
-* **plant**: the one symbolic model (:func:`models.twosite.equations.rhs_function`) with the
+* **plant**: the one symbolic model (:func:`districtfr.models.twosite.equations.rhs_function`) with the
   scenario's parameters, as a continuous do-mpc model, state x (13), input u (2);
 * **horizon** N stages of Ts;
 * **cost**: do-mpc's stage term at each interval start k = 0…N−1,
   ``lterm = ‖ξ(x_k) − z_d,k‖²_Q + ‖M u_k + c − v_d,k‖²_R`` (the k = 0 state term is a constant,
   x_0 being the measurement, so this is the NMPC's Σ_{l=1}^{N−1}), and the terminal term
   ``mterm = ‖ξ(x_N) − z_d,N‖²_P`` with the NMPC's P; z_d, v_d as do-mpc time-varying parameters
-  from the same :func:`~controllers.tracking.reference_trajectory`; no Δu term
+  from the same :func:`~districtfr.controllers.tracking.reference_trajectory`; no Δu term
   (do-mpc's ``rterm`` left at 0);
 * **constraints**: the input box as bounds on u; the pressure band (if any) as two soft
   nonlinear constraints with do-mpc's per-stage slacks and the NMPC's L1 penalty ρ per kPa.
@@ -47,8 +47,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from controllers.tracking import DEFAULT_Q_Z, DEFAULT_R, default_penalty_per_kpa, reference_trajectory, terminal_weight
-from models.contract import (
+from districtfr.controllers.tracking import (
+    DEFAULT_Q_Z,
+    DEFAULT_R,
+    default_penalty_per_kpa,
+    reference_trajectory,
+    terminal_weight,
+)
+from districtfr.core.contract import (
     TS_S,
     Constraints,
     ControllerContext,
@@ -57,12 +63,12 @@ from models.contract import (
     Preview,
     SolveStatus,
 )
-from models.schema import parse_settings as parse_schema_settings
-from models.schema import setting, settings_section
-from models.twosite.equations import NU, NX, outputs_function, rhs_function
-from models.twosite.equilibrium import steady_output_map
-from models.twosite.params import TwoSiteParams, derived
-from models.twosite.structure import structure
+from districtfr.core.schema import parse_settings as parse_schema_settings
+from districtfr.core.schema import setting, settings_section
+from districtfr.models.twosite.equations import NU, NX, outputs_function, rhs_function
+from districtfr.models.twosite.equilibrium import steady_output_map
+from districtfr.models.twosite.params import TwoSiteParams, derived
+from districtfr.models.twosite.structure import structure
 
 NZ = 9
 PRESETS = {"defaults": {"collocation_deg": 2, "collocation_ni": 1, "store_lagr_multiplier": True},

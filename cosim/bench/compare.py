@@ -7,9 +7,9 @@
 In one process, on one scenario (default ``scenarios/fig5.toml``, the paper's Fig. 4/5 case without
 the pressure constraint), each controller runs the closed loop through the master with the scenario's
 plant (the FMU): the proposed controller once per QP path (every back-end of
-:data:`controllers.ltv_mpc.problem.QP_PATHS` by default: OSQP driven directly, CVXPY's
+:data:`districtfr.controllers.ltv_mpc.problem.QP_PATHS` by default: OSQP driven directly, CVXPY's
 ``problem.solve``, and any other), the NMPC from ``scenarios/fig4_nmpc.toml``, and the same problem
-written as a do-mpc MPC (``scenarios/fig4_dompc.toml``, :mod:`controllers.peers.dompc`) once per
+written as a do-mpc MPC (``scenarios/fig4_dompc.toml``, :mod:`districtfr.controllers.peers.dompc`) once per
 preset (``defaults``: do-mpc's collocation and IPOPT defaults; ``tuned``: its documented settings
 for this plant) when do-mpc is installed (``pip install -e '.[peers]'``; said plainly when it is
 not). The peers' plant, signal, run and constraints are checked to match. The proposed controller
@@ -26,7 +26,7 @@ Printed and written as JSON:
 * **closed-loop quality** over t ≥ 0: y1 RMS error [MW], PJM composite score, y2 RMS deviation
   [MJ/s], and the pressure band violation (largest excursion [kPa], time outside [s]) against the
   scenario's band, or the promised 730–830 kPa where the controller enforces none
-  (:func:`cosim.runs.score`);
+  (:func:`districtfr.cosim.runs.score`);
 * the **targets** beside the numbers: the fastest proposed path median ≤ 0.3 ms, p99 ≤ 1 ms,
   max ≤ 5 ms; proposed (direct) median ≤ 1 ms, proposed (cvxpy) median ≤ 3 ms, NMPC / proposed
   (direct) ≥ 10× at equal or better tracking (here: y1 RMS error at most 1 % above the NMPC's and a
@@ -43,12 +43,12 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers.ltv_mpc.problem import QP_PATHS
-from controllers.peers.dompc import PRESETS as DOMPC_PRESETS
-from controllers.peers.dompc import dompc_available
-from cosim.bench.controller import run_once
-from cosim.runs import score
-from cosim.scenario import load_scenario, scenarios_dir
+from districtfr.controllers.ltv_mpc.problem import QP_PATHS
+from districtfr.controllers.peers.dompc import PRESETS as DOMPC_PRESETS
+from districtfr.controllers.peers.dompc import dompc_available
+from districtfr.cosim.bench.controller import run_once
+from districtfr.cosim.runs import score
+from districtfr.cosim.scenario import load_scenario, scenarios_dir
 
 DEFAULT_SCENARIO = scenarios_dir() / "fig5.toml"
 DEFAULT_NMPC_SCENARIO = scenarios_dir() / "fig4_nmpc.toml"

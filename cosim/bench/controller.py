@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.bench import stats
-from cosim.master import run
-from cosim.scenario import load_scenario, prepare, scenarios_dir
+from districtfr.cosim.bench import stats
+from districtfr.cosim.loop.master import run
+from districtfr.cosim.scenario import load_scenario, prepare, scenarios_dir
 
 BREAKDOWN = ("t_est_s", "t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
 

@@ -28,11 +28,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from cosim.bench import stats
-from cosim.master import run
-from cosim.recording import RunRecorder
-from cosim.runs import score
-from cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.bench import stats
+from districtfr.cosim.loop.master import run
+from districtfr.cosim.loop.recording import RunRecorder
+from districtfr.cosim.runs import score
+from districtfr.cosim.scenario import REPO, load_scenario, prepare
 
 DEFAULT_SCENARIO = REPO / "scenarios" / "day.toml"
 TARGET_S = 30.0

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.bench import stats
-from cosim.bench.controller import run_once
-from cosim.robustness import plant_overrides
-from cosim.scenario import REPO
+from districtfr.cosim.bench import stats
+from districtfr.cosim.bench.controller import run_once
+from districtfr.cosim.scenario import REPO
+from districtfr.cosim.studies.robustness import plant_overrides
 
 
 def _ms(d: dict) -> str:

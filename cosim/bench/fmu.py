@@ -7,9 +7,9 @@ by side in one process, for each FMI version:
 * one 2-s ``fmi2DoStep`` / ``fmi3DoStep`` (200 RK4 sub-steps of 0.01 s) called through fmpy's
   ``FMU2Slave.doStep`` / ``FMU3Slave.doStep``: median / p99 / max over every step of the runs
   (target: median ≤ 50 µs);
-* the authors' 2,580-s open-loop run (1,290 steps of 2 s, the inputs of ``cosim.bench.plant``)
+* the authors' 2,580-s open-loop run (1,290 steps of 2 s, the inputs of ``districtfr.cosim.bench.plant``)
   through the FMU — set u, doStep, read the 3 outputs and 13 states each step, as the master does
-  (target ≤ 0.3 s) — and the same run with ``models.twosite.plant.PythonPlant``, and their ratio.
+  (target ≤ 0.3 s) — and the same run with ``districtfr.models.twosite.plant.PythonPlant``, and their ratio.
 """
 from __future__ import annotations
 
@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.bench import stats
-from cosim.bench.plant import open_loop_inputs
-from models.contract import TS_S
-from models.twosite.equations import NX
-from models.twosite.plant import PythonPlant
+from districtfr.core.contract import TS_S
+from districtfr.cosim.bench import stats
+from districtfr.cosim.bench.plant import open_loop_inputs
+from districtfr.models.twosite.equations import NX
+from districtfr.models.twosite.plant import PythonPlant
 
 DT_S = TS_S
 TARGET_STEP_US = 50.0
@@ -74,7 +74,7 @@ def _measure(path: Path, u: np.ndarray, repeat: int) -> dict:
     from fmpy import extract, read_model_description
     md = read_model_description(str(path))
     by_name = {v.name: v.valueReference for v in md.modelVariables}
-    from models.twosite.equations import STATE_NAMES
+    from districtfr.models.twosite.equations import STATE_NAMES
     vr_u = [by_name["u1"], by_name["u2"]]
     vr_read = [by_name[n] for n in ("y1_mw", "y2_mjps", "pressure_kpa")] + [by_name[n] for n in STATE_NAMES]
     assert len(vr_read) == 3 + NX
@@ -124,7 +124,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     args = ap.parse_args(argv)
 
-    from fmus.build import ensure_fmu
+    from districtfr.fmus.build import ensure_fmu
 
     if args.fmu is not None:
         paths = [args.fmu]

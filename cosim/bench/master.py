@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.bench import stats
-from cosim.master import run
-from cosim.progress import ProgressBar
-from cosim.recording import RunRecorder
-from cosim.runs import score
-from cosim.scenario import load_scenario, prepare, scenarios_dir
+from districtfr.cosim.bench import stats
+from districtfr.cosim.loop.master import run
+from districtfr.cosim.loop.progress import ProgressBar
+from districtfr.cosim.loop.recording import RunRecorder
+from districtfr.cosim.runs import score
+from districtfr.cosim.scenario import load_scenario, prepare, scenarios_dir
 
 
 def _us(d: dict) -> str:

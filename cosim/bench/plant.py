@@ -12,12 +12,12 @@ import time
 
 import numpy as np
 
-from controllers.feedforward import FeedForward
-from cosim.bench import stats
-from cosim.scenario import load_scenario, scenarios_dir
-from cosim.signals import RegDReference, load_regd
-from models.contract import TS_S
-from models.twosite.plant import PythonPlant
+from districtfr.controllers.feedforward import FeedForward
+from districtfr.core.contract import TS_S
+from districtfr.cosim.bench import stats
+from districtfr.cosim.market.pjm import RegDReference, load_regd
+from districtfr.cosim.scenario import load_scenario, scenarios_dir
+from districtfr.models.twosite.plant import PythonPlant
 
 
 def open_loop_inputs() -> np.ndarray:

@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.master import run
-from cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.loop.master import run
+from districtfr.cosim.scenario import REPO, load_scenario, prepare
 
 DEFAULT_FORMS = ("direct", "cvxpy", "condensed/daqp", "condensed/proxsuite", "condensed/piqp",
                  "condensed/clarabel", "condensed/osqp", "sparse/piqp", "sparse/clarabel",
@@ -81,7 +81,7 @@ def record(scenario: Path, overrides=(), plant_kind=None):
 
 
 def _problem(ctrl, form: str):
-    from controllers.ltv_mpc.problem import MPCProblem
+    from districtfr.controllers.ltv_mpc.problem import MPCProblem
     path, _, solver = form.partition("/")
     st = dataclasses.replace(ctrl.qp.settings, qp_path=path, qp_solver=solver or None)
     return MPCProblem(ctrl.N, ctrl.ts_s, ctrl.outer.F, ctrl.outer.G, ctrl.units, st)

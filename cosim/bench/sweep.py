@@ -16,7 +16,7 @@ What is timed, per cluster size:
   table packages once per process, as any long study amortises): reported, not in the dispatch time;
 * **dispatch** — first case handed to the cluster → last row written: the number the speed-up is
   the ratio of. The compiled code (FMU, the controller's compiled functions) is built before, in
-  the calling process (:func:`cosim.sweep.prebuild`), so it is not in it either;
+  the calling process (:func:`districtfr.cosim.studies.sweep.prebuild`), so it is not in it either;
 * **each case** — its wall time on the worker, split into *build* (scenario, plant instance,
   controller: linearization functions loaded, the QP's data map tabulated), *loop* (the closed loop)
   and *score* (metrics, files).
@@ -37,9 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.bench import stats
-from cosim.scenario import scenarios_dir
-from cosim.sweep import open_client, parse_study, run_sweep
+from districtfr.cosim.bench import stats
+from districtfr.cosim.scenario import scenarios_dir
+from districtfr.cosim.studies.sweep import open_client, parse_study, run_sweep
 
 DEFAULT_SCENARIO = scenarios_dir() / "regulation_paper.toml"
 TARGET_SPEEDUP_2 = 1.7
@@ -61,13 +61,13 @@ def _warm() -> float:
     import pandas  # noqa: F401
     import pyarrow.parquet  # noqa: F401
 
-    import controllers.ltv_mpc  # noqa: F401
-    import cosim.master  # noqa: F401
-    import cosim.metrics  # noqa: F401
-    import cosim.recording  # noqa: F401
-    import cosim.runs  # noqa: F401
-    import cosim.scenario  # noqa: F401
-    import cosim.sweep  # noqa: F401
+    import districtfr.controllers.ltv_mpc  # noqa: F401
+    import districtfr.cosim.loop.master  # noqa: F401
+    import districtfr.cosim.loop.recording  # noqa: F401
+    import districtfr.cosim.metrics  # noqa: F401
+    import districtfr.cosim.runs  # noqa: F401
+    import districtfr.cosim.scenario  # noqa: F401
+    import districtfr.cosim.studies.sweep  # noqa: F401
     return time.perf_counter() - t0
 
 

@@ -4,7 +4,7 @@
  * fixed-step co-simulation step and the derivatives and Jacobian of the generated model.
  *
  * Co-simulation step: hold u and take n = max(1, ceil(dt/substep - 1e-9)) sub-steps of h = dt/n
- * with model_step, the arithmetic of models.twosite.plant.PythonPlant.step, so a Python plant
+ * with model_step, the arithmetic of districtfr.models.twosite.plant.PythonPlant.step, so a Python plant
  * with the same step function agrees to round-off.
  */
 #include <math.h>

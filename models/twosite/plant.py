@@ -71,7 +71,7 @@ def substeps(dt_s: float, substep_s: float) -> int:
 
 
 class PythonPlant:
-    """The plant behind the same protocol as the FMU plant (``models.contract.Plant``).
+    """The plant behind the same protocol as the FMU plant (``districtfr.core.contract.Plant``).
 
     ``step(u, dt_s)`` advances ``dt_s`` seconds with ``u`` held; ``outputs()`` gives y1 [MW],
     y2 [MJ/s] and the mean pressure [kPa]. ``get_state``/``set_state`` pause and resume exactly.

@@ -141,7 +141,7 @@ _last_params: list = [None, None]   # (frozen parameter object, its vector)
 
 def _params_vector(params):
     """``params.vector()``, kept for the last parameter object if its class is a frozen dataclass
-    (as :class:`~models.twosite.params.TwoSiteParams` is): building it costs ≈ 5 µs, a tenth of a
+    (as :class:`~districtfr.models.twosite.params.TwoSiteParams` is): building it costs ≈ 5 µs, a tenth of a
     plant step, and such parameters change only by replacing the object."""
     import numpy as np
 

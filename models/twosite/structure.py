@@ -1,7 +1,7 @@
 """Structure of the two-site plant for the outputs (y1, y2): normal form, zero dynamics coordinates.
 
 Paper Sec. II-C / Eq. (3): ξ_e = (h1, L_f h1, …, L_f⁴ h1), ξ_h = (h2, …, L_f³ h2) with vector relative
-degree (5, 4), detected from the symbolic model (:func:`models.lie.normal_form`). The internal state
+degree (5, 4), detected from the symbolic model (:func:`districtfr.models.lie.normal_form`). The internal state
 is w = (x3, x8, x7, x11 + x12) = (P_gg1, ω1, δ1, p̃1 + p̃2) (``../shared/spec/controller.md``).
 """
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """A user's own formulation term, named in a scenario by its import path (tests.data.user_term:y1_cap)."""
-from controllers.terms import Term, TermParts
+from districtfr.controllers.terms import Term, TermParts
 
 
 def y1_cap(max_mw: float) -> Term:

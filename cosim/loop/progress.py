@@ -6,7 +6,7 @@
 
 The line starts with the run's ``label`` (e.g. the scenario name, or a figure run's label), so
 that the progress of the several runs of a figure can be told apart. y1 RMS is the root-mean-square
-of y1 − y1_ref over the steps so far with t ≥ 0 (the warm-up is excluded, as in ``cosim.metrics``);
+of y1 − y1_ref over the steps so far with t ≥ 0 (the warm-up is excluded, as in ``districtfr.cosim.metrics``);
 during the lead-in (t < 0) the line says ``lead-in`` instead; it ends with the number of late
 decisions and the time left. On a terminal the line is redrawn at most every ``interval_s``;
 elsewhere (logs, CI) a line is printed at every 10 % of the run. The per-step cost is a few

@@ -12,9 +12,9 @@ units, start values, bounds) and gives its CasADi functions:
 
 The Jacobian d(xdot, y)/d(x, u) for directional derivatives and the dependency structure of the
 model description are derived from ``rhs`` and ``outputs`` by the builder. Units are strings
-``fmus.build.UNITS`` knows (SI exponents and factor; add one there for a new unit).
+``districtfr.fmus.build.UNITS`` knows (SI exponents and factor; add one there for a new unit).
 
-A model module exposes a function returning its spec, e.g. ``fmus.vanderpol:model``; the build
+A model module exposes a function returning its spec, e.g. ``districtfr.fmus.vanderpol:model``; the build
 command takes it as ``--model MODULE:FUNCTION``.
 """
 from __future__ import annotations
@@ -134,11 +134,11 @@ def rk4_step(rhs):
 
 
 def load_spec(ref: str, **kwargs) -> ModelSpec:
-    """The spec named ``MODULE:FUNCTION`` (e.g. ``fmus.vanderpol:model``), called with ``kwargs``."""
+    """The spec named ``MODULE:FUNCTION`` (e.g. ``districtfr.fmus.vanderpol:model``), called with ``kwargs``."""
     import importlib
     mod, sep, fn = ref.partition(":")
     if not sep or not mod or not fn:
-        raise ValueError(f"model {ref!r}: expected MODULE:FUNCTION, e.g. fmus.vanderpol:model")
+        raise ValueError(f"model {ref!r}: expected MODULE:FUNCTION, e.g. districtfr.fmus.vanderpol:model")
     try:
         factory = getattr(importlib.import_module(mod), fn)
     except (ImportError, AttributeError) as exc:

@@ -7,7 +7,7 @@ Conventions (see ``shared/data/README.md``):
 * ``regd`` is PJM's normalized Regulation D dispatch signal, dimensionless, in [-1, 1]:
   +1 = full regulation capability up, -1 = full down.
 * The two-site plant's power reference is ``y1_ref = Y1_nom + Y1_AS * regd`` with
-  Y1_nom = :data:`~models.contract.NOMINAL_MW` and Y1_AS = :data:`~models.contract.AMPLITUDE_MW`
+  Y1_nom = :data:`~districtfr.core.contract.NOMINAL_MW` and Y1_AS = :data:`~districtfr.core.contract.AMPLITUDE_MW`
   (5 MW and 2 MW: ``1.0 + 0.4 * regd`` in p.u. of the model's 5-MW power base).
 
 Line numbers in error messages are 1-based line numbers of the file, the header being line 1, so the
@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from models.contract import AMPLITUDE_MW, NOMINAL_MW
-from models.twosite.equilibrium import equilibrium_heat_flow_mjps
-from models.twosite.params import TwoSiteParams
+from districtfr.core.contract import AMPLITUDE_MW, NOMINAL_MW
+from districtfr.core.paths import SHARED_DATA_ENV, shared_data_dir  # noqa: F401
+from districtfr.models.twosite.equilibrium import equilibrium_heat_flow_mjps
+from districtfr.models.twosite.params import TwoSiteParams
 
 __all__ = [
     "SignalError",
@@ -47,7 +48,6 @@ __all__ = [
 BASE_MW = TwoSiteParams().base_mw
 """Per-unit base for y1 [MW]: the default model's (``TwoSiteParams.P_base``)."""
 
-SHARED_DATA_ENV = "DISTRICTFR_SHARED_DATA"
 
 # Relative tolerance on the sampling step: file times are written as decimals, so an exact float
 # comparison would reject legitimate grids such as 0.1-s steps.
@@ -59,18 +59,6 @@ _GRID_EPS = 1e-9
 class SignalError(ValueError):
     """A RegD signal file or a signal is unusable; the message names the file and, where it applies,
     the 1-based line number in the file (header = line 1)."""
-
-
-def shared_data_dir() -> Path:
-    """Directory holding the shared reference data (RegD CSVs, golden trajectories).
-
-    ``$DISTRICTFR_SHARED_DATA`` if set and non-empty, else ``<repo>/../shared/data`` (the layout of a
-    checkout next to the shared folder). The directory is not required to exist.
-    """
-    env = os.environ.get(SHARED_DATA_ENV, "").strip()
-    if env:
-        return Path(env).expanduser()
-    return Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 @dataclass(frozen=True, eq=False)
@@ -370,7 +358,7 @@ class RegDReference:
     y2 on the default model's equilibrium line at the nominal power.
     """
 
-    signal: Any  # cosim.signals.RegDSignal
+    signal: Any  # districtfr.cosim.market.pjm.RegDSignal
     nominal_mw: float = NOMINAL_MW
     amplitude_mw: float = AMPLITUDE_MW
     y2_ref_mjps: float | None = None

@@ -38,8 +38,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from models.contract import PRESSURE_BAND_KPA
-from models.twosite.params import TwoSiteParams
+from districtfr.core.contract import PRESSURE_BAND_KPA
+from districtfr.models.twosite.params import TwoSiteParams
 
 if TYPE_CHECKING:  # the return annotation only
     import pandas as pd
@@ -212,14 +212,14 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
     ``reference_only``: the perfect-state estimator on the nominal case only (the PJM reference)."""
     import pandas as pd
 
-    from cosim.recording import load_run
-    from cosim.runs import run_scenario
-    from cosim.scenario import load_scenario
+    from districtfr.cosim.loop.recording import load_run
+    from districtfr.cosim.runs import run_scenario
+    from districtfr.cosim.scenario import load_scenario
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     sc0 = load_scenario(base, list(extra_overrides))
-    from cosim.signals import load_regd
+    from districtfr.cosim.market.pjm import load_regd
     n_steps = sc0.n_steps(load_regd(sc0.signal.file, column=sc0.signal.column))
     t_end = sc0.run.t_start_s + n_steps * sc0.run.ts_s
     mid = max(0.0, round(t_end / 2.0 / sc0.run.ts_s) * sc0.run.ts_s)   # mid-way through t >= 0
@@ -249,14 +249,14 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
 def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra_overrides=(),
                      estimators=("ekf", "perfect"), only=None, progress=print,
                      reference_only: bool = False, plant: str = "python"):
-    """:func:`run_matrix` on the Dask sweep engine (``cosim.sweep``), ``workers`` local processes;
+    """:func:`run_matrix` on the Dask sweep engine (``districtfr.cosim.studies.sweep``), ``workers`` local processes;
     the cells' run directories are kept (``trajectories = true``) and judged as in run_matrix."""
     import pandas as pd
 
-    from cosim.recording import load_run
-    from cosim.scenario import _parse_value, load_scenario
-    from cosim.signals import load_regd
-    from cosim.sweep import SweepProgress, parse_study, run_sweep
+    from districtfr.cosim.loop.recording import load_run
+    from districtfr.cosim.market.pjm import load_regd
+    from districtfr.cosim.scenario import _parse_value, load_scenario
+    from districtfr.cosim.studies.sweep import SweepProgress, parse_study, run_sweep
 
     out_dir = Path(out_dir)
     sc0 = load_scenario(base, list(extra_overrides))

@@ -1,8 +1,8 @@
 """Figures of studies: a metric over two sweep axes (heat map), a metric against one axis (curves),
-and the capability figure of :mod:`cosim.capacity` (capacity against heat demand per formulation).
+and the capability figure of :mod:`districtfr.cosim.studies.capacity` (capacity against heat demand per formulation).
 
-Like :mod:`cosim.plots`, no pyplot state is touched (``Figure`` objects on the Agg canvas); save with
-:func:`cosim.plots.save_figure`.
+Like :mod:`districtfr.cosim.plots`, no pyplot state is touched (``Figure`` objects on the Agg canvas); save with
+:func:`districtfr.cosim.plots.save_figure`.
 """
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from cosim.plots import RUN_COLORS
-from models.contract import PRESSURE_BAND_KPA
+from districtfr.core.contract import PRESSURE_BAND_KPA
+from districtfr.cosim.plots import RUN_COLORS
 
 __all__ = ["plot_heatmap", "plot_metric_curves", "plot_capability", "plot_site_pressures", "varying_axes"]
 
@@ -138,7 +138,7 @@ def plot_site_pressures(trajs: dict, *, band_kpa=PRESSURE_BAND_KPA, params=None,
                         hours: bool = True) -> Figure:
     """Runs side by side (label → trajectory): power y1 against its reference [MW], each site's
     pressure p1 (solid), p2 (dashed) [kPa] with the band, and the inter-site heat flow y2 [MJ/s]."""
-    from models.twosite.params import TwoSiteParams, derived
+    from districtfr.models.twosite.params import TwoSiteParams, derived
 
     D = derived(params if params is not None else TwoSiteParams())
     fig = _figure((9.0, 7.2))

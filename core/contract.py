@@ -4,7 +4,7 @@ numpy and the model's parameters).
 Conventions (written once, used everywhere):
 
 * time in seconds; the master's k-th sampling instant is ``t_k = t0 + k·Ts`` from an integer k;
-* states are the 13 normalized states of ``models.twosite.equations`` (shape (13,)), inputs u (2,);
+* states are the 13 normalized states of ``districtfr.models.twosite.equations`` (shape (13,)), inputs u (2,);
 * physical signals carry their unit in the name: ``y1_mw``, ``y2_mjps``, ``pressure_kpa``;
 * a controller never raises for a failed solve: it returns a :class:`Decision` whose ``status``
   says what happened and whose ``u`` is the fallback it chose.
@@ -17,7 +17,7 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from models.twosite.params import TwoSiteParams
+from districtfr.models.twosite.params import TwoSiteParams
 
 # The study's run-wide values, each defined once here; scenario defaults, controller defaults, the
 # master, scoring and figures all read them from here. (The power base is a model parameter:
@@ -37,7 +37,7 @@ AMPLITUDE_MW = 2.0
 class Measurement:
     """What the controller sees at t_k.
 
-    ``signals`` the sensor readings in physical units, name -> value (``models.twosite.sensors``:
+    ``signals`` the sensor readings in physical units, name -> value (``districtfr.models.twosite.sensors``:
     powers [MW], speeds [Hz], valve/fuel [p.u.], pressures [kPa], steam velocity [m/s], and the
     inputs ``u1``, ``u2`` applied over the previous step; noise, bias and quantization of the
     scenario's ``[sensors]`` included). This is what an estimator reads.
@@ -128,7 +128,7 @@ class Plant(Protocol):
 
     A plant that exposes no internal state (an FMU with only inputs and measured outputs) returns
     None from ``x`` and ``step`` and offers ``measured_signals() -> {name: value}`` (the readings,
-    ``models.twosite.sensors`` names and units); one that exposes its state may return None from
+    ``districtfr.models.twosite.sensors`` names and units); one that exposes its state may return None from
     ``measured_signals`` (or lack it): its readings are then computed from the state with its own
     parameters. Optional: ``description`` (inputs, measured outputs, units, exposed states) and
     ``set_params(**changes)`` (parameter changes during a run)."""

@@ -29,7 +29,7 @@ the bracket's low end is infeasible the capacity is reported as 0, if its high e
 the high end (flagged ``at_bracket_top``).
 
 All (formulation, heat level) pairs bisect together: each round evaluates one amplitude per pair on
-every day as one sweep (:mod:`cosim.sweep`), so the cluster stays busy, and every run is journalled
+every day as one sweep (:mod:`districtfr.cosim.studies.sweep`), so the cluster stays busy, and every run is journalled
 under the study's output directory — a restarted study reuses every run already finished.
 
 Infeasibility is cheaper to find than feasibility, so the study does not pay for it in whole days:
@@ -59,8 +59,17 @@ from typing import Callable, Hashable, Iterable
 import numpy as np
 import pandas as pd
 
-from cosim.scenario import REPO, ScenarioError
-from cosim.sweep import STOPPED, Case, Study, StudyError, finished_ids, parse_study, read_results, run_sweep
+from districtfr.cosim.scenario import REPO, ScenarioError
+from districtfr.cosim.studies.sweep import (
+    STOPPED,
+    Case,
+    Study,
+    StudyError,
+    finished_ids,
+    parse_study,
+    read_results,
+    run_sweep,
+)
 
 __all__ = ["CapacityStudy", "Formulation", "load_capacity_study", "bisect_many", "feasible",
            "revenue", "load_prices", "run_capacity", "CapacityResult", "capacity_table"]
@@ -281,7 +290,7 @@ def feasible(row, *, min_score: float, band_tolerance_kpa: float) -> tuple[bool,
     """(ok, reason) of one day's run: complete, each site within the band tolerance, no reversal,
     PJM composite ≥ ``min_score``."""
     status = str(row.get("status"))
-    if status.startswith(STOPPED):   # ended early by a broken rule (cosim.sweep.run_case)
+    if status.startswith(STOPPED):   # ended early by a broken rule (districtfr.cosim.studies.sweep.run_case)
         return False, status.split(":", 1)[-1].strip()
     if status != "complete":
         return False, f"status {row.get('status')}: {row.get('error')}"
@@ -345,7 +354,7 @@ def revenue(capacity_mw: float, hourly_score, prices: pd.DataFrame, hours=None) 
 
 
 def stop_rules(study: CapacityStudy) -> dict:
-    """The early-stop rules of the study's runs (:func:`cosim.sweep.run_case`): a run ends as soon as
+    """The early-stop rules of the study's runs (:func:`districtfr.cosim.studies.sweep.run_case`): a run ends as soon as
     a site's pressure is beyond the band tolerance or y2 ≤ 0 — either makes the point infeasible
     whatever the rest of the day does. Checked every 15 steps (30 s)."""
     return {"tolerance_kpa": float(study.band_tolerance_kpa), "y2_min_mjps": 0.0, "every_steps": 15}
@@ -356,7 +365,7 @@ def _level_overrides(form: Formulation, level: float, sets) -> dict:
     controller's model alike: the operator offering regulation knows the district's heat demand
     (the model's equilibrium, hence the y2 reference and the predictions, follow it). Scaling the
     plant only would measure a heat-demand mismatch the controller is not told about instead."""
-    from cosim.scenario import load_scenario
+    from districtfr.cosim.scenario import load_scenario
     sc = load_scenario(form.scenario, [*sets, *form.sets])
     P, M = sc.plant_params(), sc.model_params()
     return {"plant.params.Q_L1": round(level * P.Q_L1, 9), "plant.params.Q_L2": round(level * P.Q_L2, 9),
@@ -489,7 +498,7 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
     if journal_only:
         state = bisect_many(keys, lo, hi, study.tolerance_mw, from_journal)
     else:
-        from cosim.sweep import open_client
+        from districtfr.cosim.studies.sweep import open_client
         client, closer = open_client(workers=workers, scheduler=scheduler)
         try:
             state = bisect_many(keys, lo, hi, study.tolerance_mw, evaluate)
@@ -535,8 +544,8 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
             out_dir / "runs.parquet", index=False)
     fig = None
     try:
-        from cosim.plots import save_figure
-        from cosim.studyplots import plot_capability
+        from districtfr.cosim.plots import save_figure
+        from districtfr.cosim.studies.plots import plot_capability
         days = ", ".join(_day_tag(d) for d in study.days)
         fig, _ = save_figure(plot_capability(table, title=(
             f"{study.name}: largest regulation amplitude with each site within {study.band_tolerance_kpa:g} kPa "

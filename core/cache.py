@@ -17,7 +17,7 @@ The cache is ``$DISTRICTFR_CACHE``, else ``$XDG_CACHE_HOME``, else ``~/.cache``,
 
 Beside the libraries, :func:`store_data` / :func:`load_data` keep data files under the same rules
 (content-keyed by the caller, hash-recorded, written atomically, private; e.g. the LTV-MPC's
-tabulated QP data map, :mod:`controllers.ltv_mpc.datamap`). Data read back is numbers, never code,
+tabulated QP data map, :mod:`districtfr.controllers.ltv_mpc.datamap`). Data read back is numbers, never code,
 and its user checks it against the problem it describes.
 
 The directory can be deleted at any time.

@@ -1,13 +1,13 @@
-"""The two-site plant (``models.twosite``) as a :class:`fmus.model.ModelSpec`: the first user of
+"""The two-site plant (``districtfr.models.twosite``) as a :class:`districtfr.core.model.ModelSpec`: the first user of
 the generic FMU builder.
 
 Variables: the 13 states (normalized units, ``STATE_DESCRIPTIONS``; outputs with
 ``initial="exact"`` — or locals in the measured-only variant), ``u1``, ``u2`` in [0, 1], the outputs
 ``y1_mw`` [MW], ``y2_mjps`` [MJ/s], ``pressure_kpa`` [kPa] (spec y1, y2, y3) and their scaled
 forms ``y1_pu``, ``y2_scaled``, ``y3_scaled`` (locals), and every entry of
-``models.twosite.params.numeric_names()`` as a parameter (scaling references fixed, the rest
+``districtfr.models.twosite.params.numeric_names()`` as a parameter (scaling references fixed, the rest
 tunable). Start values are the nominal equilibrium computed by the Python model at build time;
-the co-simulation sub-step is ``models.twosite.equations.rk4_step_function``, the one
+the co-simulation sub-step is ``districtfr.models.twosite.equations.rk4_step_function``, the one
 ``PythonPlant`` takes, so the two agree bit for bit.
 """
 from __future__ import annotations
@@ -16,13 +16,12 @@ from dataclasses import fields
 from pathlib import Path
 from xml.sax.saxutils import escape
 
-from fmus.model import ModelSpec, Param, Var
-from models.contract import TS_S
+from districtfr.core.contract import TS_S
+from districtfr.core.model import ModelSpec, Param, Var
 
 __all__ = ["MODEL_IDENTIFIER", "FIXED_PARAMETERS", "model", "measured_only"]
 
 MODEL_IDENTIFIER = "TwoSiteDHC"
-REPO_DIR = Path(__file__).resolve().parents[1]
 
 # Scaling references change the units the states are expressed in, not the physics: a change during
 # a run would silently reinterpret the state, so they are fixed after initialization.
@@ -37,7 +36,7 @@ SCALED = (("y1_pu", "y1 in p.u. of P_base"),
 
 
 def _parameters() -> tuple[Param, ...]:
-    from models.twosite.params import TwoSiteParams, describe
+    from districtfr.models.twosite.params import TwoSiteParams, describe
     meta = {f.name: f.metadata for f in fields(TwoSiteParams)}
     out = []
     for d in describe():
@@ -56,7 +55,7 @@ def _parameters() -> tuple[Param, ...]:
 
 
 def _documentation() -> str:
-    from models.twosite.equations import STATE_DESCRIPTIONS, STATE_NAMES
+    from districtfr.models.twosite.equations import STATE_DESCRIPTIONS, STATE_NAMES
     rows = "\n".join(f"<tr><td>{escape(n)}</td><td>{escape(d)}</td></tr>"
                      for n, d in zip(STATE_NAMES, STATE_DESCRIPTIONS))
     return f"""<!DOCTYPE html>
@@ -76,9 +75,9 @@ set the states' start values to the equilibrium of the changed model before init
 
 
 def _sensors():
-    """(signals, CasADi (x, p) -> y) of ``models.twosite.sensors`` where that module exists."""
+    """(signals, CasADi (x, p) -> y) of ``districtfr.models.twosite.sensors`` where that module exists."""
     try:
-        from models.twosite.sensors import MEASURED_SIGNALS, measured_signals_function
+        from districtfr.models.twosite.sensors import MEASURED_SIGNALS, measured_signals_function
     except ImportError:
         return None
     return MEASURED_SIGNALS, measured_signals_function()
@@ -86,11 +85,11 @@ def _sensors():
 
 def model(measured_only: bool = False) -> ModelSpec:
     """The two-site plant's spec; ``measured_only`` declares the states as locals (not outputs) and
-    the outputs as the measured signals of ``models.twosite.sensors`` (where it exists; else
+    the outputs as the measured signals of ``districtfr.models.twosite.sensors`` (where it exists; else
     y1_mw, y2_mjps, pressure_kpa), so the FMU's interface is the inputs and measured outputs only."""
     import casadi as ca
 
-    from models.twosite.equations import (
+    from districtfr.models.twosite.equations import (
         INPUT_NAMES,
         STATE_DESCRIPTIONS,
         STATE_NAMES,
@@ -98,9 +97,9 @@ def model(measured_only: bool = False) -> ModelSpec:
         rk4_step_function,
         symbolic_model,
     )
-    from models.twosite.equilibrium import equilibrium
-    from models.twosite.params import TwoSiteParams
-    from models.twosite.plant import DEFAULT_SUBSTEP_S, MAX_SUBSTEPS
+    from districtfr.models.twosite.equilibrium import equilibrium
+    from districtfr.models.twosite.params import TwoSiteParams
+    from districtfr.models.twosite.plant import DEFAULT_SUBSTEP_S, MAX_SUBSTEPS
 
     x0, u0 = equilibrium(P=TwoSiteParams())
     m = symbolic_model()
@@ -114,7 +113,7 @@ def model(measured_only: bool = False) -> ModelSpec:
         tuple(Var(n, "1", d, causality="local") for n, d in SCALED)
     y = ca.Function("twosite_y", [m.x, m.u, m.p], [ca.vertcat(m.y_phys, m.h)])
     sensors = _sensors() if measured_only else None
-    if sensors is not None:  # the instrument set of a real site (models.twosite.sensors)
+    if sensors is not None:  # the instrument set of a real site (districtfr.models.twosite.sensors)
         signals, fun = sensors
         outputs = tuple(Var(sg.name, sg.unit, sg.description) for sg in signals)
         y = ca.Function("twosite_measured", [m.x, m.u, m.p], [fun(m.x, m.p)])
@@ -128,11 +127,11 @@ def model(measured_only: bool = False) -> ModelSpec:
         default_substep_s=DEFAULT_SUBSTEP_S, max_substeps=float(MAX_SUBSTEPS),
         default_experiment=(0.0, 2580.0, TS_S), states_exposed=not measured_only,
         documentation=_documentation(),
-        source_files=tuple(sorted((REPO_DIR / "models" / "twosite").rglob("*.py")))
+        source_files=tuple(sorted(Path(__file__).resolve().parent.rglob("*.py")))
         + (Path(__file__).resolve(),),
     )
 
 
 def measured_only() -> ModelSpec:
-    """``model(measured_only=True)`` (for ``--model fmus.twosite:measured_only``)."""
+    """``model(measured_only=True)`` (for ``--model districtfr.models.twosite.fmu:measured_only``)."""
     return model(measured_only=True)

@@ -2,11 +2,11 @@
 
 One step k (sampling instant ``t_k = t0 + k·Ts`` from the integer k, never an accumulated sum):
 
-1. **measure**: the plant's full state x(t_k) (13,) and outputs → :class:`~models.contract.Measurement`;
+1. **measure**: the plant's full state x(t_k) (13,) and outputs → :class:`~districtfr.core.contract.Measurement`;
 2. **decide**: ``controller.decide(measurement, preview)`` with the reference preview of
    ``controller.preview_length`` samples at t_k, t_k + Ts, … (wall time measured; a decision
    slower than the deadline — default Ts — is counted and flagged, never aborted);
-3. **supervise** (optional, :class:`cosim.supervisor.Supervisor`): independent of the controller,
+3. **supervise** (optional, :class:`districtfr.cosim.loop.supervisor.Supervisor`): independent of the controller,
    it checks the measurement and the decision and, when the plant leaves its safe region, applies
    its safe law instead until control can be handed back;
 4. **apply**: the decision's u, saturated to [u_min, u_max] if the settings say so, held over
@@ -23,11 +23,11 @@ duck-typed; the checkpoint then carries that object); otherwise it is ``reset`` 
 Row k is recorded only after the plant has completed step k, so a recording with K rows holds
 exactly the completed steps 0…K−1, and the plant is then at t_K.
 
-Reference (see :class:`cosim.signals.RegDReference`): ``y1_ref = nominal + amplitude·regd`` [MW]. During the warm-up
-(t < 0; the paper starts at t = −180 s) the reference is held at nominal (regd = 0); run time 0 is
-signal time ``start_offset_s``; past the end of the signal its last sample is held (the paper's
-authors fall back to nominal instead; holding avoids an artificial step when a preview reaches
-past the data).
+Reference (see :class:`~districtfr.cosim.market.pjm.RegDReference`): ``y1_ref = nominal +
+amplitude·regd`` [MW]. During the warm-up (t < 0; the paper starts at t = −180 s) the reference is held
+at nominal (regd = 0); run time 0 is signal time ``start_offset_s``; past the end of the signal its last
+sample is held (the paper's authors fall back to nominal instead; holding avoids an artificial step when
+a preview reaches past the data).
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ from typing import Any, Mapping, Protocol
 import numpy as np
 import pandas as pd
 
-from models.contract import (
+from districtfr.core.contract import (
     TS_S,
     Controller,
     Decision,
@@ -53,8 +53,8 @@ from models.contract import (
     SolveStatus,
     same_sampling_time,
 )
-from models.twosite.equations import STATE_NAMES
-from models.twosite.sensors import plant_readings
+from districtfr.models.twosite.equations import STATE_NAMES
+from districtfr.models.twosite.sensors import plant_readings
 
 __all__ = [
     "MasterSettings",
@@ -87,7 +87,7 @@ def trajectory_columns(info_keys=()) -> list[str]:
     ``k`` step index; ``t_s`` = t_k [s]; ``regd`` [-]; references and measured outputs at t_k
     (``*_mw`` MW, ``*_mjps`` MJ/s, ``pressure_kpa`` kPa); ``u1``, ``u2`` the input applied over
     [t_k, t_{k+1}] and ``u1_cmd``, ``u2_cmd`` the controller's value before saturation; ``status`` the
-    :class:`~models.contract.SolveStatus` name; ``solve_time_s`` as the controller reported it;
+    :class:`~districtfr.core.contract.SolveStatus` name; ``solve_time_s`` as the controller reported it;
     ``decide_time_s`` the wall time of ``decide`` measured by the master [s]; ``deadline_missed``;
     ``safe_mode`` whether the supervisor's safe law, not the controller, gave the applied input and
     ``supervisor_event`` its trip/recovery/fallback-rate event at that step ("" if none);
@@ -352,28 +352,28 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
 
     Parameters
     ----------
-    plant : ``models.contract.Plant``. Reset here to ``settings.x0`` at t0 (or to the checkpoint).
-    controller : ``models.contract.Controller``. ``reset(measurement)`` is called before the first
+    plant : ``districtfr.core.contract.Plant``. Reset here to ``settings.x0`` at t0 (or to the checkpoint).
+    controller : ``districtfr.core.contract.Controller``. ``reset(measurement)`` is called before the first
         decision, and on a resume whose checkpoint carries no controller state (else ``set_state``).
         An optional ``info_keys`` attribute names decision-info keys in advance (column order).
     signal_source : :class:`ReferenceSource` (e.g. :class:`RegDReference`).
     settings : :class:`MasterSettings`.
     recorder : a :class:`MemoryRecorder` (the default, ``None``: the trajectory kept in memory), a
-        ``cosim.recording.RunRecorder`` (a run directory), or anything with the same ``begin``/
+        ``districtfr.cosim.loop.recording.RunRecorder`` (a run directory), or anything with the same ``begin``/
         ``record``/``extend_columns``/``finish`` methods.
     progress : object with ``start(**info)``, ``update(k, t_s, y1_mw, y1_ref_mw, pressure_kpa,
         decide_s, deadline_missed)`` (``decide_s`` the wall time of ``decide`` as the master
-        measured it), ``finish(status)`` (see ``cosim.progress``), optional.
+        measured it), ``finish(status)`` (see ``districtfr.cosim.loop.progress``), optional.
     start : :class:`Checkpoint` to resume from (its ``k`` must be < ``n_steps``).
     sensors : object with ``read(signals: dict, k) -> dict`` (noise, bias, quantization of the
-        readings; ``cosim.sensors.SensorModel``), optional; without it the readings are exact.
+        readings; ``districtfr.cosim.loop.sensors.SensorModel``), optional; without it the readings are exact.
     events : object with ``apply(plant, k, t_k)`` called before step k's measurement (changes of the
-        plant's parameters at given times; ``cosim.sensors.PlantEvents``), optional.
+        plant's parameters at given times; ``districtfr.cosim.loop.sensors.PlantEvents``), optional.
     stop : callable or None, called before each step; it raises (e.g. ``KeyboardInterrupt``) to end
         the run there, recorded like any interruption. The command line's signal handlers use it so
         that SIGINT/SIGTERM stop the run at a step boundary, never inside a plant's or a solver's
         native code (an exception raised there can be swallowed or turned into a SystemError).
-    supervisor : :class:`cosim.supervisor.Supervisor` or None. When it tripped during the run, the
+    supervisor : :class:`districtfr.cosim.loop.supervisor.Supervisor` or None. When it tripped during the run, the
         status is ``"tripped …"`` instead of ``"complete"`` and its events are in the metadata.
 
     Returns
@@ -385,7 +385,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     Whatever the plant or controller raised (also ``KeyboardInterrupt``), after the recorder has been
     finished with status ``"interrupted at step k: …"``: every completed step is on disk.
     :class:`ControllerError` for a decision whose u is not 2 finite numbers.
-    :class:`~models.contract.SamplingTimeMismatch` (before anything runs) for a controller whose
+    :class:`~districtfr.core.contract.SamplingTimeMismatch` (before anything runs) for a controller whose
     ``ts_s`` is not the run's Ts.
     """
     check_sampling_time(controller, settings.ts_s)
@@ -555,7 +555,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     interrupt.restore()
     status_text = "complete" if k_stop == n else f"paused at step {k_stop}"
     tripped = supervisor.status_suffix() if supervisor is not None else None
-    if tripped:   # a run whose plant left its safe region is not "complete" (see cosim.supervisor)
+    if tripped:   # a run whose plant left its safe region is not "complete" (see districtfr.cosim.loop.supervisor)
         status_text = f"tripped: {tripped}" if k_stop == n else f"{status_text}, tripped: {tripped}"
     _supervisor_metadata(recorder, supervisor)
     cp = _checkpoint(plant, controller, k_stop, settings.t_at(k_stop))

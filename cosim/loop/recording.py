@@ -5,7 +5,7 @@ Layout of a run directory::
     trajectory.csv      one row per completed step, appended and flushed as the run goes
     trajectory.parquet  the same table, written when the run ends (also when it is interrupted)
     metadata.json       resolved scenario, versions, git commit, start/end time, status, resume point
-    metrics.json        cosim.metrics.compute_metrics of the trajectory (written by the caller)
+    metrics.json        districtfr.cosim.metrics.compute_metrics of the trajectory (written by the caller)
     figures/            run.png/.pdf, portrait.png/.pdf
 
 ``metadata["status"]`` is ``"running"`` while the run goes (it stays so if the process is killed),
@@ -39,8 +39,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cosim.master import Checkpoint, MemoryRecorder, _resume_entry, typed_trajectory
-from models.twosite.equations import STATE_NAMES
+from districtfr.core.paths import REPO
+from districtfr.cosim.loop.master import Checkpoint, MemoryRecorder, _resume_entry, typed_trajectory
+from districtfr.models.twosite.equations import STATE_NAMES
 
 __all__ = ["RunRecorder", "load_run", "resume_point", "versions", "git_commit", "default_run_dir",
            "RunDirError", "RecordingError", "safe_name", "scenario_hash"]
@@ -51,7 +52,6 @@ META_NAME = "metadata.json"
 METRICS_NAME = "metrics.json"
 #: created exclusively by the run that claims the directory (and locked while it runs)
 CLAIM_NAME = ".run-claim"
-REPO = Path(__file__).resolve().parents[1]
 # values read back must equal the recorded ones bit for bit: pandas ≥ 3 parses floats exactly by
 # default (and deprecates the option); older pandas needs float_precision="round_trip"
 _EXACT_FLOATS = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
@@ -193,7 +193,8 @@ def _jsonable_metrics(metrics: dict) -> dict:
 class RunRecorder(MemoryRecorder):
     """Records a run into ``run_dir`` (or only in memory if ``run_dir`` is None).
 
-    The recorder protocol of ``cosim.master.run`` (see :class:`cosim.master.MemoryRecorder`):
+    The recorder protocol of ``districtfr.cosim.loop.master.run`` (see
+    :class:`~districtfr.cosim.loop.master.MemoryRecorder`):
     ``begin(columns, start_k)`` → ``record(row)`` per step, ``row`` keyed by column name
     (``extend_columns`` when a new decision-info key appears) → ``finish(status, resume)``.
 
@@ -414,7 +415,7 @@ class RunRecorder(MemoryRecorder):
     def finish(self, status: str, *, resume=None) -> None:
         """Close the CSV, write the Parquet copy and the final metadata (status, end time, resume point).
 
-        ``resume``: a :class:`cosim.master.Checkpoint` (its k, t_s, x are stored) or None.
+        ``resume``: a :class:`districtfr.cosim.loop.master.Checkpoint` (its k, t_s, x are stored) or None.
         """
         if self.run_dir is None:
             super().finish(status, resume=resume)
@@ -572,7 +573,7 @@ def load_run(run_dir) -> tuple[pd.DataFrame, dict]:
 
 
 def resume_point(run_dir, k: int | None = None):
-    """A :class:`cosim.master.Checkpoint` to continue a recorded run.
+    """A :class:`districtfr.cosim.loop.master.Checkpoint` to continue a recorded run.
 
     ``k=None``: the metadata's resume point (the state before the first step not completed) if
     recorded, else the last recorded row (that step is then redone). ``k`` given: the state of row k,

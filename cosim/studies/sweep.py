@@ -66,7 +66,15 @@ from typing import Any, Callable, Iterable
 
 import pandas as pd
 
-from cosim.scenario import REPO, Scenario, ScenarioError, apply_overrides, parse_scenario, resolve, scenarios_dir
+from districtfr.cosim.scenario import (
+    REPO,
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    parse_scenario,
+    resolve,
+    scenarios_dir,
+)
 
 __all__ = ["StudyError", "Study", "Case", "load_study", "parse_study", "expand_cases", "case_id",
            "run_case", "run_sweep", "SweepResult", "SweepProgress", "case_metrics", "read_results", "set_path",
@@ -340,7 +348,7 @@ def case_id(scenario: Scenario) -> str:
 
 
 def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
-    """The run's metrics (``cosim.runs.score``) plus what a regulation study ranks by.
+    """The run's metrics (``districtfr.cosim.runs.score``) plus what a regulation study ranks by.
 
     * ``p1_*``, ``p2_*`` each site's pressure [kPa] (states p̃1, p̃2, p = p_origin + p_r·p̃): ``min``,
       ``max``, ``max_excursion_kpa`` beyond the scored band, ``outside_band_time_s``;
@@ -350,8 +358,8 @@ def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
     """
     import numpy as np
 
-    from cosim.runs import SCORED_BAND_KPA, score
-    from models.twosite.params import derived
+    from districtfr.cosim.runs import SCORED_BAND_KPA, score
+    from districtfr.models.twosite.params import derived
 
     m = dict(score(traj, scenario))
     sel = traj[traj["t_s"] >= -1e-9]
@@ -378,7 +386,7 @@ def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
         m["n_fallback_steps"] = m["n_status_not_ok"]
     if m.get("pjm_n_windows"):
         # hourly performance scores (PJM settles credits per hour), as JSON lists
-        from cosim.metrics import pjm_performance_score
+        from districtfr.cosim.metrics import pjm_performance_score
         nominal, amp = scenario.signal.nominal_mw, scenario.signal.amplitude_mw
         t = sel["t_s"].to_numpy(dtype=float)
         try:
@@ -416,20 +424,20 @@ class _Cancelled(Exception):
 
 
 def _stop_check(rules: dict | None, plant, scenario: Scenario, settings, cancel_path: str | None = None):
-    """The ``stop`` callable of :func:`cosim.master.run` for ``rules``: every ``every_steps`` steps
+    """The ``stop`` callable of :func:`districtfr.cosim.loop.master.run` for ``rules``: every ``every_steps`` steps
     (from t = 0 on) it reads the plant and raises :class:`_Verdict` once a site's pressure is more
     than ``tolerance_kpa`` beyond ``band_kpa`` (default: the scored band, as :func:`case_metrics`)
     or, with ``y2_min_mjps``, y2 ≤ that value. A
     verdict is only ever a rule already broken; a run that breaks a rule between two checks still
     shows it in its metrics at the end. With ``cancel_path`` it also raises :class:`_Cancelled`
     once that file exists (the sweep cancelled the case: a running task cannot be stopped otherwise)."""
-    from models.twosite.equations import STATE_NAMES
-    from models.twosite.params import derived
+    from districtfr.models.twosite.equations import STATE_NAMES
+    from districtfr.models.twosite.params import derived
 
     rules = rules or {}
     d = derived(scenario.plant_params())
     i1, i2 = STATE_NAMES.index("p1"), STATE_NAMES.index("p2")
-    from cosim.runs import SCORED_BAND_KPA
+    from districtfr.cosim.runs import SCORED_BAND_KPA
 
     band = rules.get("band_kpa") or scenario.constraints.pressure_band_kpa or SCORED_BAND_KPA
     lo, hi = (float(v) for v in band)
@@ -474,9 +482,9 @@ def run_case(payload: dict) -> dict:
     ``"stopped: <reason>"``, it carries the rules (``stop_rules``, JSON) and only the site-pressure
     metrics of the part run. The row also splits the wall time: ``prepare_s`` (scenario, plant,
     controller build), ``loop_s`` (the closed loop), ``score_s`` (metrics and files)."""
-    from cosim.master import run
-    from cosim.recording import RunRecorder
-    from cosim.scenario import prepare
+    from districtfr.cosim.loop.master import run
+    from districtfr.cosim.loop.recording import RunRecorder
+    from districtfr.cosim.scenario import prepare
 
     t0 = time.perf_counter()
     rules = payload.get("stop_rules")
@@ -637,12 +645,12 @@ def finished_ids(out_dir: Path, cases, retry_failed: bool, stop_rules: dict | No
 
 def prebuild(cases: Iterable[Case], log: Callable[[str], None] = lambda s: None) -> list[str]:
     """Build the compiled code the cases need in this process, once per distinct plant/controller
-    configuration, before any worker starts a case: the plant FMU (``fmus.build``) and the
-    controller's compiled functions (``controllers.cache``) land in their caches, where the workers
+    configuration, before any worker starts a case: the plant FMU (``districtfr.fmus.build``) and the
+    controller's compiled functions (``districtfr.core.cache``) land in their caches, where the workers
     find them, so no two workers ever compile the same code. Returns the problems of configurations
     whose settings are rejected (e.g. by the controller's factory), each naming its case; any other
     failure is left to its cases (they fail with the reason)."""
-    from cosim.scenario import prepare
+    from districtfr.cosim.scenario import prepare
 
     keys: dict[str, Case] = {}
     for c in cases:

@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from models.contract import PRESSURE_BAND_KPA, TS_S
+from districtfr.core.contract import PRESSURE_BAND_KPA, TS_S
 
 __all__ = ["SupervisorSettings", "SafeLaw", "Supervisor", "EXIT_TRIPPED", "SAFE_MODE_COLUMNS"]
 
@@ -52,7 +52,7 @@ EXIT_TRIPPED = 3
 #: trajectory columns written by the master for the supervisor
 SAFE_MODE_COLUMNS = ("safe_mode", "supervisor_event")
 
-# state indices of models.twosite.equations.STATE_NAMES
+# state indices of districtfr.models.twosite.equations.STATE_NAMES
 _DELTA, _OMEGA, _P, _U = (6, 8), (7, 9), (10, 11), 12
 
 
@@ -112,9 +112,9 @@ class SafeLaw:
         import casadi as ca
         import scipy.linalg
 
-        from models.twosite.equations import rhs_function
-        from models.twosite.equilibrium import equilibrium
-        from models.twosite.params import TwoSiteParams, derived
+        from districtfr.models.twosite.equations import rhs_function
+        from districtfr.models.twosite.equilibrium import equilibrium
+        from districtfr.models.twosite.params import TwoSiteParams, derived
 
         self.params = params if params is not None else TwoSiteParams()
         D = derived(self.params)
@@ -221,8 +221,8 @@ class Supervisor:
     @classmethod
     def for_model(cls, params=None, *, ts_s: float = TS_S, band_kpa=PRESSURE_BAND_KPA, u_min=(0.0, 0.0),
                   u_max=(1.0, 1.0), settings: SupervisorSettings = SupervisorSettings()) -> "Supervisor":
-        from models.twosite.equilibrium import equilibrium_heat_flow_mjps
-        from models.twosite.params import TwoSiteParams
+        from districtfr.models.twosite.equilibrium import equilibrium_heat_flow_mjps
+        from districtfr.models.twosite.params import TwoSiteParams
 
         params = params if params is not None else TwoSiteParams()
         band = tuple(band_kpa) if band_kpa is not None else None
@@ -245,7 +245,7 @@ class Supervisor:
     def state(self, m) -> np.ndarray | None:
         """The state (13,) the supervisor acts on: the plant's own (``m.x``), else — a plant that
         exposes only measured signals — the static reconstruction from its readings
-        (:func:`models.twosite.sensors.state_from_readings`: measured speeds, valve and fuel
+        (:func:`districtfr.models.twosite.sensors.state_from_readings`: measured speeds, valve and fuel
         positions, pressures and steam velocity; rotor angles from the electrical powers, which
         only the stable branch explains, so there the speed limit is what detects a slipping
         pole), else None."""
@@ -254,8 +254,8 @@ class Supervisor:
         sig = getattr(m, "signals", None)
         if not sig:
             return None
-        from models.twosite.equilibrium import equilibrium
-        from models.twosite.sensors import state_from_readings
+        from districtfr.models.twosite.equilibrium import equilibrium
+        from districtfr.models.twosite.sensors import state_from_readings
         if self._x_missing is None:     # what a missing reading stands for: solved once
             self._x_missing = np.asarray(equilibrium(P=self.safe_law.params)[0], float)
         return state_from_readings(sig, self.safe_law.params, default=self._x_missing)

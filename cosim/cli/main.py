@@ -19,7 +19,7 @@ of that figure (e.g. Fig. 6 without the pressure constraint) and draws the paper
 ``--main-only`` skips them. Exit codes: 0 success; 1 a run that failed part-way (its completed
 steps are saved); 2 bad input (scenario, signal, FMU, run directory), reported without a traceback;
 3 the run completed but the safety supervisor tripped (the plant left its safe region; see
-``cosim.supervisor``); 130 interrupted with Ctrl-C, 143 terminated with SIGTERM (completed steps
+``districtfr.cosim.loop.supervisor``); 130 interrupted with Ctrl-C, 143 terminated with SIGTERM (completed steps
 saved, metadata "interrupted at step k"; a second signal while saving is ignored).
 """
 from __future__ import annotations
@@ -35,6 +35,8 @@ import sys
 import threading
 import warnings
 from pathlib import Path
+
+from districtfr.core.paths import REPO
 
 __all__ = ["main"]
 
@@ -67,11 +69,11 @@ _TABLE = (
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from controllers.cache import CacheError
-    from cosim.fmu_plant import FMUInterfaceError
-    from cosim.recording import RunDirError
-    from cosim.scenario import ScenarioError
-    from cosim.signals import SignalError
+    from districtfr.core.cache import CacheError
+    from districtfr.cosim.loop.recording import RunDirError
+    from districtfr.cosim.market.pjm import SignalError
+    from districtfr.cosim.plants.fmu import FMUInterfaceError
+    from districtfr.cosim.scenario import ScenarioError
     return (ScenarioError, SignalError, FMUInterfaceError, RunDirError, CacheError, FileNotFoundError)
 
 
@@ -104,9 +106,9 @@ def metrics_table(columns: dict[str, dict]) -> str:
 
 
 def _cmd_run(args) -> int:
-    from cosim.progress import ProgressBar
-    from cosim.runs import run_scenario
-    from cosim.scenario import default_scenario_path, find_scenario, load_scenario, prepare
+    from districtfr.cosim.loop.progress import ProgressBar
+    from districtfr.cosim.runs import run_scenario
+    from districtfr.cosim.scenario import default_scenario_path, find_scenario, load_scenario, prepare
 
     path = find_scenario(args.scenario) if args.scenario else default_scenario_path()
     overrides = list(args.set or [])
@@ -122,7 +124,7 @@ def _cmd_run(args) -> int:
     progress = None if args.quiet else ProgressBar(sys.stderr, label=scenario.name)
     note = os.environ.get(_RUN_NOTE)
     if note:  # tell the guarding parent where the steps go, in case native code kills this process
-        from cosim.recording import default_run_dir
+        from districtfr.cosim.loop.recording import default_run_dir
         args.out = args.out or str(default_run_dir(scenario))
         Path(note).write_text(str(Path(args.out).resolve()) + "\n")
     with warnings.catch_warnings(), _interruptible() as guard:
@@ -143,7 +145,7 @@ def _cmd_run(args) -> int:
         return 128 + guard.fired
     if "tripped" in result.status:
         # the plant left its safe region: the run is recorded, but it is not a result to publish
-        from cosim.supervisor import EXIT_TRIPPED
+        from districtfr.cosim.loop.supervisor import EXIT_TRIPPED
         print(f"  the safety supervisor tripped: see metadata.json \"supervisor\" and the trajectory's "
               f"safe_mode/supervisor_event columns (exit code {EXIT_TRIPPED})", file=sys.stderr)
         return EXIT_TRIPPED
@@ -229,8 +231,8 @@ def _interruptible():
 
 def _paper_figure(args, scenario, result, overrides, stop=None) -> None:
     """The scenario's ``[figure]``: run the other runs it overlays and draw the paper's figure."""
-    from cosim.progress import ProgressBar
-    from cosim.runs import run_figure
+    from districtfr.cosim.loop.progress import ProgressBar
+    from districtfr.cosim.runs import run_figure
 
     others = [r.label for r in scenario.figure.runs if not r.is_main]
     print(f"\n{scenario.figure.title or scenario.name}: {len(others)} more run(s) for the figure: "
@@ -298,8 +300,8 @@ def _run_label(d: Path, meta: dict) -> str:
     """How a recorded run is named in tables and legends: a figure run by its label in the main run's
     ``[figure]``, any other run by its scenario's name."""
     if d.parent.name == "figure_runs" and (d.parent.parent / "metadata.json").is_file():
-        from cosim.recording import load_run
-        from cosim.runs import figure_run_slug
+        from districtfr.cosim.loop.recording import load_run
+        from districtfr.cosim.runs import figure_run_slug
 
         main_meta = load_run(d.parent.parent)[1]
         for fr in ((main_meta.get("scenario") or {}).get("figure") or {}).get("runs") or []:
@@ -324,10 +326,17 @@ def _comparison_dir(run_dirs: list[Path]) -> Path:
 
 
 def _cmd_report(args) -> int:
-    from cosim.plots import plot_comparison, save_figure
-    from cosim.recording import load_run
-    from cosim.runs import draw_figures, draw_paper_figure, figure_runs_on_disk, portrait, score, settings_from_metadata
-    from cosim.sweep import is_sweep_dir
+    from districtfr.cosim.loop.recording import load_run
+    from districtfr.cosim.plots import plot_comparison, save_figure
+    from districtfr.cosim.runs import (
+        draw_figures,
+        draw_paper_figure,
+        figure_runs_on_disk,
+        portrait,
+        score,
+        settings_from_metadata,
+    )
+    from districtfr.cosim.studies.sweep import is_sweep_dir
 
     if any(is_sweep_dir(d) for d in args.run_dirs):
         return _sweep_report(args)
@@ -375,7 +384,7 @@ def _cmd_report(args) -> int:
         png, _ = save_figure(plot_comparison(trajs, band_kpa=kw["band_kpa"]), out / "comparison")
         save_figure(portrait(trajs, u_min=kw["u_min"], u_max=kw["u_max"], params=kw["params"]),
                     out / "comparison_portrait")
-        from cosim.studyplots import plot_site_pressures
+        from districtfr.cosim.studies.plots import plot_site_pressures
         save_figure(plot_site_pressures(trajs, band_kpa=kw["band_kpa"], params=kw["params"]),
                     out / "comparison_sites")
         print(f"comparison figures: {png}, {out / 'comparison_portrait.png'} and "
@@ -387,7 +396,7 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from cosim.sweep import SweepProgress, load_study, run_sweep, summary_table
+    from districtfr.cosim.studies.sweep import SweepProgress, load_study, run_sweep, summary_table
 
     study = load_study(args.study, list(args.set or []))
     out = Path(args.out) if args.out else Path("sweeps") / study.name
@@ -414,9 +423,9 @@ def _cmd_sweep(args) -> int:
 def _sweep_report(args) -> int:
     """``cosim report SWEEP_DIR``: the results table, a heat map of the metric over two axes and the
     metric against each varying axis (one curve per value of the other)."""
-    from cosim.plots import save_figure
-    from cosim.studyplots import plot_heatmap, plot_metric_curves, varying_axes
-    from cosim.sweep import AXIS_COLUMNS_KEY, read_results, summary_table
+    from districtfr.cosim.plots import save_figure
+    from districtfr.cosim.studies.plots import plot_heatmap, plot_metric_curves, varying_axes
+    from districtfr.cosim.studies.sweep import AXIS_COLUMNS_KEY, read_results, summary_table
 
     if len(args.run_dirs) != 1:
         print("error: give one sweep directory (results of several sweeps are not merged)", file=sys.stderr)
@@ -461,8 +470,8 @@ def _sweep_report(args) -> int:
 
 
 def _cmd_capacity(args) -> int:
-    from cosim.capacity import capacity_table, load_capacity_study, run_capacity
-    from cosim.sweep import SweepProgress
+    from districtfr.cosim.studies.capacity import capacity_table, load_capacity_study, run_capacity
+    from districtfr.cosim.studies.sweep import SweepProgress
 
     study = load_capacity_study(args.study, min_score=args.score, prices=args.prices,
                                 overrides=list(args.set or []))
@@ -486,7 +495,7 @@ def _cmd_capacity(args) -> int:
 
 
 def _cmd_fmu(args) -> int:
-    from fmus import build
+    from districtfr.fmus import build
 
     if args.fmu_cmd == "build":
         return build.run_build(args)
@@ -506,8 +515,8 @@ def _cmd_fmu(args) -> int:
 
 
 def available_benchmarks() -> list[str]:
-    """Benchmark names whose module ``cosim.bench.<name>`` exists."""
-    return [n for n in BENCH_NAMES if importlib.util.find_spec(f"cosim.bench.{n}") is not None]
+    """Benchmark names whose module ``districtfr.cosim.bench.<name>`` exists."""
+    return [n for n in BENCH_NAMES if importlib.util.find_spec(f"districtfr.cosim.bench.{n}") is not None]
 
 
 def _bench_list() -> str:
@@ -517,7 +526,7 @@ def _bench_list() -> str:
 
     lines = ["benchmarks:"]
     for name in available_benchmarks():
-        spec = importlib.util.find_spec(f"cosim.bench.{name}")
+        spec = importlib.util.find_spec(f"districtfr.cosim.bench.{name}")
         try:
             doc = ast.get_docstring(ast.parse(Path(spec.origin).read_text(encoding="utf-8"))) or ""
         except (OSError, SyntaxError, TypeError):
@@ -534,13 +543,13 @@ def _cmd_bench(args) -> int:
         print(f"error: unknown benchmark {args.name!r}; available: {', '.join(names) or 'none'}",
               file=sys.stderr)
         return 2
-    mod = importlib.import_module(f"cosim.bench.{args.name}")
+    mod = importlib.import_module(f"districtfr.cosim.bench.{args.name}")
     rc = mod.main(list(args.args))
     return rc if isinstance(rc, int) else 0
 
 
 def _cmd_robustness(args) -> int:
-    from cosim import robustness as rb
+    from districtfr.cosim.studies import robustness as rb
 
     try:
         rb._order(rb.cases(0.0), args.case or None)
@@ -548,11 +557,11 @@ def _cmd_robustness(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     day = args.day is not None
-    base = Path(args.scenario) if args.scenario else Path(__file__).resolve().parents[1] / "scenarios" / "fig6.toml"
+    base = Path(args.scenario) if args.scenario else REPO / "scenarios" / "fig6.toml"
     overrides = list(args.set or [])
     if day:
-        from cosim.scenario import load_scenario
-        from cosim.signals import load_regd
+        from districtfr.cosim.market.pjm import load_regd
+        from districtfr.cosim.scenario import load_scenario
         sig = load_scenario(base, [f"signal.file={args.day}"]).signal.file
         s = load_regd(sig)
         span = float(s.t_s[-1] - s.t_s[0]) + s.dt_s
@@ -666,7 +675,7 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fmu", help="build or inspect FMUs")
     fsub = f.add_subparsers(dest="fmu_cmd", required=True)
     fb = fsub.add_parser("build", help="build the plant FMU, or any CasADi model's (if missing or stale)")
-    from fmus.build import add_build_arguments
+    from districtfr.fmus.build import add_build_arguments
     add_build_arguments(fb)
     fi = fsub.add_parser("info", help="print an FMU's interface")
     fi.add_argument("path")
@@ -694,7 +703,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the Python model, the FMU, or the FMU exposing only its inputs and measured "
                          "outputs (fmus/TwoSiteDHCMeasured.fmu; the full-state cells then use the FMU)")
     rb.add_argument("--workers", type=int, metavar="N",
-                    help="run the cells on the Dask sweep engine with N local processes (cosim.sweep)")
+                    help="run the cells on the Dask sweep engine with N local processes "
+                         "(districtfr.cosim.studies.sweep)")
     rb.add_argument("--out", metavar="DIR", help="output directory (default robustness-fig6 / robustness-day)")
     rb.set_defaults(func=_cmd_robustness)
 
@@ -730,7 +740,7 @@ def _guarded_run(argv: list[str]) -> int:
     os.close(fd)
     crash = note + ".crash"
     env = dict(os.environ, **{_CHILD: "1", _RUN_NOTE: note, "COSIM_CRASH_LOG": crash})
-    proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", *argv], env=env, process_group=0)
+    proc = subprocess.Popen([sys.executable, "-m", "districtfr.cosim.cli", *argv], env=env, process_group=0)
     forwarded = {}
 
     def forward(signum, _frame):
@@ -807,7 +817,7 @@ def _mark_crashed(run_dir: Path, steps: int, signal_name: str) -> None:
     """metadata.json of a run the child left "running": crashed at step k, with the end time."""
     import json
 
-    from cosim.recording import _now, _write_json
+    from districtfr.cosim.loop.recording import _now, _write_json
     meta_path = run_dir / "metadata.json"
     try:
         meta = json.loads(meta_path.read_text())

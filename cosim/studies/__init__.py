@@ -1,0 +1,1 @@
+"""Many runs: sweeps on Dask, the capacity study, the robustness matrix and their figures."""
