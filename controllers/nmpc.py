@@ -34,7 +34,7 @@ consistent should a scenario ever vary it.
 
 Warm start: the previous solution shifted by one stage (primal, and the IPOPT multipliers lam_x/lam_g),
 the new last stage simulated from the old last state with the old last input. A failed solve applies
-the shifted previous plan's first input (:attr:`SolveStatus.FALLBACK_SOLVER_FAILED`).
+the shifted previous plan's first input (status FALLBACK, reason ``solver_failed``).
 
 Compilation (setting ``compile``): the NLP functions can be generated as C and built with the system
 C compiler into a shared library that IPOPT then calls; the library is cached on disk by the hash
@@ -60,6 +60,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from districtfr.controllers.estimation import EstimatorChoice, OwnEstimatorStage
 from districtfr.controllers.terms import NLPVariables, Term, make_term
 from districtfr.controllers.tracking import (  # noqa: F401
     DEFAULT_Q_Z,
@@ -87,6 +88,7 @@ from districtfr.core.schema import parse_settings as parse_schema_settings
 from districtfr.models.twosite.equations import NU, NX, outputs_function, rhs_function, rk4_expr
 from districtfr.models.twosite.equilibrium import steady_output_map
 from districtfr.models.twosite.params import TwoSiteParams, derived
+from districtfr.models.twosite.plant import PLANT
 from districtfr.models.twosite.structure import structure
 
 NZ = 9
@@ -137,7 +139,7 @@ def _compile_choice(v) -> str | None:
 
 
 @dataclass(frozen=True)
-class NMPCSettings:
+class NMPCSettings(EstimatorChoice):
     """Settings of :class:`NMPC` (scenario ``[controller]`` keys are the field names).
 
     The weight names follow the proposed controller's (``districtfr.controllers.ltv_mpc``); each field is
@@ -232,7 +234,7 @@ class _Plan:
 
 
 @dataclass
-class NMPC:
+class NMPC(OwnEstimatorStage):
     """Multiple-shooting NMPC on the two-site plant (module docstring for the formulation).
 
     ``params`` the prediction model's :class:`TwoSiteParams`; ``ts_s`` the sampling period [s];
@@ -248,7 +250,7 @@ class NMPC:
     settings: NMPCSettings = NMPCSettings()
     params: TwoSiteParams = field(default_factory=TwoSiteParams)
     ts_s: float = TS_S
-    constraints: Constraints = Constraints()
+    constraints: Constraints = PLANT.default_constraints
     base_mw: float | None = None
     terms: tuple = ()
     name: str = "nmpc"
@@ -286,8 +288,9 @@ class NMPC:
         # y2 is in units of Q_r inside the model; the steady map gives MJ/s
         self._M_s = self._M / np.array([[1.0], [self._q_unit]])
         self._c_s = self._c / np.array([1.0, self._q_unit])
-        self.u_min = np.asarray(self.constraints.u_min, dtype=float)
-        self.u_max = np.asarray(self.constraints.u_max, dtype=float)
+        limits = self.constraints.for_inputs(PLANT.inputs)
+        self.u_min = np.asarray(limits.u_min, dtype=float)
+        self.u_max = np.asarray(limits.u_max, dtype=float)
         self.band = self.constraints.pressure_band_kpa
         self._built = False
         self._plan: _Plan | None = None
@@ -494,12 +497,12 @@ class NMPC:
             sol, ret, iters = None, f"exception: {exc}".splitlines()[0][:120], -1
         t_solve = time.perf_counter() - t_solve
 
-        status = _STATUS_OK.get(ret, SolveStatus.FALLBACK_SOLVER_FAILED)
+        status = _STATUS_OK.get(ret, SolveStatus.FALLBACK)
         info: dict[str, Any] = {"ipopt_iter": iters, "return_status": ret, "t_solve_s": t_solve,
                                 "warm": solver is self._warm}
         w = None if sol is None else np.asarray(sol["x"]).ravel()
         if w is not None and not np.all(np.isfinite(w)):
-            status = SolveStatus.FALLBACK_SOLVER_FAILED
+            status = SolveStatus.FALLBACK
         if status.is_fallback:
             self.n_fallbacks += 1
             if shifted is not None:
@@ -518,7 +521,8 @@ class NMPC:
         info["fallbacks"] = self.n_fallbacks
         # The box is a hard limit of the actuator: clip round-off (bound_relax_factor is 0 anyway).
         u = np.clip(u, self.u_min, self.u_max)
-        return Decision(u=u, status=status, solve_time_s=time.perf_counter() - t_start, info=info)
+        return Decision(u=u, status=status, solve_time_s=time.perf_counter() - t_start, info=info,
+                        reason="solver_failed" if status.is_fallback else "")
 
 
 def from_settings(settings: dict, ctx: ControllerContext) -> NMPC:

@@ -36,13 +36,13 @@ import cvxpy as cp
 import numpy as np
 
 from districtfr.controllers.terms import Term, TermParts, register_term
-from districtfr.core.contract import PRESSURE_BAND_KPA
+from districtfr.models.twosite.plant import PLANT
 
 __all__ = ["site_pressure_band", "heat_flow_range", "pressure_keep_out", "pressure_recentering"]
 
 #: the paper's supply-agreement band [kPa] (its one owner is districtfr.core.contract), the default of every
 #: band setting here
-DEFAULT_BAND_KPA = PRESSURE_BAND_KPA
+DEFAULT_BAND_KPA = PLANT.operating_point.band_kpa
 
 
 def _band(band_kpa) -> tuple[float, float]:

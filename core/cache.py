@@ -37,11 +37,13 @@ from pathlib import Path
 
 import casadi as ca
 
+from districtfr.core.errors import InputError
+
 __all__ = ["CacheError", "cache_dir", "host_identity", "entry_path", "build_shared", "file_sha256",
            "load_data", "store_data"]
 
 
-class CacheError(RuntimeError):
+class CacheError(InputError, RuntimeError):
     """The compiled-code cache cannot be trusted (not private), so nothing is loaded from it."""
 
 

@@ -1,13 +1,15 @@
-"""The contract between the master loop, plants and controllers (below all three: it imports only
-numpy and the model's parameters).
+"""The contract between the master loop, plants, estimators and controllers (below all of them: it
+imports only numpy and the project's errors; a plant's names and sizes come from its description,
+:class:`districtfr.core.plant.PlantModel`).
 
 Conventions (written once, used everywhere):
 
 * time in seconds; the master's k-th sampling instant is ``t_k = t0 + k·Ts`` from an integer k;
-* states are the 13 normalized states of ``districtfr.models.twosite.equations`` (shape (13,)), inputs u (2,);
+* states x (nx,) and inputs u (nu,) in the plant description's order and units;
 * physical signals carry their unit in the name: ``y1_mw``, ``y2_mjps``, ``pressure_kpa``;
 * a controller never raises for a failed solve: it returns a :class:`Decision` whose ``status``
-  says what happened and whose ``u`` is the fallback it chose.
+  says what happened (``reason`` why, in the controller's own words) and whose ``u`` is the
+  fallback it chose.
 """
 from __future__ import annotations
 
@@ -17,63 +19,69 @@ from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.core.errors import InputError
 
-# The study's run-wide values, each defined once here; scenario defaults, controller defaults, the
-# master, scoring and figures all read them from here. (The power base is a model parameter:
-# ``TwoSiteParams.P_base``, read as ``params.base_mw``.)
-
-#: sampling period Ts of the master and of every controller [s] (paper Sec. IV)
+#: sampling period Ts of the master and of every controller [s] (PJM's RegD signal; paper Sec. IV)
 TS_S = 2.0
-#: the pressure band promised to the customers (supply agreement, paper Sec. IV-A) [kPa]
-PRESSURE_BAND_KPA = (730.0, 830.0)
-#: Y1_nom, the nominal electric output around which regulation is offered [MW]
-NOMINAL_MW = 5.0
-#: Y1_AS, the regulation capability sold: regd = ±1 ↔ ±2 MW [MW]
-AMPLITUDE_MW = 2.0
+
+
+class _Named:
+    """Values by name as attributes (``m.y1_mw`` for ``m.outputs["y1_mw"]``): the plant's names are
+    the description's, not fields of the contract."""
+
+    _lookup = ""
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        table = self.__dict__.get(self._lookup)
+        if table is not None and name in table:
+            return table[name]
+        raise AttributeError(f"{type(self).__name__} has no field or {self._lookup[:-1]} {name!r}")
 
 
 @dataclass(frozen=True)
-class Measurement:
-    """What the controller sees at t_k.
+class Measurement(_Named):
+    """What the estimator and the controller see at t_k.
 
-    ``signals`` the sensor readings in physical units, name -> value (``districtfr.models.twosite.sensors``:
-    powers [MW], speeds [Hz], valve/fuel [p.u.], pressures [kPa], steam velocity [m/s], and the
-    inputs ``u1``, ``u2`` applied over the previous step; noise, bias and quantization of the
-    scenario's ``[sensors]`` included). This is what an estimator reads.
-    ``x`` (13,) the plant's internal normalized state (normalized by the *plant's* parameters), or
-    None when the plant exposes only measured signals: only the ``perfect`` estimator (the paper's
-    full-state assumption) reads it. ``y1_mw``, ``y2_mjps``, ``pressure_kpa`` the plant's true
-    outputs (what the run records and scores).
+    ``x`` (nx,) the plant's internal state (in the plant's own units), or None when the plant
+    exposes only measured signals; after an estimator stage, the estimate of it. ``outputs`` the
+    plant's true outputs by name (what the run records and scores; also ``m.y1_mw``).
+    ``signals`` the sensor readings in physical units, name -> value (the plant description's
+    readings, and the inputs ``u1``, ``u2``, … applied over the previous step; noise, bias and
+    quantization of the scenario's ``[sensors]`` included): what an estimator reads. ``estimate``
+    the estimator stage's answer (None without one).
     """
+
+    _lookup = "outputs"
 
     k: int
     t_s: float
-    x: np.ndarray | None   # (13,) normalized states, or None
-    y1_mw: float
-    y2_mjps: float
-    pressure_kpa: float
+    x: np.ndarray | None
+    outputs: Mapping[str, float] = field(default_factory=dict)
     signals: Mapping[str, float] = field(default_factory=dict)
+    estimate: Any = None
 
 
 @dataclass(frozen=True)
-class Preview:
+class Preview(_Named):
     """Reference preview from t_k: samples at t_k, t_k + dt, … (``n`` samples).
 
     ``dt_s`` [s] is the spacing of the samples (the run's Ts); a controller built for another Ts
-    refuses the preview (:func:`check_preview_spacing`). ``y1_mw`` (n,) is the power reference;
-    ``y2_mjps`` (n,) the inter-site heat-flow reference. ``regd`` (n,) is the normalized RegD value
-    behind ``y1_mw`` (0 during the warm-up).
+    refuses the preview (:func:`check_preview_spacing`). ``signal`` (n,) the market's normalized
+    signal behind the power reference (0 during the warm-up); ``references`` output name -> (n,)
+    reference (also ``pv.y1_mw``).
     """
+
+    _lookup = "references"
 
     t_s: float
     dt_s: float
-    y1_mw: np.ndarray
-    y2_mjps: np.ndarray
-    regd: np.ndarray
+    signal: np.ndarray
+    references: Mapping[str, np.ndarray] = field(default_factory=dict)
 
 
-class SamplingTimeMismatch(ValueError):
+class SamplingTimeMismatch(InputError):
     """A controller built for one sampling period asked to run at another."""
 
 
@@ -91,54 +99,55 @@ def check_preview_spacing(controller_ts_s: float, preview: Preview, name: str) -
 
 
 class SolveStatus(enum.Enum):
-    """Outcome of one controller decision; the value is the message a user reads."""
+    """Outcome of one decision (the value is what a user reads); why, in the controller's words, is
+    :attr:`Decision.reason`."""
 
     OK = "solved"
     OK_INACCURATE = "solved to reduced accuracy"
-    FALLBACK_SOLVER_FAILED = "solver failed: applied the shifted previous plan"
-    FALLBACK_STALE = "solution failed verification against this step's data: applied the shifted previous plan"
-    FALLBACK_NOMINAL_RESTART = "nominal trajectory diverged: restarted from the measured state"
-    FALLBACK_NOMINAL_IRREGULAR = ("nominal trajectory irregular even from the measured state: "
-                                  "applied the reference set-points, no QP solved")
-    FALLBACK_INPUT_NONFINITE = "the control law gave a non-finite input: held the previous input"
+    FALLBACK = "fallback: no usable solution this step"
     OPEN_LOOP = "open-loop law (no optimization)"
 
     @property
     def is_fallback(self) -> bool:
-        return self.name.startswith("FALLBACK")
+        return self is SolveStatus.FALLBACK
 
 
 @dataclass
 class Decision:
     """The controller's answer at t_k: the input to hold over [t_k, t_k+1] and what it cost.
 
-    ``info`` holds scalar diagnostics (floats/ints/bools/str) that the master records as columns,
-    e.g. ``{"slack_kpa": 0.0, "min_abs_det_A": 3.2e5, "t_lin_s": 0.002}``.
+    ``reason`` a short phrase of the controller's own (``"solver_failed"``, ``"nominal_restart"``…;
+    the controller documents its reasons), recorded beside the status; ``info`` scalar diagnostics
+    (floats/ints/bools/str) that the master records as columns, e.g. ``{"slack_kpa": 0.0}``.
     """
 
     u: np.ndarray
     status: SolveStatus = SolveStatus.OK
     solve_time_s: float = 0.0
     info: dict[str, Any] = field(default_factory=dict)
+    reason: str = ""
 
 
 @runtime_checkable
 class Plant(Protocol):
     """A plant the master can drive (the FMU through fmpy, or the Python model).
 
-    A plant that exposes no internal state (an FMU with only inputs and measured outputs) returns
-    None from ``x`` and ``step`` and offers ``measured_signals() -> {name: value}`` (the readings,
-    ``districtfr.models.twosite.sensors`` names and units); one that exposes its state may return None from
-    ``measured_signals`` (or lack it): its readings are then computed from the state with its own
-    parameters. Optional: ``description`` (inputs, measured outputs, units, exposed states) and
-    ``set_params(**changes)`` (parameter changes during a run)."""
+    ``model`` is the plant's description (:class:`districtfr.core.plant.PlantModel`: names, units,
+    readings) and ``params`` its parameters (the truth). A plant that exposes no internal state (an
+    FMU with only inputs and measured outputs) returns None from ``x`` and ``step`` and offers
+    ``measured_signals() -> {name: value}`` (the readings, in the description's names and units); one
+    that exposes its state may return None from ``measured_signals`` (or lack it): its readings are
+    then computed from the state with its own parameters. Optional: ``description`` (what an FMU
+    exposes) and ``set_params(**changes)`` (parameter changes during a run)."""
 
     name: str
+    model: Any
+    params: Any
 
     def reset(self, x0: np.ndarray | None = None, t0_s: float = 0.0) -> None: ...
 
     def step(self, u: np.ndarray, dt_s: float) -> np.ndarray | None:
-        """Advance ``dt_s`` with ``u`` held; return the state after the step (13,), or None."""
+        """Advance ``dt_s`` with ``u`` held; return the state after the step (nx,), or None."""
 
     @property
     def x(self) -> np.ndarray | None: ...
@@ -147,7 +156,7 @@ class Plant(Protocol):
     def t_s(self) -> float: ...
 
     def outputs(self) -> dict[str, float]:
-        """At least ``y1_mw``, ``y2_mjps``, ``pressure_kpa``."""
+        """The description's outputs it computes itself, by name (the others are read from its readings)."""
 
     def get_state(self) -> Any: ...
 
@@ -161,7 +170,9 @@ class Controller(Protocol):
     """Decides u from a measurement and a reference preview, every Ts seconds.
 
     Optional ``reads_state`` (default True when absent): whether ``decide`` reads
-    ``Measurement.x``; a controller that says False runs a plant that exposes no state."""
+    ``Measurement.x``; a controller that says False runs a plant that exposes no state. Optional
+    ``estimator_stage()``: the :class:`Estimator` the controller asks for, which the master runs in
+    front of it when its caller names none."""
 
     name: str
     #: how many preview samples (including t_k) the controller wants
@@ -177,37 +188,61 @@ class Controller(Protocol):
     def decide(self, measurement: Measurement, preview: Preview) -> Decision: ...
 
 
+@runtime_checkable
+class Estimator(Protocol):
+    """A loop stage between the measurement and the controller: ``update(measurement, u_prev)``
+    returns an estimate with at least ``x`` (the state the controller then sees as
+    ``Measurement.x``) and ``info`` (scalars recorded as ``info_`` columns); ``u_prev`` is the input
+    applied over the last step. ``reset(measurement)`` sets its prior before the first step."""
+
+    name: str
+    info_keys: tuple[str, ...]
+
+    def reset(self, measurement: Measurement | None = None) -> None: ...
+
+    def update(self, measurement: Measurement, u_prev: np.ndarray) -> Any: ...
+
+
 @dataclass(frozen=True)
 class Constraints:
     """Operating limits shared by controllers and metrics.
 
     ``pressure_band_kpa`` is (low, high) or None (no pressure constraint); inputs are bounded by
-    ``u_min`` ≤ u ≤ ``u_max`` (normalized fuel references).
+    ``u_min`` ≤ u ≤ ``u_max`` (one entry per input; None: the plant description's input range).
     """
 
-    pressure_band_kpa: tuple[float, float] | None = PRESSURE_BAND_KPA
-    u_min: tuple[float, float] = (0.0, 0.0)
-    u_max: tuple[float, float] = (1.0, 1.0)
+    pressure_band_kpa: tuple[float, float] | None = None
+    u_min: tuple[float, ...] | None = None
+    u_max: tuple[float, ...] | None = None
+
+    def for_inputs(self, inputs) -> "Constraints":
+        """These limits with ``u_min``/``u_max`` taken from the plant's ``inputs`` (its description's
+        :class:`~districtfr.core.model.Var` ranges) where they are None."""
+        lo = self.u_min if self.u_min is not None else tuple(float(v.min) for v in inputs)
+        hi = self.u_max if self.u_max is not None else tuple(float(v.max) for v in inputs)
+        return Constraints(self.pressure_band_kpa, tuple(lo), tuple(hi))
 
 
 @dataclass(frozen=True)
 class ControllerContext:
     """What a controller factory receives besides its own settings.
 
-    ``params`` is the prediction model's ``TwoSiteParams`` (by default the plant's), ``ts_s`` the
-    sampling period [s] (the run's: the master refuses a controller built for another), ``base_mw``
-    the power base [MW] (None: ``params.base_mw``). The heat-flow set-point reaches the controller
-    with every :class:`Preview`.
+    ``params`` the prediction model's parameters (by default the plant's nominal ones), ``ts_s`` the
+    sampling period [s] (the run's: the master refuses a controller built for another),
+    ``constraints`` the scenario's limits, ``base_mw`` the power base [MW] (None:
+    ``params.base_mw``), ``sensor_noise`` reading name -> σ in its unit at the nominal point (what
+    the scenario's ``[sensors]`` declare; an estimator takes it as its noise model). The heat-flow
+    set-point reaches the controller with every :class:`Preview`.
     """
 
     params: Any
     ts_s: float = TS_S
     constraints: Constraints = Constraints()
     base_mw: float | None = None
+    sensor_noise: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.base_mw is None:
             base = getattr(self.params, "base_mw", None)
-            if base is None:
-                base = TwoSiteParams().base_mw
-            object.__setattr__(self, "base_mw", float(base))
+            if base is not None:
+                object.__setattr__(self, "base_mw", float(base))

@@ -34,8 +34,12 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import numpy as np
+
+from districtfr.core.errors import InputError
+
 __all__ = ["REQUIRED", "KINDS", "Field", "Section", "SchemaError", "setting", "settings_section",
-           "parse_settings", "doc_table", "array_of_tables"]
+           "parse_settings", "validate_settings", "doc_table", "array_of_tables", "is_finite_number"]
 
 
 class _Required:
@@ -49,12 +53,11 @@ REQUIRED: Any = _Required()
 KINDS = ("float", "int", "bool", "str", "floats", "table", "any")
 
 
-class SchemaError(ValueError):
+class SchemaError(InputError):
     """Settings that do not validate; ``problems`` lists each one as ``"dotted.path: what is wrong"``."""
 
     def __init__(self, problems: list[str], what: str = "settings") -> None:
-        self.problems = list(problems)
-        super().__init__(f"invalid {what}: " + "; ".join(self.problems))
+        super().__init__(f"invalid {what}: " + "; ".join(problems), problems=problems, source=what)
 
 
 def array_of_tables(v) -> str | None:
@@ -64,8 +67,14 @@ def array_of_tables(v) -> str | None:
     return f"must be an array of tables ([[…]]), got {v!r}"
 
 
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+def is_finite_number(v) -> bool:
+    """The project's one test of "a finite number": an int or float (numpy's too), not a bool, not
+    NaN, not ±inf."""
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) \
+        and math.isfinite(v)
+
+
+_is_number = is_finite_number
 
 
 @dataclasses.dataclass(frozen=True)
@@ -381,6 +390,30 @@ def settings_section(cls, name: str = "", doc: str = "", *, sections: tuple[Sect
     checks = tuple(checks) + tuple(getattr(cls, "schema_checks", ()))
     return Section(name, tuple(fields), doc=doc or (cls.__doc__ or "").strip().split("\n")[0],
                    sections=sections, checks=checks)
+
+
+def validate_settings(obj) -> None:
+    """Check a settings dataclass instance against its own declared fields, as a scenario's table of
+    it is checked (kinds, bounds, choices, the class's ``schema_checks``), and store the converted
+    values (a list of numbers becomes a tuple); raises :class:`SchemaError` listing every problem.
+    Called from the class's ``__post_init__``, so a settings object made in Python is as valid as
+    one parsed from a file. Values equal to their field's default are taken as they are."""
+    section = settings_section(type(obj))
+    raw = {}
+    for f in section.fields:
+        v = getattr(obj, f.name)
+        try:
+            same = v is f.default or bool(v == f.default)
+        except (TypeError, ValueError):   # (an array compared element-wise)
+            same = False
+        if not same:
+            raw[f.name] = v
+    problems: list[str] = []
+    values = section.parse(raw, "", problems)
+    if problems:
+        raise SchemaError(problems, type(obj).__name__)
+    for name in raw:
+        object.__setattr__(obj, name, values[name])
 
 
 def parse_settings(cls, raw: Mapping[str, Any] | None, path: str = "", problems: list[str] | None = None,

@@ -25,8 +25,6 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from districtfr.core.contract import PRESSURE_BAND_KPA
-
 __all__ = ["plot_run", "plot_comparison", "plot_portrait", "save_figure", "RUN_COLORS"]
 
 RUN_COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple", "tab:brown")
@@ -211,14 +209,14 @@ def plot_run(
     traj: pd.DataFrame,
     *,
     title: str | None = None,
-    band_kpa: tuple[float, float] | None = PRESSURE_BAND_KPA,
+    band_kpa: tuple[float, float] | None = None,
     label: str | None = None,
     figsize: tuple[float, float] | None = None,
 ) -> Figure:
     """One run as stacked panels over time [s].
 
     (a) y1 [MW] with its reference, (b) y2 [MJ/s] with its reference, (c) mean pressure [kPa] with
-    the band ``band_kpa`` (dashed; ``None`` hides it), (d) inputs u1, u2 [-] (held per step), and
+    the band ``band_kpa`` (shaded; ``None``, the default: none drawn), (d) inputs u1, u2 [-] (held per step), and
     (e) solve time per step [ms], log scale, if ``traj`` has ``solve_time_s``.
 
     ``traj`` is a trajectory DataFrame (see :mod:`districtfr.cosim.metrics`); ``label`` names the run in the
@@ -231,7 +229,7 @@ def plot_comparison(
     trajs: Mapping[str, pd.DataFrame],
     *,
     title: str | None = None,
-    band_kpa: tuple[float, float] | None = PRESSURE_BAND_KPA,
+    band_kpa: tuple[float, float] | None = None,
     figsize: tuple[float, float] | None = None,
 ) -> Figure:
     """Several runs overlaid on the panels of :func:`plot_run` (the paper's Figs. 6–8 style).

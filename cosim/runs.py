@@ -13,29 +13,21 @@ import math
 import re
 import warnings
 from collections.abc import Mapping
-from dataclasses import fields
 from pathlib import Path
 
-import numpy as np
-
-from districtfr.core.contract import AMPLITUDE_MW, NOMINAL_MW, PRESSURE_BAND_KPA
-from districtfr.cosim.loop.master import OK_STATUSES, Checkpoint, RunResult, run
+from districtfr.cosim.loop.master import OK_STATUSES, Checkpoint, RunResult
 from districtfr.cosim.loop.recording import RunDirError, RunRecorder, default_run_dir, load_run
+from districtfr.cosim.market.base import DEFAULT_MARKET
+from districtfr.cosim.market.base import market as market_named
 from districtfr.cosim.metrics import compute_metrics
 from districtfr.cosim.plots import plot_comparison, plot_portrait, plot_run, save_figure
-from districtfr.cosim.scenario import Scenario, load_scenario, prepare, resolve
-from districtfr.models.twosite.equations import outputs_function
-from districtfr.models.twosite.equilibrium import (
-    equilibrium,
-    equilibrium_at_input,
-    equilibrium_line,
-    input_limit_halfplanes,
-)
-from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.cosim.prepare import prepare
+from districtfr.cosim.scenario import Scenario, load_scenario, resolve
+from districtfr.models import DEFAULT_PLANT, plant_model
 
 __all__ = ["run_scenario", "score", "draw_figures", "portrait", "run_figure", "run_settings",
            "figure_run_slug", "figure_runs_on_disk", "draw_paper_figure",
-           "settings_from_metadata", "SCORED_BAND_KPA", "SHARED_OVERRIDE_PREFIXES"]
+           "settings_from_metadata", "SHARED_OVERRIDE_PREFIXES"]
 
 
 def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | None = None,
@@ -62,9 +54,7 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
                 # a default name taken by a run started in the same second: take the next one
                 if run_dir is not None or attempt == 99:
                     raise
-        result = run(prep.plant, prep.controller, prep.reference, prep.settings, recorder,
-                     progress=progress, start=start, sensors=prep.sensors, events=prep.events,
-                     supervisor=prep.supervisor, stop=stop)
+        result = prep.run(recorder, progress=progress, start=start, stop=stop)
     finally:
         prep.plant.close()
     traj = recorder.trajectory()
@@ -81,75 +71,52 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
     return result
 
 
-#: the supply-agreement pressure band of the paper (Sec. IV-A), scored even when not enforced
-SCORED_BAND_KPA = PRESSURE_BAND_KPA
-
-
-def score(traj, scenario=None, *, band_kpa=PRESSURE_BAND_KPA, u_min=(0.0, 0.0), u_max=(1.0, 1.0),
-          nominal_mw: float = NOMINAL_MW, amplitude_mw: float = AMPLITUDE_MW) -> dict:
-    """Metrics of a trajectory (``districtfr.cosim.metrics.compute_metrics`` over t ≥ 0, PJM score from the
-    recorded ``regd``); limits and reference scale from ``scenario`` (a resolved scenario dict or a
-    :class:`~districtfr.cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the keywords
-    (``band_kpa=None``: no pressure band). A scenario whose controller does not enforce a band is
-    still scored against :data:`SCORED_BAND_KPA`, the band promised to customers, so that runs with
-    and without the constraint compare on one yardstick (paper Fig. 5 vs 6). An empty dict with a
-    ``"note"`` if the run is too short (fewer than 2 samples at t ≥ 0)."""
-    if scenario is not None:
-        kw = run_settings(scenario)
-        band_kpa, u_min, u_max = kw["band_kpa"], kw["u_min"], kw["u_max"]
-        nominal_mw, amplitude_mw = kw["nominal_mw"], kw["amplitude_mw"]
-    band = tuple(band_kpa) if band_kpa is not None else (-math.inf, math.inf)
+def score(traj, scenario) -> dict:
+    """Metrics of a trajectory (:func:`districtfr.cosim.metrics.compute_metrics` over t ≥ 0, the
+    market's score from the recorded ``signal``); plant, market, limits and reference scale from
+    ``scenario`` (a resolved scenario dict or a :class:`~districtfr.cosim.scenario.Scenario`, see
+    :func:`run_settings`). A scenario whose controller does not enforce a band is still scored against
+    the plant's supply band, the band promised to customers, so that runs with and without the
+    constraint compare on one yardstick (paper Fig. 5 vs 6). An empty dict with a ``"note"`` if the
+    run is too short (fewer than 2 samples at t ≥ 0)."""
+    kw = run_settings(scenario)
+    band = tuple(kw["band_kpa"]) if kw["band_kpa"] is not None else (-math.inf, math.inf)
     try:
-        return compute_metrics(traj, band_kpa=band, u_min=tuple(u_min), u_max=tuple(u_max), t_from_s=0.0,
-                               regd=traj["regd"].to_numpy(dtype=float), amplitude_mw=amplitude_mw,
-                               nominal_mw=nominal_mw, ok_status=OK_STATUSES)
+        return compute_metrics(traj, model=kw["model"], market=kw["market"], band_kpa=band,
+                               u_min=tuple(kw["u_min"]), u_max=tuple(kw["u_max"]), t_from_s=0.0,
+                               signal=traj["signal"].to_numpy(dtype=float), amplitude_mw=kw["amplitude_mw"],
+                               nominal_mw=kw["nominal_mw"], ok_status=OK_STATUSES)
     except (ValueError, KeyError) as exc:
         return {"note": f"no metrics: {exc}"}
 
 
-def draw_figures(traj, fig_dir: Path, scenario=None, *, label: str | None = None, title: str | None = None,
-                 band_kpa=PRESSURE_BAND_KPA, u_min=(0.0, 0.0), u_max=(1.0, 1.0), params=None) -> list[Path]:
-    """The run figure (outputs with references and the pressure band, inputs, solve times) and
-    the (y1, y2) portrait with the equilibrium and input-limit lines (paper Fig. 9), PNG and PDF in
-    ``fig_dir`` (``run.*``, ``portrait.*``). Limits and model from ``scenario`` (resolved dict or
-    :class:`~districtfr.cosim.scenario.Scenario`, see :func:`run_settings`) if given, else the
-    keywords (``params``: a TwoSiteParams, default the model's defaults)."""
-    if scenario is not None:
-        kw = run_settings(scenario)
-        band_kpa, u_min, u_max, params = kw["band_kpa"], kw["u_min"], kw["u_max"], kw["params"]
-        title = title or kw["name"]
-    written = list(save_figure(plot_run(traj, title=title, band_kpa=band_kpa, label=label),
+def draw_figures(traj, fig_dir: Path, scenario, *, label: str | None = None, title: str | None = None) -> list[Path]:
+    """The run figure (outputs with references and the pressure band, inputs, solve times) and, for
+    a plant that has one, the (y1, y2) portrait with the equilibrium and input-limit lines (paper
+    Fig. 9), PNG and PDF in ``fig_dir`` (``run.*``, ``portrait.*``). Limits and model from
+    ``scenario`` (resolved dict or :class:`~districtfr.cosim.scenario.Scenario`, see
+    :func:`run_settings`)."""
+    kw = run_settings(scenario)
+    title = title or kw["name"]
+    written = list(save_figure(plot_run(traj, title=title, band_kpa=kw["band_kpa"], label=label),
                                Path(fig_dir) / "run"))
-    written += save_figure(portrait({label or "run": traj}, u_min=u_min, u_max=u_max, params=params,
-                                    title=title), Path(fig_dir) / "portrait")
+    fig = portrait({label or "run": traj}, kw, title=title)
+    if fig is not None:
+        written += save_figure(fig, Path(fig_dir) / "portrait")
     return written
 
 
-def portrait(trajs: dict, *, u_min=(0.0, 0.0), u_max=(1.0, 1.0), params=None, title=None):
-    """(y1 [MW], y2 [MJ/s]) portrait of ``trajs`` (label → trajectory) with the model's equilibrium
-    line and the lines of the input limits for quasi-steady flows (paper Fig. 9).
-
-    Marked points: A, the nominal equilibrium; B, where a reduced limit u1_max < 1 meets the
-    equilibrium line (the paper's point B), when a synchronous equilibrium exists there.
-    """
-    params = params if params is not None else TwoSiteParams()
-    base_mw = params.base_mw
-    eq = equilibrium_line(params).scaled_to_mw(base_mw)
-    lines = [h.scaled_to_mw(base_mw) for h in input_limit_halfplanes(tuple(u_min), tuple(u_max), params)]
-
-    def point(x):
-        yp = np.asarray(outputs_function()(x, params.vector())[1]).ravel()
-        return (float(yp[0]), float(yp[1]))
-
-    points = {"A": point(equilibrium(P=params)[0])}
-    if u_max[0] < 1.0:
-        try:
-            points["B"] = point(equilibrium_at_input(u_max[0], P=params)[0])
-        except ValueError:  # no synchronous equilibrium at that input: no point B to mark
-            pass
-    return plot_portrait(trajs, equilibrium_line=(eq.a, eq.b, eq.c, eq.label),
-                         input_limit_lines=[(h.a, h.b, h.c, h.label) for h in lines], title=title,
-                         points=points)
+def portrait(trajs: dict, settings: Mapping, *, title=None):
+    """(y1 [MW], y2 [MJ/s]) portrait of ``trajs`` (label → trajectory) with the guides the plant's
+    description draws beside it (``portrait_guides``: the two-site plant's equilibrium line, the
+    lines of the input limits for quasi-steady flows, points A and B of paper Fig. 9); None for a
+    plant without them. ``settings``: :func:`run_settings` of the run."""
+    guides = getattr(settings["model"], "portrait_guides", None)
+    if guides is None:
+        return None
+    g = guides(settings["params"], tuple(settings["u_min"]), tuple(settings["u_max"]))
+    return plot_portrait(trajs, equilibrium_line=g["equilibrium_line"], input_limit_lines=g["input_limit_lines"],
+                         title=title, points=g["points"])
 
 
 #: override prefixes that a figure's other runs share with the main run (``--set run.duration_s=…``)
@@ -216,35 +183,42 @@ def draw_paper_figure(trajs: Mapping, resolved: Mapping, fig_dir: Path) -> list[
     kw = run_settings(resolved)
     title = ((resolved or {}).get("figure") or {}).get("title") or kw["name"]
     written = list(save_figure(plot_comparison(trajs, title=title, band_kpa=kw["band_kpa"]), Path(fig_dir) / "paper"))
-    written += save_figure(portrait(trajs, u_min=kw["u_min"], u_max=kw["u_max"], params=kw["params"], title=title),
-                           Path(fig_dir) / "paper_portrait")
+    fig = portrait(trajs, kw, title=title)
+    if fig is not None:
+        written += save_figure(fig, Path(fig_dir) / "paper_portrait")
     return written
 
 
 def run_settings(scenario) -> dict:
-    """What scoring and figures need from a resolved scenario (the dict :func:`districtfr.cosim.scenario.resolve`
-    returns and ``metadata["scenario"]`` stores; a :class:`~districtfr.cosim.scenario.Scenario` is resolved
-    first): ``band_kpa`` (the enforced band, else :data:`SCORED_BAND_KPA`), ``u_min``, ``u_max``,
-    ``nominal_mw``, ``amplitude_mw``, ``params`` (TwoSiteParams of the model fields of
+    """What scoring and figures need from a resolved scenario (the dict
+    :func:`districtfr.cosim.scenario.resolve` returns and ``metadata["scenario"]`` stores; a
+    :class:`~districtfr.cosim.scenario.Scenario` is resolved first): ``model`` (the plant's
+    description), ``market``, ``band_kpa`` (the enforced band, else the plant's supply band),
+    ``u_min``, ``u_max``, ``nominal_mw``, ``amplitude_mw``, ``params`` (the plant's parameters of
     ``plant.params``), ``name``. Missing entries (a run directory from an older version) take the
     defaults; unusable plant parameters fall back to the default model with a warning."""
     if isinstance(scenario, Scenario):
         scenario = resolve(scenario)
     sc = scenario if isinstance(scenario, Mapping) else {}
     cons, sig, pl = sc.get("constraints", {}), sc.get("signal", {}), sc.get("plant", {})
-    band = cons.get("pressure_band_kpa") or SCORED_BAND_KPA
-    names = {f.name for f in fields(TwoSiteParams)}
+    model = plant_model(pl.get("model") or DEFAULT_PLANT)
+    op = model.operating_point
+    band = cons.get("pressure_band_kpa") or op.band_kpa
+    names = {f.name for f in model.parameter_fields}
     try:
-        params = TwoSiteParams(**{k: v for k, v in (pl.get("params") or {}).items() if k in names})
+        params = model.make_params(**{k: v for k, v in (pl.get("params") or {}).items() if k in names})
     except (TypeError, ValueError) as exc:
         warnings.warn(f"the run's plant parameters are unusable ({exc}); figures use the default "
                       f"model's equilibrium and input-limit lines", RuntimeWarning, stacklevel=2)
-        params = TwoSiteParams()
-    return {"band_kpa": tuple(band), "u_min": tuple(cons.get("u_min", (0.0, 0.0))),
-            "u_max": tuple(cons.get("u_max", (1.0, 1.0))), "nominal_mw": sig.get("nominal_mw", NOMINAL_MW),
-            "amplitude_mw": sig.get("amplitude_mw", AMPLITUDE_MW), "params": params, "name": sc.get("name")}
+        params = model.make_params()
+    return {"model": model, "market": market_named(sig.get("market") or DEFAULT_MARKET),
+            "band_kpa": None if band is None else tuple(band),
+            "u_min": tuple(cons.get("u_min") or (v.min for v in model.inputs)),
+            "u_max": tuple(cons.get("u_max") or (v.max for v in model.inputs)),
+            "nominal_mw": sig.get("nominal_mw", op.nominal_mw),
+            "amplitude_mw": sig.get("amplitude_mw", op.amplitude_mw), "params": params, "name": sc.get("name")}
 
 
 def settings_from_metadata(meta: dict) -> dict:
-    """Keywords for :func:`score` / :func:`draw_figures` from a run's metadata (its resolved scenario)."""
+    """:func:`run_settings` of a run's metadata (its resolved scenario)."""
     return run_settings(meta.get("scenario") or {})

@@ -1,40 +1,44 @@
-"""Scenario files (TOML) → frozen dataclasses, and from them a ready-to-run plant, controller and reference.
+"""Scenario files (TOML) → frozen dataclasses (:class:`Scenario`); :mod:`districtfr.cosim.prepare` makes
+a ready-to-run plant, controller, estimator and reference of one.
 
-An example (every key optional unless marked; units in the names; the full key table, generated from
-the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
+An example (every key optional unless marked; units in the names; the full key table of the
+default plant, generated from the one declaration of the schema, :func:`scenario_schema`, follows)::
 
     name = "open_loop"                 # default: the file's stem
     description = "…"
+    base = "fig6.toml"                 # optional: start from another scenario file (relative to this
+                                       #   one, else a shipped scenario); this file's keys win
 
     [plant]
+    model = "twosite"                  # the plant's description: a name in districtfr.models.PLANTS,
+                                       #   or "module:attribute" of a plant package of your own
     kind = "fmu"                       # "fmu" | "python"
     fmu = "fmus/TwoSiteDHC.fmu"        # relative to the scenario file, else to the repository;
                                        #   "fmus/TwoSiteDHC-fmi3.fmu": the plant as FMI 3.0 (built too)
     fallback = true                    # no C compiler to build the default FMU → Python plant + warning
     substep_s = 0.01                   # integrator sub-step [s]; default: the plant's own (0.01 s)
     allow_invalid_fmu = false          # load an FMU that fmpy's validation finds problems in
-    initial_state = "nominal"          # or 13 numbers (normalized states, model order)
-    [plant.params]                     # overrides of TwoSiteParams fields (physical units),
+    initial_state = "nominal"          # or one number per state (the model's order and units)
+    [plant.params]                     # overrides of the plant's parameters (physical units),
     Q_L2 = 5.5                         #   for an FMU also any other Real parameter of it
     [plant.variables]                  # FMU variable names: interface name = "name in the FMU"
     u1 = "fuel_ref_gt1"
 
-    [model]                            # the controller's prediction-model parameters (TwoSiteParams
-    Q_L2 = 5.0                         #   fields); default: the nominal parameters (TwoSiteParams()
-                                       #   with the plant's friction_law), NOT [plant.params]: the
-                                       #   plant's parameters are the truth, unknown to the controller
+    [model]                            # the controller's prediction-model parameters; default: the
+    Q_L2 = 5.0                         #   nominal parameters (with the plant's modelling choices,
+                                       #   e.g. friction_law), NOT [plant.params]: the plant's
+                                       #   parameters are the truth, unknown to the controller
 
-    [sensors]                          # imperfect readings (districtfr.models.twosite.sensors names)
+    [sensors]                          # imperfect readings (the plant description's reading names)
     seed = 0                           # the same seed gives the same run bit for bit
     [sensors.p1_kpa]                   # per signal, all optional (the signal's unit):
     std = 1.0                          #   noise σ; rel_std = 0.005 (σ relative to the reading);
                                        #   bias = 0.1; quantum = 0.1 (quantization step)
 
     [disturbances]                     # changes of the true plant's parameters during the run
-    [disturbances]
     told = false                       # true: the controller's model takes each change too (a reference)
     [[disturbances.events]]            # a step (or a ramp over ramp_s) at run time t_s
-    param = "Q_L2"                     #   any TwoSiteParams field (heat demands Q_L1, Q_L2, …)
+    param = "Q_L2"                     #   any numeric parameter of the plant (heat demands Q_L1, …)
     t_s = 1200.0
     scale = 1.1                        #   exactly one of value / delta / scale
     ramp_s = 0.0
@@ -45,13 +49,15 @@ the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
     time_column = "t_s"                #   run time [s]
 
     [signal]
+    market = "pjm_regd"                # the regulation market (districtfr.cosim.market.base.MARKETS)
     file = "regd_paper_40min_2s.csv"   # relative to the scenario file, the repository, or the
-                                       #   shared data directory (districtfr.cosim.market.pjm.shared_data_dir())
-    column = "regd"
-    nominal_mw = 5.0                   # y1_ref = nominal_mw + amplitude_mw·regd
+                                       #   shared data directory (districtfr.core.paths.shared_data_dir())
+    column = "regd"                    # default: the market's
+    nominal_mw = 5.0                   # y1_ref = nominal_mw + amplitude_mw·signal
     amplitude_mw = 2.0
     start_offset_s = 0.0               # signal time at run time 0
-    y2_ref_mjps = 1.69                 # default: y2 of the model's equilibrium at nominal power
+    y2_ref_mjps = 1.69                 # a set-point output's reference; default: the model's
+                                       #   steady value at nominal power
 
     [run]
     ts_s = 2.0                         # sampling period Ts [s]
@@ -64,19 +70,18 @@ the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
     clip_inputs = true                 # saturate the applied input to [u_min, u_max]
 
     [constraints]
-    pressure_band_kpa = [730.0, 830.0] # or false (no pressure constraint)
-    u_min = [0.0, 0.0]
+    pressure_band_kpa = [730.0, 830.0] # or false (no pressure constraint); default: the plant's band
+    u_min = [0.0, 0.0]                 # default: the plant's input range
     u_max = [1.0, 1.0]
 
     [controller]                       # required
     type = "feedforward"               # a name in districtfr.controllers.registry.REGISTRY
-    # … every other key is the controller's setting, validated by its factory
+    # … every other key is the controller's setting, validated by its settings class
 
     [supervisor]                       # the safety supervisor (districtfr.cosim.loop.supervisor), on by default
     enabled = true
     pressure_margin_kpa = 15.0         # trip when the pressure leaves the band by more than this
-    max_speed_dev_hz = 0.05            # trip on a generator speed deviation above this
-    # … every field of districtfr.cosim.loop.supervisor.SupervisorSettings
+    max_speed_dev_hz = 0.05            # (the plant's own keys: its description's safety_fields)
 
     [figure]                           # optional: the paper's overlay figure of several runs
     title = "Fig. 6"
@@ -90,83 +95,86 @@ the one declaration of the schema, :data:`SCENARIO_SCHEMA`, follows)::
 Unknown keys and wrong types anywhere, the controller's settings included, are collected in one
 pass and raised as one :class:`ScenarioError` that lists every problem with its dotted path.
 Command-line overrides ``section.key=value`` (value in TOML syntax; a bare word is a string) are
-applied before validation.
+applied before validation, after the ``base`` files are merged in.
 
 Keys (``controller.*`` beyond ``type``: see the controller's module, e.g. :mod:`districtfr.controllers.ltv_mpc`):
 
 """
 from __future__ import annotations
 
+import copy
+import functools
 import math
 import tomllib
-import warnings
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
-import numpy as np
-
-from districtfr.controllers.registry import REGISTRY, make_controller, settings_class
-from districtfr.core.contract import (
-    AMPLITUDE_MW,
-    NOMINAL_MW,
-    PRESSURE_BAND_KPA,
-    TS_S,
-    Constraints,
-    ControllerContext,
-    SamplingTimeMismatch,
-)
-from districtfr.core.paths import REPO
-from districtfr.core.schema import REQUIRED, Field, Section, parse_settings
-from districtfr.cosim.loop.master import MasterSettings, check_sampling_time
-from districtfr.cosim.loop.supervisor import Supervisor, SupervisorSettings
-from districtfr.cosim.market.pjm import (
-    SHARED_DATA_ENV,
-    RegDReference,
-    SignalError,
-    clip_text,
-    load_regd,
-    require_duration,
-    shared_data_dir,
-)
-from districtfr.cosim.plants.fmu import _MAPPABLE, FMUInterfaceError, FMUPlant
-from districtfr.fmus.build import DEFAULT_FMU3_PATH, DEFAULT_FMU_PATH, MEASURED_FMU_PATH
-from districtfr.models.twosite.equations import NX
-from districtfr.models.twosite.equilibrium import equilibrium_heat_flow_mjps, max_stable_rk4_step_s
-from districtfr.models.twosite.params import TwoSiteParams
-from districtfr.models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
+from districtfr.controllers.registry import REGISTRY, known_controller, settings_class
+from districtfr.core.contract import TS_S, Constraints
+from districtfr.core.errors import InputError, clip_text
+from districtfr.core.paths import REPO, SHARED_DATA_ENV, shared_data_dir
+from districtfr.core.plant import reference_name
+from districtfr.core.schema import REQUIRED, Field, Section, is_finite_number, parse_settings
+from districtfr.cosim.loop.supervisor import SUPERVISOR_FIELDS, SupervisorSettings
+from districtfr.cosim.market.base import DEFAULT_MARKET, MARKETS, market
+from districtfr.cosim.plants.fmu import interface_names
+from districtfr.fmus.build import fmu_path
+from districtfr.models import DEFAULT_PLANT, PLANTS, plant_model
 
 __all__ = ["ScenarioError", "Scenario", "FigureSpec", "FigureRun", "PlantSpec", "SignalSpec", "RunSpec",
-           "ControllerSpec",
-           "load_scenario", "parse_scenario", "apply_overrides", "resolve", "prepare", "Prepared",
-           "REPO", "DEFAULT_FMU", "default_scenario_path", "scenarios_dir", "find_scenario"]
+           "ControllerSpec", "load_scenario", "parse_scenario", "apply_overrides", "resolve",
+           "scenario_schema", "SCENARIO_SCHEMA", "named_fmus", "default_fmu", "default_scenario_path", "scenarios_dir",
+           "find_scenario", "MAX_BASE_DEPTH"]
 
-#: the package's own plant FMUs (FMI 2.0, 3.0), built on demand (in fmus/ of a checkout, else in the
-#: user cache)
-DEFAULT_FMU = DEFAULT_FMU_PATH
-DEFAULT_FMU3 = DEFAULT_FMU3_PATH  # the same plant as an FMI 3.0 FMU
-#: the same plant exposing only its inputs and measured outputs (no state: estimator = "ekf")
-MEASURED_FMU = MEASURED_FMU_PATH
-#: how scenario files name them (``plant.fmu = "fmus/TwoSiteDHC.fmu"``), wherever they are built
-_NAMED_FMUS = {REPO / "fmus" / f.name: f for f in (DEFAULT_FMU, DEFAULT_FMU3, MEASURED_FMU)} | {
-    f: f for f in (DEFAULT_FMU, DEFAULT_FMU3, MEASURED_FMU)}
+#: how many ``base`` files deep a scenario may reach (a longer chain is a cycle or a mistake)
+MAX_BASE_DEPTH = 8
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """A scenario that cannot run; ``problems`` lists each one (dotted path: what is wrong)."""
 
     def __init__(self, source: str, problems: list[str]) -> None:
-        self.source = source
-        self.problems = list(problems)
-        super().__init__(f"{source}: {len(problems)} problem(s):\n  - " + "\n  - ".join(problems))
+        super().__init__(f"{source}: {len(problems)} problem(s):\n  - " + "\n  - ".join(problems),
+                         problems=problems, source=str(source))
+
+
+# --------------------------------------------------------------------------------------------------
+# the plant's FMUs: how scenario files name them, wherever they are built
+# --------------------------------------------------------------------------------------------------
+
+
+def named_fmus(model) -> dict[Path, tuple[bool, int]]:
+    """The FMUs of a plant description that the project builds on demand, by path: (measured only,
+    FMI version) — ``fmus/<id>.fmu``, ``fmus/<id>-fmi3.fmu`` and ``fmus/<id>Measured.fmu`` for the
+    description's ``fmu_identifier`` (the two-site plant's ``TwoSiteDHC``); empty for a plant
+    without one."""
+    ident = getattr(model, "fmu_identifier", None)
+    if not ident:
+        return {}
+    return {fmu_path(ident, 2): (False, 2), fmu_path(ident, 3): (False, 3),
+            fmu_path(ident + "Measured", 2): (True, 2)}
+
+
+def default_fmu(model) -> Path | None:
+    """The plant's own FMU (FMI 2.0, its states exposed), or None for a plant without one."""
+    ident = getattr(model, "fmu_identifier", None)
+    return fmu_path(ident, 2) if ident else None
+
+
+# --------------------------------------------------------------------------------------------------
+# the parsed scenario
+# --------------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class PlantSpec:
-    """``kind`` "fmu"/"python"; ``fmu`` resolved path or None (the repository's default FMU);
-    ``params`` / ``variables`` read-only mappings; ``initial_state`` "nominal" or 13 floats."""
+    """``model`` the plant description's name; ``kind`` "fmu"/"python"; ``fmu`` resolved path or None
+    (the plant's default FMU); ``params`` / ``variables`` read-only mappings; ``initial_state``
+    "nominal" or one float per state."""
 
+    model: str = DEFAULT_PLANT
     kind: str = "fmu"
     fmu: Path | None = None
     fallback: bool = True
@@ -179,14 +187,17 @@ class PlantSpec:
 
 @dataclass(frozen=True)
 class SignalSpec:
-    """RegD reference: ``file`` resolved path; ``y2_ref_mjps`` None = the model's nominal y2."""
+    """The market and its signal: ``file`` resolved path; ``column`` None = the market's own;
+    ``references`` the set-point outputs' references as given (output name → value, None = the
+    model's steady value at nominal power)."""
 
     file: Path
-    column: str = "regd"
-    nominal_mw: float = NOMINAL_MW
-    amplitude_mw: float = AMPLITUDE_MW
+    market: str = DEFAULT_MARKET
+    column: str | None = None
+    nominal_mw: float = 5.0
+    amplitude_mw: float = 2.0
     start_offset_s: float = 0.0
-    y2_ref_mjps: float | None = None
+    references: Mapping[str, float | None] = field(default_factory=lambda: MappingProxyType({}))
 
 
 @dataclass(frozen=True)
@@ -206,7 +217,8 @@ class RunSpec:
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """``type`` (registry name) and its ``settings`` (read-only mapping, validated by the factory)."""
+    """``type`` (registry name or ``"module:factory"``) and its ``settings`` (read-only mapping,
+    validated against its settings class)."""
 
     type: str
     settings: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
@@ -267,26 +279,46 @@ class Scenario:
     disturbances: DisturbancesSpec = DisturbancesSpec()
     supervisor: Any = None     # districtfr.cosim.loop.supervisor.SupervisorSettings (None: the defaults)
 
+    @property
+    def plant_model(self):
+        """The plant's description (:class:`districtfr.core.plant.PlantModel`)."""
+        return plant_model(self.plant.model)
+
+    @property
+    def market(self):
+        """The regulation market (:class:`districtfr.cosim.market.base.Market`)."""
+        return market(self.signal.market)
+
     def plant_params(self):
-        """The true plant's ``TwoSiteParams`` (defaults with the ``[plant.params]`` fields that are
-        model parameters; FMU-only parameters do not enter the model)."""
-        names = {f.name for f in fields(TwoSiteParams)}
-        return TwoSiteParams(**{k: v for k, v in self.plant.params.items() if k in names})
+        """The true plant's parameters (defaults with the ``[plant.params]`` entries that are model
+        parameters; FMU-only parameters do not enter the model)."""
+        pm = self.plant_model
+        names = {f.name for f in pm.parameter_fields}
+        return pm.make_params(**{k: v for k, v in self.plant.params.items() if k in names})
 
     def model_params(self):
-        """The controller's prediction model: the nominal ``TwoSiteParams`` (with the plant's
-        friction law, a modelling choice) overridden by ``[model]``."""
-        from districtfr.models.twosite.params import TwoSiteParams
-        kw = {"friction_law": self.plant.params.get("friction_law", "authors")}
+        """The controller's prediction model: the nominal parameters, with the plant's modelling
+        choices (the description's ``modelling_choices``, e.g. the two-site plant's friction law),
+        overridden by ``[model]``."""
+        pm = self.plant_model
+        kw = {k: self.plant.params[k] for k in getattr(pm, "modelling_choices", ()) if k in self.plant.params}
         kw.update(self.model)
-        return TwoSiteParams(**kw)
+        return pm.make_params(**kw)
 
-    def y2_ref_mjps(self) -> float:
-        """The heat-flow reference [MJ/s]: given, or y2 on the model's equilibrium line at nominal power."""
-        if self.signal.y2_ref_mjps is not None:
-            return float(self.signal.y2_ref_mjps)
-        P = self.model_params()
-        return equilibrium_heat_flow_mjps(self.signal.nominal_mw / P.base_mw, P)
+    def setpoints(self) -> dict[str, float]:
+        """Each set-point output's reference: given, or the model's steady value at nominal power."""
+        pm = self.plant_model
+        given = self.signal.references
+        out = {}
+        for name in pm.roles.setpoints:
+            v = given.get(name)
+            out[name] = float(v) if v is not None else float(pm.setpoint(name, self.model_params(),
+                                                                         self.signal.nominal_mw))
+        return out
+
+    def controller_settings(self) -> dict:
+        """The controller's settings as plain dicts and lists (what its factory takes)."""
+        return _plain(self.controller.settings)
 
     def n_steps(self, signal=None) -> int:
         """Steps of the run: from ``t_start_s`` to ``duration_s`` (a whole number of steps), or up to
@@ -304,10 +336,6 @@ class Scenario:
 # --------------------------------------------------------------------------------------------------
 # validation
 # --------------------------------------------------------------------------------------------------
-
-
-def _is_num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 class _Checker:
@@ -349,18 +377,13 @@ def _resolve_file(value: str, base: Path | None, extra: list[Path], what: str,
 
 # --------------------------------------------------------------------------------------------------
 # the schema: every key declared once (kind, default, unit, bounds, doc); the module docstring's
-# key table, the parser and the documentation test all read it
+# key table, the parser and the documentation test all read it. Some sections depend on the plant:
+# its parameters, readings, states, input count, set-point outputs and safety settings.
 # --------------------------------------------------------------------------------------------------
 
 
-def _initial_state(v) -> str | None:
-    if v == "nominal" or (isinstance(v, list) and len(v) == NX and all(_is_num(a) for a in v)):
-        return None
-    return f"must be \"nominal\" or a list of {NX} finite numbers, got {v!r}"
-
-
 def _param_value(v) -> str | None:
-    return None if _is_num(v) or isinstance(v, str) else f"must be a finite number, got {v!r}"
+    return None if is_finite_number(v) or isinstance(v, str) else f"must be a finite number, got {v!r}"
 
 
 def _variable_name(v) -> str | None:
@@ -373,11 +396,20 @@ def _overrides_list(v) -> str | None:
     return f"must be a list of \"key=value\" strings, got {v!r}"
 
 
-def _known_controller(v) -> str | None:
-    # looked up when validating, not when importing: a registry entry added at run time counts
-    if v in REGISTRY:
-        return None
-    return f"unknown controller {v!r} (one of {', '.join(sorted(REGISTRY))})"
+def _known_plant(v) -> str | None:
+    try:
+        plant_model(v)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+def _known_market(v) -> str | None:
+    try:
+        market(v)
+    except ValueError as exc:
+        return str(exc)
+    return None
 
 
 def _whole_steps(values: dict, path: str) -> list[str]:
@@ -397,41 +429,10 @@ def _whole_steps(values: dict, path: str) -> list[str]:
 
 def _inputs_ordered(values: dict, path: str) -> list[str]:
     u_min, u_max = values["u_min"], values["u_max"]
-    if any(a > b for a, b in zip(u_min, u_max)):
+    if u_min is not None and u_max is not None and any(a > b for a, b in zip(u_min, u_max)):
         return [f"{path.rstrip('.')}: u_min {list(u_min)} exceeds u_max {list(u_max)}"]
     return []
 
-
-PLANT = Section("plant", (
-    Field("kind", "str", "fmu", choices=("fmu", "python"), doc="the FMU through fmpy, or the Python model"),
-    Field("fmu", "str", None, doc="FMU file, relative to the scenario file, else to the repository "
-                                  "(default: fmus/TwoSiteDHC.fmu, built on demand; "
-                                  "fmus/TwoSiteDHC-fmi3.fmu: the plant as FMI 3.0, built too; "
-                                  "fmus/TwoSiteDHCMeasured.fmu: inputs and measured outputs only, "
-                                  "no state, built too)"),
-    Field("fallback", "bool", True, doc="no C compiler to build the default FMU: the Python plant and a warning"),
-    Field("allow_invalid_fmu", "bool", False, doc="load an FMU that fmpy's validation finds problems in"),
-    Field("substep_s", "float", None, unit="s", min=0.0, min_exclusive=True,
-          doc="integrator sub-step (default: the plant's own, 0.01 s)"),
-    Field("initial_state", "any", "nominal", check=_initial_state,
-          doc="\"nominal\", or 13 numbers (normalized states, model order)"),
-), sections=(
-    Section("params", extra=Field("", "any", check=_param_value),
-            doc="overrides of TwoSiteParams fields (physical units); for an FMU also any other Real parameter"),
-    Section("variables", extra=Field("", "any", check=_variable_name),
-            doc="FMU variable names: interface name = \"name in the FMU\""),
-), doc="the plant")
-
-SIGNAL = Section("signal", (
-    Field("file", "str", "regd_paper_40min_2s.csv",
-          doc="RegD file, relative to the scenario file, the repository or the shared data directory"),
-    Field("column", "str", "regd", doc="the signal's column"),
-    Field("nominal_mw", "float", NOMINAL_MW, unit="MW", doc="y1_ref = nominal_mw + amplitude_mw·regd"),
-    Field("amplitude_mw", "float", AMPLITUDE_MW, unit="MW", doc="the regulation capability sold"),
-    Field("start_offset_s", "float", 0.0, unit="s", min=0.0, doc="signal time at run time 0"),
-    Field("y2_ref_mjps", "float", None, unit="MJ/s",
-          doc="heat-flow reference (default: y2 of the model's equilibrium at nominal power)"),
-), doc="the RegD reference")
 
 RUN = Section("run", (
     Field("ts_s", "float", TS_S, unit="s", min=0.0, min_exclusive=True, doc="sampling period Ts"),
@@ -444,20 +445,6 @@ RUN = Section("run", (
     Field("clip_inputs", "bool", True, doc="saturate the applied input to [u_min, u_max]"),
 ), checks=(_whole_steps,), doc="timing")
 
-CONSTRAINTS = Section("constraints", (
-    Field("pressure_band_kpa", "floats", PRESSURE_BAND_KPA, length=2, nullable=True, increasing=True,
-          unit="kPa", doc="[low, high], or false (no pressure constraint)"),
-    Field("u_min", "floats", (0.0, 0.0), length=2, doc="lower input limits (normalized fuel references)"),
-    Field("u_max", "floats", (1.0, 1.0), length=2, doc="upper input limits"),
-), checks=(_inputs_ordered,), doc="operating limits")
-
-CONTROLLER = Section("controller", (
-    Field("type", "str", REQUIRED, check=_known_controller,
-          doc="a name in districtfr.controllers.registry.REGISTRY (" + ", ".join(sorted(REGISTRY)) + ")"),
-), extra=True, required=True,
-    doc="needs at least type = one of " + ", ".join(sorted(REGISTRY)) + "; every other key is the "
-        "controller's setting, validated against its settings class (districtfr.controllers.registry.settings_class)")
-
 FIGURE = Section("figure", (
     Field("title", "str", None, doc="title of the paper's overlay figure"),
 ), sections=(
@@ -468,168 +455,221 @@ FIGURE = Section("figure", (
     ), array=True, doc="one entry per run, in colour order (blue, green, orange, …)"),
 ), doc="optional: the paper's overlay figure of several runs")
 
-#: the scenario file's schema: add a section to ``SECTIONS`` (and read it in :func:`parse_scenario`)
-def _model_fields() -> tuple[Field, ...]:
-    """One field per TwoSiteParams field (unit, positivity and doc from its own declaration)."""
-    from districtfr.models.twosite.params import FRICTION_LAWS, TwoSiteParams
-    out = []
-    for f in fields(TwoSiteParams):
-        if f.name == "friction_law":
-            out.append(Field(f.name, "str", None, choices=FRICTION_LAWS,
-                             doc=f.metadata["description"] + " (default: the plant's)"))
-        else:
-            positive = f.metadata["positive"]
-            out.append(Field(f.name, "float", None, unit=f.metadata["unit"], min=0.0 if positive else None,
-                             min_exclusive=positive, doc=f"{f.metadata['description']} (default {f.default:g})"))
-    return tuple(out)
 
+@functools.lru_cache(maxsize=16)
+def scenario_schema(model) -> Section:
+    """The scenario file's schema for the plant described by ``model`` (its parameter fields, its
+    readings, its states and inputs, its set-point outputs and its safety settings)."""
+    nx, nu = len(model.states), len(model.inputs)
+    op = model.operating_point
+    params = tuple(f for f in model.parameter_fields)
+    numeric = {f.name for f in params if f.kind == "float"}
 
-def _model_parameter(v) -> str | None:
-    from districtfr.models.twosite.params import TwoSiteParams
-    if v in {f.name for f in fields(TwoSiteParams)} and v != "friction_law":
-        return None
-    return f"unknown model parameter {v!r}"
+    def initial_state(v) -> str | None:
+        if v == "nominal" or (isinstance(v, list) and len(v) == nx and all(is_finite_number(a) for a in v)):
+            return None
+        return f"must be \"nominal\" or a list of {nx} finite numbers, got {v!r}"
 
+    def model_parameter(v) -> str | None:
+        return None if v in numeric else f"unknown model parameter {v!r}"
 
-def _sensor_sections() -> tuple[Section, ...]:
-    from districtfr.models.twosite.sensors import UNITS
-    return tuple(Section(name, (
+    fmu_doc = "FMU file, relative to the scenario file, else to the repository"
+    ident = getattr(model, "fmu_identifier", None)
+    if ident:
+        fmu_doc += (f" (default: fmus/{ident}.fmu, built on demand; fmus/{ident}-fmi3.fmu: the plant as "
+                    f"FMI 3.0, built too; fmus/{ident}Measured.fmu: inputs and measured outputs only, no "
+                    f"state, built too)")
+    plant = Section("plant", (
+        Field("model", "str", DEFAULT_PLANT, check=_known_plant,
+              doc="the plant's description: " + ", ".join(sorted(PLANTS)) + ", or \"module:attribute\""),
+        Field("kind", "str", "fmu", choices=("fmu", "python"), doc="the FMU through fmpy, or the Python model"),
+        Field("fmu", "str", None, doc=fmu_doc),
+        Field("fallback", "bool", True, doc="no C compiler to build the default FMU: the Python plant and a warning"),
+        Field("allow_invalid_fmu", "bool", False, doc="load an FMU that fmpy's validation finds problems in"),
+        Field("substep_s", "float", None, unit="s", min=0.0, min_exclusive=True,
+              doc="integrator sub-step (default: the plant's own)"),
+        Field("initial_state", "any", "nominal", check=initial_state,
+              doc=f"\"nominal\", or {nx} numbers (the model's states, in order)"),
+    ), sections=(
+        Section("params", extra=Field("", "any", check=_param_value),
+                doc="overrides of the plant's parameters (physical units); for an FMU also any other Real parameter"),
+        Section("variables", extra=Field("", "any", check=_variable_name),
+                doc="FMU variable names: interface name = \"name in the FMU\""),
+    ), doc="the plant")
+    setpoints = tuple(Field(reference_name(name), "float", None, unit=_unit(model, name),
+                            doc=f"reference of {name} (default: the model's steady value at nominal power)")
+                      for name in model.roles.setpoints)
+    signal = Section("signal", (
+        Field("market", "str", DEFAULT_MARKET, check=_known_market,
+              doc="the regulation market: " + ", ".join(sorted(MARKETS)) + ", or \"module:attribute\""),
+        Field("file", "str", "regd_paper_40min_2s.csv",
+              doc="signal file, relative to the scenario file, the repository or the shared data directory"),
+        Field("column", "str", None, doc="the signal's column (default: the market's, regd for PJM)"),
+        Field("nominal_mw", "float", op.nominal_mw, unit="MW",
+              doc="power reference = nominal_mw + amplitude_mw·signal"),
+        Field("amplitude_mw", "float", op.amplitude_mw, unit="MW", doc="the regulation capability sold"),
+        Field("start_offset_s", "float", 0.0, unit="s", min=0.0, doc="signal time at run time 0"),
+        *setpoints,
+    ), doc="the market's signal and the references")
+    band_doc = ("[low, high], or false (no pressure constraint)" if op.band_kpa is None else
+                f"[low, high], or false (no pressure constraint); default: the plant's {op.band_kpa[0]:g}–"
+                f"{op.band_kpa[1]:g} kPa")
+    constraints = Section("constraints", (
+        Field("pressure_band_kpa", "floats", op.band_kpa, length=2, nullable=True, increasing=True,
+              unit="kPa", doc=band_doc),
+        Field("u_min", "floats", tuple(v.min for v in model.inputs), length=nu,
+              doc="lower input limits (default: the plant's input range)"),
+        Field("u_max", "floats", tuple(v.max for v in model.inputs), length=nu, doc="upper input limits"),
+    ), checks=(_inputs_ordered,), doc="operating limits")
+    controller = Section("controller", (
+        Field("type", "str", REQUIRED, check=known_controller,
+              doc="a name in districtfr.controllers.registry.REGISTRY (" + ", ".join(sorted(REGISTRY))
+                  + ") or \"module:factory\""),
+    ), extra=True, required=True,
+        doc="needs at least type = one of " + ", ".join(sorted(REGISTRY)) + "; every other key is the "
+            "controller's setting, validated against its settings class "
+            "(districtfr.controllers.registry.settings_class)")
+    model_section = Section("model", params,
+                            doc="the controller's prediction model: the plant's parameters (default: the nominal "
+                                "ones with the plant's modelling choices), NOT [plant.params] (the truth)")
+    units = {v.name: v.unit for v in (*model.readings, *model.inputs)}
+    sensors = Section("sensors", (
+        Field("seed", "int", 0, min=0, doc="the same seed gives the same run bit for bit"),
+    ), sections=tuple(Section(name, (
         Field("std", "float", 0.0, unit=unit, min=0.0, doc="noise σ"),
         Field("rel_std", "float", 0.0, unit="1", min=0.0, doc="noise σ relative to the reading"),
         Field("bias", "float", 0.0, unit=unit, doc="constant offset"),
         Field("quantum", "float", 0.0, unit=unit, min=0.0, doc="quantization step (0: none)"),
-    ), doc=f"the readings of {name}") for name, unit in UNITS.items())
+    ), doc=f"the readings of {name}") for name, unit in units.items()),
+        doc="imperfect readings (the plant's reading names), per signal")
+    disturbances = Section("disturbances", (
+        Field("told", "bool", False, doc="the controller's model takes each change when the plant does: a "
+                                         "perfect-model reference (a real controller is not told)"),
+    ), sections=(
+        Section("events", (
+            Field("param", "str", REQUIRED, check=model_parameter, doc="a numeric plant parameter, e.g. Q_L2"),
+            Field("t_s", "float", REQUIRED, unit="s", doc="run time of the change"),
+            Field("value", "float", None, doc="the new value (exactly one of value, delta, scale)"),
+            Field("delta", "float", None, doc="added to the value"),
+            Field("scale", "float", None, doc="multiplies the value"),
+            Field("ramp_s", "float", 0.0, unit="s", min=0.0, doc="a ramp over this long (0: a step)"),
+        ), array=True, doc="a step (or a ramp) of a true plant parameter"),
+        Section("profiles", (
+            Field("param", "str", REQUIRED, check=model_parameter, doc="a numeric plant parameter, e.g. Q_L1"),
+            Field("file", "str", REQUIRED, doc="CSV file, relative to the scenario file"),
+            Field("column", "str", REQUIRED, doc="the parameter's column"),
+            Field("time_column", "str", "t_s", doc="the run time's column [s]"),
+        ), array=True, doc="a time profile of a true plant parameter from a CSV (sample and hold)"),
+    ), doc="changes of the true plant's parameters during the run")
+    supervisor = Section("supervisor", SUPERVISOR_FIELDS + tuple(model.safety_fields),
+                         doc="the safety supervisor (districtfr.cosim.loop.supervisor), on by default")
+    return Section("", (
+        Field("name", "str", None, doc="default: the file's stem"),
+        Field("description", "str", "", doc="free text"),
+        Field("base", "str", None, doc="another scenario file this one starts from (relative to this one, else a "
+                                       "shipped scenario by name); this file's keys win"),
+    ), sections=(plant, signal, RUN, constraints, controller, FIGURE, model_section, sensors, disturbances,
+                 supervisor))
 
 
-_INT_MIN_1 = ("chatter_flips", "chatter_window", "recover_steps", "fallback_window")
+def _unit(model, output: str) -> str:
+    return next((v.unit for v in model.outputs if v.name == output), "")
 
 
-def _supervisor_fields() -> tuple[Field, ...]:
-    d = SupervisorSettings
-    return (
-        Field("enabled", "bool", d.enabled, doc="the supervisor on"),
-        Field("pressure_margin_kpa", "float", d.pressure_margin_kpa, unit="kPa", min=0.0,
-              doc="trip when the pressure leaves the band by more than this"),
-        Field("max_angle_rad", "float", d.max_angle_rad, unit="rad", min=0.0, min_exclusive=True, max=math.pi,
-              doc="trip on a rotor angle beyond this (loss of synchronism)"),
-        Field("max_speed_dev_hz", "float", d.max_speed_dev_hz, unit="Hz", min=0.0,
-              doc="trip on a generator speed deviation above this"),
-        Field("reversal_tol_mjps", "float", d.reversal_tol_mjps, unit="MJ/s", min=0.0,
-              doc="trip on a steam-flow reversal beyond this"),
-        Field("chatter_jump", "float", d.chatter_jump, unit="1", min=0.0, min_exclusive=True, max=1.0,
-              doc="an input move at least this large counts towards chattering"),
-        Field("chatter_flips", "int", d.chatter_flips, min=1, doc="direction flips that trip for chattering"),
-        Field("chatter_window", "int", d.chatter_window, min=1, doc="steps over which flips are counted"),
-        Field("recover_margin_kpa", "float", d.recover_margin_kpa, unit="kPa", min=0.0,
-              doc="recovery: the pressure this far inside the band"),
-        Field("recover_steps", "int", d.recover_steps, min=1, doc="recovery: steps inside before handing back"),
-        Field("fallback_rate", "float", d.fallback_rate, unit="1", min=0.0, min_exclusive=True, max=1.0,
-              doc="fraction of fallback steps in fallback_window that trips"),
-        Field("fallback_window", "int", d.fallback_window, min=1, doc="steps over which fallbacks are counted"),
-    )
-
-
-MODEL = Section("model", _model_fields(),
-                doc="the controller's prediction model: TwoSiteParams fields (default: the nominal parameters "
-                    "with the plant's friction_law), NOT [plant.params] (the truth)")
-SENSORS = Section("sensors", (
-    Field("seed", "int", 0, min=0, doc="the same seed gives the same run bit for bit"),
-), sections=_sensor_sections(), doc="imperfect readings (districtfr.models.twosite.sensors names), per signal")
-DISTURBANCES = Section("disturbances", (
-    Field("told", "bool", False, doc="the controller's model takes each change when the plant does: a "
-                                     "perfect-model reference (a real controller is not told)"),
-), sections=(
-    Section("events", (
-        Field("param", "str", REQUIRED, check=_model_parameter, doc="a TwoSiteParams field, e.g. Q_L2"),
-        Field("t_s", "float", REQUIRED, unit="s", doc="run time of the change"),
-        Field("value", "float", None, doc="the new value (exactly one of value, delta, scale)"),
-        Field("delta", "float", None, doc="added to the value"),
-        Field("scale", "float", None, doc="multiplies the value"),
-        Field("ramp_s", "float", 0.0, unit="s", min=0.0, doc="a ramp over this long (0: a step)"),
-    ), array=True, doc="a step (or a ramp) of a true plant parameter"),
-    Section("profiles", (
-        Field("param", "str", REQUIRED, check=_model_parameter, doc="a TwoSiteParams field, e.g. Q_L1"),
-        Field("file", "str", REQUIRED, doc="CSV file, relative to the scenario file"),
-        Field("column", "str", REQUIRED, doc="the parameter's column"),
-        Field("time_column", "str", "t_s", doc="the run time's column [s]"),
-    ), array=True, doc="a time profile of a true plant parameter from a CSV (sample and hold)"),
-), doc="changes of the true plant's parameters during the run")
-SUPERVISOR = Section("supervisor", _supervisor_fields(),
-                     doc="the safety supervisor (districtfr.cosim.loop.supervisor.SupervisorSettings), on by default")
-SECTIONS = (PLANT, SIGNAL, RUN, CONSTRAINTS, CONTROLLER, FIGURE, MODEL, SENSORS, DISTURBANCES, SUPERVISOR)
-SCENARIO_SCHEMA = Section("", (
-    Field("name", "str", None, doc="default: the file's stem"),
-    Field("description", "str", "", doc="free text"),
-), sections=SECTIONS)
+#: the schema of a scenario of the default plant (the key table below)
+SCENARIO_SCHEMA = scenario_schema(plant_model(DEFAULT_PLANT))
 if __doc__ is not None:   # the key table, from the schema (python -OO strips docstrings)
     __doc__ += SCENARIO_SCHEMA.doc_table() + "\n"
 
 
-def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
-    """Validate a scenario table (as read from TOML) into a :class:`Scenario`.
+def _plant_of(raw: Mapping) -> tuple[Any, str | None]:
+    """(the plant description the scenario names, the problem naming it or None)."""
+    pl = raw.get("plant") if isinstance(raw.get("plant"), Mapping) else {}
+    name = pl.get("model", DEFAULT_PLANT)
+    if not isinstance(name, str):
+        return plant_model(DEFAULT_PLANT), f"plant.model: must be a string, got {name!r}"
+    try:
+        return plant_model(name), None
+    except ValueError as exc:
+        return plant_model(DEFAULT_PLANT), f"plant.model: {exc}"
 
-    One pass over :data:`SCENARIO_SCHEMA` and the controller's settings class: raises
+
+def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
+    """Validate a scenario table (as read from TOML, ``base`` files merged) into a :class:`Scenario`.
+
+    One pass over the plant's :func:`scenario_schema` and the controller's settings class: raises
     :class:`ScenarioError` listing every unknown key, wrong type, bad value and missing file.
     """
     chk = _Checker()
     base = source.parent if source is not None else None
+    if isinstance(raw.get("base"), str):   # (a file's bases are merged when it is read)
+        raw = merge_tables(read_with_bases(_base_path(raw["base"], source)), {k: v for k, v in raw.items()
+                                                                             if k != "base"})
+    model, bad_model = _plant_of(raw)
     found: list[str] = []
-    v = SCENARIO_SCHEMA.parse(raw, "", found)
-    chk.take(found)
+    v = scenario_schema(model).parse(raw, "", found)
+    chk.take([q for q in found if not (bad_model and q.startswith("plant.model:"))])
+    if bad_model:
+        chk.bad(*bad_model.split(": ", 1))
     name = v["name"] if v["name"] is not None else (source.stem if source is not None else "scenario")
 
     # [plant]: what depends on other keys (the kind, the scenario's directory)
     pl, raw_pl = v["plant"], raw.get("plant") if isinstance(raw.get("plant"), dict) else {}
     kind = pl["kind"]
     fmu = None
+    named = {REPO / "fmus" / p.name: p for p in named_fmus(model)} | {p: p for p in named_fmus(model)}
     if pl["fmu"] is not None:
         p = Path(pl["fmu"]).expanduser()
         cands = [p] if p.is_absolute() else ([base / p] if base else []) + [REPO / p]
-        found = next((c for c in cands if c.is_file()), None)
-        if found is not None:
-            fmu = found.resolve()
-        elif not p.is_absolute() and (REPO / p).resolve() in _NAMED_FMUS:
-            fmu = _NAMED_FMUS[(REPO / p).resolve()]  # the repository's own FMUs: built on demand
+        hit = next((c for c in cands if c.is_file()), None)
+        if hit is not None:
+            fmu = hit.resolve()
+        elif not p.is_absolute() and (REPO / p).resolve() in named:
+            fmu = named[(REPO / p).resolve()]  # the repository's own FMUs: built on demand
         elif kind == "fmu":
             chk.bad("plant.fmu", f"FMU {pl['fmu']!r} not found (looked in {', '.join(map(str, cands))})")
     init = pl["initial_state"]
     init = tuple(float(a) for a in init) if isinstance(init, list) else init
     params = pl["params"]
-    model_fields = {f.name for f in fields(TwoSiteParams)}
+    fields_by_name = {f.name: f for f in model.parameter_fields}
     model_kw = {}
     for k, val in params.items():
-        if k == "friction_law":
+        f = fields_by_name.get(k)
+        if f is not None and f.kind == "str":
             if not isinstance(val, str):
-                chk.bad("plant.params.friction_law", f"must be a string, got {val!r}")
+                chk.bad(f"plant.params.{k}", f"must be a string, got {val!r}")
             else:
                 model_kw[k] = val
-        elif not _is_num(val):
+        elif not is_finite_number(val):
             chk.bad(f"plant.params.{k}", f"must be a finite number, got {val!r}")
-        elif k in model_fields:
+        elif f is not None:
             model_kw[k] = val
         elif kind == "python":
-            chk.bad(f"plant.params.{k}", "unknown model parameter (the Python plant has the fields of "
-                                         "districtfr.models.twosite.params.TwoSiteParams)")
+            chk.bad(f"plant.params.{k}", f"unknown model parameter (the Python plant has the parameters of "
+                                         f"the plant model {model.name!r})")
     try:
-        TwoSiteParams(**model_kw)
+        model.make_params(**model_kw)
     except ValueError as exc:
         chk.bad("plant.params", str(exc))
     raw_params = raw_pl.get("params") if isinstance(raw_pl.get("params"), dict) else {}
+    mappable = interface_names(model).mappable
     for k in pl["variables"]:
-        if k not in _MAPPABLE and k not in raw_params:
-            chk.bad(f"plant.variables.{k}", "not a plant interface name (u1, u2, y1_mw, y2_mjps, "
-                                            "pressure_kpa, a state name, or a parameter)")
-    plant = PlantSpec(kind=kind, fmu=fmu, fallback=pl["fallback"], substep_s=pl["substep_s"],
-                      initial_state=init, allow_invalid_fmu=pl["allow_invalid_fmu"],
-                      params=MappingProxyType(dict(params)), variables=MappingProxyType(dict(pl["variables"])))
+        if k not in mappable and k not in raw_params:
+            chk.bad(f"plant.variables.{k}", "not a plant interface name (an input, an output, a state, a "
+                                            "measured signal, or a parameter)")
+    plant = PlantSpec(model=pl["model"] if not bad_model else DEFAULT_PLANT, kind=kind, fmu=fmu,
+                      fallback=pl["fallback"], substep_s=pl["substep_s"], initial_state=init,
+                      allow_invalid_fmu=pl["allow_invalid_fmu"], params=MappingProxyType(dict(params)),
+                      variables=MappingProxyType(dict(pl["variables"])))
 
     # [signal]
     sg = v["signal"]
     sfile = sg["file"]
     spath = _resolve_file(sfile, base, [shared_data_dir()], "signal file", chk, "signal.file") if sfile else None
-    signal = SignalSpec(file=spath if spath is not None else Path(sfile or ""), column=sg["column"],
-                        nominal_mw=sg["nominal_mw"], amplitude_mw=sg["amplitude_mw"],
-                        start_offset_s=sg["start_offset_s"], y2_ref_mjps=sg["y2_ref_mjps"])
+    refs = {name: sg[reference_name(name)] for name in model.roles.setpoints}
+    signal = SignalSpec(file=spath if spath is not None else Path(sfile or ""), market=sg["market"],
+                        column=sg["column"], nominal_mw=sg["nominal_mw"], amplitude_mw=sg["amplitude_mw"],
+                        start_offset_s=sg["start_offset_s"], references=MappingProxyType(refs))
 
     rn = v["run"]
     run = RunSpec(ts_s=rn["ts_s"], t_start_s=rn["t_start_s"], duration_s=rn["duration_s"],
@@ -642,10 +682,10 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     ct = v["controller"]
     ctype = ct.get("type") or ""
     settings = {k: val for k, val in ct.items() if k != "type"}
-    if ctype in REGISTRY:
+    if ctype and known_controller(ctype) is None:
         try:
             cls = settings_class(ctype)
-        except ImportError as exc:
+        except (ImportError, ValueError) as exc:
             chk.bad("controller.type", f"{ctype!r} is not available ({exc})")
             cls = None
         if cls is not None:
@@ -655,33 +695,31 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     controller = ControllerSpec(type=ctype, settings=MappingProxyType(settings))
 
     figure = _parse_figure(v["figure"], chk, base) if "figure" in raw else None
-    model = _parse_model(v["model"], chk)
+    model_overrides = _parse_model(model, v["model"], chk)
     sensors = _parse_sensors(v["sensors"], raw.get("sensors"))
     disturbances = _parse_disturbances(v["disturbances"], raw.get("disturbances"), chk, base)
-    supervisor = _parse_supervisor(v["supervisor"], chk)
+    supervisor = SupervisorSettings.from_dict(v["supervisor"])
 
     if chk.problems:
         raise ScenarioError(str(source) if source else "scenario", chk.problems)
     return Scenario(name=name, description=v["description"], plant=plant, signal=signal, run=run,
                     constraints=constraints, controller=controller, source=source, figure=figure,
-                    model=model, sensors=sensors, disturbances=disturbances,
+                    model=model_overrides, sensors=sensors, disturbances=disturbances,
                     supervisor=supervisor)
 
 
-def _parse_model(md: dict, chk: _Checker) -> Mapping[str, Any]:
-    """``[model]`` (already checked against :data:`MODEL`): the given fields, checked together."""
-    from districtfr.models.twosite.params import TwoSiteParams
-
+def _parse_model(model, md: dict, chk: _Checker) -> Mapping[str, Any]:
+    """``[model]`` (already checked against the schema): the given fields, checked together."""
     kw = {k: val for k, val in md.items() if val is not None}
     try:
-        TwoSiteParams(**kw)
+        model.make_params(**kw)
     except ValueError as exc:
         chk.bad("model", str(exc))
     return MappingProxyType(kw)
 
 
 def _parse_sensors(sn: dict, raw_sn) -> SensorsSpec:
-    """``[sensors]`` (already checked against :data:`SENSORS`): a noise model for the signals given."""
+    """``[sensors]`` (already checked against the schema): a noise model for the signals given."""
     from districtfr.cosim.loop.sensors import SignalNoise
 
     given = raw_sn if isinstance(raw_sn, dict) else {}
@@ -691,8 +729,8 @@ def _parse_sensors(sn: dict, raw_sn) -> SensorsSpec:
 
 
 def _parse_disturbances(ds: dict, raw_ds, chk: _Checker, base: Path | None) -> DisturbancesSpec:
-    """``[disturbances]`` (already checked against :data:`DISTURBANCES`): one change per event, the
-    profile files read."""
+    """``[disturbances]`` (already checked against the schema): one change per event, the profile
+    files read."""
     from districtfr.cosim.loop.sensors import ParamEvent, ParamProfile
 
     raw_events = raw_ds.get("events") if isinstance(raw_ds, dict) else None
@@ -720,18 +758,8 @@ def _parse_disturbances(ds: dict, raw_ds, chk: _Checker, base: Path | None) -> D
     return DisturbancesSpec(events=tuple(events), profiles=tuple(profiles), told=bool(ds["told"]))
 
 
-def _parse_supervisor(sv: dict, chk: _Checker):
-    """``[supervisor]`` (already checked against :data:`SUPERVISOR`) as SupervisorSettings."""
-    try:
-        return SupervisorSettings(**sv)
-    except ValueError as exc:
-        for part in str(exc).split(": ", 1)[-1].split("; "):
-            chk.bad("supervisor." + part.split("=", 1)[0], part)
-        return SupervisorSettings()
-
-
 def _parse_figure(fg: dict, chk: _Checker, base: Path | None) -> FigureSpec | None:
-    """``[figure]`` (already checked against :data:`FIGURE`): the files resolved, the labels distinct."""
+    """``[figure]`` (already checked against the schema): the files resolved, the labels distinct."""
     entries = fg["runs"]
     if not entries:
         if not any(q.startswith("figure") for q in chk.problems):
@@ -753,6 +781,11 @@ def _parse_figure(fg: dict, chk: _Checker, base: Path | None) -> FigureSpec | No
     return FigureSpec(title=fg["title"], runs=tuple(runs))
 
 
+# --------------------------------------------------------------------------------------------------
+# files: overrides, base includes, lookup
+# --------------------------------------------------------------------------------------------------
+
+
 def _parse_value(text: str):
     try:
         return tomllib.loads(f"v = {text}")["v"]
@@ -762,8 +795,6 @@ def _parse_value(text: str):
 
 def apply_overrides(raw: dict, overrides) -> tuple[dict, list[str]]:
     """Apply ``"a.b.c=value"`` overrides to a copy of ``raw``; returns (new dict, problems)."""
-    import copy
-
     out = copy.deepcopy(raw)
     problems = []
     for item in overrides:
@@ -785,6 +816,72 @@ def apply_overrides(raw: dict, overrides) -> tuple[dict, list[str]]:
         else:
             node[parts[-1]] = _parse_value(text.strip())
     return out, problems
+
+
+def merge_tables(base: Mapping, over: Mapping) -> dict:
+    """``over`` on top of ``base``: tables merge key by key, any other value (arrays of tables
+    included) replaces the base's."""
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = merge_tables(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _read_toml(path: Path) -> dict:
+    """A TOML file's table; :class:`ScenarioError` naming the file for any reason it cannot be read."""
+    if not path.is_file():
+        shipped = sorted(q.name for q in scenarios_dir().glob("*.toml")) if scenarios_dir().is_dir() else []
+        hint = f" (the scenarios that come with the package, in {scenarios_dir()}: {', '.join(shipped)})" \
+            if shipped else ""
+        raise ScenarioError(str(path), ["scenario file not found" + hint])
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(str(path), [f"not valid TOML: {clip_text(str(exc), 300)}"]) from None
+    except UnicodeDecodeError as exc:
+        line = path.read_bytes()[:exc.start].count(b"\n") + 1
+        raise ScenarioError(str(path), [f"line {line}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} "
+                                        f"at offset {exc.start}); TOML files are UTF-8"]) from None
+    except IsADirectoryError:
+        raise ScenarioError(str(path), ["is a directory, not a scenario file"]) from None
+    except PermissionError:
+        raise ScenarioError(str(path), ["cannot be read (permission denied)"]) from None
+
+
+def read_with_bases(path: Path, _chain: tuple[Path, ...] = ()) -> dict:
+    """The scenario table of ``path`` with its ``base`` files merged underneath (this file's keys
+    win; ``base`` relative to this file, else a shipped scenario by name). A cycle or a chain deeper
+    than :data:`MAX_BASE_DEPTH` is a :class:`ScenarioError`."""
+    path = path.resolve()
+    if path in _chain:
+        raise ScenarioError(str(_chain[0]), ["base: the scenarios include each other ("
+                                             + " → ".join(p.name for p in (*_chain, path)) + ")"])
+    if len(_chain) >= MAX_BASE_DEPTH:
+        raise ScenarioError(str(_chain[0]), [f"base: more than {MAX_BASE_DEPTH} files deep"])
+    raw = _read_toml(path)
+    ref = raw.pop("base", None)
+    if ref is None:
+        return raw
+    return merge_tables(read_with_bases(_base_path(ref, path), (*_chain, path)), raw)
+
+
+def _base_path(ref, source: Path | None) -> Path:
+    """The file a ``base`` names: relative to the scenario ``source``, else a shipped scenario."""
+    where = str(source) if source is not None else "scenario"
+    if not isinstance(ref, str) or not ref:
+        raise ScenarioError(where, [f"base: must be a scenario file name, got {ref!r}"])
+    cand = Path(ref).expanduser()
+    if not cand.is_absolute() and source is not None:
+        cand = Path(source).parent / cand
+    if not cand.is_file():
+        cand = find_scenario(ref)
+    if not cand.is_file():
+        raise ScenarioError(where, [f"base: scenario {ref!r} not found (looked beside the scenario and "
+                                    f"among the shipped scenarios in {scenarios_dir()})"])
+    return cand
 
 
 def scenarios_dir() -> Path:
@@ -817,31 +914,16 @@ def find_scenario(path) -> Path:
 
 
 def load_scenario(path, overrides=()) -> Scenario:
-    """Read a TOML scenario file, apply ``overrides`` ("section.key=value"), validate.
+    """Read a TOML scenario file (a path, or the name of a shipped scenario: ``"fig6.toml"``,
+    ``"fig6"``), merge its ``base`` files, apply ``overrides`` ("section.key=value"), validate.
 
     Raises :class:`ScenarioError` (all problems at once), also for a missing file or bad TOML.
     """
-    path = Path(path)
-    if not path.is_file():
-        shipped = sorted(q.name for q in scenarios_dir().glob("*.toml")) if scenarios_dir().is_dir() else []
-        hint = f" (the scenarios that come with the package, in {scenarios_dir()}: {', '.join(shipped)})" \
-            if shipped else ""
-        raise ScenarioError(str(path), ["scenario file not found" + hint])
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(str(path), [f"not valid TOML: {clip_text(str(exc), 300)}"]) from None
-    except UnicodeDecodeError as exc:
-        line = path.read_bytes()[:exc.start].count(b"\n") + 1
-        raise ScenarioError(str(path), [f"line {line}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} "
-                                        f"at offset {exc.start}); TOML files are UTF-8"]) from None
-    except IsADirectoryError:
-        raise ScenarioError(str(path), ["is a directory, not a scenario file"]) from None
-    except PermissionError:
-        raise ScenarioError(str(path), ["cannot be read (permission denied)"]) from None
+    path = find_scenario(path)
+    raw = read_with_bases(Path(path))
     raw, problems = apply_overrides(raw, overrides)
     try:
-        sc = parse_scenario(raw, source=path.resolve())
+        sc = parse_scenario(raw, source=Path(path).resolve())
     except ScenarioError as exc:
         raise ScenarioError(str(path), problems + exc.problems) from None
     if problems:
@@ -855,28 +937,33 @@ def default_scenario_path() -> Path:
     return fig6 if fig6.is_file() else scenarios_dir() / "open_loop.toml"
 
 
-def _supervisor_dict(scenario: Scenario) -> dict:
-    from dataclasses import asdict
-    return asdict(scenario.supervisor or SupervisorSettings())
+# --------------------------------------------------------------------------------------------------
+# the resolved scenario: every default filled in
+# --------------------------------------------------------------------------------------------------
 
 
 def resolve(scenario: Scenario) -> dict:
     """The scenario with every default filled in, as a JSON-able dict (what metadata.json stores)."""
+    pm = scenario.plant_model
+    fmu = scenario.plant.fmu or default_fmu(pm)
+    mk = scenario.market
+    setpoints = scenario.setpoints()
     return {
         "name": scenario.name,
         "description": scenario.description,
         "source": str(scenario.source) if scenario.source else None,
-        "plant": {"kind": scenario.plant.kind,
-                  "fmu": str(scenario.plant.fmu or DEFAULT_FMU),
+        "plant": {"model": scenario.plant.model, "kind": scenario.plant.kind,
+                  "fmu": str(fmu) if fmu is not None else None,
                   "fallback": scenario.plant.fallback, "substep_s": scenario.plant.substep_s,
                   "allow_invalid_fmu": scenario.plant.allow_invalid_fmu,
                   "initial_state": (scenario.plant.initial_state if isinstance(scenario.plant.initial_state, str)
                                     else list(scenario.plant.initial_state)),
                   "params": dict(scenario.plant.params), "variables": dict(scenario.plant.variables)},
-        "signal": {"file": str(scenario.signal.file), "column": scenario.signal.column,
+        "signal": {"market": scenario.signal.market, "file": str(scenario.signal.file),
+                   "column": scenario.signal.column or mk.signal_column,
                    "nominal_mw": scenario.signal.nominal_mw, "amplitude_mw": scenario.signal.amplitude_mw,
                    "start_offset_s": scenario.signal.start_offset_s,
-                   "y2_ref_mjps": scenario.y2_ref_mjps()},
+                   **{reference_name(name): value for name, value in setpoints.items()}},
         "run": {"ts_s": scenario.run.ts_s, "t_start_s": scenario.run.t_start_s,
                 "duration_s": scenario.run.duration_s,
                 "deadline_s": scenario.run.deadline_s if scenario.run.deadline_s is not None else scenario.run.ts_s,
@@ -892,7 +979,7 @@ def resolve(scenario: Scenario) -> dict:
                          "events": [vars(e) for e in scenario.disturbances.events],
                          "profiles": [{"param": p.param, "t_s": p.t.tolist(), "value": p.value.tolist()}
                                       for p in scenario.disturbances.profiles]},
-        "supervisor": _supervisor_dict(scenario),
+        "supervisor": (scenario.supervisor or SupervisorSettings()).as_dict(),
         "figure": (None if scenario.figure is None else
                    {"title": scenario.figure.title,
                     "runs": [{"label": r.label, "scenario": str(r.scenario) if r.scenario else None,
@@ -906,215 +993,3 @@ def _plain(m):
     if isinstance(m, (list, tuple)):
         return [_plain(v) for v in m]
     return m
-
-
-# --------------------------------------------------------------------------------------------------
-# from a scenario to objects
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class Prepared:
-    """Everything ``districtfr.cosim.loop.master.run`` needs, built from a scenario, and the scenario resolved once
-    (``resolved``: :func:`resolve`'s dict, what the run's metadata stores and scoring and figures use)."""
-
-    plant: Any
-    controller: Any
-    reference: Any
-    settings: Any
-    plant_info: dict
-    warnings: list[str]
-    resolved: dict = field(default_factory=dict)
-    sensors: Any = None
-    events: Any = None
-    supervisor: Any = None   # districtfr.cosim.loop.supervisor.Supervisor, or None when disabled
-
-
-def _measured_spec():
-    from districtfr.fmus.build import default_spec
-    return default_spec(measured_only=True)
-
-
-def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str]):
-    params = sc.plant_params()
-    info: dict[str, Any] = {"kind": kind}
-    if kind == "fmu":
-        path = sc.plant.fmu or DEFAULT_FMU
-        if path in (DEFAULT_FMU, DEFAULT_FMU3, MEASURED_FMU):
-            try:
-                from districtfr.fmus.build import ensure_fmu
-            except ImportError:
-                ensure_fmu = None
-            reason = "no C compiler to build it"
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                try:
-                    version = ({"fmi_version": 3} if path == DEFAULT_FMU3 else
-                               {"spec": _measured_spec()} if path == MEASURED_FMU else {})
-                    built = (ensure_fmu(path, **version)
-                             if ensure_fmu is not None else (path if path.is_file() else None))
-                except RuntimeError as exc:  # compilation failed
-                    built, reason = None, str(exc)
-            notes.extend(str(w.message) for w in caught)
-            if built is None:
-                if not sc.plant.fallback:
-                    problems.append(f"plant: the FMU {path} is missing or stale and cannot be built "
-                                    f"({reason}) and plant.fallback = false")
-                    return None, info
-                msg = (f"the FMU {path} is not available ({reason}): "
-                       f"falling back to the Python plant")
-                warnings.warn(msg, RuntimeWarning, stacklevel=3)
-                notes.append(msg)
-                kind = "python"
-                info = {"kind": "python", "fallback_from": "fmu", "reason": msg}
-            else:
-                path = Path(built)
-        if kind == "fmu":
-            import hashlib
-            try:
-                # parameters that change during the run need their value references now
-                moving = {e.param for e in sc.disturbances.events} | {p.param for p in sc.disturbances.profiles}
-                overrides = {n: getattr(params, n) for n in moving}
-                overrides.update(sc.plant.params)
-                plant = FMUPlant(path, params_overrides=overrides,
-                                 variable_map=dict(sc.plant.variables), substep_s=sc.plant.substep_s,
-                                 allow_invalid=sc.plant.allow_invalid_fmu)
-            except FMUInterfaceError as exc:
-                problems.extend(f"plant: {p}" for p in exc.problems)
-                return None, info
-            except (OSError, ValueError) as exc:
-                problems.append(f"plant: {exc}")
-                return None, info
-            info.update(fmu=str(path), sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
-                        substep_s=sc.plant.substep_s)
-            return plant, info
-    plant = PythonPlant(params, substep_s=sc.plant.substep_s or DEFAULT_SUBSTEP_S)
-    info["substep_s"] = plant.substep_s
-    return plant, info
-
-
-def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
-    """Load the signal, build plant and controller, and the master settings.
-
-    Every problem found (signal file unusable or too short for the run, controller settings the
-    factory rejects, an FMU that does not fit the interface) is collected into one
-    :class:`ScenarioError`. The caller closes ``prepared.plant``.
-    """
-    problems: list[str] = []
-    notes: list[str] = []
-    if plant_kind is not None and plant_kind not in ("fmu", "python"):
-        problems.append(f"plant kind {plant_kind!r}: must be 'fmu' or 'python'")
-        plant_kind = None
-    signal = None
-    try:
-        signal = load_regd(sc.signal.file, column=sc.signal.column)
-    except SignalError as exc:
-        problems.append(f"signal.file: {exc}")
-    n_steps = None
-    if signal is not None or sc.run.duration_s is not None:
-        n_steps = sc.n_steps(signal)
-        if n_steps < 1:
-            problems.append(f"run: no step to run (t_start_s = {sc.run.t_start_s:g} s, "
-                            f"duration {n_steps * sc.run.ts_s:g} s)")
-    if signal is not None and n_steps is not None and n_steps >= 1:
-        # The last decision is at t_{n−1}; sample-and-hold makes the sample there hold until t_n.
-        t_last_decision = sc.run.t_start_s + (n_steps - 1) * sc.run.ts_s
-        if t_last_decision >= 0:
-            try:
-                require_duration(signal, float(signal.t_s[0]) + sc.signal.start_offset_s + t_last_decision)
-            except SignalError as exc:
-                problems.append(f"signal.file: {exc} (start_offset_s = {sc.signal.start_offset_s:g} s, "
-                                f"last decision at run time {t_last_decision:g} s)")
-    try:
-        params = sc.model_params()
-    except ValueError as exc:
-        problems.append(f"plant.params: {exc}")
-        params = None
-    if params is not None and sc.plant.substep_s is not None:
-        h_max = max_stable_rk4_step_s(params)
-        if sc.plant.substep_s > h_max:
-            problems.append(f"plant.substep_s: {sc.plant.substep_s:g} s exceeds the model's stable RK4 "
-                            f"step {h_max:.3g} s (the plant's integrator would diverge)")
-    controller = None
-    if params is not None:
-        ctx = ControllerContext(params=params, ts_s=sc.run.ts_s, constraints=sc.constraints,
-                                base_mw=params.base_mw)
-        try:
-            controller = make_controller(sc.controller.type, _estimator_noise(sc, params), ctx)
-            check_sampling_time(controller, sc.run.ts_s)
-        except SamplingTimeMismatch as exc:
-            problems.append(f"controller: {exc} (run.ts_s)")
-        except (ValueError, TypeError, KeyError) as exc:
-            problems.append(f"controller: {exc}")
-        except ImportError as exc:
-            problems.append(f"controller.type: {sc.controller.type!r} is not available ({exc})")
-    # built even when other problems were found, so that its own problems join the same list
-    plant, info = _build_plant(sc, plant_kind or sc.plant.kind, problems, notes)
-    if plant is not None and controller is not None and plant.x is None \
-            and getattr(controller, "reads_state", True):
-        # checked here, not at the first step: the run would otherwise fail after warm-up
-        est = getattr(getattr(controller, "estimator", None), "name", None)
-        what = (f'controller.estimator = "{est}" reads the plant\'s internal state' if est else
-                f"controller {sc.controller.type!r} reads the plant's internal state")
-        problems.append(f"{what}, and the plant {info.get('fmu', info.get('kind'))} exposes no state "
-                        f"(only its inputs and measured outputs): use controller.estimator = \"ekf\" "
-                        f"(the LTV-MPC), or a plant that exposes its 13 states")
-    if problems:
-        if plant is not None:
-            plant.close()
-        raise ScenarioError(str(sc.source) if sc.source else sc.name, problems)
-    x0 = None if sc.plant.initial_state == "nominal" else tuple(sc.plant.initial_state)
-    c = sc.constraints
-    settings = MasterSettings(n_steps=n_steps, ts_s=sc.run.ts_s, t0_s=sc.run.t_start_s,
-                              deadline_s=sc.run.deadline_s, x0=x0,
-                              u_min=c.u_min if sc.run.clip_inputs else None,
-                              u_max=c.u_max if sc.run.clip_inputs else None)
-    reference = RegDReference(signal, nominal_mw=sc.signal.nominal_mw, amplitude_mw=sc.signal.amplitude_mw,
-                              y2_ref_mjps=sc.y2_ref_mjps(), start_offset_s=sc.signal.start_offset_s)
-    from districtfr.cosim.loop.sensors import PlantEvents, SensorModel
-    sensors = SensorModel(dict(sc.sensors.noise), sc.sensors.seed) if sc.sensors.noise else None
-    d = sc.disturbances
-    events = None
-    if d.events or d.profiles:
-        truth = sc.plant_params()
-        tell = None
-        if d.told:
-            tell = getattr(controller, "set_model_params", None)
-            if not callable(tell):
-                raise ScenarioError(str(sc.source), [f"disturbances.told: controller type "
-                                                     f"{sc.controller.type!r} cannot be told the "
-                                                     "plant's changes (no set_model_params)"])
-        events = PlantEvents({n: getattr(truth, n) for n in {e.param for e in d.events}
-                              | {p.param for p in d.profiles}}, d.events, d.profiles, tell=tell)
-    sv = sc.supervisor or SupervisorSettings()
-    supervisor = (Supervisor.for_model(params, ts_s=sc.run.ts_s, band_kpa=c.pressure_band_kpa,
-                                       u_min=c.u_min, u_max=c.u_max, settings=sv)
-                  if sv.enabled else None)
-    return Prepared(plant=plant, controller=controller, reference=reference, settings=settings,
-                    plant_info=info, warnings=notes, resolved=resolve(sc), sensors=sensors,
-                    events=events, supervisor=supervisor)
-
-
-def _estimator_noise(sc: Scenario, params) -> dict:
-    """The controller settings, with the EKF told the declared sensor noise (σ at the nominal
-    readings, never below its own default) unless the settings name it themselves."""
-    settings = _plain(sc.controller.settings)
-    if settings.get("estimator") != "ekf" or not sc.sensors.noise:
-        return settings
-    from districtfr.controllers.estimation.twosite import DEFAULT_NOISE_STD
-    from districtfr.models.twosite.equilibrium import equilibrium
-    from districtfr.models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
-
-    nominal = dict(zip(SIGNAL_NAMES, np.asarray(
-        measured_signals_function()(equilibrium(P=params)[0], params.vector())).ravel()))
-    est = dict(settings.get("estimator_settings", {}))
-    given = dict(est.get("noise_std", {}))
-    for name, sn in sc.sensors.noise.items():
-        if name in given or name not in nominal:
-            continue
-        sigma = sn.sigma_at(nominal[name])
-        if sigma > 0:
-            given[name] = max(sigma, DEFAULT_NOISE_STD.get(name, 0.0))
-    est["noise_std"] = given
-    settings["estimator_settings"] = est
-    return settings

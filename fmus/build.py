@@ -55,13 +55,12 @@ from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 from districtfr.core.paths import REPO, is_checkout
+from districtfr.core.units import UNITS
 
-__all__ = ["MODEL_IDENTIFIER", "DEFAULT_FMU_PATH", "DEFAULT_FMU3_PATH", "build_fmu", "ensure_fmu",
-           "fmu_info", "find_compiler", "stale_reason", "generate_sources", "default_path", "main",
-           "layout", "UNITS", "VR_STATE0", "VR_DER0", "VR_U0", "VR_YPHYS0", "VR_YSCALED0", "VR_P0",
-           "VR_SUBSTEP", "VR_TIME3"]
+__all__ = ["fmu_path", "build_fmu", "ensure_fmu",
+           "fmu_info", "find_compiler", "stale_reason", "generate_sources", "main",
+           "layout", "layout_of", "UNITS", "VR_TIME3"]
 
-MODEL_IDENTIFIER = "TwoSiteDHC"
 FMUS_DIR = Path(__file__).resolve().parent
 SRC_DIR = FMUS_DIR / "src"
 
@@ -77,32 +76,16 @@ def _build_home() -> Path:
 
 
 BUILD_DIR = _build_home() / "build"
-DEFAULT_FMU_PATH = _build_home() / f"{MODEL_IDENTIFIER}.fmu"
-DEFAULT_FMU3_PATH = _build_home() / f"{MODEL_IDENTIFIER}-fmi3.fmu"
-#: the plant exposing only its inputs and measured outputs (``--measured-only``)
-MEASURED_FMU_PATH = _build_home() / f"{MODEL_IDENTIFIER}Measured.fmu"
+
+
+def fmu_path(identifier: str, fmi_version: int = 2) -> Path:
+    """Where the FMU of a model is built by default: ``fmus/<identifier>.fmu`` of a checkout (FMI 3.0:
+    ``<identifier>-fmi3.fmu``), else in the user cache."""
+    return _build_home() / f"{identifier}{'-fmi3' if fmi_version == 3 else ''}.fmu"
+
+
 CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"  # districtfr.cosim.plants.archive.CHECKSUMS_PATH
 VR_TIME3 = 0xFFFFFFFF  # FMI 3.0 'time': a value reference no block of the layout can reach
-
-# Unit definitions (FMI 2.0 §2.2.2, FMI 3.0 §2.4.3): SI exponents and factor of each unit string.
-UNITS: dict[str, dict[str, float]] = {
-    "1": {},
-    "s": {"s": 1},
-    "1/s": {"s": -1},
-    "rad": {"rad": 1},
-    "rad/s": {"rad": 1, "s": -1},
-    "m": {"m": 1},
-    "Pa": {"kg": 1, "m": -1, "s": -2},
-    "kPa": {"kg": 1, "m": -1, "s": -2, "factor": 1e3},
-    "W": {"kg": 1, "m": 2, "s": -3},
-    "MW": {"kg": 1, "m": 2, "s": -3, "factor": 1e6},
-    "MJ/s": {"kg": 1, "m": 2, "s": -3, "factor": 1e6},
-    "J/Pa": {"m": 3},
-    "J/kg": {"m": 2, "s": -2},
-    "kg/m3": {"kg": 1, "m": -3},
-    "Hz": {"s": -1},
-    "m/s": {"m": 1, "s": -1},
-}
 
 _GUID_PLACEHOLDER = "{00000000-0000-0000-0000-000000000000}"
 _HEADERS = {2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
@@ -120,26 +103,9 @@ def layout(nx: int, nu: int, ny: int, n_p: int) -> dict[str, int]:
     return d
 
 
-def _twosite_layout() -> dict[str, int]:
-    from districtfr.models.twosite.equations import NU, NX
-    from districtfr.models.twosite.fmu import OUTPUTS, SCALED
-    from districtfr.models.twosite.params import numeric_names
-    return layout(NX, NU, len(OUTPUTS) + len(SCALED), len(numeric_names()))
-
-
-_L = _twosite_layout()
-VR_STATE0, VR_DER0, VR_U0, VR_YPHYS0 = _L["STATE0"], _L["DER0"], _L["U0"], _L["Y0"]
-VR_YSCALED0 = VR_YPHYS0 + 3
-VR_P0, VR_SUBSTEP = _L["P0"], _L["SUBSTEP"]
-
-
-def default_spec(measured_only: bool = False):
-    from districtfr.models.twosite.fmu import model
-    return model(measured_only=measured_only)
-
-
-def default_path(fmi_version: int = 2) -> Path:
-    return DEFAULT_FMU_PATH if fmi_version == 2 else DEFAULT_FMU3_PATH
+def layout_of(spec) -> dict[str, int]:
+    """The value-reference layout of a model spec (:func:`layout`)."""
+    return layout(spec.nx, spec.nu, spec.ny, spec.np)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -518,16 +484,15 @@ def _guid_of(files: dict[str, bytes]) -> str:
     return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=5)) + "}"
 
 
-def generate_sources(spec=None, fmi_version: int = 2) -> tuple[str, dict[str, bytes]]:
-    """(guid, files): every text file of the FMU by its archive path (binaries excluded).
+def generate_sources(spec, fmi_version: int = 2) -> tuple[str, dict[str, bytes]]:
+    """(guid, files): every text file of the FMU of ``spec`` by its archive path (binaries excluded).
 
-    ``spec`` defaults to the two-site plant. The GUID (FMI 3.0: instantiation token) is a hash of
+    The GUID (FMI 3.0: instantiation token) is a hash of
     all these files with the GUID replaced by a placeholder, so it changes exactly when the model
     description, the generated model code or the shell changes.
     """
     if fmi_version not in (2, 3):
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
-    spec = spec if spec is not None else default_spec()
     c_code, h_code, sizes = _generate_model_code(spec)
     headers = {f"sources/{h}": (_fmpy_c_code_dir() / h).read_bytes() for h in _HEADERS[fmi_version]}
     api = f"fmi{fmi_version}Functions.c"
@@ -565,17 +530,18 @@ def find_compiler(cc: str | None = None) -> str | None:
     return None
 
 
-def _platform_binary(identifier: str = MODEL_IDENTIFIER, fmi_version: int = 2) -> str:
+def _platform_binary(identifier: str, fmi_version: int = 2) -> str:
     import fmpy
     if fmi_version == 3:
         return f"binaries/{fmpy.platform_tuple}/{identifier}{fmpy.sharedLibraryExtension}"
     return f"binaries/{fmpy.platform}/{identifier}{fmpy.sharedLibraryExtension}"
 
 
-def _model_source_files(spec=None) -> list[Path]:
-    """Files whose change must rebuild the FMU: the model's own files, this builder and the shell."""
-    spec = spec if spec is not None else default_spec()
-    files = list(spec.source_files) + [Path(__file__).resolve(), FMUS_DIR / "model.py"]
+def _model_source_files(spec) -> list[Path]:
+    """Files whose change must rebuild the FMU: the model's own files, this builder, the model-spec
+    vocabulary and the shell."""
+    from districtfr.core import model as model_spec
+    files = list(spec.source_files) + [Path(__file__).resolve(), Path(model_spec.__file__).resolve()]
     files += sorted(SRC_DIR.glob("*"))
     return [f for f in files if f.is_file()]
 
@@ -617,7 +583,7 @@ def _binary_problem(path: Path, binary: str) -> str | None:
     return None
 
 
-def stale_reason(path: Path | str | None = None, *, guid: str | None = None, spec=None,
+def stale_reason(path: Path | str | None = None, *, guid: str | None = None, spec,
                  fmi_version: int = 2) -> str | None:
     """Why the FMU at ``path`` must be rebuilt, or None if it is up to date.
 
@@ -627,8 +593,7 @@ def stale_reason(path: Path | str | None = None, *, guid: str | None = None, spe
     builder or the shell, or when its GUID differs from the GUID of the sources generated now
     (``guid``; computed if not given).
     """
-    spec = spec if spec is not None else default_spec()
-    path = Path(path) if path is not None else default_path(fmi_version)
+    path = Path(path) if path is not None else fmu_path(spec.identifier, fmi_version)
     if not path.is_file():
         return f"{path} does not exist"
     stored, ident, version = _read_identity(path)
@@ -662,20 +627,16 @@ def _compile(src_dir: Path, out: Path, cc: str, fmi_version: int) -> None:
 
 
 def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None = None,
-              spec=None, fmi_version: int = 2) -> Path:
-    """Build the FMU of ``spec`` (default: the two-site plant) at ``output`` if missing or stale.
+              spec, fmi_version: int = 2) -> Path:
+    """Build the FMU of ``spec`` (a :class:`~districtfr.core.model.ModelSpec`) at ``output`` if
+    missing or stale.
 
-    ``output`` defaults to ``fmus/TwoSiteDHC.fmu`` (FMI 2) / ``fmus/TwoSiteDHC-fmi3.fmu`` (FMI 3)
-    for the plant and to ``fmus/<identifier>[-fmi3].fmu`` for other models. ``force`` rebuilds
+    ``output`` defaults to :func:`fmu_path` (``fmus/<identifier>[-fmi3].fmu``). ``force`` rebuilds
     unconditionally; ``cc`` names the C compiler (default: see :func:`find_compiler`). The archive
     is written to a temporary file and moved into place, so concurrent builds and readers never see
     half an FMU. Raises ``RuntimeError`` if no compiler is found or compilation fails.
     """
-    spec = spec if spec is not None else default_spec()
-    if output is None:
-        output = (default_path(fmi_version) if spec.identifier == MODEL_IDENTIFIER else
-                  _build_home() / f"{spec.identifier}{'-fmi3' if fmi_version == 3 else ''}.fmu")
-    output = Path(output)
+    output = Path(output) if output is not None else fmu_path(spec.identifier, fmi_version)
     guid, files = generate_sources(spec, fmi_version)
     if not force and stale_reason(output, guid=guid, spec=spec, fmi_version=fmi_version) is None:
         return output
@@ -683,7 +644,7 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
     if compiler is None:
         raise RuntimeError("no C compiler found (tried $CC, gcc, cc, clang): cannot build the FMU")
     logging.getLogger("districtfr.build").info(
-        "building the plant FMU %s with %s (once: later runs reuse it) …", output, Path(compiler).name)
+        "building the FMU %s with %s (once: later runs reuse it) …", output, Path(compiler).name)
     BUILD_DIR.mkdir(parents=True, exist_ok=True)
     output.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=BUILD_DIR, prefix="build-") as tmp:
@@ -716,17 +677,15 @@ def build_fmu(output: Path | None = None, *, force: bool = False, cc: str | None
     return output
 
 
-def ensure_fmu(path: Path | str | None = None, fmi_version: int = 2, spec=None) -> Path | None:
-    """The plant FMU at ``path`` (default ``fmus/TwoSiteDHC.fmu``, or the FMI 3 one), built first if
-    missing or stale; ``spec`` the model (default the plant; ``default_spec(measured_only=True)``
-    for ``fmus/TwoSiteDHCMeasured.fmu``).
+def ensure_fmu(spec, path: Path | str | None = None, fmi_version: int = 2) -> Path | None:
+    """The FMU of ``spec`` at ``path`` (default :func:`fmu_path`), built first if missing or stale.
 
     Fallback: if it must be built and no C compiler exists, warn ("no C compiler found: falling
-    back to the Python plant") and return None; the caller then runs
-    ``districtfr.models.twosite.plant.PythonPlant``, which integrates the same equations with the same RK4.
-    An up-to-date FMU is returned without needing a compiler.
+    back to the Python plant") and return None; the caller then runs the model's Python plant, which
+    integrates the same equations with the same RK4. An up-to-date FMU is returned without needing a
+    compiler.
     """
-    path = Path(path) if path is not None else default_path(fmi_version)
+    path = Path(path) if path is not None else fmu_path(spec.identifier, fmi_version)
     if find_compiler() is None:
         if stale_reason(path, fmi_version=fmi_version, spec=spec) is None:
             return path
@@ -795,30 +754,32 @@ def fmu_info(path: Path | str) -> str:
 def add_build_arguments(b: argparse.ArgumentParser) -> None:
     """The build options, shared by ``python -m districtfr.fmus.build build`` and ``cosim fmu build``."""
     b.add_argument("-o", "--output", type=Path, default=None,
-                   help=f"where to write the FMU (default {DEFAULT_FMU_PATH.name} / "
-                        f"{DEFAULT_FMU3_PATH.name} in fmus/ for the plant, fmus/<identifier>.fmu otherwise)")
+                   help="where to write the FMU (default fmus/<identifier>.fmu, fmus/<identifier>-fmi3.fmu)")
     b.add_argument("--force", action="store_true", help="rebuild even if up to date")
     b.add_argument("--cc", default=None, help="C compiler (default: $CC, gcc, cc, clang)")
     b.add_argument("--fmi-version", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
-    b.add_argument("--model", default="districtfr.models.twosite.fmu:model", metavar="MODULE:FUNCTION",
-                   help="the model spec to export (default: the two-site plant, districtfr.models.twosite.fmu:model)")
+    b.add_argument("--model", default=None, metavar="MODULE:FUNCTION",
+                   help="a function returning the model spec to export (e.g. districtfr.fmus.vanderpol:model; "
+                        "default: the plant's, see --plant)")
     b.add_argument("--measured-only", action="store_true",
                    help="declare the states as locals: the FMU's interface is inputs and measured outputs")
 
 
-def run_build(args) -> int:
-    """Build from parsed :func:`add_build_arguments` options; print what happened; exit code."""
+def run_build(args, spec=None) -> int:
+    """Build from parsed :func:`add_build_arguments` options (the spec of ``--model``, else
+    ``spec``); print what happened; exit code."""
     from districtfr.core.model import load_spec
-    try:
-        kw = {"measured_only": True} if args.measured_only else {}
-        spec = load_spec(args.model, **kw)
-    except (ValueError, TypeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    out = args.output
-    if out is None:
-        out = (default_path(args.fmi_version) if spec.identifier == MODEL_IDENTIFIER else
-               _build_home() / f"{spec.identifier}{'-fmi3' if args.fmi_version == 3 else ''}.fmu")
+    if args.model is not None or spec is None:
+        if args.model is None:
+            print("error: name the model to export: --model MODULE:FUNCTION", file=sys.stderr)
+            return 2
+        try:
+            kw = {"measured_only": True} if args.measured_only else {}
+            spec = load_spec(args.model, **kw)
+        except (ValueError, TypeError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+    out = args.output if args.output is not None else fmu_path(spec.identifier, args.fmi_version)
     try:
         reason = None if args.force else stale_reason(out, spec=spec, fmi_version=args.fmi_version)
         if not args.force and reason is None:

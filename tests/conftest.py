@@ -10,8 +10,9 @@ import pytest
 def fmu_path() -> Path:
     """The plant FMU at its default place (``fmus/TwoSiteDHC.fmu``), built if missing or stale."""
     from districtfr.fmus.build import ensure_fmu
+    from tests.helpers import twosite_spec
 
-    path = ensure_fmu()
+    path = ensure_fmu(twosite_spec())
     if path is None:  # the documented fallback: no C compiler on this machine
         pytest.skip("no C compiler: the plant FMU cannot be built here")
     return Path(path)
@@ -21,8 +22,9 @@ def fmu_path() -> Path:
 def fmu3_path() -> Path:
     """The plant as an FMI 3.0 FMU (``fmus/TwoSiteDHC-fmi3.fmu``), built if missing or stale."""
     from districtfr.fmus.build import ensure_fmu
+    from tests.helpers import twosite_spec
 
-    path = ensure_fmu(fmi_version=3)
+    path = ensure_fmu(twosite_spec(), fmi_version=3)
     if path is None:
         pytest.skip("no C compiler: the plant FMU cannot be built here")
     return Path(path)

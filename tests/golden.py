@@ -12,7 +12,7 @@ import functools
 import numpy as np
 import pandas as pd
 
-from districtfr.cosim.market.pjm import shared_data_dir
+from districtfr.core.paths import shared_data_dir
 from districtfr.models.twosite.equations import outputs_function, rk4_step_function
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams

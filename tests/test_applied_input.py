@@ -4,12 +4,14 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from districtfr.controllers.ltv_mpc import LTVMPC, from_settings
+from districtfr.controllers.ltv_mpc import LTVMPC, LTVMPCSettings, from_settings
 from districtfr.controllers.ltv_mpc.transform import inner_loop_symbols, outer_model, stage_average_law_function
 from districtfr.core.contract import ControllerContext
+from districtfr.core.paths import REPO
 from districtfr.cosim.loop.master import run
+from districtfr.cosim.prepare import prepare
 from districtfr.cosim.runs import score
-from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.scenario import load_scenario
 from districtfr.models.twosite.equations import outputs_function
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams
@@ -47,7 +49,7 @@ def test_at_an_equilibrium_both_laws_give_its_input():
     x, u = equilibrium(1.1, 800.0)
     y = np.asarray(outputs_function()(x, p0)[0]).ravel()  # scaled (y1 p.u., y2 units of Q_r)
     for mode in ("sampled", "stage_average"):
-        ctrl = LTVMPC(P0, applied_input=mode)
+        ctrl = LTVMPC(P0, 2.0, LTVMPCSettings(applied_input=mode))
         np.testing.assert_allclose(ctrl.applied_law(x, y[:2]), u, atol=1e-8)
 
 

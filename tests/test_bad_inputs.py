@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from districtfr.cosim.cli.main import main
-from districtfr.cosim.market.pjm import SignalError, load_regd
+from districtfr.cosim.market.pjm import load_regd
+from districtfr.cosim.market.signal import SignalError
 
 REPO = Path(__file__).resolve().parents[1]
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
@@ -24,7 +25,7 @@ def _signal(tmp_path, text: str | bytes, name="sig.csv") -> Path:
 def test_a_header_with_spaces_is_accepted(tmp_path):
     rows = "".join(f"{2 * i}, {0.1 * (i % 5):.1f}\n" for i in range(20))
     sig = load_regd(_signal(tmp_path, "t_s, regd\n" + rows))
-    assert sig.dt_s == 2.0 and np.allclose(sig.regd[:5], [0.0, 0.1, 0.2, 0.3, 0.4])
+    assert sig.dt_s == 2.0 and np.allclose(sig.values[:5], [0.0, 0.1, 0.2, 0.3, 0.4])
 
 
 def test_a_non_utf8_signal_names_file_and_line(tmp_path, capsys):

@@ -20,10 +20,10 @@ LOAD = r"""
 import sys
 sys.path.insert(0, {repo!r})
 import casadi as ca
-from districtfr.controllers.ltv_mpc.linearize import compile_function
+from districtfr.core.native import compile_function
 x = ca.SX.sym("x", 2)
 f = ca.Function("cache_probe", [x], [ca.sin(x[0]) * x[1] + 3.0])
-g = compile_function(f, flags=("-O1",))
+g = compile_function(f, kind="ltv_mpc", flags=("-O1",))
 print("external" if g.class_name() == "External" else "vm", float(g([0.5, 2.0])))
 """
 

@@ -8,13 +8,12 @@ import math
 import pandas as pd
 import pytest
 
+from districtfr.cosim.market.pjm import load_prices, revenue
 from districtfr.cosim.studies.capacity import (
     bisect_many,
     feasible,
     load_capacity_study,
-    load_prices,
     parse_capacity_study,
-    revenue,
     run_capacity,
 )
 from districtfr.cosim.studies.sweep import StudyError

@@ -12,9 +12,9 @@ import pytest
 
 from districtfr.controllers import registry
 from districtfr.core.contract import Decision
+from districtfr.core.paths import REPO
 from districtfr.cosim.cli.main import available_benchmarks, main
 from districtfr.cosim.loop.recording import load_run
-from districtfr.cosim.scenario import REPO
 
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
 SHORT = ["--set", "run.duration_s=420", "--quiet"]  # t = −180 … 420 s
@@ -129,8 +129,8 @@ def test_report_tabulates_and_compares(tmp_path, capsys):
 
 def test_fmu_info_and_build(capsys, tmp_path):
     from districtfr.fmus.build import ensure_fmu
-
-    path = ensure_fmu()
+    from tests.helpers import twosite_spec
+    path = ensure_fmu(twosite_spec())
     if path is None:
         pytest.skip("no C compiler: no FMU")
     assert main(["fmu", "build"]) == 0  # up to date: returns the path without rebuilding

@@ -9,10 +9,11 @@ import re
 
 import pytest
 
+from districtfr.core.paths import REPO
 from districtfr.cosim.cli.main import available_benchmarks, build_parser, main
 from districtfr.cosim.loop.progress import ProgressBar
 from districtfr.cosim.loop.recording import load_run
-from districtfr.cosim.scenario import REPO, ScenarioError, find_scenario, load_scenario, scenarios_dir
+from districtfr.cosim.scenario import ScenarioError, find_scenario, load_scenario, scenarios_dir
 
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
 

@@ -11,14 +11,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from districtfr.controllers.ltv_mpc import LTVMPC, from_settings
+from districtfr.controllers.ltv_mpc import LTVMPC, LTVMPCSettings, from_settings
 from districtfr.controllers.ltv_mpc.condensed import CONDENSED_SOLVERS, CondensingError
 from districtfr.controllers.terms import min_heat_flow
-from districtfr.core.contract import ControllerContext, Measurement, Preview, SolveStatus
+from districtfr.core.contract import ControllerContext, SolveStatus
 from districtfr.models.twosite.equations import outputs_function
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams
 from districtfr.models.twosite.plant import PythonPlant
+from tests.doubles import inject
+from tests.helpers import measurement, preview
 
 PV = TwoSiteParams().vector()
 Y2 = 1.6866666666666668
@@ -26,11 +28,11 @@ Y2 = 1.6866666666666668
 
 def _m(x, k=0, t=0.0):
     y = np.asarray(outputs_function()(x, PV)[1]).ravel()
-    return Measurement(k, t, np.asarray(x, float), y[0], y[1], y[2])
+    return measurement(k, t, x, y[0], y[1], y[2])
 
 
 def _pv(y1_mw, t=0.0):
-    return Preview(t, 2.0, np.full(6, float(y1_mw)), np.full(6, Y2), np.zeros(6))
+    return preview(t, 2.0, np.full(6, float(y1_mw)), np.full(6, Y2), np.zeros(6))
 
 
 def _lockstep(ctrls, x0, n, y1=lambda k: 5.0 + 2.0 * np.sin(0.3 * k)):
@@ -51,11 +53,11 @@ def test_band_that_must_be_broken_agrees_with_the_direct_path():
     """From 3 kPa below the band the slack is positive on the first steps (the L1 penalty's zero
     curvature): DAQP's plans equal the polished OSQP plans to 1e-8, slack and objective too."""
     x0 = equilibrium(mean_pressure_kpa=727.0)[0]
-    out = _lockstep([LTVMPC(), LTVMPC(qp_path="condensed")], x0, 8)
+    out = _lockstep([LTVMPC(), LTVMPC(settings=LTVMPCSettings(qp_path="condensed"))], x0, 8)
     assert out[0][0][0].info["slack_kpa"] > 0.5            # the band is broken on the plan
     for k, (ds, plans) in enumerate(out):
         a, b = ds
-        assert not a.status.is_fallback or a.status is SolveStatus.FALLBACK_NOMINAL_RESTART
+        assert not a.status.is_fallback or a.reason == "nominal_restart"
         assert b.status is a.status and b.info["qp_backend"] == "condensed/daqp"
         np.testing.assert_allclose(plans[1], plans[0], atol=1e-8, rtol=0, err_msg=f"step {k}")
         assert abs(b.info["slack_kpa"] - a.info["slack_kpa"]) <= 1e-8
@@ -63,17 +65,17 @@ def test_band_that_must_be_broken_agrees_with_the_direct_path():
 
 
 def test_forced_solver_failure_falls_back_to_osqp_and_is_recorded():
-    c = LTVMPC(qp_path="condensed")
+    c = LTVMPC(settings=LTVMPCSettings(qp_path="condensed"))
     ref = LTVMPC()
     x = equilibrium()[0]
     for ctrl in (c, ref):
         ctrl.reset(_m(x))
         ctrl.decide(_m(x), _pv(5.5))
-    c.qp.inject_fault = "solver_failure"
+    inject(c.qp, "solver_failure")
     d = c.decide(_m(x, 1, 2.0), _pv(6.0))
     ref.decide(_m(x, 1, 2.0), _pv(6.0))
     assert d.status is SolveStatus.OK                          # the OSQP fallback solved it
-    assert d.info["qp_backend"].startswith("direct (after condensed/daqp: daqp exitflag")
+    assert d.info["qp_backend"] == "direct (after condensed/daqp: stopped (injected fault))"
     assert d.info["qp_backend_fallbacks"] == 1 and d.info["fallbacks"] == 0
     np.testing.assert_allclose(c._plan, ref._plan, atol=1e-8)
     d2 = c.decide(_m(x, 2, 4.0), _pv(6.0))                     # and the fast path is back
@@ -83,15 +85,15 @@ def test_forced_solver_failure_falls_back_to_osqp_and_is_recorded():
 def test_stale_condensed_data_is_rejected_by_the_verification():
     """The plan verification applies unchanged: a solve on the previous step's condensed data is
     caught and the controller falls back to the shifted plan."""
-    c = LTVMPC(qp_path="condensed")
+    c = LTVMPC(settings=LTVMPCSettings(qp_path="condensed"))
     x = equilibrium()[0]
     c.reset(_m(x))
     c.decide(_m(x), _pv(5.0))
     assert c.decide(_m(x, 1, 2.0), _pv(6.0)).status is SolveStatus.OK   # a new nominal plan
     plan = c._plan.copy()
-    c.qp.inject_fault = "stale"
+    inject(c.qp, "stale")
     d = c.decide(_m(x, 2, 4.0), _pv(4.0))
-    assert d.status is SolveStatus.FALLBACK_STALE and d.info["qp_residual"] > 1.0
+    assert d.status is SolveStatus.FALLBACK and d.reason == "stale" and d.info["qp_residual"] > 1.0
     np.testing.assert_allclose(c._plan, np.vstack([plan[1:], plan[-1:]]))
 
 
@@ -101,7 +103,8 @@ def test_other_condensed_solvers_solve_the_same_qp(solver):
     y2 that binds) to show the condensing takes terms along, to 1e-6 of the polished direct plan."""
     x0 = equilibrium(mean_pressure_kpa=728.0)[0]
     terms = [min_heat_flow(1.70)]
-    out = _lockstep([LTVMPC(terms=terms), LTVMPC(terms=terms, qp_path="condensed", qp_solver=solver)],
+    out = _lockstep([LTVMPC(terms=terms),
+                     LTVMPC(settings=LTVMPCSettings(qp_path="condensed", qp_solver=solver), terms=terms)],
                     x0, 3)
     for ds, plans in out:
         assert ds[1].info["qp_backend"] == f"condensed/{solver}", ds[1].info["qp_backend"]
@@ -126,4 +129,4 @@ def test_a_term_with_an_undetermined_variable_cannot_be_condensed():
         return TermParts(cost=cp.sum_squares(m.v[0, 0] - a) + cp.sum_squares(b), constraints=[a == b + 1.0],
                          variables={"a": a, "b": b})
     with pytest.raises(CondensingError):
-        LTVMPC(qp_path="condensed", terms=[Term("two_vars_one_row", qp=qp)])
+        LTVMPC(settings=LTVMPCSettings(qp_path="condensed"), terms=[Term("two_vars_one_row", qp=qp)])

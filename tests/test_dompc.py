@@ -20,13 +20,12 @@ from districtfr.controllers.registry import make_controller
 from districtfr.core.contract import (
     Constraints,
     ControllerContext,
-    Measurement,
-    Preview,
     SolveStatus,
 )
 from districtfr.models.twosite.equations import outputs_function
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams
+from tests.helpers import measurement, preview
 
 TOL_U = 5e-4
 
@@ -36,8 +35,8 @@ def _case():
     rng = np.random.default_rng(0)
     x = equilibrium()[0] + 0.002 * rng.standard_normal(13)
     y = np.asarray(outputs_function()(x, P.vector())[1]).ravel()
-    m = Measurement(k=0, t_s=0.0, x=x, y1_mw=float(y[0]), y2_mjps=float(y[1]), pressure_kpa=float(y[2]))
-    pv = Preview(t_s=0.0, dt_s=2.0, y1_mw=np.full(6, 5.4), y2_mjps=np.full(6, 1.6867), regd=np.zeros(6))
+    m = measurement(0, 0.0, x, float(y[0]), float(y[1]), float(y[2]))
+    pv = preview(0.0, 2.0, np.full(6, 5.4), np.full(6, 1.6867), np.zeros(6))
     return m, pv
 
 

@@ -4,9 +4,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from districtfr.core.paths import REPO
 from districtfr.cosim.cli.main import main
 from districtfr.cosim.loop.recording import load_run
-from districtfr.cosim.scenario import REPO, ScenarioError, load_scenario
+from districtfr.cosim.scenario import ScenarioError, load_scenario
 
 SCENARIOS = REPO / "scenarios"
 

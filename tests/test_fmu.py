@@ -35,12 +35,16 @@ from districtfr.models.twosite.equilibrium import equilibrium, residual
 from districtfr.models.twosite.params import TwoSiteParams, describe, numeric_names
 from districtfr.models.twosite.plant import DEFAULT_SUBSTEP_S, PythonPlant
 from tests.golden import DT_S, T0_S, golden, golden_inputs
+from tests.helpers import twosite_layout, twosite_spec
 
-VR_X = list(range(fb.VR_STATE0, fb.VR_STATE0 + NX))
-VR_U = [fb.VR_U0, fb.VR_U0 + 1]
-VR_Y = [fb.VR_YPHYS0, fb.VR_YPHYS0 + 1, fb.VR_YPHYS0 + 2]
-VR_YS = [fb.VR_YSCALED0, fb.VR_YSCALED0 + 1, fb.VR_YSCALED0 + 2]
-VR_P = {n: fb.VR_P0 + i for i, n in enumerate(numeric_names())}
+_L = twosite_layout()
+MODEL_IDENTIFIER = twosite_spec().identifier
+VR_X = list(range(_L["STATE0"], _L["STATE0"] + NX))
+VR_U = [_L["U0"], _L["U0"] + 1]
+VR_Y = [_L["Y0"], _L["Y0"] + 1, _L["Y0"] + 2]
+VR_YS = [_L["YSCALED0"], _L["YSCALED0"] + 1, _L["YSCALED0"] + 2]
+VR_P = {n: _L["P0"] + i for i, n in enumerate(numeric_names())}
+VR_SUBSTEP = _L["SUBSTEP"]
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +90,7 @@ def open_fmu(md, unzipdir, name="plant", *, kind="cs", log: Log | None = None, l
              params: dict[str, float] | None = None, x0=None, u0=None, t0=0.0):
     """An initialized instance (FMU2Slave or FMU2Model) with parameters, start state and inputs set."""
     cls = FMU2Slave if kind == "cs" else FMU2Model
-    fmu = cls(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=fb.MODEL_IDENTIFIER, instanceName=name)
+    fmu = cls(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=MODEL_IDENTIFIER, instanceName=name)
     fmu.instantiate(callbacks=log.callbacks if log else None, loggingOn=logging_on)
     fmu.setupExperiment(startTime=t0)
     for n, v in (params or {}).items():
@@ -354,7 +358,7 @@ def test_free_and_reinstantiate(md, unzipdir):
     unloads and reloads it: each fresh instance starts from the start values and reproduces the
     first run exactly (== 0)."""
     u = golden_inputs()[:50]
-    fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=fb.MODEL_IDENTIFIER, instanceName="r")
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=MODEL_IDENTIFIER, instanceName="r")
     runs = []
     for _ in range(2):
         fmu.instantiate()
@@ -404,7 +408,7 @@ def test_state_turning_non_finite_is_an_error(md, unzipdir):
     log = Log()
     fmu = open_fmu(md, unzipdir, "blowup", log=log)
     try:
-        fmu.setReal([fb.VR_SUBSTEP], [1.0])
+        fmu.setReal([VR_SUBSTEP], [1.0])
         x0, u0 = equilibrium()
         fmu.setReal(VR_U, [float(u0[0]) + 0.05, float(u0[1])])
         with pytest.raises(FMICallException) as exc:
@@ -427,7 +431,7 @@ def test_after_a_failed_step_the_instance_refuses_to_step_on(md, unzipdir):
     fmu = open_fmu(md, unzipdir, "after_error", log=log)
     try:
         good = fmu.getFMUstate()
-        fmu.setReal([fb.VR_SUBSTEP], [1.0])
+        fmu.setReal([VR_SUBSTEP], [1.0])
         x0, u0 = equilibrium()
         fmu.setReal(VR_U, [float(u0[0]) + 0.05, float(u0[1])])
         k = 0
@@ -452,7 +456,7 @@ def test_a_sub_step_too_small_is_an_error_naming_it(md, unzipdir):
     log = Log()
     fmu = open_fmu(md, unzipdir, "tiny", log=log)
     try:
-        fmu.setReal([fb.VR_SUBSTEP], [1e-300])
+        fmu.setReal([VR_SUBSTEP], [1e-300])
         with pytest.raises(FMICallException):
             fmu.doStep(0.0, DT_S)
     finally:
@@ -514,7 +518,7 @@ def test_directional_derivative_matches_finite_differences(md, unzipdir):
     f = rhs_function()
     me = open_fmu(md, unzipdir, "jac", kind="me", x0=x, u0=u0)
     try:
-        der_vrs = list(range(fb.VR_DER0, fb.VR_DER0 + NX))
+        der_vrs = list(range(_L["DER0"], _L["DER0"] + NX))
         for j, vr in enumerate(VR_X + VR_U):
             col = np.array(me.getDirectionalDerivative(der_vrs, [vr], [1.0]))
             e = np.zeros(NX + 2)
@@ -536,7 +540,7 @@ def test_do_step_past_the_stop_time_is_an_error(md, unzipdir):
     fmi2Error. Steps up to t_stop = 10 s (reached as 4·2 + 2) are fine; the step 10 → 12 s is
     refused with a message naming the stop time, and the state is that of t = 10 s."""
     log = Log()
-    fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=fb.MODEL_IDENTIFIER,
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=MODEL_IDENTIFIER,
                     instanceName="stop")
     fmu.instantiate(callbacks=log.callbacks)
     fmu.setupExperiment(startTime=0.0, stopTime=10.0)
@@ -619,7 +623,7 @@ def test_derivatives_and_directional_derivatives_after_terminate(md, unzipdir):
     x0, u0 = equilibrium()
     x = x0 + 0.01 * np.cos(np.arange(NX))
     me = open_fmu(md, unzipdir, "term", kind="me", x0=x, u0=u0)
-    der_vrs = list(range(fb.VR_DER0, fb.VR_DER0 + NX))
+    der_vrs = list(range(_L["DER0"], _L["DER0"] + NX))
     try:
         before = me_derivatives(me)
         jac_before = me.getDirectionalDerivative(der_vrs, [VR_U[0]], [1.0])
@@ -639,7 +643,7 @@ def test_fmu_state_can_be_got_in_the_error_state(md, unzipdir):
     fmu = open_fmu(md, unzipdir, "err_state")
     fresh = open_fmu(md, unzipdir, "err_fresh")
     try:
-        fmu.setReal([fb.VR_SUBSTEP], [1.0])
+        fmu.setReal([VR_SUBSTEP], [1.0])
         x0, u0 = equilibrium()
         fmu.setReal(VR_U, [float(u0[0]) + 0.05, float(u0[1])])
         with pytest.raises(FMICallException):
@@ -685,15 +689,15 @@ def test_build_is_skipped_when_fresh_and_redone_when_stale(tmp_path, monkeypatch
     """build_fmu rebuilds only when needed: a second call leaves the archive untouched; an FMU older
     than the model sources, or one whose GUID is not that of the sources generated now, is stale and
     rebuilt. ensure_fmu without any C compiler warns and returns None (the Python-plant fallback)."""
-    path = fb.build_fmu(tmp_path / "T.fmu")
+    path = fb.build_fmu(tmp_path / "T.fmu", spec=twosite_spec())
     stamp = path.stat().st_mtime_ns
-    assert fb.stale_reason(path) is None
-    assert fb.build_fmu(path).stat().st_mtime_ns == stamp
+    assert fb.stale_reason(path, spec=twosite_spec()) is None
+    assert fb.build_fmu(path, spec=twosite_spec()).stat().st_mtime_ns == stamp
 
     os.utime(path, (0, 0))
-    assert "older than" in fb.stale_reason(path)
-    fb.build_fmu(path)
-    assert fb.stale_reason(path) is None
+    assert "older than" in fb.stale_reason(path, spec=twosite_spec())
+    fb.build_fmu(path, spec=twosite_spec())
+    assert fb.stale_reason(path, spec=twosite_spec()) is None
 
     # same archive, other GUID: as if built from another model
     other = tmp_path / "other.fmu"
@@ -704,25 +708,25 @@ def test_build_is_skipped_when_fresh_and_redone_when_stale(tmp_path, monkeypatch
                 guid = read_model_description(str(path)).guid
                 data = data.replace(guid.encode(), b"{11111111-2222-3333-4444-555555555555}")
             zout.writestr(item, data)
-    assert "different model" in fb.stale_reason(other)
+    assert "different model" in fb.stale_reason(other, spec=twosite_spec())
 
     missing = tmp_path / "missing.fmu"
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     monkeypatch.setenv("CC", "")
     assert fb.find_compiler() is None
     with pytest.warns(RuntimeWarning, match="no C compiler found: falling back to the Python plant"):
-        assert fb.ensure_fmu(missing) is None
+        assert fb.ensure_fmu(twosite_spec(), missing) is None
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert fb.ensure_fmu(path) == path  # up to date: usable without a compiler
+        assert fb.ensure_fmu(twosite_spec(), path) == path  # up to date: usable without a compiler
     assert not missing.exists()
 
 
 def test_guid_is_deterministic_and_tracks_content():
     """Two generations give the same GUID (the build is reproducible); changing any one generated
     file changes it (it is a content hash)."""
-    g1, files = fb.generate_sources()
-    g2, _ = fb.generate_sources()
+    g1, files = fb.generate_sources(twosite_spec())
+    g2, _ = fb.generate_sources(twosite_spec())
     assert g1 == g2
     assert files["modelDescription.xml"].decode().count(g1) == 1
     base = {k: v.replace(g1.encode(), fb._GUID_PLACEHOLDER.encode()) for k, v in files.items()}
@@ -749,7 +753,7 @@ def test_only_fmi_functions_are_exported(unzipdir):
     """The shared library's dynamic symbol table holds the FMI 2.0 API and nothing else (CasADi's
     generated functions are hidden), so two FMUs of this generator cannot clash in one process."""
     import subprocess
-    so = Path(unzipdir) / fb._platform_binary()
+    so = Path(unzipdir) / fb._platform_binary(MODEL_IDENTIFIER)
     out = subprocess.run(["nm", "-D", "--defined-only", str(so)], capture_output=True, text=True,
                          check=True).stdout
     names = {ln.split()[-1] for ln in out.splitlines() if ln.strip()}

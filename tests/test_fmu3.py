@@ -17,13 +17,17 @@ from fmpy.fmi1 import FMICallException
 from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
 
+from districtfr.core.paths import REPO
 from districtfr.cosim.loop.master import run
 from districtfr.cosim.plants.fmu import FMUPlant
-from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.prepare import prepare
+from districtfr.cosim.scenario import load_scenario
 from districtfr.fmus import build as fb
+from districtfr.models.twosite import PLANT
 from districtfr.models.twosite.equations import STATE_NAMES
 from districtfr.models.twosite.plant import PythonPlant
 from tests.golden import DT_S, T0_S, golden, golden_inputs
+from tests.helpers import twosite_spec
 
 
 def _step_signal(u, t0=0.0):
@@ -43,7 +47,7 @@ def test_fmi3_fmu_validates_and_exports_only_the_fmi3_api(fmu3_path, tmp_path):
     assert md.fmiVersion == "3.0" and md.coSimulation is not None and md.modelExchange is not None
     assert len(md.derivatives) == 13
     names = zipfile.ZipFile(fmu3_path).namelist()
-    binary = fb._platform_binary(fb.MODEL_IDENTIFIER, 3)
+    binary = fb._platform_binary(twosite_spec().identifier, 3)
     assert binary in names and "sources/fmi3Functions.c" in names and "sources/fmi_core.c" in names
     if shutil.which("nm") is None:
         return
@@ -63,7 +67,7 @@ def test_fmi3_through_the_adapter_equals_the_python_plant_and_fmi2(fmu3_path, fm
     state save/restore through fmi3Get/Serialize/Deserialize/SetFMUState."""
     u = golden_inputs()[:300]
     py = PythonPlant()
-    with FMUPlant(fmu3_path) as p3, FMUPlant(fmu_path) as p2:
+    with FMUPlant(PLANT, fmu3_path) as p3, FMUPlant(PLANT, fmu_path) as p2:
         assert p3.interface.fmi_version == 3 and p2.interface.fmi_version == 2
         for k, uk in enumerate(u):
             x3, x2, xp = p3.step(uk, DT_S), p2.step(uk, DT_S), py.step(uk, DT_S)

@@ -16,8 +16,10 @@ from districtfr.cosim.plants import archive as fmu_archive
 from districtfr.cosim.plants.archive import FMUArchiveError, safe_extract
 from districtfr.cosim.plants.fmu import FMUInterfaceError, FMUPlant
 from districtfr.fmus import build as fb
+from districtfr.models.twosite import PLANT
+from tests.helpers import twosite_spec
 
-BINARY = fb._platform_binary()
+BINARY = fb._platform_binary(twosite_spec().identifier)
 
 
 def rewrite(src: Path, dst: Path, *, replace: dict[str, bytes | None] | None = None,
@@ -47,11 +49,11 @@ def test_a_truncated_binary_inside_a_valid_zip_is_stale_and_refused(fmu_path, tm
     can SIGBUS the process)."""
     half = _read(fmu_path, BINARY)[:20_000]
     bad = rewrite(fmu_path, tmp_path / "Trunc.fmu", replace={BINARY: half})
-    assert "SHA-256" in fb.stale_reason(bad)
+    assert "SHA-256" in fb.stale_reason(bad, spec=twosite_spec())
     with pytest.raises(FMUInterfaceError, match="SHA-256") as exc:
-        FMUPlant(bad)
+        FMUPlant(PLANT, bad)
     assert str(bad) in str(exc.value) and "rebuild" in str(exc.value)
-    assert fb.stale_reason(fmu_path) is None
+    assert fb.stale_reason(fmu_path, spec=twosite_spec()) is None
 
 
 def test_garbage_missing_and_foreign_binaries_are_named(fmu_path, tmp_path):
@@ -61,15 +63,15 @@ def test_garbage_missing_and_foreign_binaries_are_named(fmu_path, tmp_path):
     no_sums = {fb.CHECKSUMS_PATH: None}
     garbage = rewrite(fmu_path, tmp_path / "Garbage.fmu", replace={**no_sums, BINARY: b"\x7fELF" + b"x" * 4000})
     with pytest.raises(FMUInterfaceError, match="cannot be loaded") as exc:
-        FMUPlant(garbage)
+        FMUPlant(PLANT, garbage)
     assert str(garbage) in str(exc.value) and BINARY in str(exc.value)
     missing = rewrite(fmu_path, tmp_path / "NoBin.fmu", replace={**no_sums, BINARY: None})
     with pytest.raises(FMUInterfaceError, match="no binary for this platform"):
-        FMUPlant(missing)
+        FMUPlant(PLANT, missing)
     foreign = rewrite(fmu_path, tmp_path / "Win.fmu", replace={**no_sums, BINARY: None},
                       add={"binaries/win64/TwoSiteDHC.dll": b"MZ" + b"\0" * 100})
     with pytest.raises(FMUInterfaceError, match="win64"):
-        FMUPlant(foreign)
+        FMUPlant(PLANT, foreign)
 
 
 def test_a_guid_mismatch_is_named(fmu_path, tmp_path):
@@ -77,7 +79,7 @@ def test_a_guid_mismatch_is_named(fmu_path, tmp_path):
     other = re.sub(r'guid="\{[^}]*\}"', 'guid="{11111111-2222-3333-4444-555555555555}"', xml, count=1)
     bad = rewrite(fmu_path, tmp_path / "Guid.fmu", replace={"modelDescription.xml": other.encode()})
     with pytest.raises(FMUInterfaceError, match="GUID") as exc:
-        FMUPlant(bad)
+        FMUPlant(PLANT, bad)
     assert "does not match this binary" in str(exc.value)  # the FMU's own log line is included
 
 
@@ -85,7 +87,7 @@ def test_unsafe_entry_names_are_refused_before_extraction(fmu_path, tmp_path):
     for name in ("/tmp/evil.txt", "../evil.txt", "resources/../../evil.txt"):
         bad = rewrite(fmu_path, tmp_path / "Evil.fmu", add={name: b"x"})
         with pytest.raises(FMUInterfaceError, match="absolute path|leaves") as exc:
-            FMUPlant(bad)
+            FMUPlant(PLANT, bad)
         assert name in str(exc.value)
     assert not (tmp_path.parent / "evil.txt").exists()
 
@@ -99,7 +101,7 @@ def test_zip_bomb_is_refused_by_declared_and_by_counted_size(fmu_path, tmp_path,
         safe_extract(bomb, max_total_bytes=1_000_000)
     monkeypatch.setattr(fmu_archive, "MAX_TOTAL_BYTES", 1_000_000)
     with pytest.raises(FMUInterfaceError, match="zip bomb"):
-        FMUPlant(bomb)
+        FMUPlant(PLANT, bomb)
     monkeypatch.undo()
     # a lying header: declared sizes patched down after writing
     raw = bytearray(bomb.read_bytes())
@@ -119,8 +121,8 @@ def test_zip_bomb_is_refused_by_declared_and_by_counted_size(fmu_path, tmp_path,
 
 
 def test_a_broken_fmu_in_a_scenario_is_exit_2_with_the_path(fmu_path, tmp_path, capsys):
+    from districtfr.core.paths import REPO
     from districtfr.cosim.cli.main import main
-    from districtfr.cosim.scenario import REPO
     bad = rewrite(fmu_path, tmp_path / "Trunc.fmu", replace={BINARY: _read(fmu_path, BINARY)[:5000]})
     rc = main(["run", str(REPO / "scenarios" / "open_loop.toml"), "--set", f"plant.fmu={bad}",
                "--set", "run.duration_s=10", "--quiet", "--out", str(tmp_path / "run")])
@@ -151,7 +153,7 @@ def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_pat
     crash = rewrite(fmu_path, tmp_path / "Crash.fmu", replace={BINARY: (src / BINARY).read_bytes(),
                                                                fb.CHECKSUMS_PATH: None})
     out = tmp_path / "run"
-    from districtfr.cosim.scenario import REPO
+    from districtfr.core.paths import REPO
     proc = subprocess.run([sys.executable, "-m", "districtfr.cosim.cli", "run",
                            str(REPO / "scenarios" / "open_loop.toml"),
                            "--set", f"plant.fmu={crash}", "--set", "run.duration_s=60", "--quiet",

@@ -17,6 +17,7 @@ from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
 from districtfr.cosim.cli.main import main
+from districtfr.models.twosite import PLANT
 from districtfr.models.twosite.equations import STATE_NAMES
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"
@@ -71,7 +72,7 @@ def test_two_generated_fmus_in_one_process_do_not_share_symbols(vdp_fmu, fmu_pat
     from districtfr.models.twosite.plant import PythonPlant
     vdp = simulate_fmu(str(vdp_fmu), fmi_type="CoSimulation", stop_time=1.0, output_interval=0.1,
                        output=["y"])
-    with FMUPlant(fmu_path) as plant:
+    with FMUPlant(PLANT, fmu_path) as plant:
         x = plant.step([0.6, 0.45], 2.0)
         vdp2 = simulate_fmu(str(vdp_fmu), fmi_type="CoSimulation", stop_time=1.0, output_interval=0.1,
                             output=["y"])

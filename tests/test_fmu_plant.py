@@ -13,6 +13,7 @@ import pytest
 
 from districtfr.core.contract import Plant
 from districtfr.cosim.plants.fmu import FMUInterfaceError, FMUPlant, FMUStepError, check_interface
+from districtfr.models.twosite import PLANT
 from districtfr.models.twosite.equations import STATE_NAMES
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams
@@ -35,7 +36,7 @@ def test_satisfies_plant_protocol_and_matches_python_plant(fmu_path):
     """Same inputs through the FMU and the Python plant: same RK4 with the same sub-step, so the
     states agree to round-off (1e-12 over 80 s; the FMU issue's own bound is 1e-10)."""
     u = _inputs()
-    with FMUPlant(fmu_path) as fmu:
+    with FMUPlant(PLANT, fmu_path) as fmu:
         assert isinstance(fmu, Plant)
         py = PythonPlant()
         fmu.reset(None, -10.0)
@@ -51,7 +52,7 @@ def test_satisfies_plant_protocol_and_matches_python_plant(fmu_path):
 
 def test_reset_sets_initial_state_and_parameters(fmu_path):
     x_b, _ = equilibrium(y1_pu=1.05, mean_pressure_kpa=800.0)
-    with FMUPlant(fmu_path, x0=x_b, t0_s=5.0) as fmu:
+    with FMUPlant(PLANT, fmu_path, x0=x_b, t0_s=5.0) as fmu:
         np.testing.assert_array_equal(fmu.x, x_b)
         assert fmu.t_s == 5.0
         assert fmu.outputs()["pressure_kpa"] == pytest.approx(800.0, abs=1e-9)
@@ -62,7 +63,7 @@ def test_reset_sets_initial_state_and_parameters(fmu_path):
     # a parameter override moves the default initial state to the new nominal equilibrium, exactly
     # as for the Python plant, and the FMU then stays there
     P = TwoSiteParams(Q_L2=5.5)
-    with FMUPlant(fmu_path, params_overrides={"Q_L2": 5.5}) as fmu:
+    with FMUPlant(PLANT, fmu_path, params_overrides={"Q_L2": 5.5}) as fmu:
         x0 = equilibrium(P=P)[0]
         np.testing.assert_array_equal(fmu.x, x0)
         u0 = equilibrium(P=P)[1]
@@ -72,7 +73,7 @@ def test_reset_sets_initial_state_and_parameters(fmu_path):
 
 def test_state_get_set_round_trip(fmu_path):
     u = _inputs(10)
-    with FMUPlant(fmu_path) as fmu:
+    with FMUPlant(PLANT, fmu_path) as fmu:
         for uk in u[:4]:
             fmu.step(uk, 2.0)
         snap = fmu.get_state()
@@ -90,13 +91,13 @@ def test_state_get_set_round_trip(fmu_path):
 
 
 def test_nan_input_is_an_error_not_a_nan_trajectory(fmu_path):
-    with FMUPlant(fmu_path) as fmu:
+    with FMUPlant(PLANT, fmu_path) as fmu:
         with pytest.raises(FMUStepError, match="fmi2"):
             fmu.step([np.nan, 0.4], 2.0)
 
 
 def test_bad_step_arguments(fmu_path):
-    with FMUPlant(fmu_path) as fmu:
+    with FMUPlant(PLANT, fmu_path) as fmu:
         with pytest.raises(ValueError, match="dt_s"):
             fmu.step([0.5, 0.4], 0.0)
         with pytest.raises(ValueError, match="2 entries"):
@@ -107,7 +108,7 @@ def test_bad_step_arguments(fmu_path):
 
 def test_unknown_parameter_and_bad_substep_are_listed_together(fmu_path):
     with pytest.raises(FMUInterfaceError) as exc:
-        FMUPlant(fmu_path, params_overrides={"Q_L2": -1.0, "no_such_param": 1.0}, substep_s=-0.1)
+        FMUPlant(PLANT, fmu_path, params_overrides={"Q_L2": -1.0, "no_such_param": 1.0}, substep_s=-0.1)
     msg = str(exc.value)
     assert "Q_L2" in msg and "no_such_param" in msg and "substep_s" in msg
 
@@ -116,7 +117,7 @@ def test_substep_parameter_changes_the_integration(fmu_path):
     """substep_s reaches the FMU: a coarser RK4 gives a (slightly) different trajectory that
     matches the Python plant with the same coarse sub-step."""
     u = _inputs(10)
-    with FMUPlant(fmu_path, substep_s=0.1) as coarse:
+    with FMUPlant(PLANT, fmu_path, substep_s=0.1) as coarse:
         py = PythonPlant(substep_s=0.1)
         for uk in u:
             xc, xp = coarse.step(uk, 2.0), py.step(uk, 2.0)
@@ -130,8 +131,8 @@ def test_substep_parameter_changes_the_integration(fmu_path):
 def test_renamed_fmu_runs_through_a_variable_map(fmu_path, renamed_fmu):
     """A genuine FMU with other variable names, driven through a mapping, gives the same states."""
     u = _inputs(15)
-    with FMUPlant(renamed_fmu, variable_map=RENAMES, params_overrides={"Q_L2": 5.2}) as swapped, \
-            FMUPlant(fmu_path, params_overrides={"Q_L2": 5.2}) as real:
+    with FMUPlant(PLANT, renamed_fmu, variable_map=RENAMES, params_overrides={"Q_L2": 5.2}) as swapped, \
+            FMUPlant(PLANT, fmu_path, params_overrides={"Q_L2": 5.2}) as real:
         assert [n for n, _ in swapped.interface.inputs] == ["fuel_ref_gt1", "fuel_ref_gt2"]
         for uk in u:
             np.testing.assert_array_equal(swapped.step(uk, 2.0), real.step(uk, 2.0))
@@ -140,7 +141,7 @@ def test_renamed_fmu_runs_through_a_variable_map(fmu_path, renamed_fmu):
 
 def test_renamed_fmu_without_map_lists_every_missing_variable(renamed_fmu):
     with pytest.raises(FMUInterfaceError) as exc:
-        FMUPlant(renamed_fmu)
+        FMUPlant(PLANT, renamed_fmu)
     problems = exc.value.problems
     missing = {"u1", "u2", "y1_mw", "y2_mjps", "pressure_kpa", "V1", "p1", "p2", "U"}
     assert len(problems) == len(missing)  # one line each, all in one error
@@ -151,7 +152,7 @@ def test_renamed_fmu_without_map_lists_every_missing_variable(renamed_fmu):
 def test_partial_map_lists_only_what_is_still_missing(renamed_fmu):
     partial = {k: v for k, v in RENAMES.items() if k not in ("y2_mjps", "U")}
     with pytest.raises(FMUInterfaceError) as exc:
-        FMUPlant(renamed_fmu, variable_map=partial | {"u1": "typo_fuel"})
+        FMUPlant(PLANT, renamed_fmu, variable_map=partial | {"u1": "typo_fuel"})
     msg = str(exc.value)
     assert "output y2_mjps: missing" in msg and "state U: missing" in msg
     assert "'typo_fuel'" in msg and len(exc.value.problems) == 3
@@ -163,7 +164,7 @@ def test_check_interface_reports_causality_type_and_map_key_problems(fmu_path):
     from fmpy import read_model_description
 
     md = copy.deepcopy(read_model_description(str(fmu_path)))
-    iface = check_interface(md)
+    iface = check_interface(md, PLANT)
     assert [n for n, _ in iface.states] == list(STATE_NAMES)
     assert iface.states_settable and iface.can_get_set_state
     byname = {v.name: v for v in md.modelVariables}
@@ -171,7 +172,7 @@ def test_check_interface_reports_causality_type_and_map_key_problems(fmu_path):
     byname["y1_mw"].causality = "input"
     byname["omega1"].type = "Integer"
     with pytest.raises(FMUInterfaceError) as exc:
-        check_interface(md, {"not_an_interface_name": "u1"}, path="edited")
+        check_interface(md, PLANT, {"not_an_interface_name": "u1"}, path="edited")
     msg = str(exc.value)
     assert "input u2: causality is 'local'" in msg
     assert "output y1_mw: causality is 'input'" in msg
@@ -180,21 +181,21 @@ def test_check_interface_reports_causality_type_and_map_key_problems(fmu_path):
     assert len(exc.value.problems) == 4
     md.coSimulation = None
     with pytest.raises(FMUInterfaceError, match="co-simulation"):
-        check_interface(md)
+        check_interface(md, PLANT)
 
 
 def test_missing_file_and_not_an_fmu(tmp_path):
     with pytest.raises(FileNotFoundError):
-        FMUPlant(tmp_path / "nothing.fmu")
+        FMUPlant(PLANT, tmp_path / "nothing.fmu")
     junk = tmp_path / "junk.fmu"
     junk.write_bytes(b"not a zip")
     with pytest.raises(FMUInterfaceError, match="cannot read"):
-        FMUPlant(junk)
+        FMUPlant(PLANT, junk)
 
 
 def test_two_instances_and_close(fmu_path):
-    a = FMUPlant(fmu_path, instance_name="a")
-    b = FMUPlant(fmu_path, instance_name="b")
+    a = FMUPlant(PLANT, fmu_path, instance_name="a")
+    b = FMUPlant(PLANT, fmu_path, instance_name="b")
     a.step([0.7, 0.4], 2.0)
     np.testing.assert_array_equal(b.x, equilibrium()[0])  # b untouched by a's step
     a.close()
@@ -206,7 +207,7 @@ def test_two_instances_and_close(fmu_path):
 
 
 def test_fmu_messages_reach_the_plant_log(fmu_path):
-    with FMUPlant(fmu_path) as fmu:
+    with FMUPlant(PLANT, fmu_path) as fmu:
         with pytest.raises(FMUStepError) as exc:
             fmu.step([np.nan, 0.4], 2.0)
         assert fmu.log and "[ERROR]" in fmu.log[-1]
@@ -226,7 +227,8 @@ import gc, numpy as np
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 from districtfr.cosim.plants.fmu import FMUPlant
-p = FMUPlant({str(fmu_path)!r}); p.step([0.5, 0.4], 2.0); p.close(); del p; gc.collect()
+from districtfr.models.twosite import PLANT
+p = FMUPlant(PLANT, {str(fmu_path)!r}); p.step([0.5, 0.4], 2.0); p.close(); del p; gc.collect()
 md = read_model_description({str(fmu_path)!r})
 f = FMU2Slave(guid=md.guid, unzipDirectory=extract({str(fmu_path)!r}),
               modelIdentifier=md.coSimulation.modelIdentifier, instanceName="other")
@@ -250,7 +252,7 @@ def test_an_out_of_range_input_warns_once_not_every_step(fmu_path):
     import warnings
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        with FMUPlant(fmu_path) as fmu:
+        with FMUPlant(PLANT, fmu_path) as fmu:
             for _ in range(20):
                 fmu.step(np.array([1.2, 0.4]), 2.0)
             logged = [m for m in fmu.log if "u1" in m and "outside" in m]

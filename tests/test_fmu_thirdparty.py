@@ -17,8 +17,12 @@ import numpy as np
 import pytest
 
 from districtfr.cosim.plants.archive import safe_extract, verify_checksums
-from districtfr.cosim.plants.fmu import EXPECTED_UNITS, OUTPUT_NAMES, REQUIRED_NAMES, FMUInterfaceError, FMUPlant
+from districtfr.cosim.plants.fmu import FMUInterfaceError, FMUPlant, interface_names
+from districtfr.models.twosite import PLANT
 from districtfr.models.twosite.equations import STATE_NAMES
+
+NAMES = interface_names(PLANT)
+EXPECTED_UNITS, OUTPUT_NAMES, REQUIRED_NAMES = NAMES.units, NAMES.outputs, NAMES.required
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "fmus" / "reference-fmus"
 REFERENCE_FMUS = sorted(REF.glob("fmi*/*.fmu")) if REF.is_dir() else []
@@ -48,7 +52,7 @@ def test_a_reference_fmu_is_refused_with_every_missing_variable_listed(path, tmp
     from fmpy.validation import validate_fmu
     assert verify_checksums(safe_extract(path, tmp_path / "x")) == []
     with pytest.raises(FMUInterfaceError) as exc:
-        FMUPlant(path)
+        FMUPlant(PLANT, path)
     text = str(exc.value)
     for p in validate_fmu(str(path)):
         assert f"fmpy validation: {p}" in text
@@ -70,7 +74,7 @@ def test_mapping_every_output_onto_one_unitless_variable_is_refused_by_unit(vers
     vmap = {"u1": "Float64_continuous_input", "u2": "Float64_tunable_parameter",
             **{n: out for n in OUTPUT_NAMES + tuple(STATE_NAMES)}}
     with pytest.raises(FMUInterfaceError) as exc:
-        FMUPlant(path, variable_map=vmap, allow_invalid=True)
+        FMUPlant(PLANT, path, variable_map=vmap, allow_invalid=True)
     problems = exc.value.problems
     for n in OUTPUT_NAMES:
         assert any(p.startswith(f"output {n}") and f"need {EXPECTED_UNITS[n]}" in p for p in problems), problems
@@ -84,7 +88,7 @@ def test_an_output_of_another_quantity_is_refused(tmp_path):
     refused as a different quantity, not converted."""
     path = REF / "fmi2" / "BouncingBall.fmu"
     with pytest.raises(FMUInterfaceError) as exc:
-        FMUPlant(path, variable_map={"y1_mw": "h", "pressure_kpa": "v"})
+        FMUPlant(PLANT, path, variable_map={"y1_mw": "h", "pressure_kpa": "v"})
     text = str(exc.value)
     assert "output y1_mw (mapped to 'h'): unit 'm' is not compatible with MW" in text
     assert "output pressure_kpa (mapped to 'v'): unit 'm/s' is not compatible with kPa" in text
@@ -109,7 +113,7 @@ def test_compatible_units_are_converted(fmu_path, tmp_path):
     W and Pa and converts (× 1e-6, × 1e-3), so its MW and kPa are the original numbers scaled,
     exactly as declared; the dimensionless states and inputs are untouched."""
     conv = _with_units(fmu_path, tmp_path, y1_mw="W", pressure_kpa="Pa")
-    with FMUPlant(fmu_path) as ref, FMUPlant(conv) as p:
+    with FMUPlant(PLANT, fmu_path) as ref, FMUPlant(PLANT, conv) as p:
         assert p.interface.output_scales == (1e-6, 1.0, 1e-3)
         x_ref, x = ref.step([0.6, 0.45], 2.0), p.step([0.6, 0.45], 2.0)
         np.testing.assert_array_equal(x, x_ref)
@@ -121,7 +125,7 @@ def test_compatible_units_are_converted(fmu_path, tmp_path):
 def test_an_incompatible_unit_on_the_plant_fmu_is_refused(fmu_path, tmp_path):
     bad = _with_units(fmu_path, tmp_path, y2_mjps="kPa", u1="MW")
     with pytest.raises(FMUInterfaceError) as exc:
-        FMUPlant(bad)
+        FMUPlant(PLANT, bad)
     text = str(exc.value)
     assert "output y2_mjps: unit 'kPa' is not compatible with MJ/s" in text
     assert "input u1: unit 'MW' is not compatible with 1" in text
@@ -131,14 +135,14 @@ def test_an_invalid_fmu_is_refused_unless_allowed(fmu_path, tmp_path, capsys):
     """A model description whose unit MW is used but not defined: fmpy's validation reports it and
     the plant is refused with that problem and the way out; plant.allow_invalid_fmu = true loads it
     (the unit is still known by name) and keeps the problems on the plant; the scenario key works."""
+    from districtfr.core.paths import REPO
     from districtfr.cosim.cli.main import main
-    from districtfr.cosim.scenario import REPO
     bad = _variant(fmu_path, tmp_path / "Invalid.fmu",
                    lambda x: re.sub(r'\s*<Unit name="MW">\s*<BaseUnit[^>]*/>\s*</Unit>', "", x))
     with pytest.raises(FMUInterfaceError) as exc:
-        FMUPlant(bad)
+        FMUPlant(PLANT, bad)
     assert 'The unit "MW" of variable "y1_mw"' in str(exc.value) and "allow_invalid_fmu" in str(exc.value)
-    with FMUPlant(bad, allow_invalid=True) as p:
+    with FMUPlant(PLANT, bad, allow_invalid=True) as p:
         assert p.validation_problems and p.step([0.6, 0.45], 2.0).shape == (13,)
     scen = str(REPO / "scenarios" / "open_loop.toml")
     common = ["--set", f"plant.fmu={bad}", "--set", "run.duration_s=10", "--quiet", "--no-figures"]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from districtfr.cosim.market.pjm import shared_data_dir
+from districtfr.core.paths import shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 _TREE = ("pyproject.toml", "README.md", "core", "cosim", "models", "controllers", "fmus", "scenarios")
@@ -62,7 +62,7 @@ def test_pip_install_then_cosim_run_from_a_foreign_directory(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "COSIM_TRACEBACK")}
     env.update(DISTRICTFR_CACHE=str(cache), DISTRICTFR_SHARED_DATA=str(shared_data_dir()))
     where = _sh([py, "-c", "import districtfr.cosim, districtfr.fmus.build as b; "
-                      "print(districtfr.cosim.__file__); print(b.DEFAULT_FMU_PATH)"],
+                      "print(districtfr.cosim.__file__); print(b.fmu_path('TwoSiteDHC'))"],
                 cwd=cwd, env=env).stdout.split()
     assert Path(where[0]).is_relative_to(venv), where   # the installed copy, not the source tree
     assert Path(where[1]) == cache / "districtfr" / "fmu" / "TwoSiteDHC.fmu"

@@ -99,13 +99,15 @@ def test_a_swallowed_interrupt_stops_the_loop_before_the_decision_is_applied():
     import numpy as np
 
     from districtfr.cosim.loop.master import MasterSettings, run
-    from districtfr.cosim.market.pjm import RegDReference, RegDSignal
+    from districtfr.cosim.market.signal import MarketSignal
     from districtfr.models.twosite.plant import PythonPlant
 
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        sig = RegDSignal(t_s=np.arange(40) * 2.0, regd=np.zeros(40), dt_s=2.0, source="zeros")
-        ref = RegDReference(sig, nominal_mw=5.0, amplitude_mw=2.0, y2_ref_mjps=1.7)
+        from tests.helpers import paper_reference
+
+        sig = MarketSignal(t_s=np.arange(40) * 2.0, values=np.zeros(40), dt_s=2.0, source="zeros")
+        ref = paper_reference(sig, y2_ref_mjps=1.7)
         with pytest.raises(KeyboardInterrupt) as info:
             run(PythonPlant(), _Swallowing(at_step=4), ref, MasterSettings(n_steps=20, t0_s=0.0))
         assert "steps 0…3 are recorded" in " ".join(info.value.__notes__)

@@ -57,46 +57,6 @@ FLOORS = {
 }
 #: packages that may import a concrete plant package (``districtfr.models.<plant>``)
 KNOWS_PLANTS = ("districtfr.models", "districtfr.controllers")
-#: imports still to move behind the plant description and the market seam (the following
-#: commits empty this set; a pair that no longer occurs fails the test, so it only shrinks)
-_NOT_YET = {
-    ("districtfr.core.contract", "districtfr.models.twosite.params"),
-    ("districtfr.cosim.bench.fmu", "districtfr.models.twosite.equations"),
-    ("districtfr.cosim.bench.fmu", "districtfr.models.twosite.plant"),
-    ("districtfr.cosim.bench.plant", "districtfr.models.twosite.plant"),
-    ("districtfr.cosim.loop.master", "districtfr.models.twosite.equations"),
-    ("districtfr.cosim.loop.master", "districtfr.models.twosite.sensors"),
-    ("districtfr.cosim.loop.recording", "districtfr.models.twosite.equations"),
-    ("districtfr.cosim.loop.supervisor", "districtfr.models.twosite.equations"),
-    ("districtfr.cosim.loop.supervisor", "districtfr.models.twosite.equilibrium"),
-    ("districtfr.cosim.loop.supervisor", "districtfr.models.twosite.params"),
-    ("districtfr.cosim.loop.supervisor", "districtfr.models.twosite.sensors"),
-    ("districtfr.cosim.market.pjm", "districtfr.models.twosite.equilibrium"),
-    ("districtfr.cosim.market.pjm", "districtfr.models.twosite.params"),
-    ("districtfr.cosim.plants.fmu", "districtfr.fmus.build"),
-    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.equations"),
-    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.equilibrium"),
-    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.params"),
-    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.plant"),
-    ("districtfr.cosim.plants.fmu", "districtfr.models.twosite.sensors"),
-    ("districtfr.cosim.runs", "districtfr.models.twosite.equations"),
-    ("districtfr.cosim.runs", "districtfr.models.twosite.equilibrium"),
-    ("districtfr.cosim.runs", "districtfr.models.twosite.params"),
-    ("districtfr.cosim.scenario", "districtfr.models.twosite.equations"),
-    ("districtfr.cosim.scenario", "districtfr.models.twosite.equilibrium"),
-    ("districtfr.cosim.scenario", "districtfr.models.twosite.params"),
-    ("districtfr.cosim.scenario", "districtfr.models.twosite.plant"),
-    ("districtfr.cosim.scenario", "districtfr.models.twosite.sensors"),
-    ("districtfr.cosim.studies.plots", "districtfr.models.twosite.params"),
-    ("districtfr.cosim.studies.robustness", "districtfr.models.twosite.params"),
-    ("districtfr.cosim.studies.sweep", "districtfr.models.twosite.equations"),
-    ("districtfr.cosim.studies.sweep", "districtfr.models.twosite.params"),
-    ("districtfr.fmus.build", "districtfr.models.twosite.equations"),
-    ("districtfr.fmus.build", "districtfr.models.twosite.fmu"),
-    ("districtfr.fmus.build", "districtfr.models.twosite.params"),
-}
-
-
 def package_of(module: str) -> str:
     best = max((p for p in FLOORS if module == p or module.startswith(p + ".")), key=len, default=None)
     assert best is not None, f"{module}: on no floor (add its package to FLOORS)"
@@ -155,7 +115,7 @@ def test_every_package_has_a_floor_and_the_floors_hold():
         pm = package_of(m)
         for d in sorted(deps):
             pd = package_of(d)
-            if pd == pm or pm.startswith(pd + ".") or (m, d) in _NOT_YET:
+            if pd == pm or pm.startswith(pd + "."):
                 continue    # within a package, or a package's module using its own parent package
             if FLOORS[pd] > FLOORS[pm]:
                 bad.append(f"{m} (floor {FLOORS[pm]}) imports {d} (floor {FLOORS[pd]}): points up")
@@ -169,10 +129,8 @@ def test_only_models_and_controllers_know_a_concrete_plant():
     plants = {m for m in mods if m.count(".") >= 2 and m.startswith("districtfr.models.")}
     graph = import_graph(mods)
     bad = [f"{m} imports {d}" for m, deps in sorted(graph.items())
-           if not m.startswith(KNOWS_PLANTS) for d in sorted(deps) if d in plants and (m, d) not in _NOT_YET]
+           if not m.startswith(KNOWS_PLANTS) for d in sorted(deps) if d in plants]
     assert not bad, "\n".join(bad)
-    gone = sorted(p for p in _NOT_YET if p[1] not in graph.get(p[0], ()))
-    assert not gone, f"no longer imported, strike from _NOT_YET: {gone}"
 
 
 def test_imports_name_the_installed_namespace():

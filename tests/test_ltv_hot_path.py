@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from districtfr.controllers.ltv_mpc import LTVMPCSettings
 from districtfr.controllers.ltv_mpc.controller import LTVMPC, _reference_maps, reference_trajectory
 from districtfr.controllers.ltv_mpc.linearize import (
     DEFAULT_SENS_SUBSTEP_S,
@@ -17,6 +18,7 @@ from districtfr.controllers.ltv_mpc.linearize import (
 from districtfr.controllers.ltv_mpc.transform import outer_model
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams
+from tests.helpers import preview
 
 TS = 2.0
 PV = np.asarray(TwoSiteParams().vector())
@@ -88,13 +90,11 @@ def test_reference_maps_equal_padding_and_differences(L):
 
 
 def test_controller_uses_coarse_sensitivities_and_its_references_equal_the_plain_ones():
-    from districtfr.core.contract import Preview
-    c = LTVMPC(compiled=False)
+    c = LTVMPC(settings=LTVMPCSettings(compiled=False))
     assert DEFAULT_SENS_SUBSTEP_S is not None and c.lin.fun.name().endswith("_s20")
     rng = np.random.default_rng(1)
     for L in (6, 2):
-        pv = Preview(t_s=0.0, dt_s=TS, y1_mw=5 + rng.standard_normal(L), y2_mjps=1.68 + 0 * np.ones(L),
-                     regd=np.zeros(L))
+        pv = preview(0.0, TS, 5 + rng.standard_normal(L), 1.68 + 0 * np.ones(L), np.zeros(L))
         zd, vd = c.references(pv)
         zr, vr = reference_trajectory(np.asarray(pv.y1_mw) / c.units.base_mw,
                                       np.asarray(pv.y2_mjps) / c.units.q_unit_mjps, 5, TS, c.outer.r)
@@ -106,7 +106,7 @@ def test_controller_uses_coarse_sensitivities_and_its_references_equal_the_plain
 def _solved_problem():
     from districtfr.controllers.ltv_mpc.problem import StageData
 
-    ctl = LTVMPC(horizon=5, qp_path="condensed")
+    ctl = LTVMPC(settings=LTVMPCSettings(horizon=5, qp_path="condensed"))
     x0, V = _point(7)
     lin = ctl.lin(x0, V)
     zd, vd = ctl.references(_preview(ctl, x0))
@@ -119,10 +119,8 @@ def _solved_problem():
 
 
 def _preview(ctl, x0):
-    from districtfr.core.contract import Preview
     n = ctl.preview_length
-    return Preview(t_s=0.0, dt_s=TS, y1_mw=np.linspace(5.0, 5.6, n), y2_mjps=np.full(n, 1.7),
-                   regd=np.zeros(n))
+    return preview(0.0, TS, np.linspace(5.0, 5.6, n), np.full(n, 1.7), np.zeros(n))
 
 
 def test_compiled_dynamics_residual_equals_the_numpy_one():
@@ -160,7 +158,7 @@ def test_the_data_map_is_reused_from_disk_only_where_it_reproduces_the_problem(t
     monkeypatch.setenv("DISTRICTFR_CACHE", str(tmp_path))
 
     def build(R=0.01):
-        return LTVMPC(horizon=2, R=R, qp_path="direct", compiled=False).qp.datamap
+        return LTVMPC(settings=LTVMPCSettings(horizon=2, R=R, qp_path="direct", compiled=False)).qp.datamap
 
     first = build()
     assert not first.from_cache
@@ -233,5 +231,5 @@ def test_an_unusable_cache_directory_only_costs_the_tabulation(tmp_path, monkeyp
     same map, tabulated, and no error."""
     (tmp_path / "afile").write_text("not a directory")
     monkeypatch.setenv("DISTRICTFR_CACHE", str(tmp_path / "afile" / "sub"))
-    dm = LTVMPC(horizon=2, qp_path="direct", compiled=False).qp.datamap
+    dm = LTVMPC(settings=LTVMPCSettings(horizon=2, qp_path="direct", compiled=False)).qp.datamap
     assert not dm.from_cache and dm.M.shape[0] == len(dm.d)

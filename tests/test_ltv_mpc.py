@@ -17,7 +17,7 @@ import pytest
 import scipy.linalg
 from scipy.integrate import solve_ivp
 
-from districtfr.controllers.ltv_mpc import LTVMPC, ReplicationOptions, from_settings
+from districtfr.controllers.ltv_mpc import LTVMPC, LTVMPCSettings, ReplicationOptions, from_settings
 from districtfr.controllers.ltv_mpc.controller import reference_trajectory
 from districtfr.controllers.ltv_mpc.linearize import HorizonLinearizer
 from districtfr.controllers.ltv_mpc.problem import MPCProblem, QPSettings, StageData
@@ -28,10 +28,12 @@ from districtfr.controllers.ltv_mpc.transform import (
     phi_jacobian_function,
     selection_matrix,
 )
-from districtfr.core.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus
+from districtfr.core.contract import Constraints, ControllerContext, SolveStatus
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams
 from districtfr.models.twosite.plant import PythonPlant
+from tests import helpers
+from tests.doubles import inject
 
 TS = 2.0
 P0 = TwoSiteParams()
@@ -42,12 +44,12 @@ Y2 = 1.6866666666666668
 def measurement(x, k=0, t=0.0, params=P0):
     from districtfr.models.twosite.equations import outputs_function
     y = np.asarray(outputs_function()(x, params.vector())[1]).ravel()
-    return Measurement(k, t, np.asarray(x, float), y[0], y[1], y[2])
+    return helpers.measurement(k, t, x, y[0], y[1], y[2])
 
 
 def preview(y1_mw, n=6, t=0.0):
     y1 = np.broadcast_to(np.asarray(y1_mw, float), (n,)).copy()
-    return Preview(t, TS, y1, np.full(n, Y2), (y1 - 5.0) / 2.0)
+    return helpers.preview(t, TS, y1, np.full(n, Y2), (y1 - 5.0) / 2.0)
 
 
 # --------------------------------------------------------------------------- inner loop, F, G, P
@@ -203,7 +205,7 @@ def test_nominal_equals_an_accurate_integration_and_the_ltv_prediction_reproduce
 # --------------------------------------------------------------------------- the QP
 def _qp(Q_z=(10, 1, 1, 1, 1, 10, 1, 1, 1), R=(0.01, 0.01), band=False, halfplanes=(), **kw):
     om = outer_model(TS)
-    c = LTVMPC(pressure_band_kpa=None)
+    c = LTVMPC(settings=LTVMPCSettings(pressure_band_kpa=None))
     Qz, Rv = np.asarray(Q_z, float), np.asarray(R, float)
     st = QPSettings(Q_z=Qz, R=Rv, P_z=dare(om.F, om.G, np.diag(Qz), np.diag(Rv)),
                     halfplanes=halfplanes, pressure_band=band, **kw)
@@ -237,7 +239,7 @@ def test_unconstrained_first_move_equals_lqr():
 def test_controller_first_move_equals_lqr_near_the_nominal_point():
     """Through the whole controller: near the nominal point no half-plane binds and, without a band,
     w is irrelevant; the QP's first move must be the LQR move (v₁ in p.u., v₂ in MJ/s; 1e-6)."""
-    c = LTVMPC(pressure_band_kpa=None)
+    c = LTVMPC(settings=LTVMPCSettings(pressure_band_kpa=None))
     rng = np.random.default_rng(3)
     x = equilibrium()[0] + 0.002 * rng.standard_normal(13)
     c.reset(measurement(x))
@@ -309,7 +311,7 @@ def test_halfplanes_use_the_heat_flow_unit():
 def test_authors_options_change_the_formulation():
     """Upper limits only: 2 half-planes instead of 4; hard band: no slack; sign: the input term
     becomes ‖v + v_d‖²."""
-    a = LTVMPC(replication=ReplicationOptions.all())
+    a = LTVMPC(settings=LTVMPCSettings(authors_all=True))
     assert len(a.halfplanes) == 2 and all("<=" in h.label for h in a.halfplanes)
     assert a.qp.vars.slack is None
     assert len(LTVMPC().halfplanes) == 4
@@ -329,9 +331,8 @@ def _closed_loop(c, x0, n, y1_mw=5.0, plant_params=P0):
 
 
 def _no_failed_solve(out):
-    # a restarted nominal (FALLBACK_NOMINAL_RESTART) is a valid decision; these are not
-    return all(d.status not in (SolveStatus.FALLBACK_SOLVER_FAILED, SolveStatus.FALLBACK_STALE)
-               for _, d in out)
+    # a restarted nominal is a valid decision; a failed or stale solve is not
+    return all(d.reason not in ("solver_failed", "stale") for _, d in out)
 
 
 def test_start_outside_the_band_recovers_with_slacks_reported():
@@ -345,9 +346,9 @@ def test_start_outside_the_band_recovers_with_slacks_reported():
     assert out[0][1].info["slack_kpa"] > 0.5
     assert out[-1][0].pressure_kpa >= 730.0
     # the hard (authors') QP cannot: it fails and falls back, and says so
-    h = LTVMPC(replication=ReplicationOptions(hard_constraints=True))
+    h = LTVMPC(settings=LTVMPCSettings(authors_hard_constraints=True))
     _, outh = _closed_loop(h, x0, 3)
-    assert outh[0][1].status is SolveStatus.FALLBACK_SOLVER_FAILED
+    assert outh[0][1].status is SolveStatus.FALLBACK
     assert outh[0][1].info["fallbacks"] == 1
 
 
@@ -358,7 +359,7 @@ def test_too_narrow_band_runs_with_slacks():
     prediction keeps the band up to that slack (1e-6: solver accuracy) while the plant leaves it
     (measured 0.13 kPa below) — plant violations and QP slacks are different numbers."""
     lo, hi = 779.75, 780.25
-    c = LTVMPC(pressure_band_kpa=(lo, hi))
+    c = LTVMPC(settings=LTVMPCSettings(pressure_band_kpa=(lo, hi)))
     plant_params = P0.replace(Q_L2=5.3)
     _, out = _closed_loop(c, equilibrium()[0], 40, y1_mw=5.0, plant_params=plant_params)
     assert _no_failed_solve(out)
@@ -373,22 +374,22 @@ def test_forced_solver_failure_and_stale_solution_take_the_fallback():
     stale-data failure, reproduced by skipping the update), must each apply the shifted previous plan
     and be recorded in the decision. (On the direct path; the condensed path's failure is repeated
     on the direct path first, tests/test_condensed.py.)"""
-    c = LTVMPC(qp_path="direct")
+    c = LTVMPC(settings=LTVMPCSettings(qp_path="direct"))
     x = equilibrium()[0]
     c.reset(measurement(x))
     d0 = c.decide(measurement(x), preview(5.0))
     plan0 = c._plan.copy()
-    c.qp.inject_fault = "solver_failure"
+    inject(c.qp, "solver_failure")
     d1 = c.decide(measurement(x, 1, 2.0), preview(6.0))
-    assert d1.status is SolveStatus.FALLBACK_SOLVER_FAILED
+    assert d1.status is SolveStatus.FALLBACK and d1.reason == "solver_failed"
     np.testing.assert_allclose(c._plan, np.vstack([plan0[1:], plan0[-1:]]))
     assert d1.info["fallbacks"] == 1
     d2 = c.decide(measurement(x, 2, 4.0), preview(6.0))        # recovers
     assert d2.status is SolveStatus.OK
     plan2 = c._plan.copy()
-    c.qp.inject_fault = "stale"
+    inject(c.qp, "stale")
     d3 = c.decide(measurement(x, 3, 6.0), preview(4.0))        # new data, solver kept the old
-    assert d3.status is SolveStatus.FALLBACK_STALE
+    assert d3.status is SolveStatus.FALLBACK and d3.reason == "stale"
     assert d3.info["qp_residual"] > 1.0
     np.testing.assert_allclose(c._plan, np.vstack([plan2[1:], plan2[-1:]]))
     assert d0.status is SolveStatus.OK
@@ -403,7 +404,7 @@ def test_divergent_nominal_restarts_from_the_measured_state():
     c._plan = np.full((5, 2), 1e6)
     d = c.decide(measurement(x, 1, 2.0), preview(5.0))
     assert d.info["nominal_restart"] and d.info["nominal_restarts"] == 1
-    assert d.status is SolveStatus.FALLBACK_NOMINAL_RESTART
+    assert d.status is SolveStatus.FALLBACK and d.reason == "nominal_restart"
     assert np.all((d.u >= 0) & (d.u <= 1))
     assert d.info["min_abs_det_A"] > 1e5
 
@@ -423,7 +424,7 @@ def test_decision_info_has_the_diagnostics():
 
 # --------------------------------------------------------------------------- factory
 def test_from_settings_validates_and_builds():
-    ctx = ControllerContext(params=P0, constraints=Constraints(u_max=(0.6, 1.0)))
+    ctx = ControllerContext(params=P0, constraints=Constraints((730.0, 830.0), u_max=(0.6, 1.0)))
     c = from_settings({"Q_z": [100, 1, 1, 1, 1, 10, 100, 100, 100], "R": 0.01,
                        "authors_input_weight_sign": True}, ctx)
     assert c.replication.input_weight_sign and not c.replication.hard_constraints

@@ -14,6 +14,7 @@ import pytest
 
 from districtfr.controllers.feedforward import FeedForward
 from districtfr.core.contract import Decision, SamplingTimeMismatch, SolveStatus
+from districtfr.core.paths import REPO
 from districtfr.cosim.loop.master import (
     Checkpoint,
     ControllerError,
@@ -23,11 +24,14 @@ from districtfr.cosim.loop.master import (
     trajectory_columns,
 )
 from districtfr.cosim.loop.recording import _EXACT_FLOATS, RunDirError, RunRecorder, load_run, resume_point
-from districtfr.cosim.market.pjm import RegDReference, RegDSignal
+from districtfr.cosim.market.signal import MarketSignal
+from districtfr.cosim.prepare import prepare
 from districtfr.cosim.runs import run_scenario
-from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.scenario import load_scenario
+from districtfr.models.twosite import PLANT
 from districtfr.models.twosite.equations import STATE_NAMES
 from districtfr.models.twosite.plant import PythonPlant
+from tests.helpers import measurement, paper_reference, preview
 
 OPEN_LOOP = REPO / "scenarios" / "open_loop.toml"
 # columns that are wall-clock measurements, not results
@@ -38,9 +42,9 @@ def numeric_result_columns(df: pd.DataFrame) -> list[str]:
     return [c for c in df.columns if c not in TIMING and c != "status" and df[c].dtype.kind in "fi"]
 
 
-def ramp_signal(n=50, dt=2.0) -> RegDSignal:
+def ramp_signal(n=50, dt=2.0) -> MarketSignal:
     """A short synthetic RegD signal: regd[i] = (i mod 20)/20 − 0.5, distinct at every sample."""
-    return RegDSignal(t_s=np.arange(n) * dt, regd=(np.arange(n) % 20) / 20 - 0.5, dt_s=dt, source="ramp")
+    return MarketSignal(t_s=np.arange(n) * dt, values=(np.arange(n) % 20) / 20 - 0.5, dt_s=dt, source="ramp")
 
 
 class TraceController:
@@ -74,7 +78,7 @@ def settings(n=30, **kw):
 
 
 def reference():
-    return RegDReference(ramp_signal(), nominal_mw=5.0, amplitude_mw=2.0, y2_ref_mjps=1.7)
+    return paper_reference(ramp_signal(), y2_ref_mjps=1.7)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -109,14 +113,15 @@ def test_open_loop_fmu_equals_python_plant(open_loop_runs):
 
 def test_open_loop_record_reproduces_the_authors_inputs(open_loop_runs):
     """The recorded inputs are the authors' law on the held-then-RegD reference; t from −180 s."""
-    from districtfr.cosim.market.pjm import load_regd, shared_data_dir
+    from districtfr.core.paths import shared_data_dir
+    from districtfr.cosim.market.pjm import load_regd
 
     _, traj, meta = open_loop_runs["fmu"]
     t = traj["t_s"].to_numpy()
     np.testing.assert_array_equal(t, -180.0 + 2.0 * np.arange(1290))
-    regd = load_regd(shared_data_dir() / "regd_paper_40min_2s.csv").regd
+    regd = load_regd(shared_data_dir() / "regd_paper_40min_2s.csv").values
     expected = np.r_[np.zeros(90), regd[:1200]]
-    np.testing.assert_array_equal(traj["regd"].to_numpy(), expected)
+    np.testing.assert_array_equal(traj["signal"].to_numpy(), expected)
     np.testing.assert_allclose(traj["u1"], 0.499278 + 0.666 * 0.4 * expected, rtol=0, atol=1e-15)
     np.testing.assert_array_equal(traj["u2"], 0.41847)
     assert (traj["status"] == "OPEN_LOOP").all()
@@ -177,17 +182,17 @@ def test_trace_preview_warmup_and_hold_past_the_end():
         assert pv.t_s == m.t_s and pv.dt_s == 2.0 and pv.y1_mw.shape == (4,)
         for j in range(4):
             t = m.t_s + 2.0 * j
-            r = 0.0 if t < 0 else sig.regd[min(int(round(t / 2.0)), 49)]
-            assert pv.regd[j] == r
+            r = 0.0 if t < 0 else sig.values[min(int(round(t / 2.0)), 49)]
+            assert pv.signal[j] == r
             assert pv.y1_mw[j] == 5.0 + 2.0 * r and pv.y2_mjps[j] == 1.7
         assert not pv.y1_mw.flags.writeable  # a controller cannot alter later references
 
 
 def test_start_offset_shifts_the_signal():
     ctl = TraceController(preview_length=1)
-    ref = RegDReference(ramp_signal(), start_offset_s=6.0)
+    ref = paper_reference(ramp_signal(), start_offset_s=6.0)
     run(PythonPlant(), ctl, ref, MasterSettings(n_steps=5, t0_s=0.0))
-    np.testing.assert_array_equal([pv.regd[0] for _, pv in ctl.seen], ramp_signal().regd[3:8])
+    np.testing.assert_array_equal([pv.signal[0] for _, pv in ctl.seen], ramp_signal().values[3:8])
 
 
 def test_decision_info_becomes_columns_even_when_a_key_appears_late(tmp_path):
@@ -201,7 +206,7 @@ def test_decision_info_becomes_columns_even_when_a_key_appears_late(tmp_path):
     rec = RunRecorder(tmp_path / "run")
     run(PythonPlant(), LateInfo(), reference(), settings(10), rec)
     traj, meta = load_run(tmp_path / "run")
-    assert list(traj.columns) == trajectory_columns(["k_seen", "note", "slack_kpa"])
+    assert list(traj.columns) == trajectory_columns(PLANT, ("y1_mw", "y2_mjps"), ["k_seen", "note", "slack_kpa"])
     np.testing.assert_array_equal(traj["info_k_seen"], np.arange(10))
     assert traj["info_note"].iloc[3] == "step 3"
     assert traj["info_slack_kpa"].iloc[:5].isna().all()
@@ -225,13 +230,13 @@ def test_deadline_misses_are_counted_and_flagged():
 def test_inputs_are_saturated_and_the_command_recorded():
     class Wild(TraceController):
         def decide(self, m, pv):
-            return Decision(u=np.array([1.5, -0.2]), status=SolveStatus.FALLBACK_SOLVER_FAILED)
+            return Decision(u=np.array([1.5, -0.2]), status=SolveStatus.FALLBACK)
 
     traj = run(PythonPlant(), Wild(), reference(), settings(3)).trajectory()
     assert (traj["u1"] == 1.0).all() and (traj["u2"] == 0.0).all()
-    assert (traj["u1_cmd"] == 1.5).all() and (traj["status"] == "FALLBACK_SOLVER_FAILED").all()
+    assert (traj["u1_cmd"] == 1.5).all() and (traj["status"] == "FALLBACK").all()
     # without saturation the command is applied as it is
-    traj = run(PythonPlant(), Wild(), reference(), settings(3, u_min=None, u_max=None)).trajectory()
+    traj = run(PythonPlant(), Wild(), reference(), settings(3, clip_inputs=False)).trajectory()
     assert (traj["u1"] == 1.5).all()
 
 
@@ -255,10 +260,11 @@ def test_pause_and_resume_in_process_equals_one_run(plant_kind, tmp_path):
             return PythonPlant()
         from districtfr.cosim.plants.fmu import FMUPlant
         from districtfr.fmus.build import ensure_fmu
-        path = ensure_fmu()
+        from tests.helpers import twosite_spec
+        path = ensure_fmu(twosite_spec())
         if path is None:
             pytest.skip("no C compiler: no FMU")
-        return FMUPlant(path)
+        return FMUPlant(PLANT, path)
 
     whole = run(make(), TraceController(), reference(), settings(30)).trajectory()
     plant, ctl = make(), TraceController()
@@ -458,11 +464,10 @@ def test_a_controller_built_for_another_sampling_time_is_refused_before_anything
 def test_a_preview_sampled_at_another_period_is_refused_by_the_controllers():
     """Driven outside the master, the MPCs check ``Preview.dt_s`` against the Ts they were built for."""
     from districtfr.controllers.nmpc import NMPC
-    from districtfr.core.contract import Measurement, Preview
 
     x = PythonPlant().x
-    m = Measurement(k=0, t_s=0.0, x=x, y1_mw=5.0, y2_mjps=1.7, pressure_kpa=780.0)
+    m = measurement(0, 0.0, x, 5.0, 1.7, 780.0)
     n = 6
-    pv = Preview(t_s=0.0, dt_s=1.0, y1_mw=np.full(n, 5.0), y2_mjps=np.full(n, 1.7), regd=np.zeros(n))
+    pv = preview(0.0, 1.0, np.full(n, 5.0), np.full(n, 1.7), np.zeros(n))
     with pytest.raises(SamplingTimeMismatch, match="Ts = 2 s, the preview is sampled every 1 s"):
         NMPC(ts_s=2.0).decide(m, pv)

@@ -8,9 +8,12 @@ import pandas as pd
 import pytest
 
 from districtfr.cosim.loop.recording import load_run
+from districtfr.cosim.prepare import prepare
 from districtfr.cosim.runs import run_scenario
-from districtfr.cosim.scenario import MEASURED_FMU, ScenarioError, load_scenario, prepare
+from districtfr.cosim.scenario import ScenarioError, load_scenario
 from districtfr.cosim.studies.robustness import noise_overrides
+from districtfr.models.twosite import PLANT
+from tests.helpers import twosite_spec
 
 BASE = """
 [plant]
@@ -30,8 +33,8 @@ estimator = "{estimator}"
 
 @pytest.fixture(scope="module")
 def measured_fmu():
-    from districtfr.fmus.build import default_spec, ensure_fmu
-    path = ensure_fmu(MEASURED_FMU, spec=default_spec(measured_only=True))
+    from districtfr.fmus.build import ensure_fmu
+    path = ensure_fmu(twosite_spec(measured_only=True))
     if path is None:
         pytest.skip("no C compiler to build the measured-only FMU")
     return path
@@ -48,7 +51,7 @@ def _scenario(tmp_path, fmu, estimator="ekf", name="s"):
 def test_the_measured_only_fmu_describes_itself_without_state(measured_fmu):
     from districtfr.cosim.plants.fmu import FMUPlant
     from districtfr.models.twosite.sensors import SIGNAL_NAMES
-    with FMUPlant(measured_fmu) as plant:
+    with FMUPlant(PLANT, measured_fmu) as plant:
         d = plant.description
         assert not d.exposes_state and plant.x is None
         assert d.outputs == SIGNAL_NAMES and d.units["steam_velocity_mps"] == "m/s"
@@ -103,14 +106,13 @@ def test_the_measured_only_fmi3_fmu_reads_as_the_fmi2_one(measured_fmu, tmp_path
     from fmpy.validation import validate_fmu
 
     from districtfr.cosim.plants.fmu import FMUPlant
-    from districtfr.fmus.build import default_spec, ensure_fmu
-    path = ensure_fmu(tmp_path / "TwoSiteDHCMeasured-fmi3.fmu", fmi_version=3,
-                      spec=default_spec(measured_only=True))
+    from districtfr.fmus.build import ensure_fmu
+    path = ensure_fmu(twosite_spec(measured_only=True), tmp_path / "TwoSiteDHCMeasured-fmi3.fmu", fmi_version=3)
     if path is None:
         pytest.skip("no C compiler to build the measured-only FMU")
     assert validate_fmu(str(path)) == []
     rng = np.random.default_rng(3)
-    with FMUPlant(measured_fmu) as f2, FMUPlant(path) as f3:
+    with FMUPlant(PLANT, measured_fmu) as f2, FMUPlant(PLANT, path) as f3:
         assert not f3.description.exposes_state and f3.x is None
         assert f3.description.outputs == f2.description.outputs
         for _ in range(30):

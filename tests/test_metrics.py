@@ -11,8 +11,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from districtfr.cosim.market.pjm import load_regd, shared_data_dir
-from districtfr.cosim.metrics import compute_metrics, pjm_performance_score
+from districtfr.core.paths import shared_data_dir
+from districtfr.cosim.market.pjm import MARKET, load_regd, pjm_performance_score
+from districtfr.cosim.metrics import compute_metrics as _compute_metrics
+from districtfr.models.twosite import PLANT
+
+
+def compute_metrics(traj, **kw):
+    """The metrics of a two-site trajectory scored on PJM's RegD."""
+    return _compute_metrics(traj, model=PLANT, market=MARKET, **kw)
 
 PAPER = shared_data_dir() / "regd_paper_40min_2s.csv"
 needs_data = pytest.mark.skipif(not PAPER.is_file(), reason=f"{PAPER} not found")
@@ -24,7 +31,7 @@ EXACT = 1e-12
 
 @pytest.fixture(scope="module")
 def paper():
-    return load_regd(PAPER).regd
+    return load_regd(PAPER).values
 
 
 def _components(score):
@@ -135,7 +142,7 @@ def test_flat_signal_window_has_no_nan():
 def test_hourly_and_overall_averages():
     """Two hours of the real 2020-07-16 signal with a 20-s delayed, 0.9-scaled response: each hour
     averages its 12 windows, overall averages all 24."""
-    s = load_regd(shared_data_dir() / "regd_pjm_2020-07-16_2s.csv").regd[: 2 * 1800]
+    s = load_regd(shared_data_dir() / "regd_pjm_2020-07-16_2s.csv").values[: 2 * 1800]
     r = 0.9 * np.concatenate([np.full(10, s[0]), s[:-10]])
     score = pjm_performance_score(s, r, 2.0, t0_s=100.0)
     assert score["n_windows"] == 24
@@ -212,8 +219,8 @@ def _synthetic() -> pd.DataFrame:
     missed = np.zeros(t.size, bool)
     missed[[0, 1, 10, 20, 30]] = True  # rows 0, 1 are warm-up
     status = np.array(["OK"] * t.size, dtype=object)
-    status[[40, 41]] = "FALLBACK_SOLVER_FAILED"
-    status[2] = "FALLBACK_SOLVER_FAILED"  # warm-up
+    status[[40, 41]] = "FALLBACK"
+    status[2] = "FALLBACK"  # warm-up
     return pd.DataFrame(
         {
             "t_s": t,
@@ -311,8 +318,8 @@ def test_compute_metrics_rejects_bad_input():
     nan.loc[50, "y1_mw"] = np.nan
     with pytest.raises(ValueError, match="y1_mw"):
         compute_metrics(nan)
-    with pytest.raises(ValueError, match="regd"):
-        compute_metrics(traj, regd=np.zeros(3))
+    with pytest.raises(ValueError, match="signal"):
+        compute_metrics(traj, signal=np.zeros(3))
 
 
 def test_compute_metrics_short_run_has_no_pjm_keys():
@@ -326,7 +333,7 @@ def test_compute_metrics_short_run_has_no_pjm_keys():
 def test_compute_metrics_pjm_from_reference_and_from_signal():
     """y1 = 5 + 2·0.8·regd against y1_ref = 5 + 2·regd: the normalized response is 0.8·regd, so
     the PJM scores are those of the scaled test above: (1, 1, 0.8) and composite 2.8/3, whether the
-    signal is recovered from y1_ref or given as the RegDSignal (sampled at the rows' times)."""
+    signal is recovered from y1_ref or given as the MarketSignal (sampled at the rows' times)."""
     sig = load_regd(PAPER)
     t = np.concatenate([np.arange(-180.0, 0.0, 2.0), sig.t_s])
     regd = sig.value_at(t)
@@ -343,20 +350,20 @@ def test_compute_metrics_pjm_from_reference_and_from_signal():
         }
     )
     for source in (None, sig, regd):
-        m = compute_metrics(traj, regd=source)
+        m = compute_metrics(traj, signal=source)
         assert m["pjm_n_windows"] == 8
         assert m["pjm_accuracy"] == pytest.approx(1.0, abs=EXACT)
         assert m["pjm_delay"] == pytest.approx(1.0, abs=EXACT)
         assert m["pjm_precision"] == pytest.approx(0.8, abs=EXACT)
         assert m["pjm_composite"] == pytest.approx(2.8 / 3.0, abs=EXACT)
         # The y1 error is 0.4·|regd| MW, time-weighted over t ≥ 0 only.
-        assert m["y1_err_mean_abs_mw"] == pytest.approx(0.4 * np.mean(np.abs(sig.regd)), rel=1e-12)
+        assert m["y1_err_mean_abs_mw"] == pytest.approx(0.4 * np.mean(np.abs(sig.values)), rel=1e-12)
 
 
 def test_the_shifted_correlations_at_once_equal_the_one_window_function():
     """All delays of a window in one product give what _window_correlation gives row by row:
     random, perfectly correlated, anti-correlated and flat responses (0 there, never NaN)."""
-    from districtfr.cosim.metrics import _shifted_correlations, _window_correlation
+    from districtfr.cosim.market.pjm import _shifted_correlations, _window_correlation
 
     rng = np.random.default_rng(11)
     s = np.cumsum(rng.standard_normal(30)) * 0.1

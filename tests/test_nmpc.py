@@ -14,11 +14,12 @@ import pytest
 from districtfr.controllers.feedforward import FeedForward
 from districtfr.controllers.nmpc import FIG5_Q_DIAG, NMPC, from_settings, reference_trajectory, terminal_weight
 from districtfr.controllers.tracking import outer_model
-from districtfr.core.contract import Constraints, ControllerContext, Measurement, Preview, SolveStatus
+from districtfr.core.contract import Constraints, ControllerContext, SolveStatus
 from districtfr.models.twosite.equations import outputs_function
 from districtfr.models.twosite.params import TwoSiteParams
 from districtfr.models.twosite.plant import PythonPlant
 from tests.golden import shared_data_dir
+from tests.helpers import measurement, preview
 
 TS = 2.0
 T0 = -180.0
@@ -60,13 +61,12 @@ def closed_loop(ctrl, n_steps: int = N_STEPS) -> dict:
     for k in range(n_steps):
         t = T0 + k * TS
         o = plant.outputs()
-        m = Measurement(k=k, t_s=t, x=plant.x, y1_mw=o["y1_mw"], y2_mjps=o["y2_mjps"],
-                        pressure_kpa=o["pressure_kpa"])
+        m = measurement(k, t, plant.x, o["y1_mw"], o["y2_mjps"], o["pressure_kpa"])
         if k == 0:
             ctrl.reset(m)
         n = ctrl.preview_length
         r = np.array([_regd_at(t + i * TS) for i in range(n)])
-        pv = Preview(t_s=t, dt_s=TS, y1_mw=5.0 + 2.0 * r, y2_mjps=np.full(n, Y2), regd=r)
+        pv = preview(t, TS, 5.0 + 2.0 * r, np.full(n, Y2), r)
         dec = ctrl.decide(m, pv)
         for _ in range(int(round(TS / FINE_DT))):
             plant.step(dec.u, FINE_DT)
@@ -314,14 +314,14 @@ def test_failed_solve_applies_the_shifted_plan(fig5_run):
     m = fig5_run["meas"][103]
     x = m.x.copy()
     x[12] = np.nan
-    bad = Measurement(k=m.k, t_s=m.t_s, x=x, y1_mw=m.y1_mw, y2_mjps=m.y2_mjps, pressure_kpa=m.pressure_kpa)
+    bad = measurement(m.k, m.t_s, x, m.y1_mw, m.y2_mjps, m.pressure_kpa)
     d = ctrl.decide(bad, fig5_run["prev"][103])
-    assert d.status is SolveStatus.FALLBACK_SOLVER_FAILED
+    assert d.status is SolveStatus.FALLBACK
     assert np.array_equal(d.u, expected)
     # the plan keeps shifting: a second failure applies the next stage of the same plan
     expected2 = ctrl._plan.w.reshape(-1, ctrl.block_w)[1, :2].copy()
     d2 = ctrl.decide(bad, fig5_run["prev"][104])
-    assert d2.status is SolveStatus.FALLBACK_SOLVER_FAILED and np.array_equal(d2.u, expected2)
+    assert d2.status is SolveStatus.FALLBACK and np.array_equal(d2.u, expected2)
     # and a good measurement recovers
     assert ctrl.decide(fig5_run["meas"][105], fig5_run["prev"][105]).status is SolveStatus.OK
 
@@ -343,7 +343,8 @@ def test_state_round_trip_resumes_the_same_decision(fig5_run):
 def test_fig4_scenario_builds_the_nmpc_with_the_fig5_settings():
     from pathlib import Path
 
-    from districtfr.cosim.scenario import load_scenario, prepare
+    from districtfr.cosim.prepare import prepare
+    from districtfr.cosim.scenario import load_scenario
     sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "fig4_nmpc.toml")
     assert sc.controller.type == "nmpc"
     assert sc.constraints.pressure_band_kpa is None and tuple(sc.constraints.u_max) == (1.0, 1.0)

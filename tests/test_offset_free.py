@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from districtfr.controllers.ltv_mpc import LTVMPC
+from districtfr.controllers.ltv_mpc import LTVMPC, LTVMPCSettings
 from districtfr.cosim.loop.master import MasterSettings, run
 from districtfr.models.twosite.equilibrium import equilibrium_heat_flow_mjps
 from districtfr.models.twosite.params import TwoSiteParams
@@ -14,13 +14,16 @@ Y1_MW = 5.0
 class _Constant:
     """y1_ref = 5 MW, y2_ref on the nominal model's equilibrium line: what the controller is told."""
 
+    names = ("y1_mw", "y2_mjps")
+
     def sample(self, t):
         t = np.asarray(t, float)
-        return np.zeros(t.shape), np.full(t.shape, Y1_MW), np.full(t.shape, equilibrium_heat_flow_mjps(1.0))
+        return np.zeros(t.shape), {"y1_mw": np.full(t.shape, Y1_MW),
+                                   "y2_mjps": np.full(t.shape, equilibrium_heat_flow_mjps(1.0))}
 
 
 def _run(truth, estimator, n=160):
-    ctrl = LTVMPC(TwoSiteParams(), Q_z=[10, 1, 1, 1, 1, 10, 1, 1, 1], R=0.01, estimator=estimator)
+    ctrl = LTVMPC(TwoSiteParams(), 2.0, LTVMPCSettings(Q_z=[10, 1, 1, 1, 1, 10, 1, 1, 1], R=0.01, estimator=estimator))
     res = run(PythonPlant(truth), ctrl, _Constant(), MasterSettings(n_steps=n, t0_s=0.0))
     return res.trajectory()
 

@@ -18,8 +18,10 @@ import functools
 import numpy as np
 import pytest
 
+from districtfr.core.paths import REPO
 from districtfr.cosim.loop.master import run
-from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.prepare import prepare
+from districtfr.cosim.scenario import load_scenario
 from districtfr.models.twosite.equations import outputs_function
 from districtfr.models.twosite.equilibrium import equilibrium, equilibrium_at_input
 from districtfr.models.twosite.params import TwoSiteParams
@@ -43,7 +45,7 @@ def trajectory(name: str, overrides: tuple[str, ...] = ()):
 
 
 def _failed_solves(t) -> int:
-    return int(t["status"].isin(["FALLBACK_SOLVER_FAILED", "FALLBACK_STALE"]).sum())
+    return int(((t["status"] == "FALLBACK") & t["reason"].isin(["solver_failed", "stale"])).sum())
 
 
 def _nominal_y2() -> float:

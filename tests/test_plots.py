@@ -14,6 +14,8 @@ from matplotlib.figure import Figure
 from districtfr.cosim.plots import RUN_COLORS, plot_comparison, plot_portrait, plot_run, save_figure
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: the paper's supply-agreement band [kPa] (the figures draw the band they are given)
+BAND = (730.0, 830.0)
 
 
 def _traj(phase: float = 0.0, with_solve: bool = True) -> pd.DataFrame:
@@ -48,7 +50,7 @@ def _assert_saved(fig: Figure, stem) -> None:
 
 def test_plot_run_panels_and_files(tmp_path):
     traj = _traj()
-    fig = plot_run(traj, title="test run", label="LTV-MPC")
+    fig = plot_run(traj, title="test run", label="LTV-MPC", band_kpa=BAND)
     axes = fig.get_axes()
     assert len(axes) == 5
     assert axes[-1].get_xlabel() == "time [s]"
@@ -79,7 +81,7 @@ def test_plot_run_without_solve_times_has_four_panels(tmp_path):
 
 def test_plot_comparison_overlays_runs_in_order(tmp_path):
     runs = {"proposed": _traj(0.0), "NMPC": _traj(0.3), "authors": _traj(0.6, with_solve=False)}
-    fig = plot_comparison(runs, title="comparison")
+    fig = plot_comparison(runs, title="comparison", band_kpa=BAND)
     ax_y1 = fig.get_axes()[0]
     lines = {ln.get_label(): ln for ln in ax_y1.get_lines()}
     for i, (label, traj) in enumerate(runs.items()):
@@ -163,7 +165,8 @@ def _legends(fig):
 @pytest.mark.parametrize("kind", ["run", "comparison"])
 def test_stacked_figures_reference_and_band_are_told_apart_and_legends_cover_no_data(kind):
     runs = {"proposed": _traj(0.0), "a second run with a long label": _traj(0.4)}
-    fig = plot_run(runs["proposed"], title="t") if kind == "run" else plot_comparison(runs, title="t")
+    fig = (plot_run(runs["proposed"], title="t", band_kpa=BAND) if kind == "run"
+           else plot_comparison(runs, title="t", band_kpa=BAND))
     renderer, page = _boxes(fig)
     entries = {}
     for leg in _legends(fig):

@@ -23,14 +23,18 @@ import functools
 import numpy as np
 import pytest
 
-from districtfr.controllers.ltv_mpc import LTVMPC, from_settings
+from districtfr.controllers.ltv_mpc import LTVMPC, LTVMPCSettings, from_settings
 from districtfr.controllers.ltv_mpc.backends import QPDataLengthError
-from districtfr.core.contract import ControllerContext, Measurement, Preview, SolveStatus
+from districtfr.core.contract import ControllerContext, SolveStatus
+from districtfr.core.paths import REPO
 from districtfr.cosim.loop.master import run
-from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.prepare import prepare
+from districtfr.cosim.scenario import load_scenario
 from districtfr.models.twosite.equations import outputs_function
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams
+from tests.doubles import inject
+from tests.helpers import measurement, preview
 
 SCEN = REPO / "scenarios" / "fig6.toml"
 K_START = 300          # t = −180 + 2·300 = 420 s
@@ -158,17 +162,17 @@ def test_closed_loop_trajectories_agree():
 # --------------------------------------------------------------------------- length checks
 def _measurement(x, k=0, t=0.0):
     y = np.asarray(outputs_function()(x, TwoSiteParams().vector())[1]).ravel()
-    return Measurement(k, t, np.asarray(x, float), y[0], y[1], y[2])
+    return measurement(k, t, x, y[0], y[1], y[2])
 
 
 def _preview(y1_mw, n=6, t=0.0):
     y1 = np.full(n, float(y1_mw))
-    return Preview(t, 2.0, y1, np.full(n, Y2), (y1 - 5.0) / 2.0)
+    return preview(t, 2.0, y1, np.full(n, Y2), (y1 - 5.0) / 2.0)
 
 
 @pytest.fixture(scope="module")
 def solved_direct():
-    c = LTVMPC(qp_path="direct")
+    c = LTVMPC(settings=LTVMPCSettings(qp_path="direct"))
     x = equilibrium()[0]
     c.reset(_measurement(x))
     assert c.decide(_measurement(x), _preview(5.5)).status is SolveStatus.OK
@@ -198,7 +202,7 @@ def test_direct_path_detects_a_length_mismatch_before_updating(solved_direct, mo
 
 
 def test_length_check_also_guards_the_first_setup(monkeypatch):
-    c = LTVMPC(pressure_band_kpa=None, qp_path="direct")
+    c = LTVMPC(settings=LTVMPCSettings(pressure_band_kpa=None, qp_path="direct"))
     qp = c.qp.backend
     right = qp._data_now
     monkeypatch.setattr(qp, "_data_now", lambda: (lambda q, A, l, u: (q, A[:-3], l, u))(*right()))
@@ -213,20 +217,20 @@ def test_length_check_also_guards_the_first_setup(monkeypatch):
 def test_cvxpy_path_forced_failure_and_stale_solution_take_the_fallback():
     """The plain CVXPY route cannot prevent OSQP's stale-data failure, only detect it: a solve that
     returns the previous step's solution fails verification against this step's data."""
-    c = LTVMPC(qp_path="cvxpy")
+    c = LTVMPC(settings=LTVMPCSettings(qp_path="cvxpy"))
     x = equilibrium()[0]
     c.reset(_measurement(x))
     assert c.decide(_measurement(x), _preview(5.0)).status is SolveStatus.OK
     plan = c._plan.copy()
-    c.qp.inject_fault = "solver_failure"
+    inject(c.qp, "solver_failure")
     d = c.decide(_measurement(x, 1, 2.0), _preview(6.0))
-    assert d.status is SolveStatus.FALLBACK_SOLVER_FAILED and d.info["fallbacks"] == 1
+    assert d.status is SolveStatus.FALLBACK and d.info["fallbacks"] == 1
     np.testing.assert_allclose(c._plan, np.vstack([plan[1:], plan[-1:]]))
     assert c.decide(_measurement(x, 2, 4.0), _preview(6.0)).status is SolveStatus.OK
     plan = c._plan.copy()
-    c.qp.inject_fault = "stale"
+    inject(c.qp, "stale")
     d = c.decide(_measurement(x, 3, 6.0), _preview(4.0))
-    assert d.status is SolveStatus.FALLBACK_STALE and d.info["qp_residual"] > 1.0
+    assert d.status is SolveStatus.FALLBACK and d.reason == "stale" and d.info["qp_residual"] > 1.0
     np.testing.assert_allclose(c._plan, np.vstack([plan[1:], plan[-1:]]))
     assert c.decide(_measurement(x, 4, 8.0), _preview(4.0)).status is SolveStatus.OK
 

@@ -3,7 +3,7 @@ import re
 
 import pytest
 
-from districtfr.cosim.scenario import REPO
+from districtfr.core.paths import REPO
 
 README = (REPO / "README.md").read_text(encoding="utf-8")
 SNIPPETS = re.findall(r"```python\n(.*?)```", README, flags=re.S)

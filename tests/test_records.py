@@ -14,10 +14,13 @@ import numpy as np
 import pytest
 
 from districtfr.controllers.feedforward import FeedForward
+from districtfr.core.paths import shared_data_dir
 from districtfr.cosim.cli.main import main
 from districtfr.cosim.loop.master import MasterSettings, run, trajectory_columns
 from districtfr.cosim.loop.recording import RecordingError, RunDirError, RunRecorder, load_run
-from districtfr.cosim.market.pjm import RegDReference, load_regd, shared_data_dir
+from districtfr.cosim.market.pjm import load_regd
+from districtfr.models.twosite.plant import PLANT
+from tests.helpers import paper_reference
 
 REPO = Path(__file__).resolve().parents[1]
 OPEN_LOOP = str(REPO / "scenarios" / "open_loop.toml")
@@ -27,7 +30,7 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
 
 def _reference():
-    return RegDReference(load_regd(shared_data_dir() / "regd_paper_40min_2s.csv"))
+    return paper_reference(load_regd(shared_data_dir() / "regd_paper_40min_2s.csv"))
 
 
 def _run_into(out: Path, n: int = 6, **kw):
@@ -68,7 +71,7 @@ def test_concurrent_runs_on_one_directory_one_refused_no_data_mixed(tmp_path):
     assert meta["status"] == "complete" and len(traj) == meta["steps_completed"] == n > 0
     assert list(traj["k"]) == list(range(n))
     # every row is the winner's: its reference is nominal + its own amplitude · regd
-    assert np.allclose(traj["y1_ref_mw"], 5.0 + amp * traj["regd"])
+    assert np.allclose(traj["y1_ref_mw"], 5.0 + amp * traj["signal"])
 
 
 # ------------------------------------------------------------------------------------------- kills
@@ -250,12 +253,12 @@ def test_read_only_output_folder_is_exit_2(tmp_path, capsys):
 def test_resume_refuses_a_different_scenario(tmp_path):
     out = tmp_path / "run"
     rec = RunRecorder(out, metadata={"scenario": {"signal": {"amplitude_mw": 2.0}}})
-    rec.begin(trajectory_columns(), start_k=0)
+    rec.begin(trajectory_columns(PLANT), start_k=0)
     rec.record({"k": 0})
     rec.finish("paused at step 1")
     other = RunRecorder(out, metadata={"scenario": {"signal": {"amplitude_mw": 1.0}}}, resume=True)
     with pytest.raises(RunDirError, match=r"scenario differs.*signal\.amplitude_mw"):
-        other.begin(trajectory_columns(), start_k=1)
+        other.begin(trajectory_columns(PLANT), start_k=1)
     same = RunRecorder(out, metadata={"scenario": {"signal": {"amplitude_mw": 2.0}}}, resume=True)
-    same.begin(trajectory_columns(), start_k=1)
+    same.begin(trajectory_columns(PLANT), start_k=1)
     same.finish("complete")

@@ -10,7 +10,7 @@ from districtfr.models.twosite.params import TwoSiteParams
 
 
 def test_cases_are_computed_from_the_nominal_model():
-    c = rb.cases(1200.0)
+    c = rb.cases(1200.0, TwoSiteParams())
     P = TwoSiteParams()
     assert len(c) == 1 + 9 * 2 + 2 + 2
     assert f"plant.params.k_e1={P.k_e1 * 1.1!r}" in c["k_e +10%"]
@@ -70,7 +70,7 @@ def test_reference_only_on_the_measured_only_fmu(tmp_path, fmu_path):
 
 
 def test_known_model_cells_give_the_controller_the_true_plant():
-    c = rb.cases(600.0)
+    c = rb.cases(600.0, TwoSiteParams())
     ov = rb.cell_overrides("known", c["k_e -10%"], "python")
     P = TwoSiteParams()
     assert "controller.estimator=perfect" in ov and "plant.kind=python" in ov

@@ -7,16 +7,10 @@ from pathlib import Path
 import pytest
 
 from districtfr.core.contract import Constraints
-from districtfr.cosim.market.pjm import shared_data_dir
-from districtfr.cosim.scenario import (
-    REPO,
-    ScenarioError,
-    apply_overrides,
-    load_scenario,
-    parse_scenario,
-    prepare,
-    resolve,
-)
+from districtfr.core.paths import REPO, shared_data_dir
+from districtfr.cosim.prepare import prepare
+from districtfr.cosim.scenario import ScenarioError, apply_overrides, load_scenario, parse_scenario, resolve
+from districtfr.models.twosite import PLANT
 
 SCENARIOS = sorted((REPO / "scenarios").glob("*.toml"))
 
@@ -67,9 +61,9 @@ def test_defaults(tmp_path):
     assert sc.name == "s"
     assert sc.plant.kind == "fmu" and sc.plant.fallback
     assert (sc.run.ts_s, sc.run.t_start_s, sc.run.duration_s) == (2.0, -180.0, None)
-    assert sc.constraints == Constraints()
+    assert sc.constraints == PLANT.default_constraints == Constraints((730.0, 830.0), (0.0, 0.0), (1.0, 1.0))
     # y2 reference: the model's equilibrium at nominal power, the spec's 1.686667 MJ/s
-    assert sc.y2_ref_mjps() == pytest.approx(1.686667, abs=1e-6)
+    assert sc.setpoints() == {"y2_mjps": pytest.approx(1.686667, abs=1e-6)}
     # duration from the signal: its last sample (t = 2400 s) is used by the last decision
     from districtfr.cosim.market.pjm import load_regd
     assert sc.n_steps(load_regd(sc.signal.file)) == (2400 - (-180)) // 2 + 1
@@ -272,7 +266,7 @@ def test_no_compiler_falls_back_to_the_python_plant_with_a_warning(monkeypatch):
     import districtfr.fmus.build
     from districtfr.models.twosite.plant import PythonPlant
 
-    def no_compiler(path=None):
+    def no_compiler(spec, path=None, fmi_version=2):
         warnings.warn("no C compiler found: falling back to the Python plant", RuntimeWarning, stacklevel=2)
         return None
 

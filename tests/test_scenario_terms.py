@@ -5,8 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from districtfr.cosim.scenario import REPO, ScenarioError, load_scenario, prepare
+from districtfr.core.paths import REPO
+from districtfr.cosim.prepare import prepare
+from districtfr.cosim.scenario import ScenarioError, load_scenario
 from districtfr.models.twosite.params import TwoSiteParams, derived
+from tests.helpers import measurement, preview
 
 FIG6 = REPO / "scenarios" / "fig6.toml"
 SHORT = ["run.t_start_s=0", "run.duration_s=20"]
@@ -33,14 +36,13 @@ def test_named_and_imported_terms_reach_the_cvxpy_problem():
 def test_a_named_term_changes_the_plan():
     """y2 ≤ 1.6 MJ/s below the nominal 1.687: the plan the QP returns obeys the ceiling, the same
     scenario without the term does not."""
-    from districtfr.core.contract import Measurement, Preview
     from districtfr.models.twosite.equilibrium import equilibrium
 
     def first_plan(ctrl):
         x, _ = equilibrium()
-        m = Measurement(k=0, t_s=0.0, x=x, y1_mw=5.0, y2_mjps=1.687, pressure_kpa=780.0)
+        m = measurement(0, 0.0, x, 5.0, 1.687, 780.0)
         n = ctrl.preview_length
-        pv = Preview(t_s=0.0, dt_s=2.0, y1_mw=np.full(n, 6.0), y2_mjps=np.full(n, 1.687), regd=np.full(n, 0.5))
+        pv = preview(0.0, 2.0, np.full(n, 6.0), np.full(n, 1.687), np.full(n, 0.5))
         ctrl.reset(m)
         ctrl.decide(m, pv)
         return ctrl.qp.vars.y2_mjps.value
@@ -94,16 +96,14 @@ def _band_controller(linearization, band, more=()):
 def _plan_against_the_model(ctrl, steps=4):
     """Four closed-loop decisions at the equilibrium towards 6.5 MW; the QP's (z, w) at the last
     one and the nonlinear trajectory of the model under the plan it returned."""
-    from districtfr.core.contract import Measurement, Preview
     from districtfr.models.twosite.equilibrium import equilibrium
 
     x, _ = equilibrium()
-    m = Measurement(k=0, t_s=0.0, x=x, y1_mw=5.0, y2_mjps=1.687, pressure_kpa=780.0)
+    m = measurement(0, 0.0, x, 5.0, 1.687, 780.0)
     n = ctrl.preview_length
     ctrl.reset(m)
     for k in range(steps):
-        pv = Preview(t_s=2.0 * k, dt_s=2.0, y1_mw=np.full(n, 6.5), y2_mjps=np.full(n, 1.687),
-                     regd=np.full(n, 0.75))
+        pv = preview(2.0 * k, 2.0, np.full(n, 6.5), np.full(n, 1.687), np.full(n, 0.75))
         before = np.asarray(ctrl._plan).copy()
         ctrl.decide(m, pv)
     V = ctrl.qp.vars

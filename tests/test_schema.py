@@ -138,16 +138,17 @@ def test_a_misspelled_controller_key_is_reported_with_the_other_problems():
 # ---- the settings path builds the keyword-argument controller ---------------------------------------
 
 def test_ltv_mpc_settings_build_the_same_controller_as_its_keyword_arguments():
+    """A scenario's table through the factory and the context, and the same settings made in
+    Python and handed to the constructor, build the same controller."""
     P = TwoSiteParams()
     ctx = ControllerContext(params=P, constraints=Constraints(pressure_band_kpa=(740.0, 820.0),
                                                               u_min=(0.0, 0.1), u_max=(0.6, 1.0)))
     via_settings = districtfr.controllers.ltv_mpc.from_settings(
         {"horizon": 4, "R": 0.02, "backoff_kpa": 2.0, "penalty_per_kpa": 50.0, "compiled": False,
          "y2_min_mjps": 1.2, "authors_upper_limits_only": True}, ctx)
-    direct = LTVMPC(P, horizon=4, R=0.02, pressure_band_kpa=(740.0, 820.0), backoff_kpa=2.0,
-                    penalty_per_kpa=50.0, u_min=(0.0, 0.1), u_max=(0.6, 1.0), compiled=False,
-                    terms=[districtfr.controllers.ltv_mpc.min_heat_flow(1.2)],
-                    replication=districtfr.controllers.ltv_mpc.ReplicationOptions(upper_limits_only=True))
+    direct = LTVMPC(P, 2.0, LTVMPCSettings(horizon=4, R=0.02, pressure_band_kpa=(740.0, 820.0), backoff_kpa=2.0,
+                                           penalty_per_kpa=50.0, u_min=(0.0, 0.1), u_max=(0.6, 1.0), compiled=False,
+                                           y2_min_mjps=1.2, authors_upper_limits_only=True))
     for attr in ("N", "ts_s", "band_kpa", "backoff_kpa", "penalty_per_kpa", "det_min", "applied_input"):
         assert getattr(via_settings, attr) == getattr(direct, attr), attr
     for attr in ("Q_z", "R", "u_min", "u_max", "P_z"):

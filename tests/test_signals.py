@@ -8,15 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from districtfr.cosim.market.pjm import (
-    RegDSignal,
-    SignalError,
-    load_regd,
-    mw_to_pu,
-    power_reference_mw,
-    require_duration,
-    shared_data_dir,
-)
+from districtfr.core.paths import shared_data_dir
+from districtfr.cosim.market.pjm import load_regd
+from districtfr.cosim.market.signal import MarketSignal, SignalError, require_duration
 
 DATA = shared_data_dir()
 
@@ -33,15 +27,26 @@ README = {
 README_ROUNDING = 5e-4 + 1e-12
 
 
-def test_shared_data_dir_default_is_next_to_repo(monkeypatch):
-    monkeypatch.delenv("DISTRICTFR_SHARED_DATA", raising=False)
-    repo = Path(__file__).resolve().parents[1]
-    assert shared_data_dir() == repo.parent / "shared" / "data"
+def test_a_scenario_finds_its_signal_in_the_shared_data_directory(monkeypatch, tmp_path):
+    """A signal file named by its bare name is found in $DISTRICTFR_SHARED_DATA (an installed
+    package's only way to the data), and without the variable in the checkout's sibling
+    ``shared/data`` (the repository's layout)."""
+    from districtfr.cosim.scenario import load_scenario
 
-
-def test_shared_data_dir_honours_env(monkeypatch, tmp_path):
-    monkeypatch.setenv("DISTRICTFR_SHARED_DATA", str(tmp_path))
-    assert shared_data_dir() == tmp_path
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "only_here.csv").write_text("t_s,regd\n0,0.0\n2,0.5\n")
+    sc = tmp_path / "s.toml"
+    sc.write_text('[signal]\nfile = "only_here.csv"\n[controller]\ntype = "feedforward"\n')
+    monkeypatch.setenv("DISTRICTFR_SHARED_DATA", str(data))
+    assert load_scenario(sc).signal.file == (data / "only_here.csv").resolve()
+    monkeypatch.delenv("DISTRICTFR_SHARED_DATA")
+    with pytest.raises(Exception, match="only_here.csv"):
+        load_scenario(sc)
+    if DATA.is_dir():
+        (tmp_path / "t.toml").write_text('[signal]\nfile = "regd_paper_40min_2s.csv"\n'
+                                         '[controller]\ntype = "feedforward"\n')
+        assert load_scenario(tmp_path / "t.toml").signal.file.parent.name == "data"
 
 
 @needs_data
@@ -54,13 +59,13 @@ def test_shared_files_match_readme(name):
     assert sig.t_s[0] == 0.0
     assert sig.t_s[-1] == spec["t_end"]
     assert sig.duration_s == spec["t_end"]
-    assert abs(sig.regd.min() - spec["lo"]) <= README_ROUNDING
-    assert abs(sig.regd.max() - spec["hi"]) <= README_ROUNDING
+    assert abs(sig.values.min() - spec["lo"]) <= README_ROUNDING
+    assert abs(sig.values.max() - spec["hi"]) <= README_ROUNDING
     if "mean" in spec:
-        assert abs(sig.regd.mean() - spec["mean"]) <= README_ROUNDING
-        assert abs(sig.regd.std() - spec["std"]) <= README_ROUNDING
+        assert abs(sig.values.mean() - spec["mean"]) <= README_ROUNDING
+        assert abs(sig.values.std() - spec["std"]) <= README_ROUNDING
     assert sig.source == str(DATA / name)
-    assert not sig.regd.flags.writeable
+    assert not sig.values.flags.writeable
 
 
 @needs_data
@@ -68,7 +73,7 @@ def test_paper_signal_step_statistics_match_readme():
     """README: 2-s step changes have mean absolute size 0.009–0.016; a loader that shuffled or
     mis-aligned rows would break this long before the range checks."""
     sig = load_regd(DATA / "regd_paper_40min_2s.csv")
-    mean_step = np.mean(np.abs(np.diff(sig.regd)))
+    mean_step = np.mean(np.abs(np.diff(sig.values)))
     assert 0.009 - 5e-4 <= mean_step <= 0.016 + 5e-4
 
 
@@ -129,8 +134,8 @@ def test_missing_file_and_too_short(tmp_path):
 def test_extra_columns_other_column_and_trailing_blank_lines(tmp_path):
     p = _write(tmp_path, "t_s,regd,alt\n0,0.1,-0.5\n2,0.2,-0.25\n4,0.3,0.0\n\n")
     sig = load_regd(p)
-    np.testing.assert_array_equal(sig.regd, [0.1, 0.2, 0.3])
-    np.testing.assert_array_equal(load_regd(p, column="alt").regd, [-0.5, -0.25, 0.0])
+    np.testing.assert_array_equal(sig.values, [0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(load_regd(p, column="alt").values, [-0.5, -0.25, 0.0])
 
 
 def test_non_integer_step_within_tolerance(tmp_path):
@@ -141,9 +146,9 @@ def test_non_integer_step_within_tolerance(tmp_path):
     assert sig.dt_s == pytest.approx(0.1, rel=1e-12)
 
 
-def _signal(values, dt=2.0) -> RegDSignal:
+def _signal(values, dt=2.0) -> MarketSignal:
     values = np.asarray(values, float)
-    return RegDSignal(t_s=dt * np.arange(values.size), regd=values, dt_s=dt, source="test")
+    return MarketSignal(t_s=dt * np.arange(values.size), values=values, dt_s=dt, source="test")
 
 
 def test_value_at_sample_and_hold():
@@ -165,8 +170,8 @@ def test_value_at_on_grid_points_despite_rounding():
     sig = _signal(np.arange(10) / 10.0, dt=0.1)
     for k in range(10):
         t_decimal = float(f"{0.1 * k:.1f}")
-        assert sig.value_at(t_decimal) == sig.regd[k]
-        assert sig.value_at(t_decimal + 0.05) == sig.regd[k]
+        assert sig.value_at(t_decimal) == sig.values[k]
+        assert sig.value_at(t_decimal + 0.05) == sig.values[k]
 
 
 def test_preview_before_inside_and_past_end():
@@ -180,16 +185,16 @@ def test_preview_before_inside_and_past_end():
 @needs_data
 def test_preview_matches_file_rows():
     sig = load_regd(DATA / "regd_paper_40min_2s.csv")
-    np.testing.assert_array_equal(sig.preview(100.0, 6), sig.regd[50:56])
+    np.testing.assert_array_equal(sig.preview(100.0, 6), sig.values[50:56])
 
 
 def test_signal_arrays_are_immutable_copies():
     src = np.array([0.1, 0.2, 0.3])
     sig = _signal(src)
     src[0] = 0.9
-    assert sig.regd[0] == 0.1
+    assert sig.values[0] == 0.1
     with pytest.raises(ValueError):
-        sig.regd[0] = 0.5
+        sig.values[0] = 0.5
 
 
 def test_require_duration():
@@ -201,11 +206,21 @@ def test_require_duration():
     assert "test" in str(err.value)
 
 
-def test_power_reference_and_pu():
-    """README: y1_ref = 5 + 2·regd MW, i.e. 1 + 0.4·regd in p.u. of 5 MW."""
+def test_the_regulation_reference_follows_nominal_plus_amplitude_times_the_signal():
+    """README: y1_ref = 5 + 2·regd MW, i.e. 1 + 0.4·regd in p.u. of 5 MW, held at nominal before run
+    time 0; the set-point outputs are constants; past the signal's end its last sample holds."""
+    from districtfr.cosim.market.base import RegulationReference
+
     regd = np.array([-1.0, 0.0, 0.5, 1.0])
-    ref = power_reference_mw(regd)
-    np.testing.assert_allclose(ref, [3.0, 5.0, 6.0, 7.0], rtol=0, atol=1e-15)
-    np.testing.assert_allclose(mw_to_pu(ref), 1.0 + 0.4 * regd, rtol=0, atol=1e-15)
-    assert power_reference_mw(0.25, nominal_mw=10.0, amplitude_mw=4.0) == 11.0
-    assert isinstance(mw_to_pu(5.0), float)
+    sig = _signal(regd)
+    ref = RegulationReference(sig, "y1_mw", nominal_mw=5.0, amplitude_mw=2.0, setpoints={"y2_mjps": 1.7})
+    assert ref.names == ("y1_mw", "y2_mjps")
+    s, r = ref.sample(np.array([-4.0, 0.0, 2.0, 4.0, 6.0, 60.0]))
+    np.testing.assert_array_equal(s, [0.0, -1.0, 0.0, 0.5, 1.0, 1.0])
+    np.testing.assert_allclose(r["y1_mw"], [5.0, 3.0, 5.0, 6.0, 7.0, 7.0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(r["y1_mw"] / 5.0, 1.0 + 0.4 * s, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(r["y2_mjps"], np.full(6, 1.7))
+    shifted = RegulationReference(sig, "y1_mw", 10.0, 4.0, start_offset_s=4.0)
+    assert shifted.sample(np.array([0.0]))[1]["y1_mw"][0] == 12.0    # signal time 4 s: 0.5
+
+

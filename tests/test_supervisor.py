@@ -10,13 +10,16 @@ import scipy.linalg
 
 from districtfr.controllers.ltv_mpc import LTVMPC
 from districtfr.core.contract import Decision, SolveStatus
+from districtfr.core.paths import shared_data_dir
 from districtfr.cosim.loop.master import MasterSettings, run
-from districtfr.cosim.loop.supervisor import EXIT_TRIPPED, SafeLaw, Supervisor, SupervisorSettings
-from districtfr.cosim.market.pjm import RegDReference, load_regd, shared_data_dir
+from districtfr.cosim.loop.supervisor import EXIT_TRIPPED, Supervisor, SupervisorSettings
+from districtfr.cosim.market.pjm import load_regd
 from districtfr.models.twosite.equations import rhs_function
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams, derived
-from districtfr.models.twosite.plant import PythonPlant
+from districtfr.models.twosite.plant import PLANT, PythonPlant
+from districtfr.models.twosite.safety import SafeLaw
+from tests.helpers import paper_reference
 
 P = TwoSiteParams()
 D = derived(P)
@@ -34,7 +37,7 @@ def start_at(mean_kpa: float) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def reference():
-    return RegDReference(load_regd(shared_data_dir() / "regd_paper_40min_2s.csv"))
+    return paper_reference(load_regd(shared_data_dir() / "regd_paper_40min_2s.csv"))
 
 
 def test_safe_law_is_the_lqr_of_a_finite_difference_linearization():
@@ -66,7 +69,7 @@ STARTS_KPA = (720.0, 725.2, 728.0, 832.0, 840.0)
 
 @pytest.mark.parametrize("mean_kpa", STARTS_KPA)
 def test_off_equilibrium_starts_end_synchronous_with_the_band_regained(reference, mean_kpa):
-    sup = Supervisor.for_model(P)
+    sup = Supervisor.for_plant(PLANT, P, band_kpa=(730.0, 830.0))
     res = run(PythonPlant(P), LTVMPC(P), reference, MasterSettings(n_steps=120, x0=start_at(mean_kpa), t0_s=0.0),
               supervisor=sup)
     tr = res.trajectory()
@@ -89,7 +92,7 @@ def test_off_equilibrium_starts_end_synchronous_with_the_band_regained(reference
 def test_below_the_band_trips_and_recovers(reference):
     """4.8 kPa below the band the MPC pushes the rotors toward slipping: the supervisor trips on
     the speed deviation within a few steps, and hands back after the band is regained."""
-    sup = Supervisor.for_model(P)
+    sup = Supervisor.for_plant(PLANT, P, band_kpa=(730.0, 830.0))
     res = run(PythonPlant(P), LTVMPC(P), reference, MasterSettings(n_steps=80, x0=start_at(725.2), t0_s=0.0),
               supervisor=sup)
     kinds = [e.kind for e in sup.events]
@@ -135,11 +138,11 @@ class _AlwaysFallback:
         pass
 
     def decide(self, m, pv):
-        return Decision(u=np.asarray(equilibrium(P=P)[1]), status=SolveStatus.FALLBACK_SOLVER_FAILED)
+        return Decision(u=np.asarray(equilibrium(P=P)[1]), status=SolveStatus.FALLBACK)
 
 
 def test_chattering_input_trips_to_the_safe_law(reference):
-    sup = Supervisor.for_model(P, settings=SupervisorSettings(chatter_jump=0.08))
+    sup = Supervisor.for_plant(PLANT, P, band_kpa=(730.0, 830.0), settings=SupervisorSettings(chatter_jump=0.08))
     res = run(PythonPlant(P), _Chatter(), reference, MasterSettings(n_steps=30, t0_s=0.0), supervisor=sup)
     trip = next(e for e in sup.events if e.kind == "trip")
     assert "chattering" in trip.reason and trip.k <= 6
@@ -151,7 +154,7 @@ def test_chattering_input_trips_to_the_safe_law(reference):
 
 
 def test_a_high_fallback_rate_is_an_event_not_a_trip(reference):
-    sup = Supervisor.for_model(P, settings=SupervisorSettings(fallback_window=20))
+    sup = Supervisor.for_plant(PLANT, P, band_kpa=(730.0, 830.0), settings=SupervisorSettings(fallback_window=20))
     res = run(PythonPlant(P), _AlwaysFallback(), reference, MasterSettings(n_steps=25, t0_s=0.0), supervisor=sup)
     kinds = [e.kind for e in sup.events]
     assert kinds == ["fallback_rate"]       # recorded once per crossing
@@ -194,7 +197,7 @@ def test_a_plant_without_state_is_supervised_on_what_its_readings_imply():
     from types import SimpleNamespace
 
     from districtfr.models.twosite.sensors import SIGNAL_NAMES, measured_signals_function
-    sv = Supervisor.for_model(P)
+    sv = Supervisor.for_plant(PLANT, P, band_kpa=(730.0, 830.0))
     x = start_at(790.0)
     x[0] += 0.02                                  # a valve off its steady value: the law acts on it
     x[1] = x[2] = x[0]                            # ... with the fuel states settled there
@@ -204,6 +207,6 @@ def test_a_plant_without_state_is_supervised_on_what_its_readings_imply():
                        x[[0, 1, 2, 3, 4, 5, 7, 9, 10, 11, 12]], atol=1e-12)
     np.testing.assert_allclose(sv.safe_law(sv.state(m)), sv.safe_law(x), atol=1e-6)
     assert sv.trip_reason(m) is None
-    fast = dict(sig, f1_dev_hz=1.5 * SupervisorSettings().max_speed_dev_hz)
+    fast = dict(sig, f1_dev_hz=1.5 * 0.05)   # the plant's default max_speed_dev_hz
     reason = sv.trip_reason(SimpleNamespace(**{**vars(m), "signals": fast}))
     assert reason is not None and reason.startswith("loss of synchronism: generator 1 speed deviation")

@@ -16,7 +16,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from districtfr.cosim.scenario import REPO, load_scenario
+from districtfr.core.paths import REPO
+from districtfr.cosim.scenario import load_scenario
 from districtfr.cosim.studies.sweep import StudyError, case_id, load_study, parse_study, read_results, run_sweep
 
 PY = sys.executable

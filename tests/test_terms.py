@@ -9,15 +9,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from districtfr.controllers.ltv_mpc import LTVMPC
+from districtfr.controllers.ltv_mpc import LTVMPC, LTVMPCSettings
 from districtfr.controllers.ltv_mpc.problem import MPCProblem, QPSettings, StageData
 from districtfr.controllers.nmpc import NMPC, NMPCSettings
 from districtfr.controllers.terms import Term, TermParts, make_term, min_heat_flow, term_names
 from districtfr.controllers.tracking import dare, outer_model, reference_trajectory
-from districtfr.core.contract import Measurement, Preview, SolveStatus
+from districtfr.core.contract import SolveStatus
 from districtfr.models.twosite.equations import NU, NX, outputs_function
 from districtfr.models.twosite.equilibrium import equilibrium, input_limit_halfplanes
 from districtfr.models.twosite.params import TwoSiteParams
+from tests.helpers import measurement, preview
 
 TS, Y2 = 2.0, 1.6866666666666668
 PV = TwoSiteParams().vector()
@@ -25,12 +26,12 @@ PV = TwoSiteParams().vector()
 
 def _measurement(x, k=0, t=0.0):
     y = np.asarray(outputs_function()(x, PV)[1]).ravel()
-    return Measurement(k, t, np.asarray(x, float), y[0], y[1], y[2])
+    return measurement(k, t, x, y[0], y[1], y[2])
 
 
 def _preview(y1_mw, n=6, t=0.0):
     y1 = np.full(n, float(y1_mw))
-    return Preview(t, TS, y1, np.full(n, Y2), (y1 - 5.0) / 2.0)
+    return preview(t, TS, y1, np.full(n, Y2), (y1 - 5.0) / 2.0)
 
 
 def test_registry_names_and_errors():
@@ -71,7 +72,7 @@ def test_parametric_input_limits_update_without_rebuild_equal_a_rebuilt_problem(
     """The half-planes as Parameters: switching u1 ≤ 1 to u1 ≤ 0.6 per step by set_parameter gives
     the plan of a problem built with the 0.6 limit (which binds: y1 reference 1.3 p.u. is above the
     u1 ≤ 0.6 line's 1.21 p.u. at the y2 set-point)."""
-    om, c = outer_model(TS), LTVMPC(pressure_band_kpa=None)
+    om, c = outer_model(TS), LTVMPC(settings=LTVMPCSettings(pressure_band_kpa=None))
     Q, R = np.array([10, 1, 1, 1, 1, 10, 1, 1, 1.0]), np.array([0.01, 0.01])
 
     def problem(hps, parametric):

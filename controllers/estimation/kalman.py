@@ -22,58 +22,12 @@ that path's two halves.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from districtfr.core.cache import build_shared
-
-NATIVE_FLAGS = ("-O2", "-march=native")
-PORTABLE_FLAGS = ("-O2",)
-
-
-def compile_function(fun: ca.Function) -> ca.Function:
-    """``fun`` as generated C in a cached shared library; ``fun`` itself without a C compiler."""
-    with tempfile.TemporaryDirectory() as tmp:
-        cg = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
-        cg.add(fun)
-        cg.generate(tmp + os.sep)
-        src = (Path(tmp) / f"{fun.name()}.c").read_text()
-    for flags in (NATIVE_FLAGS, PORTABLE_FLAGS):
-        lib = build_shared("estimation", fun.name(), src, flags)
-        if lib is not None:
-            return ca.external(fun.name(), str(lib))
-    return fun
-
-
-class BufferFunction:
-    """A CasADi function evaluated on fixed numpy buffers (no argument conversion per call).
-
-    ``inputs[i][:] = …`` then ``call()``; the outputs are ``outputs[i]`` (dense, column-major
-    memory reshaped to the output's shape; overwritten by the next call)."""
-
-    def __init__(self, fun: ca.Function) -> None:
-        self.fun = fun
-        self._buf, self._eval = fun.buffer()
-        self.inputs = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        self.outputs = []
-        for i in range(fun.n_out()):
-            sp = fun.sparsity_out(i)
-            if not sp.is_dense():
-                raise ValueError(f"{fun.name()}: output {i} must be dense")
-            flat = np.zeros(sp.nnz())
-            self._buf.set_res(i, memoryview(flat))
-            # column-major memory: the transpose view of a (cols, rows) C array is (rows, cols)
-            self.outputs.append(flat.reshape(sp.size2(), sp.size1()).T if sp.size2() > 1 else flat)
-        for i, a in enumerate(self.inputs):
-            self._buf.set_arg(i, memoryview(a))
-
-    def call(self) -> None:
-        self._eval()
+from districtfr.core.native import BufferFunction, compile_function
 
 
 def discrete_map(f_sub: ca.Function, n_sub: int, name: str) -> ca.Function:
@@ -169,9 +123,9 @@ class ExtendedKalmanFilter:
         upd = kalman_update_function(h, name + "_upd")
         stepf = kalman_step_function(fmap, upd, name + "_step")
         if compiled:
-            fmap, hmap, upd, stepf = (compile_function(f) for f in (fmap, hmap, upd, stepf))
-        self._F, self._H = BufferFunction(fmap), BufferFunction(hmap)
-        self._step, self._upd = BufferFunction(stepf), BufferFunction(upd)
+            fmap, hmap, upd, stepf = (compile_function(f, kind="estimation") for f in (fmap, hmap, upd, stepf))
+        self._F, self._H = BufferFunction(fmap, shaped=True), BufferFunction(hmap, shaped=True)
+        self._step, self._upd = BufferFunction(stepf, shaped=True), BufferFunction(upd, shaped=True)
         self.n, self.m = f_sub.size1_in(0), h.size1_out(0)
         self.theta = np.asarray(theta, dtype=float).copy()
         self.Q, self.R = Q, R

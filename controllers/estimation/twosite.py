@@ -41,6 +41,7 @@ import casadi as ca
 import numpy as np
 
 from districtfr.core.contract import TS_S
+from districtfr.core.errors import InputError
 from districtfr.models.twosite.equations import NX, STATE_NAMES, rhs_function, rk4_expr
 from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams, derived, numeric_names
@@ -96,7 +97,7 @@ DEFAULT_NOISE_STD: dict[str, float] = {
 DEFAULT_STATE_STD = 1e-4
 
 
-class ObservabilityError(ValueError):
+class ObservabilityError(InputError):
     """The chosen disturbances cannot all be estimated from the chosen sensors."""
 
 
@@ -130,6 +131,9 @@ class PerfectEstimator:
         self._p = np.asarray(self.params.vector(), dtype=float)
 
     info_keys = ("estimator",)
+
+    #: the plant's own state is what it reads: a plant that exposes none cannot run behind it
+    reads_state = True
 
     def reset(self, measurement=None) -> None:
         pass
@@ -178,6 +182,7 @@ class TwoSiteEKF:
     """
 
     name = "ekf"
+    reads_state = False
 
     def __init__(self, params: TwoSiteParams | None = None, ts_s: float = TS_S, *,
                  disturbances=DEFAULT_DISTURBANCES, gains=None, sensors=DEFAULT_SENSORS,
@@ -315,6 +320,10 @@ class TwoSiteEKF:
             x = equilibrium(P=self.params)[0]
         self.kf.reset(np.concatenate([x, np.zeros(len(self.estimated))]), self._prior_cov())
         self._steps = 0
+
+    def prior_state(self) -> np.ndarray:
+        """The state (13,) the filter holds now (after :meth:`reset`: its prior)."""
+        return self.kf.x[:NX].copy()
 
     def _prior_cov(self) -> np.ndarray:
         """The prior covariance at a reset: the gains held (σ·GAIN_HOLD) unless they settle at once."""

@@ -14,8 +14,7 @@ verifies the plan (:mod:`.verify`) the same way for every back-end and decides o
   or differently-sized updates that OSQP silently ignores (spec, "Tool pitfalls"); this path cannot
   prevent that, only detect it (the verification).
 
-Fault injection for tests (``fault`` of :meth:`Backend.solve`): ``"solver_failure"`` stops the solver
-after one iteration, ``"stale"`` solves without handing over this step's data.
+The paths by name are one explicit map, :mod:`.solvers` (no path registers itself on import).
 """
 from __future__ import annotations
 
@@ -27,10 +26,12 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
+from districtfr.core.errors import DistrictfrError
+
 from .verify import Plan
 
 
-class QPDataLengthError(RuntimeError):
+class QPDataLengthError(DistrictfrError, RuntimeError):
     """A vector handed to OSQP does not have the length of the problem it was set up with.
 
     OSQP 1.x does not reject such an update: ``update_data_mat`` returns an error code and
@@ -60,7 +61,7 @@ class RawSolution:
 
 
 class Backend:
-    """Interface: ``name``; ``solve(fault) -> RawSolution`` at the problem's current data.
+    """Interface: ``name``; ``solve() -> RawSolution`` at the problem's current data.
 
     ``problem`` is the :class:`~districtfr.controllers.ltv_mpc.problem.MPCProblem` the back-end solves (its
     ``datamap``, ``data``, ``settings``, ``plan_from_x``; not imported here: the problem owns its
@@ -74,7 +75,7 @@ class Backend:
     def __init__(self, problem: Any) -> None:
         self.problem = problem
 
-    def solve(self, fault: str | None = None) -> RawSolution:   # pragma: no cover - interface
+    def solve(self) -> RawSolution:   # pragma: no cover - interface
         raise NotImplementedError
 
 
@@ -143,21 +144,17 @@ class OSQPDirect(Backend):
             return False
         return inner.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None) == 0
 
-    def solve(self, fault: str | None = None) -> RawSolution:
+    def solve(self) -> RawSolution:
         p = self.problem
         t0 = time.perf_counter()
         q, Ax, l, u = self._data_now()
         t1 = time.perf_counter()
         if self._osqp is None:
             self._setup(q, Ax, l, u)
-        elif fault != "stale" and not self._update(q, Ax, l, u):
+        elif not self._update(q, Ax, l, u):
             self.n_update_refusals += 1
             self._setup(q, Ax, l, u)
-        if fault == "solver_failure":
-            self._osqp.update_settings(max_iter=1)
         res = self._osqp.solve(raise_error=False)
-        if fault == "solver_failure":
-            self._osqp.update_settings(max_iter=self.osqp_settings.get("max_iter", 4000))
         t2 = time.perf_counter()
         ostatus = str(getattr(res.info, "status", ""))
         status_val = int(res.info.status_val)
@@ -182,21 +179,11 @@ class CVXPYSolve(Backend):
 
     name = "cvxpy"
 
-    def __init__(self, problem: Any) -> None:
-        super().__init__(problem)
-        self._solved_once = False
-
-    def solve(self, fault: str | None = None) -> RawSolution:
+    def solve(self) -> RawSolution:
         p = self.problem
         t0 = time.perf_counter()
-        stale = fault == "stale" and self._solved_once
-        if not stale:   # (a forced stale solve keeps the previous step's values in the Parameters)
-            p.write_params(clear_solution=True)
-        else:
-            p.keep_params_pending()
+        p.write_params(clear_solution=True)
         opts = dict(p.settings.osqp)
-        if fault == "solver_failure":
-            opts["max_iter"] = 1
         t1 = time.perf_counter()
         prob = p.cvxpy_problem
         try:
@@ -205,7 +192,6 @@ class CVXPYSolve(Backend):
         except cp.error.SolverError:
             cv_status = "solver_error"
         t2 = time.perf_counter()
-        self._solved_once = True
         t_compile = float(prob.compilation_time or 0.0)
         t_solver = float(getattr(prob, "_solve_time", None) or 0.0)
         stats = prob.solver_stats
@@ -223,6 +209,3 @@ class CVXPYSolve(Backend):
         return RawSolution(True, cv_status == cp.OPTIMAL, Plan(v, z, w, s), ostatus, iters,
                            float(prob.value), t_upd, t_solver, t_unp + (t3 - t2))
 
-
-#: the selectable back-ends by name (``QPSettings.qp_path``)
-BACKENDS: dict[str, type[Backend]] = {"direct": OSQPDirect, "cvxpy": CVXPYSolve}

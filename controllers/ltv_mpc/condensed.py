@@ -43,10 +43,13 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from .backends import BACKENDS, Backend, RawSolution, require_solver
+from districtfr.core.errors import InputError
+from districtfr.core.native import BufferFunction, compile_function
+
+from .backends import Backend, RawSolution, require_solver
+from .solvers import CONDENSED_SOLVERS, resolve
 
 #: dense solvers of the condensed QP selectable by ``qp_solver``
-CONDENSED_SOLVERS = ("daqp", "proxsuite", "piqp", "clarabel", "osqp")
 
 #: DAQP settings: automatic proximal regularization for the slack's zero curvature; its default
 #: primal/dual tolerances (1e-6 / 1e-12) are on the active-set logic, the solution of the final
@@ -54,25 +57,9 @@ CONDENSED_SOLVERS = ("daqp", "proxsuite", "piqp", "clarabel", "osqp")
 DAQP_SETTINGS = {"eps_prox": -1, "iter_limit": 1000}
 
 
-class CondensingError(ValueError):
+class CondensingError(InputError):
     """The problem cannot be condensed: its equality rows do not determine the dependent variables
     (the message says how many rows and variables there are)."""
-
-
-class _BufferCall:
-    """A CasADi function evaluated on preallocated numpy buffers (no argument conversion)."""
-
-    def __init__(self, fun: ca.Function) -> None:
-        self._buf, self._eval = fun.buffer()
-        self.inputs = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        self.outputs = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        for i, a in enumerate(self.inputs):
-            self._buf.set_arg(i, memoryview(a))
-        for i, a in enumerate(self.outputs):
-            self._buf.set_res(i, memoryview(a))
-
-    def __call__(self) -> None:
-        self._eval()
 
 
 class Condenser:
@@ -143,11 +130,10 @@ class Condenser:
         fun = ca.Function("ltv_condense", [th], outs)
         self.compiled = False
         if compiled:
-            from .linearize import compile_function
-            cf = compile_function(fun)
+            cf = compile_function(fun, kind="ltv_mpc")
             self.compiled = cf is not fun
             fun = cf
-        self._call = _BufferCall(fun)
+        self._call = BufferFunction(fun)
         self._theta = self._call.inputs[0]
         o = self._call.outputs
         ny, mi = self.n_y, self.m_in
@@ -159,7 +145,7 @@ class Condenser:
 
     def __call__(self, theta: np.ndarray) -> None:
         self._theta[:] = theta
-        self._call()
+        self._call.call()
         if self._H_out is not None:
             self.H = self._H_out
 
@@ -181,7 +167,7 @@ class _DenseSolver:
     def __init__(self, settings: dict) -> None:
         self.settings = dict(settings)
 
-    def solve(self, H, f, C, b, fault) -> tuple[np.ndarray | None, bool, str, int]:  # pragma: no cover
+    def solve(self, H, f, C, b) -> tuple[np.ndarray | None, bool, str, int]:  # pragma: no cover
         """(y or None, accurate, status text, iterations)."""
         raise NotImplementedError
 
@@ -194,9 +180,9 @@ class _DAQP(_DenseSolver):
         self._model = None
         self._blower = None
 
-    def solve(self, H, f, C, b, fault):
+    def solve(self, H, f, C, b):
         import daqp
-        if self._model is None or fault == "solver_failure":
+        if self._model is None:
             self._model = daqp.Model()
             self._blower = np.full(b.shape, -1e30)
             flag, _ = self._model.setup(np.ascontiguousarray(H), f.copy(), np.ascontiguousarray(C),
@@ -211,11 +197,7 @@ class _DAQP(_DenseSolver):
             if flag < 0:
                 self._model = None
                 return None, False, f"daqp update exitflag {flag}", 0
-        if fault == "solver_failure":
-            self._model.settings = {"iter_limit": 0}
         y, _, flag, info = self._model.solve()
-        if fault == "solver_failure":
-            self._model.settings = {"iter_limit": self.settings["iter_limit"]}
         iters = int(info.get("iterations", 0))
         if flag < 1:
             self._model = None   # set up anew next time (no warm start from a failed state)
@@ -230,7 +212,7 @@ class _ProxSuite(_DenseSolver):
         super().__init__({"eps_abs": 1e-10, "eps_rel": 0.0, **settings})
         self._qp = None
 
-    def solve(self, H, f, C, b, fault):
+    def solve(self, H, f, C, b):
         import proxsuite
         ny, m = H.shape[0], C.shape[0]
         lo = np.full(m, -1e20)
@@ -242,11 +224,7 @@ class _ProxSuite(_DenseSolver):
             self._qp.init(H, f, None, None, C, lo, b)
         else:
             self._qp.update(H=None, g=f, A=None, b=None, C=C, l=lo, u=b)
-        if fault == "solver_failure":
-            self._qp.settings.max_iter = 1
         self._qp.solve()
-        if fault == "solver_failure":
-            self._qp.settings.max_iter = 10000
         info = self._qp.results.info
         ok = info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
         if not ok:
@@ -262,13 +240,11 @@ class _PIQP(_DenseSolver):
         super().__init__({"eps_abs": 1e-10, "eps_rel": 1e-10, **settings})
         self._s = None
 
-    def solve(self, H, f, C, b, fault):
+    def solve(self, H, f, C, b):
         import piqp
         ny = H.shape[0]
         s = piqp.DenseSolver()
         s.settings.eps_abs, s.settings.eps_rel = self.settings["eps_abs"], self.settings["eps_rel"]
-        if fault == "solver_failure":
-            s.settings.max_iter = 1
         s.setup(H, f, None, None, C, np.full(C.shape[0], -np.inf), b, np.full(ny, -np.inf),
                 np.full(ny, np.inf))
         st = s.solve()
@@ -284,14 +260,12 @@ class _Clarabel(_DenseSolver):
     def __init__(self, settings):
         super().__init__({"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, **settings})
 
-    def solve(self, H, f, C, b, fault):
+    def solve(self, H, f, C, b):
         import clarabel
         st = clarabel.DefaultSettings()
         st.verbose = False
         for k, v in self.settings.items():
             setattr(st, k, v)
-        if fault == "solver_failure":
-            st.max_iter = 1
         sol = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(H)).tocsc(), f, sp.csc_matrix(C), b,
                                      [clarabel.NonnegativeConeT(C.shape[0])], st).solve()
         ok = str(sol.status) == "Solved"
@@ -309,7 +283,7 @@ class _OSQPCondensed(_DenseSolver):
         self._s = None
         self._pat = None
 
-    def solve(self, H, f, C, b, fault):
+    def solve(self, H, f, C, b):
         import osqp
         m = C.shape[0]
         lo = np.full(m, -1e30)
@@ -322,18 +296,11 @@ class _OSQPCondensed(_DenseSolver):
             self._s.setup(sp.triu(sp.csc_matrix(H)).tocsc(), f, Cs, lo, b, **self.settings)
         else:
             self._s.update(q=f, l=lo, u=b, Ax=Cs.data)
-        if fault == "solver_failure":
-            self._s.update_settings(max_iter=1)
         res = self._s.solve(raise_error=False)
-        if fault == "solver_failure":
-            self._s.update_settings(max_iter=self.settings["max_iter"])
         sv = int(res.info.status_val)
         if sv not in (1, 2) or res.x is None or not np.all(np.isfinite(res.x)):
             return None, False, f"osqp {res.info.status}", int(res.info.iter)
         return np.array(res.x), sv == 1, f"osqp {res.info.status}", int(res.info.iter)
-
-
-_SOLVERS = {c.name: c for c in (_DAQP, _ProxSuite, _PIQP, _Clarabel, _OSQPCondensed)}
 
 
 class CondensedBackend(Backend):
@@ -346,33 +313,27 @@ class CondensedBackend(Backend):
         super().__init__(problem)
         st = problem.settings
         solver = st.qp_solver or "daqp"
-        if solver not in _SOLVERS:
-            raise ValueError(f"qp_solver on the condensed path must be one of {CONDENSED_SOLVERS}, "
+        if solver not in CONDENSED_SOLVERS:
+            raise ValueError(f"qp_solver on the condensed path must be one of {tuple(CONDENSED_SOLVERS)}, "
                              f"got {solver!r}")
         require_solver(solver, f"qp_solver {solver!r}")
         self.condenser = Condenser(problem, compiled=st.compiled_condensing)
-        self.solver = _SOLVERS[solver](dict(st.solver_settings or {}))
+        self.solver = resolve(CONDENSED_SOLVERS[solver])(dict(st.solver_settings or {}))
         self.name = f"condensed/{solver}"
 
-    def solve(self, fault: str | None = None) -> RawSolution:
+    def solve(self) -> RawSolution:
         p, cd = self.problem, self.condenser
         t0 = time.perf_counter()
-        if fault == "stale" and getattr(self, "_solved_once", False):
-            pass   # keep the previous step's condensed data (the verification must reject the plan)
-        else:
-            cd(p.datamap.fill(p.data))
+        cd(p.datamap.fill(p.data))
         t1 = time.perf_counter()
         if cd.m_in:
-            y, accurate, status, iters = self.solver.solve(cd.H, cd.f, cd.C, cd.bC, fault)
+            y, accurate, status, iters = self.solver.solve(cd.H, cd.f, cd.C, cd.bC)
         else:   # no inequality rows left (no band, no limits): H y = −f (H > 0 then: R > 0)
             try:
                 y, accurate, status, iters = -np.linalg.solve(cd.H, cd.f), True, "unconstrained", 0
             except np.linalg.LinAlgError as exc:
                 y, accurate, status, iters = None, False, f"unconstrained: {exc}", 0
-            if fault == "solver_failure":
-                y, status = None, "unconstrained: forced failure"
         t2 = time.perf_counter()
-        self._solved_once = True
         if y is None or not np.all(np.isfinite(y)):
             return RawSolution(False, False, None, status, iters, np.nan, t1 - t0, t2 - t1, 0.0)
         x = cd.expand(y)
@@ -381,5 +342,3 @@ class CondensedBackend(Backend):
         t3 = time.perf_counter()
         return RawSolution(True, accurate, plan, status, iters, obj, t1 - t0, t2 - t1, t3 - t2)
 
-
-BACKENDS["condensed"] = CondensedBackend

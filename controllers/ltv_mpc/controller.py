@@ -17,10 +17,10 @@ import functools
 import gc
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
+from districtfr.controllers.estimation import OwnEstimatorStage
 from districtfr.controllers.tracking import (  # noqa: F401
     DEFAULT_Q_Z,
     DEFAULT_R,
@@ -29,14 +29,15 @@ from districtfr.controllers.tracking import (  # noqa: F401
     reference_trajectory,
 )
 from districtfr.core.contract import (
-    PRESSURE_BAND_KPA,
     TS_S,
+    Constraints,
     Decision,
     Measurement,
     Preview,
     SolveStatus,
     check_preview_spacing,
 )
+from districtfr.core.native import BufferFunction, compile_function
 from districtfr.models.twosite.equilibrium import (
     equilibrium,
     equilibrium_heat_flow_mjps,
@@ -45,13 +46,13 @@ from districtfr.models.twosite.equilibrium import (
     steady_targets_function,
 )
 from districtfr.models.twosite.params import TwoSiteParams, derived, numeric_names
+from districtfr.models.twosite.plant import PLANT
 
-from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S, HorizonLinearizer, compile_function
+from .extensions import min_heat_flow
+from .linearize import HorizonLinearizer
 from .problem import MPCProblem, QPSettings, StageData, Units
+from .settings import LTVMPCSettings
 from .transform import (
-    APPLIED_INPUTS,
-    DEFAULT_POLES_E,
-    DEFAULT_POLES_H,
     NV,
     NZ,
     dare,
@@ -80,205 +81,117 @@ def _reference_maps(n_stages: int, ts_s: float, r: tuple[int, int], n_preview: i
     return M[0], M[1]
 
 
-@dataclass(frozen=True)
-class ReplicationOptions:
-    """The authors' defects (``../shared/spec/controller.md``), each off by default.
-
-    ``input_weight_sign``: +2·v_dᵀR̄ linear term (biases v toward −v_d); ``open_chain_sensitivities``:
-    F_z, G_w from the open integrator chains; ``hard_constraints``: hard pressure band, no
-    infeasibility handling; ``upper_limits_only``: only u ≤ u_max mapped to (y1, y2).
-    """
-
-    input_weight_sign: bool = False
-    open_chain_sensitivities: bool = False
-    hard_constraints: bool = False
-    upper_limits_only: bool = False
-
-    @classmethod
-    def all(cls) -> "ReplicationOptions":
-        return cls(True, True, True, True)
-
-
-#: the longest horizon accepted: building the QP grows with N (measured on this project's 2-core
-#: machine: N = 20 41 s, N = 50 108 s, N = 100 267 s; N = 2000 did not finish in 300 s)
-MAX_HORIZON = 100
-
-
-def settings_problems(params, *, ts_s, horizon, Q_z, R, poles_e, poles_h, pressure_band_kpa,
-                      backoff_kpa, penalty_per_kpa, u_min, u_max, substep_s, det_min, osqp) -> list[str]:
-    """Every problem of the controller's numeric settings (NaN and ±inf never pass, whatever the
-    comparison), the horizon bound :data:`MAX_HORIZON`, the prediction sub-step bound (at most Ts
-    and at most the model's stable RK4 step,
-    :func:`~districtfr.models.twosite.equilibrium.max_stable_rk4_step_s`) and the OSQP settings
-    (:func:`~districtfr.controllers.ltv_mpc.osqp_settings.osqp_problems`)."""
-    import math
-
+def _model_problems(params, settings, ts_s: float) -> list[str]:
+    """What the settings' own schema cannot check because it depends on the model and the sampling
+    period: Ts itself, and the prediction sub-step (at most Ts and at most the model's stable RK4 step,
+    :func:`~districtfr.models.twosite.equilibrium.max_stable_rk4_step_s`)."""
+    from districtfr.core.schema import is_finite_number
     from districtfr.models.twosite.equilibrium import max_stable_rk4_step_s
 
-    from .osqp_settings import osqp_problems
-
-    out = []
-
-    def finite(name, v, *, lo=None, lo_open=False, none_ok=False):
-        if v is None and none_ok:
-            return None
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
-            out.append(f"{name} must be a finite number, got {v!r}")
-            return None
-        if lo is not None and (v <= lo if lo_open else v < lo):
-            out.append(f"{name} must be {'>' if lo_open else '>='} {lo:g}, got {v!r}")
-            return None
-        return float(v)
-
-    def finite_list(name, v, *, lo=None, lo_open=False, none_ok=False):
-        if v is None and none_ok:
-            return
-        try:
-            a = np.asarray(v, dtype=float).reshape(-1)
-        except (TypeError, ValueError):
-            out.append(f"{name} must be numbers, got {v!r}")
-            return
-        if not np.all(np.isfinite(a)):
-            out.append(f"{name} must be finite numbers, got {list(a)}")
-        elif lo is not None and np.any(a <= lo if lo_open else a < lo):
-            out.append(f"{name} must be {'>' if lo_open else '>='} {lo:g}, got {list(a)}")
-
-    ts = finite("ts_s", ts_s, lo=0.0, lo_open=True)
-    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)):
-        out.append(f"horizon must be an integer, got {horizon!r}")
-    elif not 1 <= horizon <= MAX_HORIZON:
-        out.append(f"horizon must be in 1…{MAX_HORIZON}, got {horizon}")
-    finite_list("Q_z", Q_z, lo=0.0)
-    finite_list("R", R, lo=0.0, lo_open=True)
-    finite_list("poles_e", poles_e)
-    finite_list("poles_h", poles_h)
-    finite_list("pressure_band_kpa", pressure_band_kpa, none_ok=True)
-    finite_list("u_min", u_min)
-    finite_list("u_max", u_max)
-    finite("backoff_kpa", backoff_kpa, lo=0.0)
-    finite("penalty_per_kpa", penalty_per_kpa, lo=0.0, lo_open=True, none_ok=True)
-    finite("det_min", det_min, lo=0.0, none_ok=True)
-    h = finite("substep_s", substep_s, lo=0.0, lo_open=True)
-    if h is not None:
-        h_max = max_stable_rk4_step_s(params)
-        if h > h_max:
-            out.append(f"substep_s = {h:g} s exceeds the model's stable RK4 step {h_max:.3g} s "
-                       f"(the prediction would diverge)")
-        elif ts is not None and h > ts:
-            out.append(f"substep_s = {h:g} s exceeds the sampling period Ts = {ts:g} s")
-    if osqp:
-        out += osqp_problems(osqp)
-    return out
+    if not (is_finite_number(ts_s) and ts_s > 0):
+        return [f"ts_s must be a positive finite number, got {ts_s!r}"]
+    h, h_max = settings.substep_s, max_stable_rk4_step_s(params)
+    if h > h_max:
+        return [f"substep_s = {h:g} s exceeds the model's stable RK4 step {h_max:.3g} s "
+                f"(the prediction would diverge)"]
+    if h > ts_s:
+        return [f"substep_s = {h:g} s exceeds the sampling period Ts = {ts_s:g} s"]
+    return []
 
 
-class _BufferCall:
-    """A CasADi function evaluated on numpy buffers (no argument conversion: a few µs a call).
-
-    ``args`` are the initial input arrays; a call overwrites the first ones with its arguments and
-    returns a copy of the first output."""
-
-    def __init__(self, fun, args) -> None:
-        self._buf, self._eval = fun.buffer()
-        self._in = [np.ascontiguousarray(a, dtype=float).copy() for a in args]
-        self._out = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        for i, a in enumerate(self._in):
-            self._buf.set_arg(i, memoryview(a))
-        for i, a in enumerate(self._out):
-            self._buf.set_res(i, memoryview(a))
-
-    def __call__(self, *args) -> np.ndarray:
-        for dst, a in zip(self._in, args):
-            dst[:] = a
-        self._eval()
-        return self._out[0].copy()
-
-    def set_input(self, i: int, value) -> None:
-        """Overwrite input ``i`` (kept for later calls that pass fewer arguments)."""
-        self._in[i][:] = value
+def _fresh(*arrays) -> list[np.ndarray]:
+    """Contiguous float copies: the memory a :class:`BufferFunction` owns (never a caller's array)."""
+    return [np.ascontiguousarray(a, dtype=float).copy() for a in arrays]
 
 
-class LTVMPC:
+class LTVMPC(OwnEstimatorStage):
     """Feedback linearization + successive linearization + LTV-MPC (the paper's controller).
 
-    Keyword options (units in the names): ``horizon`` N; ``Q_z`` (9,), ``R`` (2,) diagonal weights on
-    z = ξ and v; ``poles_e`` (5), ``poles_h`` (4) inner-loop poles [1/s]; ``pressure_band_kpa`` (lo, hi)
-    or None; ``backoff_kpa`` tightens the band on the prediction (a margin for the plant's ZOH input);
-    ``penalty_per_kpa`` ρ of the soft band (default 10·max diag Q_z per kPa); ``u_min``, ``u_max``;
-    ``replication`` (:class:`ReplicationOptions`); ``extra_cost``, ``extra_constraints`` (hook
-    callables or :class:`~districtfr.controllers.terms.Term` objects) and ``terms`` (user terms, e.g.
-    ``make_term("min_heat_flow", {"floor_mjps": 1.2})``), see :mod:`districtfr.controllers.terms` and
-    :mod:`districtfr.controllers.ltv_mpc.problem`; ``parametric_limits`` makes the input-limit half-planes
-    Parameters (``qp.set_parameter("input_limits.coef"/".rhs", …)`` per step); ``substep_s`` the
-    prediction's RK4 step; ``sens_substep_s`` the RK4 step of its sensitivities;
-    ``det_min`` the regularity threshold on |det A| (default 1 % of its value at the nominal point);
-    ``qp_path`` how the QP is solved: ``"condensed"`` (the default: predicted states eliminated,
-    ``qp_solver`` = ``"daqp"`` with a warm active set, :mod:`districtfr.controllers.ltv_mpc.condensed`; a
-    failed solve is repeated on the direct path), ``"direct"`` (OSQP driven directly on CVXPY's
-    tabulated data map), ``"cvxpy"`` (``problem.solve``) or ``"sparse"`` (the full QP on
-    ``qp_solver``), see :mod:`districtfr.controllers.ltv_mpc.problem`; ``solver_settings`` the condensed /
-    sparse solver's options; ``osqp`` OSQP settings (the same on both OSQP paths); ``applied_input``
-    how the held input is formed
-    from v[k|k]: ``"sampled"`` (default, as the paper's authors apply it: the inner law at the sampled
-    state) or ``"stage_average"`` (its mean over the step along the predicted continuous inner loop,
-    :func:`~districtfr.controllers.ltv_mpc.transform.stage_average_law_function`, which the held input follows
-    much more closely; both saturated to [u_min, u_max]).
+    ``LTVMPC(params, ts_s, settings)``: the prediction model's parameters (default the nominal
+    two-site plant), the sampling period Ts [s] and an :class:`~.settings.LTVMPCSettings` (every
+    option, its scenario key's name and meaning; default: the paper's Fig. 6 controller with the
+    two-site plant's band and input range). Beside the settings, what only Python can hand over:
+    ``constraints`` the context's limits (:class:`~districtfr.core.contract.Constraints`) that the
+    settings' ``pressure_band_kpa``, ``u_min``, ``u_max`` default to; ``terms`` formulation terms
+    (:class:`~districtfr.controllers.terms.Term`, e.g. ``make_term("min_heat_flow", {"floor_mjps":
+    1.2})``) and ``extra_cost``, ``extra_constraints`` (hook callables or terms), see
+    :mod:`districtfr.controllers.terms` and :mod:`districtfr.controllers.ltv_mpc.problem`;
+    ``parametric_limits`` makes the input-limit half-planes Parameters
+    (``qp.set_parameter("input_limits.coef"/".rhs", …)`` per step); ``solver_settings`` the condensed /
+    sparse solver's options; ``base_mw`` the power base (default the model's).
 
-    **What it measures.** ``estimator = "perfect"`` (default, the paper's assumption) reads the
-    plant's internal state from the measurement; ``"ekf"`` estimates the state and the parameter-
-    offset disturbances from the physical readings (:class:`~districtfr.controllers.estimation.TwoSiteEKF`,
-    ``estimator_settings`` its keywords: sensors, disturbances, gains, noise_std, process_std,
-    prior_std, gain_settle_s, state_std). With the
-    EKF and ``offset_free`` (default) each step writes the estimated parameters θ + E·d̂ into the
-    prediction model (linearization, inner law), moves the y2 set-point by the estimated model's
-    equilibrium shift (y2 on the estimated equilibrium line at ``nominal_y1_pu`` minus the nominal
-    one), and tightens the band by ``backoff_sigma`` (default 3 with the EKF, 0 otherwise) times the
-    estimate's mean-pressure σ, on top of ``backoff_kpa``.
+    The QP path (``settings.qp_path``): ``"condensed"`` (the default: predicted states eliminated,
+    ``qp_solver`` = ``"daqp"`` with a warm active set, :mod:`districtfr.controllers.ltv_mpc.condensed`;
+    a failed solve is repeated on the direct path), ``"direct"`` (OSQP driven directly on CVXPY's
+    tabulated data map), ``"cvxpy"`` (``problem.solve``) or ``"sparse"`` (the full QP on
+    ``qp_solver``). ``applied_input``: ``"sampled"`` (as the paper's authors apply it: the inner law
+    at the sampled state) or ``"stage_average"`` (its mean over the step along the predicted
+    continuous inner loop, :func:`~districtfr.controllers.ltv_mpc.transform.stage_average_law_function`,
+    which the held input follows much more closely; both saturated to [u_min, u_max]).
+
+    **What it measures.** The loop's estimator stage gives the state (``Measurement.x``) and, for the
+    EKF (``settings.estimator = "ekf"``, :class:`~districtfr.controllers.estimation.TwoSiteEKF`), the
+    estimated parameters (``Measurement.estimate``). With the EKF and ``offset_free`` (default) each
+    step writes the estimated parameters θ + E·d̂ into the prediction model (linearization, inner
+    law), moves the y2 set-point by the estimated model's equilibrium shift (y2 on the estimated
+    equilibrium line at ``nominal_y1_pu`` minus the nominal one), and tightens the band by
+    ``backoff_sigma`` (default 3 with the EKF, 0 otherwise) times the estimate's mean-pressure σ, on
+    top of ``backoff_kpa``. Without a stage it reads the plant's state (the paper's assumption).
+
+    Fallbacks (:attr:`Decision.reason`): ``nominal_restart`` (the nominal trajectory diverged:
+    restarted from the measured state, the QP solved), ``solver_failed`` and ``stale`` (no usable or
+    verifiable solution: the shifted previous plan applied), ``nominal_irregular`` (irregular even
+    from the measured state: the reference set-points applied, no QP solved), ``input_nonfinite``
+    (the law gave a non-finite input: the previous input held).
     """
 
     name = "ltv_mpc"
+    #: :attr:`Decision.reason` of each fallback, in the words a user reads
+    REASONS = {
+        "solver_failed": "solver failed: applied the shifted previous plan",
+        "stale": "solution failed verification against this step's data: applied the shifted previous plan",
+        "nominal_restart": "nominal trajectory diverged: restarted from the measured state",
+        "nominal_irregular": ("nominal trajectory irregular even from the measured state: applied the "
+                              "reference set-points, no QP solved"),
+        "input_nonfinite": "the control law gave a non-finite input: held the previous input",
+    }
 
-    def __init__(self, params: TwoSiteParams | None = None, *, ts_s: float = TS_S, horizon: int = 5,
-                 Q_z=DEFAULT_Q_Z, R=DEFAULT_R, poles_e=DEFAULT_POLES_E, poles_h=DEFAULT_POLES_H,
-                 pressure_band_kpa=PRESSURE_BAND_KPA, backoff_kpa: float = 0.0,
-                 penalty_per_kpa: float | None = None, u_min=(0.0, 0.0), u_max=(1.0, 1.0),
-                 replication: ReplicationOptions = ReplicationOptions(), extra_cost=(),
-                 extra_constraints=(), substep_s: float = DEFAULT_SUBSTEP_S,
-                 sens_substep_s: float | None = DEFAULT_SENS_SUBSTEP_S,
-                 det_min: float | None = None, osqp: dict | None = None, compiled: bool = True,
-                 base_mw: float | None = None, qp_path: str = "condensed",
-                 applied_input: str = "sampled", terms=(), parametric_limits: bool = False,
-                 qp_solver: str | None = None, solver_settings: dict | None = None,
-                 estimator: str = "perfect", estimator_settings: dict | None = None,
-                 backoff_sigma: float | None = None, offset_free: bool = True,
-                 nominal_y1_pu: float = 1.0) -> None:
+    def __init__(self, params: TwoSiteParams | None = None, ts_s: float = TS_S,
+                 settings: LTVMPCSettings | None = None, *, constraints: Constraints | None = None,
+                 terms=(), extra_cost=(), extra_constraints=(), parametric_limits: bool = False,
+                 solver_settings: dict | None = None, base_mw: float | None = None) -> None:
+        from .settings import FROM_CONTEXT
+
         self.params = params if params is not None else TwoSiteParams()
-        problems = settings_problems(self.params, ts_s=ts_s, horizon=horizon, Q_z=Q_z, R=R,
-                                     poles_e=poles_e, poles_h=poles_h, pressure_band_kpa=pressure_band_kpa,
-                                     backoff_kpa=backoff_kpa, penalty_per_kpa=penalty_per_kpa,
-                                     u_min=u_min, u_max=u_max, substep_s=substep_s, det_min=det_min,
-                                     osqp=osqp)
+        self.settings = st = settings if settings is not None else LTVMPCSettings()
+        problems = _model_problems(self.params, st, ts_s)
         if problems:
             raise ValueError("invalid ltv_mpc settings: " + "; ".join(problems))
+        c = (constraints if constraints is not None else PLANT.default_constraints).for_inputs(PLANT.inputs)
+        pressure_band_kpa = c.pressure_band_kpa if st.pressure_band_kpa == FROM_CONTEXT else st.pressure_band_kpa
+        u_min = c.u_min if st.u_min == FROM_CONTEXT else st.u_min
+        u_max = c.u_max if st.u_max == FROM_CONTEXT else st.u_max
+        replication = st.replication()
+        horizon, substep_s = st.horizon, st.substep_s
+        terms = ([min_heat_flow(st.y2_min_mjps)] if st.y2_min_mjps is not None else []) + list(terms)
         self.ts_s, self.N = float(ts_s), int(horizon)
-        self.Q_z = np.asarray(Q_z, dtype=float).reshape(-1)
-        self.R = np.broadcast_to(np.asarray(R, dtype=float), (NV,)).copy()
-        if self.Q_z.shape != (NZ,) or np.any(self.Q_z < 0) or np.any(self.R <= 0):
-            raise ValueError("Q_z needs 9 non-negative entries and R 2 positive entries")
+        self.Q_z = np.asarray(st.Q_z, dtype=float)
+        self.R = np.broadcast_to(np.asarray(st.R, dtype=float), (NV,)).copy()
         self.replication = replication
         self.u_min, self.u_max = np.asarray(u_min, float), np.asarray(u_max, float)
         self._u_lo, self._u_hi = self.u_min.tolist(), self.u_max.tolist()   # (the step's clip)
         self.band_kpa = None if pressure_band_kpa is None else tuple(map(float, pressure_band_kpa))
-        self.backoff_kpa = float(backoff_kpa)
+        self.backoff_kpa = float(st.backoff_kpa)
         if self.band_kpa is not None and self.band_kpa[1] - self.band_kpa[0] < 2 * self.backoff_kpa:
-            raise ValueError(f"back-off {backoff_kpa} kPa leaves no band inside {self.band_kpa}")
-        self.penalty_per_kpa = (default_penalty_per_kpa(self.Q_z) if penalty_per_kpa is None
-                                else float(penalty_per_kpa))
+            raise ValueError(f"back-off {st.backoff_kpa} kPa leaves no band inside {self.band_kpa}")
+        self.penalty_per_kpa = (default_penalty_per_kpa(self.Q_z) if st.penalty_per_kpa is None
+                                else float(st.penalty_per_kpa))
 
         D = derived(self.params)
         base_mw = self.params.base_mw if base_mw is None else float(base_mw)
         self.units = Units(q_unit_mjps=D.q_unit_mjps, base_mw=base_mw, p_r_pa=D.p_r,
                            p_origin_pa=D.p_origin)
-        self.outer = outer_model(self.ts_s, poles_e, poles_h)
+        self.outer = outer_model(self.ts_s, st.poles_e, st.poles_h)
         self.P_z = dare(self.outer.F, self.outer.G, np.diag(self.Q_z), np.diag(self.R))
         hps = input_limit_halfplanes(tuple(self.u_min), tuple(self.u_max), self.params)
         if replication.upper_limits_only:
@@ -287,73 +200,54 @@ class LTVMPC:
         self._p = np.asarray(self.params.vector(), dtype=float)
         # (reused buffers: a step is done with its linearization before the next one is computed)
         self.lin = HorizonLinearizer(self.N, self.ts_s, self._p, self.outer.gains,
-                                     substep_s=substep_s, sens_substep_s=sens_substep_s,
+                                     substep_s=substep_s, sens_substep_s=st.sens_substep_s,
                                      authors_open_chain=replication.open_chain_sensitivities,
-                                     compiled=compiled, reuse_buffers=True)
+                                     compiled=st.compiled, reuse_buffers=True)
         qs = QPSettings(Q_z=self.Q_z, R=self.R, P_z=self.P_z, halfplanes=hps,
                         pressure_band=self.band_kpa is not None,
                         soft_band=not replication.hard_constraints,
                         penalty_per_kpa=self.penalty_per_kpa,
                         authors_input_weight_sign=replication.input_weight_sign,
                         extra_cost=tuple(extra_cost), extra_constraints=tuple(extra_constraints),
-                        terms=tuple(terms), qp_path=qp_path,
+                        terms=tuple(terms), qp_path=st.qp_path,
                         # the half-planes follow the estimated model when the EKF feeds the prediction
-                        parametric_limits=parametric_limits or (estimator == "ekf" and offset_free),
-                        qp_solver=qp_solver, solver_settings=solver_settings,
-                        compiled_condensing=compiled)
-        if osqp:
-            qs.osqp.update(osqp)
+                        parametric_limits=parametric_limits or (st.estimator == "ekf" and st.offset_free),
+                        qp_solver=st.qp_solver, solver_settings=solver_settings,
+                        compiled_condensing=st.compiled)
+        if st.osqp:
+            qs.osqp.update(st.osqp)
         self.qp = MPCProblem(self.N, self.ts_s, self.outer.F, self.outer.G, self.units, qs)
-        if applied_input not in APPLIED_INPUTS:
-            raise ValueError(f"applied_input must be one of {APPLIED_INPUTS}, got {applied_input!r}")
-        self.applied_input = applied_input
+        self.applied_input = st.applied_input
         self._stage_average = None
-        if applied_input == "stage_average":
+        if st.applied_input == "stage_average":
             f = stage_average_law_function(self.ts_s, float(substep_s))
-            f = compile_function(f) if compiled else f
-            self._stage_average = _BufferCall(f, [np.zeros(13), np.zeros(NV), self._p,
-                                                  np.asarray(self.outer.gains, dtype=float)])
+            f = compile_function(f, kind="ltv_mpc") if st.compiled else f
+            self._stage_average = BufferFunction(f, _fresh(np.zeros(13), np.zeros(NV), self._p, self.outer.gains))
         self._inner = inner_law_function()
         # evaluated on numpy buffers, without CasADi's argument and result conversion
         # (measured 2.5 µs a call instead of 59 µs)
-        self._inner_call = _BufferCall(self._inner, [np.zeros(13), np.zeros(NV), self._p,
-                                                     np.asarray(self.outer.gains, dtype=float)])
+        self._inner_call = BufferFunction(self._inner, _fresh(np.zeros(13), np.zeros(NV), self._p,
+                                                              self.outer.gains))
         x_eq = equilibrium(P=self.params)[0]
         det_eq = abs(float(self._inner(x_eq, [1.0, 0.0], self._p, self.outer.gains)[3]))
-        self.det_min = 0.01 * det_eq if det_min is None else float(det_min)
+        self.det_min = 0.01 * det_eq if st.det_min is None else float(st.det_min)
         self.preview_length = self.N + 1
         self._steady_map = steady_output_map(self.params)
         self._w4_band_cache = None
-        self._setup_estimator(estimator, estimator_settings, backoff_sigma, offset_free,
-                              nominal_y1_pu, substep_s, compiled)
+        self._setup_estimator(st.estimator, st.backoff_sigma, st.offset_free, st.nominal_y1_pu)
         self._plan: np.ndarray | None = None
         self._u_prev: np.ndarray | None = None
         self.n_restarts = 0
         self.n_fallbacks = 0
 
     # ----------------------------------------------------------------- estimation
-    def _setup_estimator(self, estimator, settings, backoff_sigma, offset_free, nominal_y1_pu,
-                         substep_s, compiled) -> None:
-        from districtfr.controllers.estimation import ESTIMATORS, PerfectEstimator, TwoSiteEKF
-
-        if estimator not in ESTIMATORS:
-            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-        if estimator == "perfect":
-            if settings:
-                raise ValueError("estimator_settings are for estimator = \"ekf\"")
-            self.estimator = PerfectEstimator(self.params)
-        else:
-            kw = dict(settings or {})
-            kw.setdefault("substep_s", substep_s)
-            self.estimator = TwoSiteEKF(self.params, self.ts_s, compiled=compiled, **kw)
+    def _setup_estimator(self, estimator, backoff_sigma, offset_free, nominal_y1_pu) -> None:
+        """How the controller uses the loop's estimate: the EKF's parameters into the prediction
+        (offset-free) and its σ as a back-off (the stage itself is the loop's, see
+        :func:`districtfr.controllers.estimation.make_estimator`)."""
         self.backoff_sigma = (3.0 if estimator == "ekf" else 0.0) if backoff_sigma is None \
             else float(backoff_sigma)
-        if self.backoff_sigma < 0:
-            raise ValueError(f"backoff_sigma must be >= 0, got {backoff_sigma!r}")
         self.offset_free = bool(offset_free) and estimator == "ekf"
-        #: whether decide() needs the plant's internal state (Measurement.x): only the full-state
-        #: assumption does; with the EKF a plant exposing only measured signals runs
-        self.reads_state = estimator == "perfect"
         self.nominal_y1_pu = float(nominal_y1_pu)
         self._p_nominal = self._p.copy()
         self._param_names = numeric_names()
@@ -366,8 +260,7 @@ class LTVMPC:
             self._y2_eq_nominal = float(tg.outputs[0][0])
         self._y2_shift_mjps = 0.0
         self._backoff_now = self.backoff_kpa
-        self.info_keys = tuple(type(self).info_keys) + tuple(self.estimator.info_keys) + (
-            "y2_target_shift_mjps", "backoff_now_kpa")
+        self.info_keys = tuple(type(self).info_keys) + ("y2_target_shift_mjps", "backoff_now_kpa")
 
     def _use_estimate(self, est) -> None:
         """Write the estimated model into the prediction (offset-free) and set the back-off."""
@@ -393,9 +286,8 @@ class LTVMPC:
         """The y2 target and input-limit half-planes of a parameter vector, one compiled call
         (:func:`districtfr.models.twosite.equilibrium.steady_targets_function`), built on first need."""
         if self._targets is None:
-            from districtfr.controllers.estimation.kalman import BufferFunction
             self._targets = BufferFunction(compile_function(steady_targets_function(
-                tuple(self.u_min), tuple(self.u_max), self.nominal_y1_pu)))
+                tuple(self.u_min), tuple(self.u_max), self.nominal_y1_pu), kind="ltv_mpc"), shaped=True)
             # input_limit_halfplanes' order: u1 <= max, u1 >= min, u2 <= max, u2 >= min
             self._hp_rows = [0, 2] if self.replication.upper_limits_only else [0, 1, 2, 3]
         return self._targets
@@ -404,9 +296,9 @@ class LTVMPC:
         """Parameters ``pv`` (n_p,) into the prediction (linearization, inner law), the y2 target
         (the equilibrium line of that model) and the input-limit half-planes."""
         self.lin.p[:] = pv
-        self._inner_call.set_input(2, pv)
+        self._inner_call.inputs[2][:] = pv
         if self._stage_average is not None:
-            self._stage_average.set_input(2, pv)
+            self._stage_average.inputs[2][:] = pv
         # y2 on the estimated equilibrium line and the estimated input-limit half-planes
         # (districtfr.models.twosite.equilibrium.steady_targets_function, generated C)
         tg = self._targets
@@ -422,14 +314,6 @@ class LTVMPC:
             if math.isfinite(float(rows.sum() + rhs.sum())):
                 self.qp.set_parameter("input_limits.coef", rows)
                 self.qp.set_parameter("input_limits.rhs", rhs)
-
-    def _applied_before(self, measurement) -> np.ndarray:
-        """The input applied over the last step: the measured one, else what this controller sent."""
-        sig = measurement.signals or {}
-        u = np.array([sig.get("u1", np.nan), sig.get("u2", np.nan)], dtype=float)
-        if np.all(np.isfinite(u)):
-            return u
-        return self._u_prev if self._u_prev is not None else 0.5 * (self.u_min + self.u_max)
 
     # ----------------------------------------------------------------- helpers
     def w4_band(self) -> tuple[float, float]:
@@ -487,7 +371,7 @@ class LTVMPC:
 
     # ----------------------------------------------------------------- protocol
     #: decision-info keys, in the order the master records them as columns
-    info_keys = ("t_est_s", "t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s", "slack_kpa",
+    info_keys = ("t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s", "slack_kpa",
                  "pred_pressure_kpa", "pred_pressure_min_kpa", "pred_pressure_max_kpa",
                  "min_abs_det_A", "nominal_restart", "nominal_restarts", "fallbacks", "qp_status",
                  "osqp_status", "qp_iter", "qp_residual", "objective", "v1_pu", "v2_mjps",
@@ -515,29 +399,28 @@ class LTVMPC:
     freeze_gc_after_warmup: bool = True
 
     def reset(self, measurement: Measurement) -> None:
-        """Forget the plan; warm up (compile the QP, load the linearization) at the measurement."""
+        """Forget the plan; warm up (compile the QP, load the linearization) at the measurement (its
+        ``x``: the plant's state, or the estimator's prior)."""
         self._plan, self._u_prev = None, None
         self.n_restarts = self.n_fallbacks = 0
         self._restore_nominal_model()
         n = self.preview_length
-        pv = Preview(t_s=measurement.t_s, dt_s=self.ts_s, y1_mw=np.full(n, measurement.y1_mw),
-                     y2_mjps=np.full(n, measurement.y2_mjps), regd=np.zeros(n))
+        pv = Preview(t_s=measurement.t_s, dt_s=self.ts_s, signal=np.zeros(n),
+                     references={"y1_mw": np.full(n, measurement.y1_mw), "y2_mjps": np.full(n, measurement.y2_mjps)})
         self.decide(measurement, pv)
         self._plan, self._u_prev = None, None
         self.n_restarts = self.n_fallbacks = 0
         self._restore_nominal_model()
-        self.estimator.reset(measurement)   # the filter's prior from the first readings
         if self.freeze_gc_after_warmup:
             gc.collect()
             gc.freeze()
 
     def _restore_nominal_model(self) -> None:
-        """Back to the controller's own model and a fresh estimator (before and after the warm-up)."""
-        self.estimator.reset()
+        """Back to the controller's own model (before and after the warm-up)."""
         self.lin.p[:] = self._p_nominal
-        self._inner_call.set_input(2, self._p_nominal)
+        self._inner_call.inputs[2][:] = self._p_nominal
         if self._stage_average is not None:
-            self._stage_average.set_input(2, self._p_nominal)
+            self._stage_average.inputs[2][:] = self._p_nominal
         self._y2_shift_mjps = 0.0
         self._backoff_now = self.backoff_kpa
         if self.halfplanes and "input_limits.rhs" in self.qp.term_parameters:
@@ -550,10 +433,13 @@ class LTVMPC:
         t_start = perf()
         if preview.dt_s != self.ts_s:   # exact equality first: the check costs nothing per step
             check_preview_spacing(self.ts_s, preview, self.name)
-        est = self.estimator.update(measurement, self._applied_before(measurement))
-        self._use_estimate(est)
-        t_est = perf() - t_start
-        x = est.x
+        est = measurement.estimate
+        if est is not None:
+            self._use_estimate(est)
+        x = measurement.x
+        if x is None:
+            raise ValueError("the LTV-MPC needs a state: the plant's, or an estimator stage's "
+                             "(controller.estimator = \"ekf\")")
         zd, vd = self.references(preview)
         if self._plan is None:
             shifted = vd.copy()
@@ -587,8 +473,8 @@ class LTVMPC:
         nan = float("nan")
         if result is not None and result.ok:
             plan = np.asarray(result.v)
-            status = SolveStatus.FALLBACK_NOMINAL_RESTART if restarted else (
-                SolveStatus.OK if result.status == "solved" else SolveStatus.OK_INACCURATE)
+            status, reason = (SolveStatus.FALLBACK, "nominal_restart") if restarted else (
+                SolveStatus.OK if result.status == "solved" else SolveStatus.OK_INACCURATE, "")
             w_pred = result.w[1:, 3].tolist()
             # kPa of w4 (Units.kpa_of_w4) on plain floats
             po, pr = self.units.p_origin_pa / 1e3, self.units.p_r_pa / 2e3
@@ -603,9 +489,9 @@ class LTVMPC:
             # shifted plan that was just rejected)
             self.n_fallbacks += 1
             plan = nominal_plan
-            status = (SolveStatus.FALLBACK_NOMINAL_IRREGULAR if result is None
-                      else SolveStatus.FALLBACK_STALE if result.status == "stale"
-                      else SolveStatus.FALLBACK_SOLVER_FAILED)
+            status = SolveStatus.FALLBACK
+            reason = ("nominal_irregular" if result is None else "stale" if result.status == "stale"
+                      else "solver_failed")
             info.update(slack_kpa=nan, pred_pressure_kpa=nan, pred_pressure_min_kpa=nan,
                         pred_pressure_max_kpa=nan, objective=nan)
         self._plan = plan
@@ -621,7 +507,7 @@ class LTVMPC:
         r1, r2 = float(u_raw[0]), float(u_raw[1])
         if not (math.isfinite(r1) and math.isfinite(r2)):
             self.n_fallbacks += 1
-            status = SolveStatus.FALLBACK_INPUT_NONFINITE
+            status, reason = SolveStatus.FALLBACK, "input_nonfinite"
             u_raw = self._u_prev if self._u_prev is not None else 0.5 * (self.u_min + self.u_max)
             r1, r2 = float(u_raw[0]), float(u_raw[1])
         lo, hi = self._u_lo, self._u_hi
@@ -641,8 +527,7 @@ class LTVMPC:
                     v2_mjps=v0[1] * self.units.q_unit_mjps,
                     u1_unsat=r1, u2_unsat=r2, saturated=(a1 != r1 or a2 != r2),
                     t_lin_s=t_lin, t_qp_update_s=t_upd, t_solve_s=t_solve,
-                    t_overhead_s=max(0.0, t_total - t_lin - t_upd - t_solve - t_est),
-                    t_est_s=t_est, y2_target_shift_mjps=self._y2_shift_mjps,
+                    t_overhead_s=max(0.0, t_total - t_lin - t_upd - t_solve),
+                    y2_target_shift_mjps=self._y2_shift_mjps,
                     backoff_now_kpa=self._backoff_now)
-        info.update(est.info)
-        return Decision(u=u, status=status, solve_time_s=t_total, info=info)
+        return Decision(u=u, status=status, solve_time_s=t_total, info=info, reason=reason)

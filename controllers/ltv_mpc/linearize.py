@@ -63,16 +63,13 @@ from __future__ import annotations
 
 import functools
 import math
-import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from districtfr.core.cache import build_shared
 from districtfr.core.contract import TS_S
+from districtfr.core.native import BufferFunction, compile_function
 
 from .transform import NV, NW, NZ, inner_loop_symbols, phi_jacobian_function, selection_matrix
 
@@ -89,9 +86,6 @@ DEFAULT_SUBSTEP_S = 0.05
 #: limit for the −20 1/s modes (2.785/20 = 0.139 s); the sensitivities move by ≈ 1e-2 of their
 #: largest entry (16× the exact ones' own RK4 error: fourth order)
 DEFAULT_SENS_SUBSTEP_S = 0.1
-#: C compiler flags of the generated code: the host's vector instructions (FMA, AVX)
-NATIVE_FLAGS = ("-O2", "-march=native")
-PORTABLE_FLAGS = ("-O2",)
 #: the horizon function's flags (then without -march=native). Measured (N = 5, one process,
 #: interleaved, µs a call): -O2 183, -O3 172, -O3 -fno-semantic-interposition 164 (the generated
 #: sub-functions are exported symbols of a shared library, so without it calls between them cannot
@@ -320,37 +314,13 @@ def build_horizon_function(n_stages: int, ts_s: float, substep_s: float = DEFAUL
                        ["X", "FzFwT", "GwT", "w_tilde", "min_det", "Z", "W"])
 
 
-def compile_function(fun: ca.Function, *, flags=None, flag_sets=None) -> ca.Function:
-    """``fun`` as generated C, built into a shared library once and cached by the code's hash.
-
-    ``flags`` default: :data:`NATIVE_FLAGS`, and :data:`PORTABLE_FLAGS` if the compiler rejects
-    them; ``flag_sets`` a sequence of alternatives tried in order instead. Without a working C
-    compiler it returns ``fun`` itself, to be evaluated by CasADi's virtual machine (measured for
-    the N = 5 horizon: generated C at -O2 -march=native 0.28 ms a call, -O2 0.32 ms; the MX graph
-    of SX kernels 6.5 ms, where the previous forward-mode build's expanded SX took 21 ms; the QR
-    solves of T cannot be expanded to SX).
-    """
-    with tempfile.TemporaryDirectory() as tmp:
-        cg = ca.CodeGenerator(f"{fun.name()}.c", {"with_header": False})
-        cg.add(fun)
-        cg.generate(tmp + os.sep)
-        src = (Path(tmp) / f"{fun.name()}.c").read_text()
-    if flag_sets is None:
-        flag_sets = (NATIVE_FLAGS, PORTABLE_FLAGS) if flags is None else (tuple(flags),)
-    for fl in flag_sets:
-        lib = build_shared("ltv_mpc", fun.name(), src, fl)
-        if lib is not None:
-            return ca.external(fun.name(), str(lib))
-    return fun
-
-
 @functools.lru_cache(maxsize=None)
 def horizon_function(n_stages: int, ts_s: float, substep_s: float = DEFAULT_SUBSTEP_S,
                      authors_open_chain: bool = False, compiled: bool = True,
                      sens_substep_s: float | None = None) -> ca.Function:
     """The (cached, by default compiled) horizon function of :func:`build_horizon_function`."""
     f = build_horizon_function(n_stages, ts_s, substep_s, authors_open_chain, sens_substep_s)
-    return compile_function(f, flag_sets=HORIZON_FLAGS) if compiled else f
+    return compile_function(f, kind="ltv_mpc", flag_sets=HORIZON_FLAGS) if compiled else f
 
 
 @dataclass
@@ -398,14 +368,13 @@ class HorizonLinearizer:
         self.S = selection_matrix()
         # CasADi's buffer interface: the function reads and writes numpy memory directly
         # (0.2 µs a call instead of ≈ 16 µs of argument conversion plus ≈ 10 µs per output)
-        self._buf, self._eval = self.fun.buffer()
         for i in range(self.fun.n_out()):
             if not self.fun.sparsity_out(i).is_dense():
                 raise RuntimeError(f"{self.fun.name()}: output {i} is not dense")
         self._x0 = np.zeros(NX)
         self._V = np.zeros((self.n_stages, NV))
-        for i, a in enumerate((self._x0, self._V, self.p, self.c)):
-            self._buf.set_arg(i, memoryview(a))
+        self._inputs = [self._x0, self._V, self.p, self.c]
+        self._native = None
         # all outputs in one block of memory, in output order: X (N+1, 13), [F_z F_w] (N, 4, 13),
         # G_w (N, 4, 2), w̃ (N, 4), min_det (1,), z (N+1, 9), w (N+1, 4) — each the C-order view of
         # the function's column-major output; X … w̃ are contiguous, so one isfinite covers them
@@ -418,8 +387,10 @@ class HorizonLinearizer:
         flat = np.empty(self._offsets[-1])
         views = tuple(flat[a:b].reshape(sh) for a, b, sh in
                       zip(self._offsets, self._offsets[1:], self._shapes))
-        for i, a in enumerate(views):
-            self._buf.set_res(i, memoryview(a))
+        if self._native is None:
+            self._native = BufferFunction(self.fun, self._inputs, views)
+        else:
+            self._native.bind_outputs(views)
         return flat, views
 
     def _call(self, x0, V):
@@ -427,7 +398,7 @@ class HorizonLinearizer:
         self._x0[:] = x0
         self._V[:] = V            # (N, 2) in C order = V[2×N] column-major
         out = self._out if self._reuse else self._new_outputs()
-        self._eval()
+        self._native.call()
         return out
 
     def __call__(self, x0, V) -> Linearization:

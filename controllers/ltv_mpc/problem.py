@@ -54,14 +54,12 @@ import numpy as np
 from districtfr.controllers.terms import Term, TermParts, as_terms, make_term
 from districtfr.controllers.tracking import NV, NW, NZ, default_penalty_per_kpa  # noqa: F401  (re-export)
 
-from .backends import BACKENDS, OSQPDirect, QPDataLengthError  # noqa: F401  (re-export)
-from .condensed import CONDENSED_SOLVERS  # noqa: F401  (registers the "condensed" path)
+from .backends import OSQPDirect, QPDataLengthError  # noqa: F401  (re-export)
 from .datamap import DataMap
-from .sparse import SPARSE_SOLVERS  # noqa: F401  (registers the "sparse" path)
+from .solvers import QP_PATHS, resolve
 from .verify import Plan, PlanVerifier
 
 #: the selectable solving paths of :class:`MPCProblem` (one CVXPY formulation)
-QP_PATHS = tuple(BACKENDS)
 
 CostTerm = Callable[["MPCVariables"], cp.Expression]
 ConstraintTerm = Callable[["MPCVariables"], Sequence[cp.Constraint]]
@@ -235,8 +233,8 @@ class MPCProblem:
     def __init__(self, n_stages: int, ts_s: float, F: np.ndarray, G: np.ndarray, units: Units,
                  settings: QPSettings) -> None:
         N = self.N = int(n_stages)
-        if settings.qp_path not in BACKENDS:
-            raise ValueError(f"qp_path must be one of {QP_PATHS}, got {settings.qp_path!r}")
+        if settings.qp_path not in QP_PATHS:
+            raise ValueError(f"qp_path must be one of {tuple(QP_PATHS)}, got {settings.qp_path!r}")
         self.qp_path = settings.qp_path
         self.F, self.G, self.units, self.settings = np.asarray(F), np.asarray(G), units, settings
         self.halfplanes = list(settings.halfplanes)
@@ -299,8 +297,6 @@ class MPCProblem:
         if not self._problem.is_dpp():
             raise ValueError("the MPC problem (with its terms) is not DPP: write Parameters only "
                              "in affine positions and costs as sum_squares of constant factors")
-        #: fault injection for tests: "solver_failure" or "stale" applies to the next solve only
-        self.inject_fault: str | None = None
         self.data: StageData | None = None
         # lazy writes into CVXPY (direct path): this step's data / solution not yet written
         self._params_pending = False
@@ -310,7 +306,7 @@ class MPCProblem:
                              for name in ("v", "z", "w", "slack") if getattr(self._vars, name) is not None}
         self.verifier = PlanVerifier(N, self.F, self.G, settings.verify_abs, settings.verify_rel,
                                      compiled=settings.compiled_condensing)
-        self.backend = BACKENDS[self.qp_path](self)
+        self.backend = resolve(QP_PATHS[self.qp_path])(self)
         self._fallback_backend = None
         self.n_backend_fallbacks = 0
         self._verify_parts = None
@@ -406,11 +402,6 @@ class MPCProblem:
             p = P[name]
             p.save_value(np.array(view).reshape(p.shape))
 
-    def keep_params_pending(self) -> None:
-        """(fault injection) leave the Parameters at the previous step's values for this solve."""
-        self._params_pending = True
-        self._x_pending = None
-
     def _sync(self) -> None:
         """Write pending data into the Parameters and a pending solution into the Variables."""
         if self._params_pending and self.data is not None:
@@ -446,17 +437,16 @@ class MPCProblem:
     # ------------------------------------------------------------------ solve
     def solve(self) -> QPResult:
         """Solve with this step's data on the configured path and verify the plan against it."""
-        fault, self.inject_fault = self.inject_fault, None
         if self.data is None:
             raise RuntimeError("MPCProblem.solve before set_data")
-        raw = self.backend.solve(fault)
+        raw = self.backend.solve()
         if raw.usable or not (self.backend.retry_on_direct and self.settings.fallback_to_direct):
             return self._result(raw, self.backend.name)
         # the fast path failed: the same QP on the direct OSQP path, recorded
         self.n_backend_fallbacks += 1
         if self._fallback_backend is None:
             self._fallback_backend = OSQPDirect(self)
-        raw2 = self.backend_fallback_raw = self._fallback_backend.solve(None)
+        raw2 = self.backend_fallback_raw = self._fallback_backend.solve()
         raw2.t_update_s += raw.t_update_s
         raw2.t_solve_s += raw.t_solve_s
         raw2.t_unpack_s += raw.t_unpack_s

@@ -1,28 +1,29 @@
-"""The LTV-MPC's scenario settings, declared once (:mod:`districtfr.core.schema`): kind, default, unit, doc.
+"""The LTV-MPC's settings, declared once (:mod:`districtfr.core.schema`): kind, default, unit, doc.
 
 ``[controller] type = "ltv_mpc"`` tables are validated against :class:`LTVMPCSettings` (in the same
-pass as the rest of the scenario); :meth:`LTVMPCSettings.build` makes the controller. Python users may
-keep calling :class:`~districtfr.controllers.ltv_mpc.controller.LTVMPC` with keyword arguments.
+pass as the rest of the scenario), and so is a settings object made in Python (its ``__post_init__``);
+the controller takes it whole: ``LTVMPC(params, ts_s, settings)``.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from districtfr.core.schema import array_of_tables, parse_settings, setting, settings_section
+from districtfr.controllers.estimation import EstimatorChoice
+from districtfr.controllers.tracking import DEFAULT_Q_Z, DEFAULT_R
+from districtfr.core.schema import array_of_tables, parse_settings, setting, settings_section, validate_settings
 
-from .condensed import CONDENSED_SOLVERS
-from .controller import DEFAULT_Q_Z, DEFAULT_R, LTVMPC, MAX_HORIZON, ReplicationOptions
-from .extensions import min_heat_flow
 from .linearize import DEFAULT_SENS_SUBSTEP_S, DEFAULT_SUBSTEP_S
-from .problem import QP_PATHS
-from .sparse import SPARSE_SOLVERS
+from .solvers import CONDENSED_SOLVERS, QP_PATHS, SPARSE_SOLVERS
 from .transform import APPLIED_INPUTS, DEFAULT_POLES_E, DEFAULT_POLES_H
 
-__all__ = ["LTVMPCSettings", "FROM_CONTEXT"]
+__all__ = ["LTVMPCSettings", "ReplicationOptions", "FROM_CONTEXT", "MAX_HORIZON"]
 
 #: default of a setting taken from the scenario's ``[constraints]`` (the controller context)
 FROM_CONTEXT = "[constraints]"
+
+#: the longest horizon accepted: building the QP grows with N (measured on this project's 2-core
+#: machine: N = 20 41 s, N = 50 108 s, N = 100 267 s; N = 2000 did not finish in 300 s)
+MAX_HORIZON = 100
 
 _AUTHORS_KEYS = {"authors_input_weight_sign": "input_weight_sign",
                  "authors_open_chain_sensitivities": "open_chain_sensitivities",
@@ -30,20 +31,29 @@ _AUTHORS_KEYS = {"authors_input_weight_sign": "input_weight_sign",
                  "authors_upper_limits_only": "upper_limits_only"}
 
 
-#: the keys of ``estimator_settings`` (the EKF's table)
-ESTIMATOR_KEYS = ("disturbances", "gains", "gain_settle_s", "noise_std", "process_std", "prior_std",
-                  "sensors", "state_std")
+@dataclass(frozen=True)
+class ReplicationOptions:
+    """The paper authors' defects, each off by default (the project's documentation of the
+    controller names them).
+
+    ``input_weight_sign``: +2·v_dᵀR̄ linear term (biases v toward −v_d); ``open_chain_sensitivities``:
+    F_z, G_w from the open integrator chains; ``hard_constraints``: hard pressure band, no
+    infeasibility handling; ``upper_limits_only``: only u ≤ u_max mapped to (y1, y2).
+    """
+
+    input_weight_sign: bool = False
+    open_chain_sensitivities: bool = False
+    hard_constraints: bool = False
+    upper_limits_only: bool = False
+
+    @classmethod
+    def all(cls) -> "ReplicationOptions":
+        return cls(True, True, True, True)
 
 
 def _authors_consistent(values: dict, path: str) -> list[str]:
     if values.get("authors_all") and any(values.get(k) is False for k in _AUTHORS_KEYS):
         return [f"{path}authors_all: true contradicts an authors_* = false"]
-    return []
-
-
-def _estimator_needs_ekf(values: dict, path: str) -> list[str]:
-    if values.get("estimator_settings") and values.get("estimator") != "ekf":
-        return [f"{path}estimator_settings: need estimator = \"ekf\""]
     return []
 
 
@@ -61,27 +71,11 @@ def _osqp_check(opts: dict) -> str | None:
     return "; ".join(problems) if problems else None
 
 
-def _is_positive(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-
-
-def _estimator_settings_check(es: dict) -> str | None:
-    """The EKF's table: its keys (:data:`ESTIMATOR_KEYS`), names lists and positive σ tables."""
-    out = []
-    for k in sorted(set(es) - set(ESTIMATOR_KEYS)):
-        out.append(f"estimator_settings.{k}: unknown key (known: {', '.join(ESTIMATOR_KEYS)})")
-    for k in ("sensors", "disturbances", "gains"):
-        if k in es and not (isinstance(es[k], list) and all(isinstance(a, str) for a in es[k])):
-            out.append(f"estimator_settings.{k} must be a list of names, got {es[k]!r}")
-    for k in ("noise_std", "process_std", "prior_std"):
-        if k in es and not (isinstance(es[k], dict) and all(_is_positive(v) for v in es[k].values())):
-            out.append(f"estimator_settings.{k} must be a table of positive numbers, got {es[k]!r}")
-    return "; ".join(out) if out else None
-
-
 @dataclass(frozen=True)
-class LTVMPCSettings:
-    """Settings of the proposed LTV-MPC (``[controller] type = "ltv_mpc"``)."""
+class LTVMPCSettings(EstimatorChoice):
+    """Settings of the proposed LTV-MPC (``[controller] type = "ltv_mpc"``). Every field has its
+    scenario key's name; ``pressure_band_kpa``, ``u_min`` and ``u_max`` default to the context's
+    limits (:data:`FROM_CONTEXT`)."""
 
     horizon: int = setting(5, "int", check=_horizon_bound,
                            doc=f"N, prediction stages of Ts (1…{MAX_HORIZON})")
@@ -128,16 +122,6 @@ class LTVMPCSettings:
                                   doc="formulation terms, [[controller.terms]] tables: name (a registered "
                                       "term) or import (\"module:factory\") + its settings; see "
                                       "districtfr.controllers.regulation.scenario_terms")
-    estimator: str = setting("perfect", "str", choices=("perfect", "ekf"),
-                             doc="perfect: reads the plant's internal state (the paper's assumption); ekf: "
-                                 "estimates state and disturbances from the physical readings")
-    estimator_settings: dict | None = setting(
-        None, "table", check=_estimator_settings_check,
-        doc="table for the EKF (estimator = \"ekf\"): sensors (signal names), disturbances (offsets "
-            "estimable at rest, parameter names: Q_L1, Q_L2, k_h1, k_h2, k_e1, k_e2, lam), gains (estimated "
-            "while the plant regulates, default e1, e2), noise_std (signal -> σ in its unit), process_std "
-            "(disturbance -> random-walk σ per Ts), prior_std (disturbance -> prior σ), gain_settle_s "
-            "(gains held after a reset [s]), state_std")
     backoff_sigma: float | None = setting(None, "float", unit="σ", min=0.0,
                                           doc="band tightening in σ of the estimated mean pressure, added to "
                                               "backoff_kpa (default 3 with the EKF, 0 otherwise)")
@@ -146,7 +130,10 @@ class LTVMPCSettings:
     nominal_y1_pu: float = setting(1.0, "float", unit="p.u.",
                                    doc="power at which the y2 target sits on the estimated equilibrium line")
 
-    schema_checks = (_authors_consistent, _estimator_needs_ekf)
+    schema_checks = (_authors_consistent, *EstimatorChoice.schema_checks)
+
+    def __post_init__(self) -> None:
+        validate_settings(self)
 
     @classmethod
     def section(cls):
@@ -163,37 +150,7 @@ class LTVMPCSettings:
             return ReplicationOptions.all()
         return ReplicationOptions(**{f: bool(getattr(self, k)) for k, f in _AUTHORS_KEYS.items()})
 
-    def build(self, ctx) -> LTVMPC:
-        """The controller for the context ``ctx`` (model, Ts, constraints, power base)."""
-        c = ctx.constraints
-        band = c.pressure_band_kpa if self.pressure_band_kpa == FROM_CONTEXT else self.pressure_band_kpa
-        R = self.R[0] if len(self.R) == 1 else list(self.R)
-        terms = [min_heat_flow(self.y2_min_mjps)] if self.y2_min_mjps is not None else []
-        if self.terms is not None:
-            from districtfr.controllers.regulation import scenario_terms
-            named, problems = scenario_terms(list(self.terms), params=ctx.params,
-                                             band_kpa=band if band is not None else c.pressure_band_kpa)
-            if problems:
-                raise ValueError("invalid ltv_mpc settings: " + "; ".join(problems))
-            terms += named
-        return LTVMPC(ctx.params, ts_s=ctx.ts_s, horizon=self.horizon, Q_z=list(self.Q_z), R=R,
-                      poles_e=self.poles_e, poles_h=self.poles_h,
-                      pressure_band_kpa=None if band is None else list(band),
-                      backoff_kpa=self.backoff_kpa, penalty_per_kpa=self.penalty_per_kpa,
-                      u_min=list(c.u_min if self.u_min == FROM_CONTEXT else self.u_min),
-                      u_max=list(c.u_max if self.u_max == FROM_CONTEXT else self.u_max),
-                      replication=self.replication(), terms=terms, substep_s=self.substep_s,
-                      sens_substep_s=self.sens_substep_s,
-                      det_min=self.det_min, osqp=self.osqp, compiled=self.compiled,
-                      base_mw=ctx.base_mw, qp_path=self.qp_path, qp_solver=self.qp_solver,
-                      applied_input=self.applied_input, **self._estimator_kw())
-
-    def _estimator_kw(self) -> dict:
-        kw = {"backoff_sigma": self.backoff_sigma, "nominal_y1_pu": self.nominal_y1_pu}
-        if self.estimator == "ekf":
-            est = dict(self.estimator_settings or {})
-            for k in ("sensors", "disturbances", "gains"):
-                if k in est:
-                    est[k] = tuple(est[k])
-            kw.update(estimator="ekf", estimator_settings=est, offset_free=self.offset_free)
-        return kw
+    def estimator_stage(self, ctx, **kw):
+        """The estimator stage (:func:`~districtfr.controllers.estimation.make_estimator`), its RK4
+        step the prediction's and compiled as the prediction is."""
+        return super().estimator_stage(ctx, substep_s=self.substep_s, compiled=self.compiled)

@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from .backends import BACKENDS, Backend, RawSolution, require_solver
+from .backends import Backend, RawSolution, require_solver
+from .solvers import SPARSE_SOLVERS
 
-SPARSE_SOLVERS = ("piqp", "clarabel", "qpalm", "proxsuite")
 #: interior-point / ALM tolerances tight enough for a polished-OSQP-like plan (≈ 1e-7 in v)
 TOL = 1e-10
 
@@ -33,7 +33,7 @@ class SparseBackend(Backend):
         st = problem.settings
         solver = st.qp_solver or "clarabel"
         if solver not in SPARSE_SOLVERS:
-            raise ValueError(f"qp_solver on the sparse path must be one of {SPARSE_SOLVERS}, "
+            raise ValueError(f"qp_solver on the sparse path must be one of {tuple(SPARSE_SOLVERS)}, "
                              f"got {solver!r}")
         require_solver(solver, f"qp_solver {solver!r}")
         self.solver = solver
@@ -46,17 +46,14 @@ class SparseBackend(Backend):
         self.P_sym = dm.P_full.tocsc()
         self._state = None
 
-    def _solve(self, q, A, l, u, fault):
+    def _solve(self, q, A, l, u):
         """(x or None, accurate, status, iterations) with ``A`` csc (m, n)."""
         eq, ineq, n = self.eq, self.ineq, A.shape[1]
         Aeq, beq, G, h = A[eq], u[eq], A[ineq], u[ineq]
-        max_iter = 1 if fault == "solver_failure" else None
         if self.solver == "piqp":
             import piqp
             s = piqp.SparseSolver()
             s.settings.eps_abs = s.settings.eps_rel = TOL
-            if max_iter:
-                s.settings.max_iter = max_iter
             s.setup(self.P_sym, q, Aeq.tocsc(), beq, G.tocsc(), np.full(len(h), -np.inf), h,
                     np.full(n, -np.inf), np.full(n, np.inf))
             st = s.solve()
@@ -67,8 +64,6 @@ class SparseBackend(Backend):
             cs = clarabel.DefaultSettings()
             cs.verbose = False
             cs.tol_gap_abs = cs.tol_gap_rel = cs.tol_feas = TOL
-            if max_iter:
-                cs.max_iter = max_iter
             sol = clarabel.DefaultSolver(self.P, q, sp.vstack([Aeq, G]).tocsc(), np.concatenate([beq, h]),
                                          [clarabel.ZeroConeT(len(eq)), clarabel.NonnegativeConeT(len(h))],
                                          cs).solve()
@@ -82,10 +77,8 @@ class SparseBackend(Backend):
             s = qpalm.Settings()
             s.eps_abs = s.eps_rel = TOL
             s.verbose = 0
-            if max_iter:
-                s.max_iter = max_iter
             solver = qpalm.Solver(data, s)
-            if self._state is not None and fault is None:
+            if self._state is not None:
                 solver.warm_start(*self._state)
             solver.solve()
             info = solver.info
@@ -97,22 +90,20 @@ class SparseBackend(Backend):
         import proxsuite
         qp = proxsuite.proxqp.sparse.QP(n, len(eq), len(h))
         qp.settings.eps_abs, qp.settings.eps_rel = TOL, 0.0
-        if max_iter:
-            qp.settings.max_iter = max_iter
         qp.init(self.P_sym, q, Aeq.tocsc(), beq, G.tocsc(), np.full(len(h), -1e20), h)
         qp.solve()
         ok = qp.results.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
         return (np.array(qp.results.x) if ok else None, True, f"proxsuite {qp.results.info.status}",
                 int(qp.results.info.iter))
 
-    def solve(self, fault: str | None = None) -> RawSolution:
+    def solve(self) -> RawSolution:
         p = self.problem
         dm = p.datamap
         t0 = time.perf_counter()
         q, Ax, l, u = dm.data(p.data)
         A = sp.csc_matrix((Ax, dm.A_indices, dm.A_indptr), shape=dm.A_shape)
         t1 = time.perf_counter()
-        x, accurate, status, iters = self._solve(q, A, l, u, fault)
+        x, accurate, status, iters = self._solve(q, A, l, u)
         t2 = time.perf_counter()
         if x is None or not np.all(np.isfinite(x)):
             return RawSolution(False, False, None, status, iters, np.nan, t1 - t0, t2 - t1, 0.0)
@@ -121,5 +112,3 @@ class SparseBackend(Backend):
         return RawSolution(True, accurate, plan, status, iters, dm.objective(x, q), t1 - t0, t2 - t1,
                            t3 - t2)
 
-
-BACKENDS["sparse"] = SparseBackend

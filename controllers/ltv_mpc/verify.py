@@ -20,6 +20,8 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from districtfr.core.native import BufferFunction, compile_function
+
 from ..tracking import NV, NW, NZ
 
 
@@ -66,8 +68,7 @@ def dynamics_residual_function(n_stages: int, compiled: bool = True):
     fun = ca.Function(f"ltv_verify_dynamics_n{N}", [z, w, v, FG, z0, w0, wt, F, G, tol],
                       [worst, total])
     if compiled:
-        from .linearize import compile_function
-        fun = compile_function(fun)
+        fun = compile_function(fun, kind="ltv_mpc")
     return fun
 
 
@@ -94,7 +95,6 @@ class PlanVerifier:
     def _setup_buffers(self, fun, F, G) -> None:
         N = self.N
         self._fun = fun
-        self._buf, self._eval = fun.buffer()
         self._in = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
         # views shaped like the arrays they receive (C order, as the function reads them)
         self._z, self._w = self._in[0].reshape(N + 1, NZ), self._in[1].reshape(N + 1, NW)
@@ -104,10 +104,7 @@ class PlanVerifier:
         self._in[8][:] = np.asarray(G, dtype=float).ravel()
         self._in[9][:] = (self.tol_abs, self.tol_rel)
         self._res = np.zeros(2)
-        for i, a in enumerate(self._in):
-            self._buf.set_arg(i, memoryview(a))
-        self._buf.set_res(0, memoryview(self._res[:1]))
-        self._buf.set_res(1, memoryview(self._res[1:]))
+        self._native = BufferFunction(fun, self._in, [self._res[:1], self._res[1:]])
 
     def dynamics(self, plan: Plan, data, FG: np.ndarray) -> float:
         """Initial conditions and both dynamics in one (N+1, 13) residual over (z, w): row 0 against
@@ -123,7 +120,7 @@ class PlanVerifier:
         self._z0[:] = data.z0
         self._w0[:] = data.w0
         self._wt[...] = data.wt
-        self._eval()
+        self._native.call()
         worst, total = self._res
         return float(worst) if math.isfinite(total) else math.nan
 

@@ -21,7 +21,7 @@ The same problem as the NMPC (its module docstring):
   do-mpc places them at the interval starts k = 0…N−1 (the NMPC at l = 1…N: do-mpc has no terminal
   path constraint; its k = 0 row only moves a slack, x_0 being fixed);
 * **applied input**: u_0, held over the step; a failed solve holds the last applied input
-  (:attr:`SolveStatus.FALLBACK_SOLVER_FAILED`).
+  (status FALLBACK, reason ``solver_failed``).
 
 What differs is the tool's own machinery, chosen by ``preset``:
 
@@ -47,6 +47,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from districtfr.controllers.estimation import EstimatorChoice, OwnEstimatorStage
 from districtfr.controllers.tracking import (
     DEFAULT_Q_Z,
     DEFAULT_R,
@@ -68,6 +69,7 @@ from districtfr.core.schema import setting, settings_section
 from districtfr.models.twosite.equations import NU, NX, outputs_function, rhs_function
 from districtfr.models.twosite.equilibrium import steady_output_map
 from districtfr.models.twosite.params import TwoSiteParams, derived
+from districtfr.models.twosite.plant import PLANT
 from districtfr.models.twosite.structure import structure
 
 NZ = 9
@@ -97,7 +99,7 @@ def dompc_available() -> bool:
 
 
 @dataclass(frozen=True)
-class DoMPCSettings:
+class DoMPCSettings(EstimatorChoice):
     """Settings of the do-mpc peer (``[controller] type = "dompc"``), weights as the NMPC's."""
 
     horizon: int = setting(5, "int", min=1, doc="N, prediction stages of Ts")
@@ -140,7 +142,7 @@ def parse_settings(settings: dict[str, Any]) -> DoMPCSettings:
     return st
 
 
-class DoMPC:
+class DoMPC(OwnEstimatorStage):
     """The NMPC's problem as a do-mpc MPC (module docstring). Controller protocol; built at
     :meth:`reset` (do-mpc's ``setup``), once."""
 
@@ -150,7 +152,7 @@ class DoMPC:
     def __init__(self, settings: DoMPCSettings = DoMPCSettings(), params: TwoSiteParams | None = None,
                  ts_s: float = TS_S, constraints: Constraints | None = None,
                  base_mw: float | None = None) -> None:
-        constraints = constraints if constraints is not None else Constraints()
+        constraints = constraints if constraints is not None else PLANT.default_constraints
         self.settings = settings
         self.params = params if params is not None else TwoSiteParams()
         self.ts_s = float(ts_s)
@@ -167,8 +169,9 @@ class DoMPC:
         # (y1, y2) in p.u. and units of Q_r, as the NMPC's input term
         self._M = M / np.array([[1.0], [self._q_unit]])
         self._c = c / np.array([1.0, self._q_unit])
-        self.u_min = np.asarray(constraints.u_min, dtype=float)
-        self.u_max = np.asarray(constraints.u_max, dtype=float)
+        limits = constraints.for_inputs(PLANT.inputs)
+        self.u_min = np.asarray(limits.u_min, dtype=float)
+        self.u_max = np.asarray(limits.u_max, dtype=float)
         self.band = constraints.pressure_band_kpa
         self.mpc = None
         self._u_prev: np.ndarray | None = None
@@ -270,10 +273,10 @@ class DoMPC:
         t_solve = time.perf_counter() - t0
         status = {"Solve_Succeeded": SolveStatus.OK,
                   "Solved_To_Acceptable_Level": SolveStatus.OK_INACCURATE}.get(
-                      ret, SolveStatus.FALLBACK_SOLVER_FAILED)
+                      ret, SolveStatus.FALLBACK)
         info: dict[str, Any] = {"ipopt_iter": iters, "return_status": ret, "t_solve_s": t_solve}
         if u is None or u.shape != (NU,) or not np.all(np.isfinite(u)):
-            status = SolveStatus.FALLBACK_SOLVER_FAILED
+            status = SolveStatus.FALLBACK
         if status.is_fallback:
             self.n_fallbacks += 1
             u = self._u_prev if self._u_prev is not None else self._steady_input(vd[0])
@@ -285,7 +288,8 @@ class DoMPC:
         info["fallbacks"] = self.n_fallbacks
         u = np.clip(u, self.u_min, self.u_max)
         self._u_prev = u
-        return Decision(u=u, status=status, solve_time_s=time.perf_counter() - t_start, info=info)
+        return Decision(u=u, status=status, solve_time_s=time.perf_counter() - t_start, info=info,
+                        reason="solver_failed" if status.is_fallback else "")
 
 
 def from_settings(settings: dict, ctx: ControllerContext) -> DoMPC:

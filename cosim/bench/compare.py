@@ -55,8 +55,9 @@ DEFAULT_NMPC_SCENARIO = scenarios_dir() / "fig4_nmpc.toml"
 DEFAULT_DOMPC_SCENARIO = scenarios_dir() / "fig4_dompc.toml"
 #: the peers whose ratios to every proposed row are printed: entry key -> column title
 PEERS = {"nmpc": "NMPC", "dompc_defaults": "do-mpc dflt", "dompc_tuned": "do-mpc tuned"}
-BREAKDOWN = ("t_est_s", "t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
-BREAKDOWN_NAMES = {"t_est_s": "estimator", "t_lin_s": "linearization", "t_qp_update_s": "QP update",
+#: the controller's own parts of its decision (they add up to ``solve_time_s``)
+BREAKDOWN = ("t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
+BREAKDOWN_NAMES = {"t_lin_s": "linearization", "t_qp_update_s": "QP update",
                    "t_solve_s": "solve",
                    "t_overhead_s": "overhead"}
 TARGETS = {"direct_median_ms": 1.0, "cvxpy_median_ms": 3.0, "nmpc_ratio": 10.0,

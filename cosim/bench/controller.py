@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from districtfr.cosim.bench import stats
-from districtfr.cosim.loop.master import run
-from districtfr.cosim.scenario import load_scenario, prepare, scenarios_dir
+from districtfr.cosim.prepare import prepare
+from districtfr.cosim.scenario import load_scenario, scenarios_dir
 
-BREAKDOWN = ("t_est_s", "t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
+#: the controller's own parts of its decision (they add up to ``solve_time_s``)
+BREAKDOWN = ("t_lin_s", "t_qp_update_s", "t_solve_s", "t_overhead_s")
 
 
 def _ms(d: dict) -> str:
@@ -39,7 +40,7 @@ def run_once(path: Path, plant_kind: str | None = None, overrides=()):
     prep = prepare(sc, plant_kind=plant_kind)
     t1 = time.perf_counter()
     try:
-        res = run(prep.plant, prep.controller, prep.reference, prep.settings)
+        res = prep.run()
     finally:
         prep.plant.close()
     t2 = time.perf_counter()
@@ -77,7 +78,7 @@ def main(argv=None) -> dict:
            "targets": {"step_median_s": 5e-3, "step_max_s": 50e-3, "run_s": 15.0}}
     print(f"LTV-MPC, {Path(args.scenario).name}: {n} steps x {len(walls)}, plant: {kind}")
     print(f"  per step       {_ms(step)}   (targets: median <= 5 ms, max <= 50 ms)")
-    names = {"t_est_s": "estimator", "t_lin_s": "linearization", "t_qp_update_s": "QP update", "t_solve_s": "solve",
+    names = {"t_lin_s": "linearization", "t_qp_update_s": "QP update", "t_solve_s": "solve",
              "t_overhead_s": "overhead"}
     for k in BREAKDOWN:
         print(f"  {names[k]:<15}{_ms(brk[k])}")

@@ -28,11 +28,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from districtfr.core.paths import REPO
 from districtfr.cosim.bench import stats
-from districtfr.cosim.loop.master import run
 from districtfr.cosim.loop.recording import RunRecorder
+from districtfr.cosim.prepare import prepare
 from districtfr.cosim.runs import score
-from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.scenario import load_scenario
 
 DEFAULT_SCENARIO = REPO / "scenarios" / "day.toml"
 TARGET_S = 30.0
@@ -89,7 +90,7 @@ def run_day(path: Path, overrides=(), plant_kind: str | None = None, run_dir: Pa
         rec = TimedRecorder(RunRecorder(out_dir, metadata={"benchmark": "cosim bench day"}))
         try:
             t2 = time.perf_counter()
-            res = run(prep.plant, prep.controller, prep.reference, prep.settings, rec)
+            res = prep.run(rec)
             t3 = time.perf_counter()
         finally:
             prep.plant.close()

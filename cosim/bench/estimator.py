@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from districtfr.core.paths import REPO
 from districtfr.cosim.bench import stats
 from districtfr.cosim.bench.controller import run_once
-from districtfr.cosim.scenario import REPO
 from districtfr.cosim.studies.robustness import plant_overrides
 
 

@@ -9,7 +9,7 @@ by side in one process, for each FMI version:
   (target: median ≤ 50 µs);
 * the authors' 2,580-s open-loop run (1,290 steps of 2 s, the inputs of ``districtfr.cosim.bench.plant``)
   through the FMU — set u, doStep, read the 3 outputs and 13 states each step, as the master does
-  (target ≤ 0.3 s) — and the same run with ``districtfr.models.twosite.plant.PythonPlant``, and their ratio.
+  (target ≤ 0.3 s) — and the same run with the plant's Python plant, and their ratio.
 """
 from __future__ import annotations
 
@@ -23,9 +23,7 @@ import numpy as np
 
 from districtfr.core.contract import TS_S
 from districtfr.cosim.bench import stats
-from districtfr.cosim.bench.plant import open_loop_inputs
-from districtfr.models.twosite.equations import NX
-from districtfr.models.twosite.plant import PythonPlant
+from districtfr.cosim.bench.plant import open_loop
 
 DT_S = TS_S
 TARGET_STEP_US = 50.0
@@ -70,14 +68,12 @@ def _fmu_run(fmu, u: np.ndarray, vr_u, vr_read) -> tuple[float, np.ndarray]:
     return clock() - t0, steps
 
 
-def _measure(path: Path, u: np.ndarray, repeat: int) -> dict:
+def _measure(path: Path, model, u: np.ndarray, repeat: int) -> dict:
     from fmpy import extract, read_model_description
     md = read_model_description(str(path))
     by_name = {v.name: v.valueReference for v in md.modelVariables}
-    from districtfr.models.twosite.equations import STATE_NAMES
-    vr_u = [by_name["u1"], by_name["u2"]]
-    vr_read = [by_name[n] for n in ("y1_mw", "y2_mjps", "pressure_kpa")] + [by_name[n] for n in STATE_NAMES]
-    assert len(vr_read) == 3 + NX
+    vr_u = [by_name[v.name] for v in model.inputs]
+    vr_read = ([by_name[n] for n in model.interface_outputs] + [by_name[v.name] for v in model.states])
     tmp = tempfile.TemporaryDirectory(prefix="bench-fmu-")
     fmu = _open(path, md, extract(str(path), unzipdir=tmp.name))
     try:
@@ -98,8 +94,8 @@ def _measure(path: Path, u: np.ndarray, repeat: int) -> dict:
             "fmu_run_s": stats(fmu_runs)}
 
 
-def _python_run(u: np.ndarray) -> float:
-    plant = PythonPlant()
+def _python_run(model, u: np.ndarray) -> float:
+    plant = model.python_plant(model.make_params())
     t0 = time.perf_counter()
     for uk in u:
         plant.step(uk, DT_S)
@@ -126,18 +122,19 @@ def main(argv=None) -> dict:
 
     from districtfr.fmus.build import ensure_fmu
 
+    model, u = open_loop()
     if args.fmu is not None:
         paths = [args.fmu]
     else:
         versions = (2, 3) if args.fmi_version == "both" else (int(args.fmi_version),)
-        paths = [ensure_fmu(fmi_version=v) for v in versions]
+        spec = model.fmu_spec()
+        paths = [ensure_fmu(spec, fmi_version=v) for v in versions]
     if any(p is None for p in paths):
         print("no FMU (no C compiler): nothing to measure; the Python plant is the fallback")
         return {"fmu": None}
-    u = open_loop_inputs()
-    results = [_measure(Path(p), u, args.repeat) for p in paths]
-    _python_run(u[:5])  # builds the CasADi step function outside the timing
-    py_runs = [_python_run(u) for _ in range(args.repeat)]
+    results = [_measure(Path(p), model, u, args.repeat) for p in paths]
+    _python_run(model, u[:5])  # builds the CasADi step function outside the timing
+    py_runs = [_python_run(model, u) for _ in range(args.repeat)]
     py = stats(py_runs)
     for r in results:
         r["ratio"] = py["median"] / r["fmu_run_s"]["median"]

@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from districtfr.cosim.bench import stats
-from districtfr.cosim.loop.master import run
 from districtfr.cosim.loop.progress import ProgressBar
 from districtfr.cosim.loop.recording import RunRecorder
+from districtfr.cosim.prepare import prepare
 from districtfr.cosim.runs import score
-from districtfr.cosim.scenario import load_scenario, prepare, scenarios_dir
+from districtfr.cosim.scenario import load_scenario, scenarios_dir
 
 
 def _us(d: dict) -> str:
@@ -46,7 +46,7 @@ def _run_once(scenario_path: Path, overrides, run_dir: Path, *, progress: bool =
             import io
             bar = ProgressBar(io.StringIO())  # the bar's per-step cost, without drawing on screen
         t0 = time.perf_counter()
-        res = run(prep.plant, prep.controller, prep.reference, prep.settings, rec, progress=bar)
+        res = prep.run(rec, progress=bar)
         wall = time.perf_counter() - t0
     finally:
         prep.plant.close()

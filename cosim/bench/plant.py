@@ -12,28 +12,32 @@ import time
 
 import numpy as np
 
-from districtfr.controllers.feedforward import FeedForward
 from districtfr.core.contract import TS_S
 from districtfr.cosim.bench import stats
-from districtfr.cosim.market.pjm import RegDReference, load_regd
+from districtfr.cosim.prepare import prepare
 from districtfr.cosim.scenario import load_scenario, scenarios_dir
-from districtfr.models.twosite.plant import PythonPlant
+
+
+def open_loop(scenario: str = "open_loop.toml"):
+    """(the plant description, the (1290, 2) inputs of the authors' open-loop run): their
+    feed-forward law on the paper's RegD reference, t = −180 … 2398 s (reference held at nominal
+    before t = 0)."""
+    sc = load_scenario(scenarios_dir() / scenario)
+    prep = prepare(sc, plant_kind="python")
+    prep.plant.close()
+    t = sc.run.t_start_s + sc.run.ts_s * np.arange(sc.n_steps())
+    _, refs = prep.reference.sample(t)
+    ff = prep.controller
+    return sc.plant_model, np.array([ff.law(y) for y in refs[sc.plant_model.roles.power]])
 
 
 def open_loop_inputs() -> np.ndarray:
-    """(1290, 2) inputs of the authors' open-loop run: their feed-forward law on the paper's RegD
-    reference, t = −180 … 2398 s (reference held at nominal before t = 0)."""
-    sc = load_scenario(scenarios_dir() / "open_loop.toml")
-    ref = RegDReference(load_regd(sc.signal.file), nominal_mw=sc.signal.nominal_mw,
-                        amplitude_mw=sc.signal.amplitude_mw)
-    ff = FeedForward()
-    t = sc.run.t_start_s + sc.run.ts_s * np.arange(sc.n_steps())
-    _, y1_ref_mw, _ = ref.sample(t)
-    return np.array([ff.law(y) for y in y1_ref_mw])
+    """The inputs of :func:`open_loop`."""
+    return open_loop()[1]
 
 
-def _run(u: np.ndarray) -> tuple[float, np.ndarray]:
-    plant = PythonPlant()
+def _run(u: np.ndarray, model) -> tuple[float, np.ndarray]:
+    plant = model.python_plant(model.make_params())
     steps = np.empty(len(u))
     t0 = time.perf_counter()
     for k, uk in enumerate(u):
@@ -48,11 +52,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     args = ap.parse_args(argv)
-    u = open_loop_inputs()
-    first, _ = _run(u)
+    model, u = open_loop()
+    first, _ = _run(u, model)
     runs, step_times = [], []
     for _ in range(args.repeat):
-        total, steps = _run(u)
+        total, steps = _run(u, model)
         runs.append(total)
         step_times.extend(steps)
     out = {"first_run_s": first, "run_s": stats(runs), "step_us": {k: v * 1e6 for k, v in stats(step_times).items()},

@@ -32,8 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+from districtfr.core.paths import REPO
 from districtfr.cosim.loop.master import run
-from districtfr.cosim.scenario import REPO, load_scenario, prepare
+from districtfr.cosim.prepare import prepare
+from districtfr.cosim.scenario import load_scenario
 
 DEFAULT_FORMS = ("direct", "cvxpy", "condensed/daqp", "condensed/proxsuite", "condensed/piqp",
                  "condensed/clarabel", "condensed/osqp", "sparse/piqp", "sparse/clarabel",

@@ -69,12 +69,10 @@ _TABLE = (
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from districtfr.core.cache import CacheError
-    from districtfr.cosim.loop.recording import RunDirError
-    from districtfr.cosim.market.pjm import SignalError
-    from districtfr.cosim.plants.fmu import FMUInterfaceError
-    from districtfr.cosim.scenario import ScenarioError
-    return (ScenarioError, SignalError, FMUInterfaceError, RunDirError, CacheError, FileNotFoundError)
+    """What is bad input (exit 2, no traceback): the project's :class:`InputError`, and a file
+    named on the command line that does not exist."""
+    from districtfr.core.errors import InputError
+    return (InputError, FileNotFoundError)
 
 
 def _fmt(v, fmt: str) -> str:
@@ -107,8 +105,9 @@ def metrics_table(columns: dict[str, dict]) -> str:
 
 def _cmd_run(args) -> int:
     from districtfr.cosim.loop.progress import ProgressBar
+    from districtfr.cosim.prepare import prepare
     from districtfr.cosim.runs import run_scenario
-    from districtfr.cosim.scenario import default_scenario_path, find_scenario, load_scenario, prepare
+    from districtfr.cosim.scenario import default_scenario_path, find_scenario, load_scenario
 
     path = find_scenario(args.scenario) if args.scenario else default_scenario_path()
     overrides = list(args.set or [])
@@ -353,9 +352,7 @@ def _cmd_report(args) -> int:
         runs[label] = (d, traj, meta)
     tables = {}
     for label, (d, traj, meta) in runs.items():
-        kw = settings_from_metadata(meta)
-        m = score(traj, band_kpa=kw["band_kpa"], u_min=kw["u_min"], u_max=kw["u_max"],
-                  nominal_mw=kw["nominal_mw"], amplitude_mw=kw["amplitude_mw"])
+        m = score(traj, meta.get("scenario") or {})
         tables[label] = m
         status = meta.get("status", "?")
         print(f"{label}: {d}  [{status}; {len(traj)} steps]")
@@ -364,8 +361,7 @@ def _cmd_report(args) -> int:
         else:
             _reversal_warning(label, m)
         if not args.no_figures and len(traj):
-            draw_figures(traj, d / "figures", title=label, band_kpa=kw["band_kpa"], u_min=kw["u_min"],
-                         u_max=kw["u_max"], params=kw["params"])
+            draw_figures(traj, d / "figures", meta.get("scenario") or {}, title=label)
             print(f"  figures redrawn in {d / 'figures'}")
             # a main run whose [figure] runs are on disk: its paper figure too
             members = figure_runs_on_disk(d, meta.get("scenario") or {})
@@ -382,11 +378,12 @@ def _cmd_report(args) -> int:
         first_meta = next(iter(runs.values()))[2]
         kw = settings_from_metadata(first_meta)
         png, _ = save_figure(plot_comparison(trajs, band_kpa=kw["band_kpa"]), out / "comparison")
-        save_figure(portrait(trajs, u_min=kw["u_min"], u_max=kw["u_max"], params=kw["params"]),
-                    out / "comparison_portrait")
+        fig = portrait(trajs, kw)
+        if fig is not None:
+            save_figure(fig, out / "comparison_portrait")
         from districtfr.cosim.studies.plots import plot_site_pressures
-        save_figure(plot_site_pressures(trajs, band_kpa=kw["band_kpa"], params=kw["params"]),
-                    out / "comparison_sites")
+        sites = [s for s in kw["model"].roles.sites if all(s in tr for tr in trajs.values())]
+        save_figure(plot_site_pressures(trajs, band_kpa=kw["band_kpa"], sites=sites), out / "comparison_sites")
         print(f"comparison figures: {png}, {out / 'comparison_portrait.png'} and "
               f"{out / 'comparison_sites.png'} (each site's pressure, y2) (and .pdf)")
     return 0
@@ -498,7 +495,15 @@ def _cmd_fmu(args) -> int:
     from districtfr.fmus import build
 
     if args.fmu_cmd == "build":
-        return build.run_build(args)
+        if args.model is not None:
+            return build.run_build(args)
+        from districtfr.models import plant_model
+        try:
+            model = plant_model(args.plant)
+        except ValueError as exc:
+            print(f"error: --plant: {exc}", file=sys.stderr)
+            return 2
+        return build.run_build(args, spec=model.fmu_spec(measured_only=args.measured_only))
     p = Path(args.path)
     if not p.is_file():
         print(f"error: {p}: FMU file not found", file=sys.stderr)
@@ -549,21 +554,20 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_robustness(args) -> int:
+    from districtfr.cosim.scenario import load_scenario
     from districtfr.cosim.studies import robustness as rb
 
+    base = Path(args.scenario) if args.scenario else REPO / "scenarios" / "fig6.toml"
     try:
-        rb._order(rb.cases(0.0), args.case or None)
+        rb._order(rb.cases(0.0, load_scenario(base).plant_model.make_params()), args.case or None)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     day = args.day is not None
-    base = Path(args.scenario) if args.scenario else REPO / "scenarios" / "fig6.toml"
     overrides = list(args.set or [])
     if day:
-        from districtfr.cosim.market.pjm import load_regd
-        from districtfr.cosim.scenario import load_scenario
-        sig = load_scenario(base, [f"signal.file={args.day}"]).signal.file
-        s = load_regd(sig)
+        sc = load_scenario(base, [f"signal.file={args.day}"])
+        s = sc.market.load_signal(sc.signal.file, column=sc.signal.column)
         span = float(s.t_s[-1] - s.t_s[0]) + s.dt_s
         overrides = [f"signal.file={args.day}", f"run.duration_s={span}", *overrides]
     out = Path(args.out or ("robustness-day" if day else "robustness-fig6"))
@@ -677,6 +681,8 @@ def build_parser() -> argparse.ArgumentParser:
     fb = fsub.add_parser("build", help="build the plant FMU, or any CasADi model's (if missing or stale)")
     from districtfr.fmus.build import add_build_arguments
     add_build_arguments(fb)
+    fb.add_argument("--plant", default="twosite", metavar="MODEL",
+                    help="the plant description whose FMU to build (default twosite; ignored with --model)")
     fi = fsub.add_parser("info", help="print an FMU's interface")
     fi.add_argument("path")
     f.set_defaults(func=_cmd_fmu)

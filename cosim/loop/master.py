@@ -1,19 +1,28 @@
-"""The co-simulation master: the only code that sequences measure → decide → apply → advance → record.
+"""The co-simulation master: the only code that sequences
+measure → estimate → decide → supervise → apply → advance → record.
 
 One step k (sampling instant ``t_k = t0 + k·Ts`` from the integer k, never an accumulated sum):
 
-1. **measure**: the plant's full state x(t_k) (13,) and outputs → :class:`~districtfr.core.contract.Measurement`;
-2. **decide**: ``controller.decide(measurement, preview)`` with the reference preview of
+1. **measure**: the plant's state x(t_k) (if it exposes one), its outputs and its readings →
+   :class:`~districtfr.core.contract.Measurement` (the readings through the sensor model, if any);
+2. **estimate** (optional, an :class:`~districtfr.core.contract.Estimator`): the estimate of the state
+   from the readings and the input applied over the last step; the controller then sees it as
+   ``Measurement.x`` (and the whole estimate as ``Measurement.estimate``);
+3. **decide**: ``controller.decide(measurement, preview)`` with the reference preview of
    ``controller.preview_length`` samples at t_k, t_k + Ts, … (wall time measured; a decision
    slower than the deadline — default Ts — is counted and flagged, never aborted);
-3. **supervise** (optional, :class:`districtfr.cosim.loop.supervisor.Supervisor`): independent of the controller,
-   it checks the measurement and the decision and, when the plant leaves its safe region, applies
-   its safe law instead until control can be handed back;
-4. **apply**: the decision's u, saturated to [u_min, u_max] if the settings say so, held over
+4. **supervise** (optional, :class:`districtfr.cosim.loop.supervisor.Supervisor`): independent of the
+   controller, it checks the measurement and the decision and, when the plant leaves its safe
+   region, applies its safe law instead until control can be handed back;
+5. **apply**: the decision's u, saturated to [u_min, u_max] if the settings say so, held over
    [t_k, t_{k+1}] (zero-order hold);
-5. **advance**: ``plant.step(u, Ts)``;
-6. **record**: one row for step k — the measurement at t_k, the reference at t_k, the input applied
-   over [t_k, t_{k+1}], the decision's status, solve time and info entries.
+6. **advance**: ``plant.step(u, Ts)``;
+7. **record**: one row for step k — the measurement at t_k, the reference at t_k, the input applied
+   over [t_k, t_{k+1}], the decision's status, reason, solve time and info entries.
+
+The plant's names come from its description (``plant.model``, a
+:class:`~districtfr.core.plant.PlantModel`): the recorded outputs, inputs and states; the reference's
+from the reference source (``names``: the outputs it gives references for).
 
 Pause/resume: :func:`run` returns a :class:`Checkpoint` (state before the first step not run);
 ``run(…, start=checkpoint)`` continues from it. A controller with memory (e.g. an MPC's previous
@@ -22,12 +31,6 @@ duck-typed; the checkpoint then carries that object); otherwise it is ``reset`` 
 
 Row k is recorded only after the plant has completed step k, so a recording with K rows holds
 exactly the completed steps 0…K−1, and the plant is then at t_K.
-
-Reference (see :class:`~districtfr.cosim.market.pjm.RegDReference`): ``y1_ref = nominal +
-amplitude·regd`` [MW]. During the warm-up (t < 0; the paper starts at t = −180 s) the reference is held
-at nominal (regd = 0); run time 0 is signal time ``start_offset_s``; past the end of the signal its last
-sample is held (the paper's authors fall back to nominal instead; holding avoids an artificial step when
-a preview reaches past the data).
 """
 from __future__ import annotations
 
@@ -53,8 +56,9 @@ from districtfr.core.contract import (
     SolveStatus,
     same_sampling_time,
 )
-from districtfr.models.twosite.equations import STATE_NAMES
-from districtfr.models.twosite.sensors import plant_readings
+from districtfr.core.errors import DistrictfrError
+from districtfr.core.plant import reference_name
+from districtfr.core.schema import is_finite_number
 
 __all__ = [
     "MasterSettings",
@@ -73,41 +77,75 @@ __all__ = [
 #: ``status`` column values (SolveStatus names) that count as a successful decision in the metrics
 OK_STATUSES = tuple(s.name for s in SolveStatus if not s.is_fallback)
 
-_BASE_COLUMNS = ("k", "t_s", "regd", "y1_ref_mw", "y1_mw", "y2_ref_mjps", "y2_mjps", "pressure_kpa",
-                 "u1", "u2", "u1_cmd", "u2_cmd", "status", "solve_time_s", "decide_time_s",
-                 "deadline_missed", "safe_mode", "supervisor_event")
 INFO_PREFIX = "info_"
 #: column prefix of the sensor readings handed to the controller
 MEAS_PREFIX = "meas_"
+#: the columns after the inputs, for any plant
+_STEP_COLUMNS = ("status", "reason", "solve_time_s", "decide_time_s", "deadline_missed", "safe_mode",
+                 "supervisor_event")
 
 
-def trajectory_columns(info_keys=()) -> list[str]:
-    """Column order of a recorded trajectory.
+def plant_readings(plant) -> dict[str, float]:
+    """The exact readings of ``plant`` at its current time, name -> value (physical units).
 
-    ``k`` step index; ``t_s`` = t_k [s]; ``regd`` [-]; references and measured outputs at t_k
-    (``*_mw`` MW, ``*_mjps`` MJ/s, ``pressure_kpa`` kPa); ``u1``, ``u2`` the input applied over
-    [t_k, t_{k+1}] and ``u1_cmd``, ``u2_cmd`` the controller's value before saturation; ``status`` the
-    :class:`~districtfr.core.contract.SolveStatus` name; ``solve_time_s`` as the controller reported it;
-    ``decide_time_s`` the wall time of ``decide`` measured by the master [s]; ``deadline_missed``;
-    ``safe_mode`` whether the supervisor's safe law, not the controller, gave the applied input and
-    ``supervisor_event`` its trip/recovery/fallback-rate event at that step ("" if none);
-    the 13 states at t_k under their model names; then ``info_<key>`` for each decision info entry;
-    then, with a sensor model (noise, bias, quantization), ``meas_<signal>`` for each reading the
-    controller received (added at the first step; without one the readings are exact functions of
-    the recorded state and not repeated).
+    A plant that measures for itself (an FMU exposing only its measured outputs) provides
+    ``measured_signals() -> mapping``; otherwise (no such method, or it returns None: a plant that
+    exposes its state) they are computed from the plant's state with the plant's *own* parameters by
+    its description (``plant.model.read``), i.e. what its instruments would read. A plant with
+    neither gives no readings (an empty mapping)."""
+    read = getattr(plant, "measured_signals", None)
+    if callable(read):
+        sig = read()
+        if sig is not None:
+            return dict(sig)
+    model, params, x = getattr(plant, "model", None), getattr(plant, "params", None), plant.x
+    if model is None or params is None or x is None:
+        return {}
+    return model.read(x, params)
+
+
+def trajectory_columns(model, reference_names=(), info_keys=()) -> list[str]:
+    """Column order of a recorded trajectory of a plant described by ``model``.
+
+    ``k`` step index; ``t_s`` = t_k [s]; ``signal`` the market's normalized signal [-]; each output of
+    the description at t_k (its unit in its name; physical, the plant's truth), preceded by its
+    reference (:func:`~districtfr.core.plant.reference_name`: ``y1_ref_mw`` before ``y1_mw``) where
+    ``reference_names`` has one; the inputs applied over [t_k, t_{k+1}] (``u1``, ``u2``, …) and the
+    controller's values before saturation (``u1_cmd``, …); ``status`` the
+    :class:`~districtfr.core.contract.SolveStatus` name and ``reason`` the controller's; ``solve_time_s``
+    as the controller reported it; ``decide_time_s`` the wall time of ``decide`` measured by the master
+    [s]; ``deadline_missed``; ``safe_mode`` whether the supervisor's safe law, not the controller, gave
+    the applied input and ``supervisor_event`` its trip/recovery/fallback-rate event at that step
+    ("" if none); the states at t_k under their model names; then ``info_<key>`` for each decision
+    info entry; then, with a sensor model (noise, bias, quantization), ``meas_<signal>`` for each
+    reading the controller received (added at the first step; without one the readings are exact
+    functions of the recorded state and not repeated).
     """
-    return list(_BASE_COLUMNS) + list(STATE_NAMES) + [INFO_PREFIX + k for k in info_keys]
+    refs = set(reference_names)
+    cols = ["k", "t_s", "signal"]
+    for v in model.outputs:
+        if v.name in refs:
+            cols.append(reference_name(v.name))
+        cols.append(v.name)
+    names = [v.name for v in model.inputs]
+    cols += names + [n + "_cmd" for n in names] + list(_STEP_COLUMNS)
+    cols += [v.name for v in model.states] + [INFO_PREFIX + k for k in info_keys]
+    return cols
 
 
-class ControllerError(RuntimeError):
+class ControllerError(DistrictfrError, RuntimeError):
     """The controller returned something the plant cannot be given (wrong shape, non-finite u)."""
 
 
 class ReferenceSource(Protocol):
-    """What the master needs from a reference: values on the step grid."""
+    """What the master needs from a reference: values on the step grid.
 
-    def sample(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(regd [-], y1_ref [MW], y2_ref [MJ/s]) at the times ``t_s`` (n,) [s], each (n,)."""
+    ``names`` the outputs it gives references for (in the plant description's names)."""
+
+    names: tuple[str, ...]
+
+    def sample(self, t_s: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """(signal [-], {output name: reference}) at the times ``t_s`` (n,) [s], each (n,)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -116,10 +154,10 @@ class MasterSettings:
 
     ``n_steps`` total steps of the run (the last decision at t_{n−1}, the run ends at t_n);
     ``ts_s`` sampling period Ts [s]; ``t0_s`` time of step 0 [s]; ``deadline_s`` budget of one
-    decision [s] (``None`` = Ts); ``x0`` initial state (13,) or ``None`` (the plant's default, its
-    nominal equilibrium); ``u_min``/``u_max`` (2,) saturation of the applied input, ``None`` = apply
-    the decision as it is; ``stop_after`` pause after this many steps in total (``None`` = run to
-    ``n_steps``).
+    decision [s] (``None`` = Ts); ``x0`` initial state (nx,) or ``None`` (the plant's default, its
+    nominal equilibrium); ``u_min``/``u_max`` (nu,) saturation of the applied input (``None``: the
+    plant description's input range), ``clip_inputs=False`` applies the decision as it is;
+    ``stop_after`` pause after this many steps in total (``None`` = run to ``n_steps``).
     """
 
     n_steps: int
@@ -127,9 +165,10 @@ class MasterSettings:
     t0_s: float = -180.0
     deadline_s: float | None = None
     x0: Any = None
-    u_min: tuple[float, float] | None = (0.0, 0.0)
-    u_max: tuple[float, float] | None = (1.0, 1.0)
+    u_min: tuple[float, ...] | None = None
+    u_max: tuple[float, ...] | None = None
     stop_after: int | None = None
+    clip_inputs: bool = True
 
     def __post_init__(self) -> None:
         bad = []
@@ -158,8 +197,7 @@ class MasterSettings:
         return self.t0_s + k * self.ts_s
 
 
-def _finite(v) -> bool:
-    return isinstance(v, (int, float, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
+_finite = is_finite_number
 
 
 @dataclass(frozen=True)
@@ -226,14 +264,14 @@ class RunResult:
 
 
 def typed_trajectory(df: pd.DataFrame) -> pd.DataFrame:
-    """Column types of a trajectory: k int, status and supervisor_event str, deadline_missed and
+    """Column types of a trajectory: k int, status, reason and supervisor_event str, deadline_missed and
     safe_mode bool, the rest numeric where every value parses as a number (info columns may hold
     text)."""
     for c in df.columns:
         if c == "status":
             df[c] = df[c].astype(str)
-        elif c == "supervisor_event":
-            df[c] = df[c].fillna("").astype(str)
+        elif c in ("reason", "supervisor_event"):
+            df[c] = df[c].astype(object).fillna("").astype(str)
         elif c in ("deadline_missed", "safe_mode"):
             df[c] = df[c].map(lambda v: v is True or str(v) == "True").astype(bool)
         elif c == "k":
@@ -286,13 +324,13 @@ class MemoryRecorder:
             r.extend([None] * len(names))
 
     def finish(self, status: str, *, resume: Checkpoint | None = None) -> None:
-        self.metadata.update(status=status, steps_completed=self.n_rows, resume=_resume_entry(resume))
+        self.metadata.update(status=status, steps_completed=self.n_rows, resume=resume_entry(resume))
 
     def trajectory(self) -> pd.DataFrame:
         return typed_trajectory(pd.DataFrame(self._rows, columns=self.columns))
 
 
-def _resume_entry(cp: Checkpoint | None) -> dict | None:
+def resume_entry(cp: Checkpoint | None) -> dict | None:
     """A checkpoint as metadata stores it: {k, t_s, x}."""
     if cp is None:
         return None
@@ -347,34 +385,45 @@ class _InterruptFlag:
 
 def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, settings: MasterSettings,
         recorder=None, *, progress=None, start: Checkpoint | None = None, sensors=None,
-        events=None, supervisor=None, stop=None) -> RunResult:
+        events=None, supervisor=None, stop=None, estimator=None) -> RunResult:
     """Run the closed loop from step 0 (or from ``start``) to ``settings.n_steps`` (or ``stop_after``).
 
     Parameters
     ----------
-    plant : ``districtfr.core.contract.Plant``. Reset here to ``settings.x0`` at t0 (or to the checkpoint).
-    controller : ``districtfr.core.contract.Controller``. ``reset(measurement)`` is called before the first
-        decision, and on a resume whose checkpoint carries no controller state (else ``set_state``).
-        An optional ``info_keys`` attribute names decision-info keys in advance (column order).
-    signal_source : :class:`ReferenceSource` (e.g. :class:`RegDReference`).
+    plant : ``districtfr.core.contract.Plant`` (its ``model`` names what is recorded). Reset here to
+        ``settings.x0`` at t0 (or to the checkpoint).
+    controller : ``districtfr.core.contract.Controller``. ``reset(measurement)`` is called before the
+        first decision, and on a resume whose checkpoint carries no controller state (else
+        ``set_state``). An optional ``info_keys`` attribute names decision-info keys in advance
+        (column order).
+    signal_source : :class:`ReferenceSource` (e.g. a market's reference).
     settings : :class:`MasterSettings`.
     recorder : a :class:`MemoryRecorder` (the default, ``None``: the trajectory kept in memory), a
-        ``districtfr.cosim.loop.recording.RunRecorder`` (a run directory), or anything with the same ``begin``/
-        ``record``/``extend_columns``/``finish`` methods.
+        ``districtfr.cosim.loop.recording.RunRecorder`` (a run directory), or anything with the same
+        ``begin``/``record``/``extend_columns``/``finish`` methods.
     progress : object with ``start(**info)``, ``update(k, t_s, y1_mw, y1_ref_mw, pressure_kpa,
-        decide_s, deadline_missed)`` (``decide_s`` the wall time of ``decide`` as the master
-        measured it), ``finish(status)`` (see ``districtfr.cosim.loop.progress``), optional.
+        decide_s, deadline_missed)`` (the power output, its reference and the first band output;
+        ``decide_s`` the wall time of ``decide`` as the master measured it), ``finish(status)`` (see
+        ``districtfr.cosim.loop.progress``), optional.
     start : :class:`Checkpoint` to resume from (its ``k`` must be < ``n_steps``).
     sensors : object with ``read(signals: dict, k) -> dict`` (noise, bias, quantization of the
-        readings; ``districtfr.cosim.loop.sensors.SensorModel``), optional; without it the readings are exact.
+        readings; ``districtfr.cosim.loop.sensors.SensorModel``), optional; without it the readings
+        are exact.
     events : object with ``apply(plant, k, t_k)`` called before step k's measurement (changes of the
         plant's parameters at given times; ``districtfr.cosim.loop.sensors.PlantEvents``), optional.
     stop : callable or None, called before each step; it raises (e.g. ``KeyboardInterrupt``) to end
         the run there, recorded like any interruption. The command line's signal handlers use it so
         that SIGINT/SIGTERM stop the run at a step boundary, never inside a plant's or a solver's
         native code (an exception raised there can be swallowed or turned into a SystemError).
-    supervisor : :class:`districtfr.cosim.loop.supervisor.Supervisor` or None. When it tripped during the run, the
-        status is ``"tripped …"`` instead of ``"complete"`` and its events are in the metadata.
+    supervisor : :class:`districtfr.cosim.loop.supervisor.Supervisor` or None. When it tripped during
+        the run, the status is ``"tripped …"`` instead of ``"complete"`` and its events are in the
+        metadata.
+    estimator : a :class:`~districtfr.core.contract.Estimator`, or None: the one the controller's
+        ``estimator_stage()`` builds, if it has that method, else none (the controller reads the
+        plant's state). Its ``update`` gets the measurement and the input applied over the last step
+        (the measured ``u1``, ``u2``, … readings; before the first step, the middle of the input
+        range); its estimate's state is what the controller sees as ``Measurement.x``, its ``info``
+        is recorded beside the decision's, and ``info_t_est_s`` is its wall time.
 
     Returns
     -------
@@ -384,27 +433,42 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     ------
     Whatever the plant or controller raised (also ``KeyboardInterrupt``), after the recorder has been
     finished with status ``"interrupted at step k: …"``: every completed step is on disk.
-    :class:`ControllerError` for a decision whose u is not 2 finite numbers.
+    :class:`ControllerError` for a decision whose u is not nu finite numbers.
     :class:`~districtfr.core.contract.SamplingTimeMismatch` (before anything runs) for a controller whose
     ``ts_s`` is not the run's Ts.
     """
     check_sampling_time(controller, settings.ts_s)
+    if estimator is None and callable(getattr(controller, "estimator_stage", None)):
+        estimator = controller.estimator_stage()
     if recorder is None:
         recorder = MemoryRecorder()
     progress = progress or _NullProgress()
+    model = plant.model
     n, ts = int(settings.n_steps), float(settings.ts_s)
     k0 = 0 if start is None else int(start.k)
     k_stop = n if settings.stop_after is None else min(n, int(settings.stop_after))
     if not 0 <= k0 <= n:
         raise ValueError(f"checkpoint step {k0} is outside the run's 0…{n} steps")
 
+    input_names = tuple(v.name for v in model.inputs)
+    nu = len(input_names)
+    state_names = tuple(v.name for v in model.states)
+    output_names = tuple(v.name for v in model.outputs)
+    ref_names = tuple(signal_source.names)
+    power = model.roles.power
+    band = model.roles.bands[0] if model.roles.bands else None
+
     # The whole reference on the step grid, computed once: a preview is then a slice (no per-step
     # signal look-ups), and the arrays are read-only so a controller cannot alter later references.
     L = max(1, int(getattr(controller, "preview_length", 1)))
     t_grid = settings.t0_s + ts * np.arange(n + L, dtype=float)
-    regd, y1_ref, y2_ref = (np.array(a, dtype=float) for a in signal_source.sample(t_grid))
-    for a in (t_grid, regd, y1_ref, y2_ref):
+    sig_grid, ref_grid = signal_source.sample(t_grid)
+    sig_grid = np.array(sig_grid, dtype=float)
+    ref_grid = {name: np.array(ref_grid[name], dtype=float) for name in ref_names}
+    for a in (t_grid, sig_grid, *ref_grid.values()):
         a.setflags(write=False)
+    ref_cols = [(reference_name(name), ref_grid[name]) for name in ref_names]
+    ref_power = ref_grid.get(power)
 
     t_first = settings.t_at(k0)
     if start is None:
@@ -419,30 +483,49 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     if abs(plant.t_s - t_first) > 1e-9 * max(1.0, abs(t_first)):
         raise ValueError(f"plant is at t = {plant.t_s:g} s, the run starts at t = {t_first:g} s")
 
-    u_applied = [math.nan, math.nan]      # the input applied over the previous step (none yet)
+    clip = settings.clip_inputs
+    lo = np.array(settings.u_min if settings.u_min is not None else [v.min for v in model.inputs], float)
+    hi = np.array(settings.u_max if settings.u_max is not None else [v.max for v in model.inputs], float)
+    u_applied = [math.nan] * nu          # the input applied over the previous step (none yet)
+    u_before_first = 0.5 * (lo + hi)     # what the estimator's first prediction assumes was applied
 
     def measure(k: int, t_k: float) -> Measurement:
         out = plant.outputs()
         sig = plant_readings(plant)
-        sig["u1"], sig["u2"] = u_applied
+        outputs = {name: float(out[name]) if name in out else float(sig[name]) for name in output_names}
+        for name, u in zip(input_names, u_applied):
+            sig[name] = u
         if sensors is not None:
             sig = sensors.read(sig, k)
-        return Measurement(k=k, t_s=t_k, x=plant.x, y1_mw=float(out["y1_mw"]),
-                           y2_mjps=float(out["y2_mjps"]), pressure_kpa=float(out["pressure_kpa"]),
-                           signals=sig)
+        return Measurement(k=k, t_s=t_k, x=plant.x, outputs=outputs, signals=sig)
+
+    def estimate(m: Measurement) -> tuple[Measurement, Any, float]:
+        """The estimator stage: (the measurement the controller sees, the estimate, its wall time)."""
+        e0 = time.perf_counter()
+        sig = m.signals
+        u_prev = np.array([sig.get(name, math.nan) for name in input_names], dtype=float)
+        if not np.all(np.isfinite(u_prev)):
+            u_prev = u_before_first if m.k == k0 and start is None else np.array(u_applied, dtype=float)
+        est = estimator.update(m, u_prev)
+        return (Measurement(k=m.k, t_s=m.t_s, x=np.asarray(est.x, dtype=float), outputs=m.outputs,
+                            signals=m.signals, estimate=est), est, time.perf_counter() - e0)
 
     if events is not None:
         events.apply(plant, k0, t_first)
     m = measure(k0, t_first)
+    if estimator is not None:
+        estimator.reset(m)
     if start is not None and start.controller_state is not None and callable(getattr(controller, "set_state", None)):
         controller.set_state(start.controller_state)
     else:
-        controller.reset(m)
+        controller.reset(m if estimator is None else _prior(m, estimator))
     if supervisor is not None:
         supervisor.reset()
 
     declared = list(getattr(controller, "info_keys", ()) or ())
-    columns = recorder.begin(trajectory_columns(declared), start_k=k0)
+    if estimator is not None:
+        declared += [key for key in ("t_est_s", *estimator.info_keys) if key not in declared]
+    columns = recorder.begin(trajectory_columns(model, ref_names, declared), start_k=k0)
     # the recorder may keep info columns of an earlier part of a resumed run: record them too
     info_keys = [c[len(INFO_PREFIX):] for c in columns if c.startswith(INFO_PREFIX)]
     known_info = set(info_keys)
@@ -451,10 +534,8 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     t_dec = np.zeros(n_exec)
     t_pl = np.zeros(n_exec)
     t_tot = np.zeros(n_exec)
-    clip = settings.u_min is not None
-    if clip:
-        lo1, lo2 = (float(v) for v in settings.u_min)
-        hi1, hi2 = (float(v) for v in settings.u_max)
+    lo_l, hi_l = lo.tolist(), hi.tolist()
+    cmd_names = [name + "_cmd" for name in input_names]
     budget = settings.budget_s
     progress.start(n_steps=n, k_start=k0, k_stop=k_stop, t0_s=settings.t0_s, ts_s=ts)
     misses = 0
@@ -462,6 +543,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     advancing = False       # between plant.step and the recorded row: the state is t_{k+1}'s
     perf = time.perf_counter
     t0, ts_f = settings.t0_s, ts
+    nan = math.nan
     interrupt = _InterruptFlag().install()
     try:
         for k in range(k0, k_stop):
@@ -474,49 +556,59 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
                     events.apply(plant, k, t_k)
                 m = measure(k, t_k)
             t_meas = perf() - tic  # reading the plant's state and outputs counts as plant time
-            pv = Preview(t_s=t_k, dt_s=ts_f, y1_mw=y1_ref[k:k + L], y2_mjps=y2_ref[k:k + L],
-                         regd=regd[k:k + L])
+            est_info, t_est = None, 0.0
+            if estimator is not None:
+                m_ctrl, est, t_est = estimate(m)
+                est_info = est.info
+            else:
+                m_ctrl = m
+            pv = Preview(t_s=t_k, dt_s=ts_f, signal=sig_grid[k:k + L],
+                         references={name: a[k:k + L] for name, a in ref_grid.items()})
             d0 = perf()
-            decision: Decision = controller.decide(m, pv)
+            decision: Decision = controller.decide(m_ctrl, pv)
             d1 = perf()
             interrupt.check("the controller's decision")  # its solver may have swallowed it
             u = np.asarray(decision.u, dtype=float).reshape(-1)
-            if u.shape != (2,) or not (math.isfinite(u[0]) and math.isfinite(u[1])):
+            if u.shape != (nu,) or not math.isfinite(float(u.sum())):
                 raise ControllerError(f"step {k} (t = {t_k:g} s): controller {controller.name!r} "
-                                      f"returned u = {decision.u!r}; need 2 finite numbers")
+                                      f"returned u = {decision.u!r}; need {nu} finite numbers")
                 # (the controller contract: a failed solve returns a fallback u, never NaN)
-            c1, c2 = float(u[0]), float(u[1])
-            a1, a2 = (min(max(c1, lo1), hi1), min(max(c2, lo2), hi2)) if clip else (c1, c2)
+            cmd = u.tolist()
+            applied = [min(max(c, a), b) for c, a, b in zip(cmd, lo_l, hi_l)] if clip else list(cmd)
             status = decision.status
             safe, event = False, ""
             if supervisor is not None:
                 fb = status.is_fallback if isinstance(status, SolveStatus) else str(status).startswith("FALLBACK")
-                (a1, a2), event = supervisor.supervise(m, (a1, a2), fb)
-                a1, a2 = float(a1), float(a2)
+                sv_u, event = supervisor.supervise(m, applied, fb)
+                applied = [float(v) for v in sv_u]
                 safe = supervisor.tripped
             advancing = True
             p0 = perf()
-            plant.step(np.array((a1, a2)), ts_f)
-            u_applied[0], u_applied[1] = a1, a2
+            plant.step(np.array(applied), ts_f)
+            u_applied[:] = applied
             p1 = perf()
             dt_dec = d1 - d0
             missed = dt_dec > budget
             misses += missed
             info = decision.info
+            if est_info is not None:
+                info = {**info, "t_est_s": t_est, **est_info}
             if info and not known_info.issuperset(info):
                 new = [key for key in info if key not in known_info]
                 info_keys += new
                 known_info.update(new)
                 recorder.extend_columns([INFO_PREFIX + key for key in new])
-            row = {"k": k, "t_s": t_k, "regd": regd[k], "y1_ref_mw": y1_ref[k], "y1_mw": m.y1_mw,
-                   "y2_ref_mjps": y2_ref[k], "y2_mjps": m.y2_mjps, "pressure_kpa": m.pressure_kpa,
-                   "u1": a1, "u2": a2, "u1_cmd": c1, "u2_cmd": c2,
+            row = {"k": k, "t_s": t_k, "signal": sig_grid[k], **m.outputs,
                    "status": status.name if isinstance(status, SolveStatus) else str(status),
+                   "reason": decision.reason,
                    "solve_time_s": float(decision.solve_time_s), "decide_time_s": dt_dec,
-                   "deadline_missed": missed,
-                   "safe_mode": safe, "supervisor_event": event}
+                   "deadline_missed": missed, "safe_mode": safe, "supervisor_event": event}
+            for col, a in ref_cols:
+                row[col] = a[k]
+            row.update(zip(input_names, applied))
+            row.update(zip(cmd_names, cmd))
             if m.x is not None:   # a plant exposing only measured signals has no state columns to fill
-                row.update(zip(STATE_NAMES, m.x.tolist()))
+                row.update(zip(state_names, m.x.tolist()))
             if sensors is not None and m.signals:   # the imperfect readings the controller got
                 new = [MEAS_PREFIX + name for name in m.signals if MEAS_PREFIX + name not in known_meas]
                 if new:
@@ -528,7 +620,8 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
                 row[INFO_PREFIX + key] = _cell(info.get(key))
             recorder.record(row)
             k_done, advancing = k + 1, False
-            progress.update(k, t_k, m.y1_mw, y1_ref[k], m.pressure_kpa, dt_dec, missed)
+            progress.update(k, t_k, m.outputs[power], ref_power[k] if ref_power is not None else nan,
+                            m.outputs[band] if band is not None else nan, dt_dec, missed)
             i = k - k0
             t_dec[i] = dt_dec
             t_pl[i] = (p1 - p0) + t_meas
@@ -564,6 +657,14 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     return RunResult(status=status_text, k_start=k0, k_end=k_stop, n_steps=n, checkpoint=cp,
                      deadline_misses=misses, timing=StepTiming(t_dec, t_pl, t_tot),
                      recorder=recorder, run_dir=getattr(recorder, "run_dir", None))
+
+
+def _prior(m: Measurement, estimator) -> Measurement:
+    """The first measurement as a controller warming up after an estimator's reset sees it: the state
+    the estimator starts from (its prior), where it can say (``prior_state()``)."""
+    x = estimator.prior_state() if callable(getattr(estimator, "prior_state", None)) else m.x
+    return Measurement(k=m.k, t_s=m.t_s, x=None if x is None else np.asarray(x, dtype=float),
+                       outputs=m.outputs, signals=m.signals)
 
 
 def _supervisor_metadata(recorder, supervisor) -> None:

@@ -39,9 +39,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from districtfr.core.errors import DistrictfrError, InputError
 from districtfr.core.paths import REPO
-from districtfr.cosim.loop.master import Checkpoint, MemoryRecorder, _resume_entry, typed_trajectory
-from districtfr.models.twosite.equations import STATE_NAMES
+from districtfr.cosim.loop.master import (
+    INFO_PREFIX,
+    MEAS_PREFIX,
+    Checkpoint,
+    MemoryRecorder,
+    resume_entry,
+    typed_trajectory,
+)
 
 __all__ = ["RunRecorder", "load_run", "resume_point", "versions", "git_commit", "default_run_dir",
            "RunDirError", "RecordingError", "safe_name", "scenario_hash"]
@@ -59,14 +66,18 @@ _PACKAGES = ("districtfr", "numpy", "scipy", "pandas", "pyarrow", "casadi", "cvx
              "matplotlib")
 
 
-class RunDirError(ValueError):
+class RunDirError(InputError):
     """A run directory that cannot be written (already holds a run, claimed by another run, not a
     writable directory) or read (not a run)."""
 
 
-class RecordingError(OSError):
+class RecordingError(DistrictfrError, OSError):
     """Writing the record failed part-way (e.g. the disk is full); the message says how many steps
     are on disk."""
+
+    def __init__(self, errno: int | None, message: str) -> None:
+        super().__init__(message)
+        self.errno, self.strerror = errno, message
 
 
 def safe_name(name: str) -> str:
@@ -426,7 +437,7 @@ class RunRecorder(MemoryRecorder):
             self._release()
 
     def _finish(self, status: str, resume) -> None:
-        resume = _resume_entry(resume)
+        resume = resume_entry(resume)
         if self._fh is not None:
             try:
                 self._fh.flush()
@@ -577,7 +588,8 @@ def resume_point(run_dir, k: int | None = None):
 
     ``k=None``: the metadata's resume point (the state before the first step not completed) if
     recorded, else the last recorded row (that step is then redone). ``k`` given: the state of row k,
-    i.e. before step k. The checkpoint carries only the 13 states; the plant is re-initialized there
+    i.e. before step k. The checkpoint carries only the states (the columns the master writes after
+    ``supervisor_event``, before the ``info_`` and ``meas_`` ones); the plant is re-initialized there
     and the controller reset (exact for controllers without memory, such as the feed-forward law).
     """
     traj, meta = load_run(run_dir)
@@ -594,5 +606,6 @@ def resume_point(run_dir, k: int | None = None):
         raise RunDirError(f"{run_dir}: no recorded row for step {k} "
                           f"(steps {int(traj['k'].min())}…{int(traj['k'].max())} recorded)")
     row = traj.loc[rows[0]]
-    return Checkpoint(k=k, t_s=float(row["t_s"]),
-                      x=np.array([float(row[n]) for n in STATE_NAMES]))
+    cols = list(traj.columns)
+    states = [c for c in cols[cols.index("supervisor_event") + 1:] if not c.startswith((INFO_PREFIX, MEAS_PREFIX))]
+    return Checkpoint(k=k, t_s=float(row["t_s"]), x=np.array([float(row[n]) for n in states]))

@@ -1,376 +1,330 @@
-"""PJM RegD signal loading and power-reference construction.
+"""PJM's regulation market for RegD: its signal, its performance score (Manual 12) and its
+settlement (Manual 28), as one :class:`~districtfr.cosim.market.base.Market` (``MARKET``, registry name
+``pjm_regd``).
 
-Conventions (see ``shared/data/README.md``):
-
-* A RegD file is a comma-separated CSV with one header line naming at least ``t_s`` (seconds from
-  the first sample) and the signal column (``regd`` by default); extra columns are allowed.
-* ``regd`` is PJM's normalized Regulation D dispatch signal, dimensionless, in [-1, 1]:
-  +1 = full regulation capability up, -1 = full down.
-* The two-site plant's power reference is ``y1_ref = Y1_nom + Y1_AS * regd`` with
-  Y1_nom = :data:`~districtfr.core.contract.NOMINAL_MW` and Y1_AS = :data:`~districtfr.core.contract.AMPLITUDE_MW`
-  (5 MW and 2 MW: ``1.0 + 0.4 * regd`` in p.u. of the model's 5-MW power base).
-
-Line numbers in error messages are 1-based line numbers of the file, the header being line 1, so the
-first data row is line 2.
+* Signal: a CSV with ``t_s`` and ``regd`` (PJM's normalized Regulation D dispatch signal, in
+  [-1, 1]: +1 = full regulation capability up, -1 = full down); the two-site plant's power reference is
+  ``y1_ref = Y1_nom + Y1_AS · regd`` (5 MW and 2 MW: ``1.0 + 0.4 · regd`` in p.u. of its 5-MW base).
+* Score: :func:`pjm_performance_score` (accuracy, delay, precision, composite, per 5-min window and
+  per hour).
+* Settlement: :func:`revenue` — per hour h, capability credit A·s_h·RMCCP_h and performance credit
+  A·s_h·mileage_h·RMPCP_h, s_h the hour's performance score; prices from :func:`load_prices`.
 """
 
 from __future__ import annotations
 
-import io
 import math
-import os
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from districtfr.core.contract import AMPLITUDE_MW, NOMINAL_MW
-from districtfr.core.paths import SHARED_DATA_ENV, shared_data_dir  # noqa: F401
-from districtfr.models.twosite.equilibrium import equilibrium_heat_flow_mjps
-from districtfr.models.twosite.params import TwoSiteParams
+from districtfr.cosim.market.signal import MarketSignal, load_signal
 
-__all__ = [
-    "SignalError",
-    "RegDSignal",
-    "shared_data_dir",
-    "load_regd",
-    "require_duration",
-    "power_reference_mw",
-    "mw_to_pu",
-    "NOMINAL_MW",
-    "AMPLITUDE_MW",
-    "BASE_MW",
-    "RegDReference",
-]
+__all__ = ["MARKET", "PJMRegD", "pjm_performance_score", "load_regd", "load_prices", "revenue",
+           "PRICE_COLUMNS", "QUALIFYING_SCORE"]
 
-BASE_MW = TwoSiteParams().base_mw
-"""Per-unit base for y1 [MW]: the default model's (``TwoSiteParams.P_base``)."""
+#: the composite a resource must reach in PJM's qualification test
+QUALIFYING_SCORE = 0.75
+#: columns of a price file of :func:`load_prices`
+PRICE_COLUMNS = ("hour", "capability_usd_per_mwh", "performance_usd_per_mwh", "mileage_ratio")
 
 
-# Relative tolerance on the sampling step: file times are written as decimals, so an exact float
-# comparison would reject legitimate grids such as 0.1-s steps.
-_STEP_RTOL = 1e-6
-# Guards floor() against times that sit on a grid point but land a hair below it in floating point.
-_GRID_EPS = 1e-9
+def load_regd(path, *, column: str = "regd") -> MarketSignal:
+    """A RegD signal file (:func:`~districtfr.cosim.market.signal.load_signal` with PJM's column)."""
+    return load_signal(path, column=column)
 
 
-class SignalError(ValueError):
-    """A RegD signal file or a signal is unusable; the message names the file and, where it applies,
-    the 1-based line number in the file (header = line 1)."""
+# PJM scoring constants (Manual 12 §4.5.6).
+_PJM_SAMPLE_S = 10.0
+_PJM_WINDOW_S = 300.0
+_PJM_MAX_DELAY_S = 300.0
+_TIE_TOL = 1e-12
+_PJM_WINDOW_SAMPLES = int(round(_PJM_WINDOW_S / _PJM_SAMPLE_S))
 
 
-@dataclass(frozen=True, eq=False)
-class RegDSignal:
-    """A normalized RegD signal on a uniform grid.
-
-    Attributes
-    ----------
-    t_s : np.ndarray, shape (n,)
-        Sample times [s], strictly increasing, uniform step ``dt_s``; read-only.
-    regd : np.ndarray, shape (n,)
-        Normalized RegD signal [-], in [-1, 1]; read-only.
-    dt_s : float
-        Sampling step [s].
-    source : str
-        Where the samples came from (file path, or a description).
-
-    The signal is sample-and-hold: sample k applies on ``[t_s[k], t_s[k] + dt_s)``. Before the first
-    sample it is 0.0 (the reference held at nominal, as in the warm-up before t = 0); from the last
-    sample on it holds the last sample (the paper authors instead fall back to nominal; holding avoids
-    an artificial step at the end of the data).
-
-    ``eq=False``: equality and hashing are by identity, since element-wise array comparison has no
-    single truth value.
-    """
-
-    t_s: np.ndarray
-    regd: np.ndarray
-    dt_s: float
-    source: str
-
-    def __post_init__(self) -> None:
-        t = np.array(self.t_s, dtype=float, copy=True).reshape(-1)
-        r = np.array(self.regd, dtype=float, copy=True).reshape(-1)
-        if t.shape != r.shape:
-            raise SignalError(f"{self.source}: t_s has {t.size} samples but regd has {r.size}")
-        if t.size < 2:
-            raise SignalError(f"{self.source}: need at least 2 samples, got {t.size}")
-        if not (math.isfinite(self.dt_s) and self.dt_s > 0):
-            raise SignalError(f"{self.source}: dt_s must be a positive number, got {self.dt_s!r}")
-        t.setflags(write=False)
-        r.setflags(write=False)
-        object.__setattr__(self, "t_s", t)
-        object.__setattr__(self, "regd", r)
-        object.__setattr__(self, "dt_s", float(self.dt_s))
-
-    @property
-    def n_samples(self) -> int:
-        """Number of samples."""
-        return int(self.t_s.size)
-
-    @property
-    def duration_s(self) -> float:
-        """Time from the first to the last sample [s] (2400 s for a 1201-sample 2-s file)."""
-        return float(self.t_s[-1] - self.t_s[0])
-
-    def _index(self, t_s: np.ndarray) -> np.ndarray:
-        k = np.floor((t_s - self.t_s[0]) / self.dt_s + _GRID_EPS)
-        return np.minimum(k, self.n_samples - 1)
-
-    def value_at(self, t_s: float | np.ndarray) -> float | np.ndarray:
-        """RegD value [-] at time(s) ``t_s`` [s], sample-and-hold on the grid.
-
-        Before the first sample: 0.0 (nominal). At or past the last sample: the last sample is held.
-        Returns a float for a scalar argument, else an array of the argument's shape.
-        """
-        t = np.asarray(t_s, dtype=float)
-        k = self._index(t)
-        before = k < 0
-        out = np.where(before, 0.0, self.regd[np.where(before, 0, k).astype(np.int64)])
-        if out.ndim == 0:
-            return float(out)
-        return out
-
-    def preview(self, t_s: float, n_samples: int) -> np.ndarray:
-        """Samples at ``t_s, t_s + dt_s, …, t_s + (n_samples − 1)·dt_s`` [-], shape (n_samples,).
-
-        Each sample follows :meth:`value_at`: 0.0 before the first sample (reference held at nominal),
-        the last sample held past the end.
-        """
-        if n_samples < 0:
-            raise ValueError(f"n_samples must be >= 0, got {n_samples}")
-        times = float(t_s) + self.dt_s * np.arange(int(n_samples), dtype=float)
-        return np.atleast_1d(self.value_at(times)).astype(float)
 
 
-#: longest header line read [characters]: a signal header is a few names, not megabytes
-MAX_HEADER_CHARS = 4096
+def _block_mean(x: np.ndarray, k: int) -> np.ndarray:
+    n = (x.size // k) * k
+    return x[:n].reshape(-1, k).mean(axis=1)
 
 
-def clip_text(text: str, n: int = 120) -> str:
-    """``text`` shortened to at most ``n`` characters for an error message (bad content is
-    echoed, but never whole: a 100-MB line must not become a 100-MB message)."""
-    text = str(text)
-    return text if len(text) <= n else f"{text[:n]}… ({len(text):,} characters)"
+def _window_correlation(s: np.ndarray, r: np.ndarray, flat_std: float) -> float:
+    """Correlation score of one (signal, shifted response) pair, in [0, 1], never NaN."""
+    if np.std(s) < flat_std:
+        # Manual 12: for a (nearly) flat regulation signal the correlation is replaced by
+        # 1 − |slope(signal) − slope(response)| from linear regressions. Slopes are taken in
+        # normalized units per window length (5 min), so a response drifting by the full capability
+        # over a window scores 0.
+        x = np.arange(s.size) / _PJM_WINDOW_SAMPLES
+        slope_s = np.polyfit(x, s, 1)[0]
+        slope_r = np.polyfit(x, r, 1)[0]
+        return float(np.clip(1.0 - abs(slope_s - slope_r), 0.0, 1.0))
+    if np.std(r) < 1e-12:
+        # A flat response to a moving signal carries no correlation; Pearson would be 0/0.
+        return 0.0
+    c = np.corrcoef(s, r)[0, 1]
+    return float(np.clip(c, 0.0, 1.0)) if np.isfinite(c) else 0.0
 
 
-def _not_utf8(path: Path, exc: UnicodeDecodeError) -> SignalError:
-    try:
-        with path.open("rb") as fh:
-            head = fh.read(exc.start + 1) if exc.start < (1 << 26) else b""
-        line = head[:exc.start].count(b"\n") + 1
-        where = f"line {line}: " if head else ""
-    except OSError:
-        where = ""
-    return SignalError(f"{path}: {where}not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
-                       f"{exc.start}); save the signal as a UTF-8 (or ASCII) CSV")
+def _shifted_correlations(s: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """:func:`_window_correlation` of the (not flat) signal window ``s`` (n,) against each row of
+    ``R`` (m, n), as numpy's corrcoef computes it (centred sums, divided by each standard
+    deviation), clipped to [0, 1], 0 for a flat response or a non-finite value."""
+    xs = s - s.mean()
+    Rs = R - R.mean(axis=1, keepdims=True)
+    n1 = s.size - 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = (Rs @ xs / n1) / np.sqrt(xs @ xs / n1) / np.sqrt(np.einsum("ij,ij->i", Rs, Rs) / n1)
+    c = np.clip(c, -1.0, 1.0)     # (corrcoef clips its real part to [-1, 1] too)
+    c = np.where(np.isfinite(c), np.clip(c, 0.0, 1.0), 0.0)
+    c[R.std(axis=1) < 1e-12] = 0.0
+    return c
 
 
-def _read_header(path: Path) -> list[str]:
-    with path.open("r", encoding="utf-8-sig", newline="") as fh:
-        first = fh.readline(MAX_HEADER_CHARS + 1)
-    if len(first) > MAX_HEADER_CHARS and not first.endswith("\n"):
-        raise SignalError(f"{path}: line 1: the header is longer than {MAX_HEADER_CHARS} characters "
-                          f"(starts {clip_text(first, 60)!r}); expected 't_s,regd'")
-    if not first.strip():
-        raise SignalError(f"{path}: line 1: empty file or empty header (expected 't_s,regd')")
-    # names are taken without surrounding spaces: "t_s, regd" is the header t_s,regd
-    return [name.strip() for name in first.rstrip("\r\n").split(",")]
-
-
-def _parse_slow(path: Path, names: list[str], t_col: int, v_col: int) -> tuple[np.ndarray, np.ndarray]:
-    """Line-by-line parse; authoritative about what is wrong and where. Only used when the fast
-    path failed or produced non-finite values, so its cost is paid only on bad files."""
-    with path.open("r", encoding="utf-8-sig", newline="") as fh:
-        lines = fh.read().splitlines()
-    # Trailing blank lines are an editor artefact, not missing data.
-    while len(lines) > 1 and not lines[-1].strip():
-        lines.pop()
-    n_fields = len(names)
-    t = np.empty(len(lines) - 1)
-    v = np.empty(len(lines) - 1)
-    for i, line in enumerate(lines[1:]):
-        lineno = i + 2
-        if not line.strip():
-            raise SignalError(f"{path}: line {lineno}: empty line inside the data")
-        fields = line.split(",")
-        if len(fields) != n_fields:
-            raise SignalError(
-                f"{path}: line {lineno}: expected {n_fields} comma-separated fields "
-                f"({clip_text(','.join(names))}), found {len(fields)}: {clip_text(line)!r}"
-            )
-        for col, dest in ((t_col, t), (v_col, v)):
-            text = fields[col].strip()
-            try:
-                x = float(text)
-            except ValueError:
-                raise SignalError(
-                    f"{path}: line {lineno}: column {names[col]!r} is not a number: {clip_text(text)!r}"
-                ) from None
-            if not math.isfinite(x):
-                raise SignalError(f"{path}: line {lineno}: column {names[col]!r} is {clip_text(text)!r} "
-                                  f"(must be finite)")
-            dest[i] = x
-    return t, v
-
-
-def load_regd(path: str | os.PathLike, *, column: str = "regd") -> RegDSignal:
-    """Load a normalized RegD signal from a CSV file.
+def pjm_performance_score(
+    regd_signal: np.ndarray,
+    response: np.ndarray,
+    dt_s: float,
+    *,
+    t0_s: float = 0.0,
+    delay_rule: str = "coincident",
+    flat_std: float = 1e-3,
+    min_overlap_fraction: float = 0.5,
+) -> dict[str, Any]:
+    """PJM RegD performance score (PJM Manual 12: Balancing Operations, §4.5.6 "Performance Score";
+    the same text is §4.4.6 in older revisions).
 
     Parameters
     ----------
-    path : path-like
-        CSV with one header line containing ``t_s`` and ``column``; extra columns are allowed.
-    column : str
-        Name of the signal column (default ``"regd"``).
+    regd_signal : array, shape (n,)
+        Normalized regulation signal [-] on a uniform grid of step ``dt_s``.
+    response : array, shape (n,)
+        Normalized resource response [-], ``(P − P_nominal) / amplitude``, same grid.
+    dt_s : float
+        Sampling step [s]; 10 s must be an integer multiple of it (2 s for RegD files).
+    t0_s : float
+        Time of the first sample [s]; only used to label windows and hours.
+    delay_rule : {"correlation", "coincident"}
+        How the delay δ* of a window is chosen. ``"coincident"`` (default): δ* maximizes
+        correlation + delay score, the manual's "highest coincident Correlation and Delay score",
+        which trades a little correlation for a shorter delay. ``"correlation"``: δ* maximizes the
+        correlation alone (a common simplification; it never scores a lower accuracy).
+    flat_std : float
+        Standard deviation [-] of a signal window below which it counts as flat (see below).
+    min_overlap_fraction : float
+        Near the end of the data, delays whose shifted response window would run past the last
+        sample are scored on the truncated overlap if it holds at least this fraction of a window.
+
+    Method (all on 10-s samples, the average of the samples in each 10 s; an incomplete last 10 s
+    is dropped), per 5-minute window of 30 samples (non-overlapping, from the first sample;
+    an incomplete last window is dropped):
+
+    * accuracy (correlation) score = max over δ ∈ {0, 10, …, 300 s} of the Pearson correlation
+      between signal(t) and response(t + δ), t over the window, clipped to [0, 1];
+    * delay score = |(δ* − 5 min) / 5 min|;
+    * precision score = 1 − (1/n) Σ |response − signal| / mean|signal|, over the window's n = 30
+      samples without shift, clipped to [0, 1];
+    * composite = (accuracy + delay + precision) / 3.
+
+    Choices where the manual leaves room (none lets NaN out):
+
+    * flat signal window (std < ``flat_std``): the manual's replacement
+      1 − |slope(signal) − slope(response)|, slopes of least-squares lines in normalized units per
+      window length; a flat signal followed by a flat response scores 1;
+    * flat response to a moving signal: correlation 0 (Pearson is 0/0 there);
+    * no delay with a positive correlation (max correlation 0): delay score 0, since no delay can be
+      identified; otherwise a resource that does nothing would earn full delay credit;
+    * mean|signal| below 1e-6 in a window: the precision denominator is 1 (the full capability);
+    * near the end of the data, see ``min_overlap_fraction``; δ = 0 is always available;
+    * the manual's 10-s allowance for signal propagation is not applied (the response here is
+      measured at the plant, with no telemetry path);
+    * among scores equal within 1e-12 the smallest δ wins (periodic signals, rounding).
 
     Returns
     -------
-    RegDSignal
-        With ``dt_s`` the (uniform) step of the file and ``source`` the path.
+    dict
+        ``accuracy``, ``delay``, ``precision``, ``composite`` (float, mean over all complete
+        windows), ``n_windows`` (int); per-window arrays of shape (n_windows,):
+        ``window_start_s``, ``window_accuracy``, ``window_delay``, ``window_precision``,
+        ``window_composite``, ``window_delay_s`` (δ* [s]); per-hour arrays (hour h averages the
+        windows starting in [t0 + 3600h, t0 + 3600(h+1)); the last hour may be partial):
+        ``hour_start_s``, ``hourly_accuracy``, ``hourly_delay``, ``hourly_precision``,
+        ``hourly_composite``, ``hourly_n_windows``.
 
     Raises
     ------
-    SignalError
-        Missing file; header without ``t_s`` or ``column`` (or with duplicates); a malformed row
-        (non-numeric value, wrong number of fields, empty line); NaN or inf; time not strictly
-        increasing; non-uniform sampling or a gap (step differing from the median step by more than
-        1e-6·dt); values outside [-1, 1]; fewer than 2 samples. Row problems name the line.
+    ValueError
+        Mismatched shapes, non-finite values, a step that does not divide 10 s, an unknown
+        ``delay_rule``, or less than one complete 5-minute window of data.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise SignalError(f"{path}: file not found")
+    s_raw = np.asarray(regd_signal, dtype=float).reshape(-1)
+    r_raw = np.asarray(response, dtype=float).reshape(-1)
+    if s_raw.shape != r_raw.shape:
+        raise ValueError(f"signal has {s_raw.size} samples but response has {r_raw.size}")
+    if not (np.isfinite(s_raw).all() and np.isfinite(r_raw).all()):
+        raise ValueError("signal and response must be finite")
+    if delay_rule not in ("correlation", "coincident"):
+        raise ValueError(f"delay_rule must be 'correlation' or 'coincident', got {delay_rule!r}")
+    if not dt_s > 0:
+        raise ValueError(f"dt_s must be positive, got {dt_s}")
+    per_block = _PJM_SAMPLE_S / dt_s
+    k = int(round(per_block))
+    if k < 1 or abs(per_block - k) > 1e-9 * per_block:
+        raise ValueError(f"10 s is not an integer multiple of dt_s = {dt_s} s")
+
+    s10 = _block_mean(s_raw, k)
+    r10 = _block_mean(r_raw, k)
+    win = int(round(_PJM_WINDOW_S / _PJM_SAMPLE_S))
+    n_delay = int(round(_PJM_MAX_DELAY_S / _PJM_SAMPLE_S))
+    n_win = s10.size // win
+    if n_win == 0:
+        raise ValueError(
+            f"need at least one complete 5-minute window, got {s_raw.size} samples of {dt_s} s"
+        )
+    min_overlap = max(2, int(np.ceil(min_overlap_fraction * win)))
+
+    acc = np.zeros(n_win)
+    dly = np.zeros(n_win)
+    prec = np.zeros(n_win)
+    dly_s = np.zeros(n_win)
+    # every full-length shifted response window at once (rows: start sample a + d)
+    shifted = np.lib.stride_tricks.sliding_window_view(r10, win) if r10.size >= win else None
+    for w in range(n_win):
+        a = w * win
+        s_w = s10[a : a + win]
+        corr = np.full(n_delay + 1, -np.inf)
+        # the delays whose response window is complete: all at once (same numbers as
+        # _window_correlation to round-off); the truncated ones near the end, one by one
+        n_full = 0 if shifted is None else min(n_delay + 1, shifted.shape[0] - a)
+        if n_full > 0 and not np.std(s_w) < flat_std:
+            corr[:n_full] = _shifted_correlations(s_w, shifted[a : a + n_full])
+        else:
+            n_full = 0
+        for d in range(n_full, n_delay + 1):
+            r_w = r10[a + d : a + d + win]
+            m = r_w.size
+            if m < win and m < min_overlap:
+                break
+            corr[d] = _window_correlation(s_w[:m], r_w, flat_std)
+        delays = np.arange(n_delay + 1)
+        delay_scores = np.abs((delays - n_delay) / n_delay)
+        valid = np.isfinite(corr)
+        if delay_rule == "correlation":
+            objective = np.where(valid, corr, -np.inf)
+        else:
+            objective = np.where(valid, corr + delay_scores, -np.inf)
+        # Ties within rounding go to the smallest δ: for a periodic stretch of signal the exact
+        # delay and a delay of one period both correlate to 1, and rounding must not pick the latter.
+        best = int(np.flatnonzero(objective >= objective.max() - _TIE_TOL)[0])
+        acc[w] = corr[best]
+        dly[w] = delay_scores[best] if corr[best] > 0.0 else 0.0
+        dly_s[w] = best * _PJM_SAMPLE_S
+
+        r_now = r10[a : a + win]
+        denom = np.mean(np.abs(s_w))
+        if denom < 1e-6:
+            denom = 1.0
+        prec[w] = float(np.clip(1.0 - np.mean(np.abs(r_now - s_w)) / denom, 0.0, 1.0))
+
+    comp = (acc + dly + prec) / 3.0
+    start = t0_s + np.arange(n_win) * _PJM_WINDOW_S
+    hour = ((start - t0_s) // 3600.0).astype(int)
+    hours = np.unique(hour)
+
+    def hourly(x: np.ndarray) -> np.ndarray:
+        return np.array([x[hour == h].mean() for h in hours])
+
+    return {
+        "accuracy": float(acc.mean()),
+        "delay": float(dly.mean()),
+        "precision": float(prec.mean()),
+        "composite": float(comp.mean()),
+        "n_windows": int(n_win),
+        "window_start_s": start,
+        "window_accuracy": acc,
+        "window_delay": dly,
+        "window_precision": prec,
+        "window_composite": comp,
+        "window_delay_s": dly_s,
+        "hour_start_s": t0_s + hours * 3600.0,
+        "hourly_accuracy": hourly(acc),
+        "hourly_delay": hourly(dly),
+        "hourly_precision": hourly(prec),
+        "hourly_composite": hourly(comp),
+        "hourly_n_windows": np.array([int((hour == h).sum()) for h in hours]),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# settlement (Manual 28)
+# --------------------------------------------------------------------------------------------------
+
+
+def load_prices(path) -> pd.DataFrame:
+    """The hourly price table (columns :data:`PRICE_COLUMNS`), indexed by hour; ValueError if unusable."""
     try:
-        return _load_regd(path, column)
-    except UnicodeDecodeError as exc:
-        raise _not_utf8(path, exc) from None
+        df = pd.read_csv(path)
+    except Exception as exc:   # noqa: BLE001 — any unreadable file is the same user error
+        raise ValueError(f"{path}: cannot read ({exc})") from None
+    missing = [c for c in PRICE_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing} (need {', '.join(PRICE_COLUMNS)})")
+    vals = df[list(PRICE_COLUMNS)].apply(pd.to_numeric, errors="coerce")
+    bad = vals.index[vals.isna().any(axis=1)].tolist()
+    if bad:
+        raise ValueError(f"{path}: non-numeric or empty values on line(s) {[i + 2 for i in bad]}")
+    if vals["hour"].duplicated().any():
+        raise ValueError(f"{path}: an hour appears twice")
+    return vals.set_index(vals["hour"].astype(int))
 
 
-def _load_regd(path: Path, column: str) -> RegDSignal:
-    names = _read_header(path)
-    for required in ("t_s", column):
-        if required not in names:
-            raise SignalError(
-                f"{path}: line 1: header has no column {required!r} (found {clip_text(names)}); "
-                f"expected 't_s,{column}'"
-            )
-    dupes = sorted({n for n in names if names.count(n) > 1})
-    if dupes:
-        raise SignalError(f"{path}: line 1: duplicate column name(s) {clip_text(dupes)} in header")
-    t_col, v_col = names.index("t_s"), names.index(column)
-
-    t = v = None
-    raw = path.read_bytes()
-    try:
-        # Cheap whole-file field-count screen: pandas pads short rows silently, so a row missing a
-        # field of an unused column would otherwise pass. Too many fields make pandas raise; blank
-        # lines are kept (NaN rows) so they are reported, not skipped. Any of these sends the file to
-        # the line-by-line parser, which names the line.
-        if raw.count(b",") != (len(names) - 1) * len(raw.splitlines()):
-            raise ValueError("field count")
-        frame = pd.read_csv(
-            io.BytesIO(raw),
-            sep=",",
-            header=0,
-            names=names,          # the stripped names (a header "t_s, regd" is accepted)
-            dtype={"t_s": np.float64, column: np.float64},
-            skip_blank_lines=False,
-            keep_default_na=False,
-            na_values={"t_s": [""], column: [""]},
-            encoding="utf-8-sig",
-            engine="c",
-        )
-        t = frame["t_s"].to_numpy()
-        v = frame[column].to_numpy()
-        if frame.shape[1] != len(names) or frame.isna().to_numpy().any() or not (
-            np.isfinite(t).all() and np.isfinite(v).all()
-        ):
-            t = v = None
-    except (ValueError, KeyError, pd.errors.ParserError):
-        t = v = None
-    if t is None:
-        t, v = _parse_slow(path, names, t_col, v_col)
-
-    if t.size < 2:
-        raise SignalError(f"{path}: need at least 2 samples, found {t.size}")
-
-    steps = np.diff(t)
-    bad = np.flatnonzero(steps <= 0)
-    if bad.size:
-        i = int(bad[0])
-        raise SignalError(
-            f"{path}: line {i + 3}: time not strictly increasing (t_s = {t[i + 1]:g} after {t[i]:g})"
-        )
-    dt = float(np.median(steps))
-    bad = np.flatnonzero(np.abs(steps - dt) > _STEP_RTOL * dt)
-    if bad.size:
-        i = int(bad[0])
-        raise SignalError(
-            f"{path}: line {i + 3}: step {steps[i]:g} s (t_s {t[i]:g} -> {t[i + 1]:g}) differs from the "
-            f"sampling step {dt:g} s: gap or non-uniform sampling ({bad.size} such step(s))"
-        )
-    out = np.flatnonzero(np.abs(v) > 1.0)
-    if out.size:
-        i = int(out[0])
-        raise SignalError(
-            f"{path}: line {i + 2}: {column} = {v[i]:g} is outside [-1, 1] "
-            f"({out.size} value(s) out of range in total)"
-        )
-    return RegDSignal(t_s=t, regd=v, dt_s=dt, source=str(path))
+def revenue(capacity_mw: float, hourly_score, prices: pd.DataFrame, hours=None) -> dict:
+    """PJM regulation credits of one day [$]: capability = Σ_h A·s_h·RMCCP_h, performance =
+    Σ_h A·s_h·mileage_h·RMPCP_h, over the hours with a score (``hours``: their hour numbers,
+    default 0, 1, …). An hour without a price row earns nothing and is counted in ``unpriced_hours``."""
+    s = np.asarray(hourly_score, dtype=float)
+    hrs = np.arange(s.size) if hours is None else np.asarray(hours, dtype=int)
+    cap = perf = 0.0
+    unpriced = 0
+    for h, sh in zip(hrs, s):
+        if h not in prices.index or not math.isfinite(sh):
+            unpriced += 1
+            continue
+        p = prices.loc[h]
+        cap += capacity_mw * sh * float(p["capability_usd_per_mwh"])
+        perf += capacity_mw * sh * float(p["mileage_ratio"]) * float(p["performance_usd_per_mwh"])
+    return {"capability_usd": cap, "performance_usd": perf, "total_usd": cap + perf,
+            "unpriced_hours": unpriced}
 
 
-def require_duration(signal: RegDSignal, t_end_s: float) -> None:
-    """Raise :class:`SignalError` unless ``signal`` has samples up to ``t_end_s`` [s].
+class PJMRegD:
+    """PJM RegD as a :class:`~districtfr.cosim.market.base.Market` (module docstring)."""
 
-    The run is taken to start at t = 0 (before it the reference is nominal and needs no data); the
-    check is that the last sample is at or after ``t_end_s`` (within 1e-9·dt).
-    """
-    t_last = float(signal.t_s[-1])
-    if t_end_s > t_last + _GRID_EPS * signal.dt_s:
-        raise SignalError(
-            f"{signal.source}: signal covers {signal.t_s[0]:g}–{t_last:g} s, run needs 0–{t_end_s:g} s"
-        )
+    name = "pjm_regd"
+    key = "pjm"
+    signal_column = "regd"
+    score_keys = ("accuracy", "delay", "precision", "composite")
+    qualifying_score = QUALIFYING_SCORE
+
+    def load_signal(self, path, *, column: str | None = None) -> MarketSignal:
+        return load_signal(path, column=column or self.signal_column)
+
+    def score(self, signal, response, dt_s: float, *, t0_s: float = 0.0) -> dict[str, Any]:
+        return pjm_performance_score(signal, response, dt_s, t0_s=t0_s)
+
+    def settle(self, capacity_mw: float, hourly_score, prices, *, hours=None, **assumptions) -> dict:
+        if assumptions:
+            raise ValueError(f"PJM settlement takes no {', '.join(sorted(assumptions))}: the mileage "
+                             f"ratio is a column of the price table")
+        return revenue(capacity_mw, hourly_score, prices, hours)
+
+    def load_prices(self, path) -> pd.DataFrame:
+        return load_prices(path)
+
+    def __repr__(self) -> str:
+        return "districtfr.cosim.market.pjm.MARKET"
 
 
-def power_reference_mw(
-    regd: float | np.ndarray, nominal_mw: float = NOMINAL_MW, amplitude_mw: float = AMPLITUDE_MW
-) -> float | np.ndarray:
-    """Power reference y1_ref = nominal + amplitude·regd [MW]; scalar or array like ``regd`` [-]."""
-    out = nominal_mw + amplitude_mw * np.asarray(regd, dtype=float)
-    return float(out) if out.ndim == 0 else out
-
-
-def mw_to_pu(x_mw: float | np.ndarray, base_mw: float = BASE_MW) -> float | np.ndarray:
-    """Convert power [MW] to per unit of ``base_mw`` [MW]; scalar or array like ``x_mw``."""
-    out = np.asarray(x_mw, dtype=float) / base_mw
-    return float(out) if out.ndim == 0 else out
-
-
-@dataclass(frozen=True)
-class RegDReference:
-    """The power reference from a RegD signal and a constant heat-flow set-point.
-
-    ``regd(t) = 0`` for t < 0 (warm-up, reference held at nominal), else the signal's sample-and-hold
-    value at signal time ``signal.t_s[0] + start_offset_s + t`` (last sample held past the end).
-    ``y1_ref = nominal_mw + amplitude_mw·regd`` [MW]; ``y2_ref = y2_ref_mjps`` [MJ/s], by default
-    y2 on the default model's equilibrium line at the nominal power.
-    """
-
-    signal: Any  # districtfr.cosim.market.pjm.RegDSignal
-    nominal_mw: float = NOMINAL_MW
-    amplitude_mw: float = AMPLITUDE_MW
-    y2_ref_mjps: float | None = None
-    start_offset_s: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.y2_ref_mjps is None:
-            object.__setattr__(self, "y2_ref_mjps", equilibrium_heat_flow_mjps(self.nominal_mw / BASE_MW))
-
-    def sample(self, t_s):
-        t = np.asarray(t_s, dtype=float)
-        inside = self.signal.value_at(float(self.signal.t_s[0]) + self.start_offset_s + t)
-        regd = np.where(t < 0.0, 0.0, np.asarray(inside, dtype=float))
-        return (regd, np.asarray(power_reference_mw(regd, self.nominal_mw, self.amplitude_mw)),
-                np.full(t.shape, float(self.y2_ref_mjps)))
+MARKET = PJMRegD()

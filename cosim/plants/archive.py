@@ -20,6 +20,8 @@ import tempfile
 import zipfile
 from pathlib import Path, PurePosixPath
 
+from districtfr.core.errors import InputError
+
 __all__ = ["FMUArchiveError", "MAX_ENTRIES", "MAX_TOTAL_BYTES", "CHECKSUMS_PATH", "safe_extract",
            "read_checksums", "verify_checksums", "sha256_file", "entry_problem"]
 
@@ -31,13 +33,12 @@ CHECKSUMS_PATH = "extra/districtfr/SHA256SUMS"
 _CHUNK = 1 << 16
 
 
-class FMUArchiveError(ValueError):
+class FMUArchiveError(InputError):
     """The archive cannot be used; ``problems`` lists every reason (one line each)."""
 
     def __init__(self, path: str, problems: list[str]) -> None:
         self.path = str(path)
-        self.problems = list(problems)
-        super().__init__(f"{path}: " + "; ".join(self.problems))
+        super().__init__(f"{path}: " + "; ".join(problems), problems=problems, source=str(path))
 
 
 def entry_problem(info: zipfile.ZipInfo) -> str | None:

@@ -24,6 +24,7 @@ import zipfile
 from pathlib import Path
 from typing import Mapping
 
+from districtfr.core.errors import DistrictfrError, InputError
 from districtfr.cosim.plants.archive import FMUArchiveError, entry_problem, safe_extract, verify_checksums
 
 __all__ = ["FMUInterfaceError", "FMUStepError", "FMUInstance", "read_checked", "extract_checked"]
@@ -84,17 +85,16 @@ def _load_problem(inst: "FMUInstance", exc: Exception) -> str:
             f"for another platform: rebuild the FMU for {platform}")
 
 
-class FMUInterfaceError(ValueError):
+class FMUInterfaceError(InputError):
     """The FMU cannot serve as the plant; the message lists every problem found, one per line."""
 
     def __init__(self, path: str, problems: list[str]) -> None:
         self.path = path
-        self.problems = list(problems)
-        super().__init__(f"{path}: FMU does not fit the plant interface "
-                         f"({len(problems)} problem(s)):\n  - " + "\n  - ".join(problems))
+        super().__init__(f"{path}: FMU does not fit the plant interface ({len(problems)} problem(s)):\n  - "
+                         + "\n  - ".join(problems), problems=problems, source=str(path))
 
 
-class FMUStepError(RuntimeError):
+class FMUStepError(DistrictfrError, RuntimeError):
     """An FMI call failed during the run (e.g. ``fmi2DoStep`` returned fmi2Error on a NaN input)."""
 
 

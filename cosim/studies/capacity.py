@@ -56,10 +56,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Hashable, Iterable
 
-import numpy as np
 import pandas as pd
 
-from districtfr.cosim.scenario import REPO, ScenarioError
+from districtfr.core.paths import REPO
+from districtfr.cosim.market.base import DEFAULT_MARKET, market
+from districtfr.cosim.scenario import ScenarioError
 from districtfr.cosim.studies.sweep import (
     STOPPED,
     Case,
@@ -72,11 +73,10 @@ from districtfr.cosim.studies.sweep import (
 )
 
 __all__ = ["CapacityStudy", "Formulation", "load_capacity_study", "bisect_many", "feasible",
-           "revenue", "load_prices", "run_capacity", "CapacityResult", "capacity_table"]
+           "run_capacity", "CapacityResult", "capacity_table"]
 
 _KEYS = {"name", "description", "days", "heat_levels", "amplitude_mw", "tolerance_mw", "min_score",
          "band_tolerance_kpa", "set", "prices", "formulations"}
-PRICE_COLUMNS = ("hour", "capability_usd_per_mwh", "performance_usd_per_mwh", "mileage_ratio")
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,7 @@ class CapacityStudy:
     formulations: tuple[Formulation, ...]
     prices: Path | None = None
     source: Path | None = None
+    market: str = DEFAULT_MARKET
 
 
 # --------------------------------------------------------------------------------------------------
@@ -216,7 +217,7 @@ def parse_capacity_study(raw: dict, *, source: Path | None = None, overrides=())
             bad += exc.problems
     if prices is not None and not bad:
         try:
-            load_prices(prices)
+            market(study.market).load_prices(prices)
         except ValueError as exc:
             bad.append(f"prices: {exc}")
     if bad:
@@ -309,43 +310,6 @@ def feasible(row, *, min_score: float, band_tolerance_kpa: float) -> tuple[bool,
 # --------------------------------------------------------------------------------------------------
 # revenue
 # --------------------------------------------------------------------------------------------------
-
-
-def load_prices(path) -> pd.DataFrame:
-    """The hourly price table (columns :data:`PRICE_COLUMNS`), indexed by hour; ValueError if unusable."""
-    try:
-        df = pd.read_csv(path)
-    except Exception as exc:   # noqa: BLE001 — any unreadable file is the same user error
-        raise ValueError(f"{path}: cannot read ({exc})") from None
-    missing = [c for c in PRICE_COLUMNS if c not in df.columns]
-    if missing:
-        raise ValueError(f"{path}: missing column(s) {missing} (need {', '.join(PRICE_COLUMNS)})")
-    vals = df[list(PRICE_COLUMNS)].apply(pd.to_numeric, errors="coerce")
-    bad = vals.index[vals.isna().any(axis=1)].tolist()
-    if bad:
-        raise ValueError(f"{path}: non-numeric or empty values on line(s) {[i + 2 for i in bad]}")
-    if vals["hour"].duplicated().any():
-        raise ValueError(f"{path}: an hour appears twice")
-    return vals.set_index(vals["hour"].astype(int))
-
-
-def revenue(capacity_mw: float, hourly_score, prices: pd.DataFrame, hours=None) -> dict:
-    """PJM regulation credits of one day [$]: capability = Σ_h A·s_h·RMCCP_h, performance =
-    Σ_h A·s_h·mileage_h·RMPCP_h, over the hours with a score (``hours``: their hour numbers,
-    default 0, 1, …). An hour without a price row earns nothing and is counted in ``unpriced_hours``."""
-    s = np.asarray(hourly_score, dtype=float)
-    hrs = np.arange(s.size) if hours is None else np.asarray(hours, dtype=int)
-    cap = perf = 0.0
-    unpriced = 0
-    for h, sh in zip(hrs, s):
-        if h not in prices.index or not math.isfinite(sh):
-            unpriced += 1
-            continue
-        p = prices.loc[h]
-        cap += capacity_mw * sh * float(p["capability_usd_per_mwh"])
-        perf += capacity_mw * sh * float(p["mileage_ratio"]) * float(p["performance_usd_per_mwh"])
-    return {"capability_usd": cap, "performance_usd": perf, "total_usd": cap + perf,
-            "unpriced_hours": unpriced}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -504,7 +468,8 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
             state = bisect_many(keys, lo, hi, study.tolerance_mw, evaluate)
         finally:
             closer()
-    prices = load_prices(study.prices) if study.prices is not None else None
+    mk = market(study.market)
+    prices = mk.load_prices(study.prices) if study.prices is not None else None
     rows = []
     for (lab, lv), s in state.items():
         cap = s["capacity"]
@@ -529,7 +494,7 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
             for r in day_rows:
                 sc = json.loads(r.get("pjm_hourly_composite") or "[]")
                 hrs = [int(h // 3600) for h in json.loads(r.get("pjm_hour_start_s") or "[]")]
-                rv = revenue(cap, sc, prices, hours=hrs or None)
+                rv = mk.settle(cap, sc, prices, hours=hrs or None)
                 for k in tot:
                     tot[k] += rv[k]
             n = len(day_rows)

@@ -13,7 +13,6 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from districtfr.core.contract import PRESSURE_BAND_KPA
 from districtfr.cosim.plots import RUN_COLORS
 
 __all__ = ["plot_heatmap", "plot_metric_curves", "plot_capability", "plot_site_pressures", "varying_axes"]
@@ -134,13 +133,12 @@ def plot_capability(table: pd.DataFrame, *, title: str | None = None) -> Figure:
     return fig
 
 
-def plot_site_pressures(trajs: dict, *, band_kpa=PRESSURE_BAND_KPA, params=None, title: str | None = None,
+def plot_site_pressures(trajs: dict, *, band_kpa, sites=("p1_kpa", "p2_kpa"), title: str | None = None,
                         hours: bool = True) -> Figure:
     """Runs side by side (label → trajectory): power y1 against its reference [MW], each site's
-    pressure p1 (solid), p2 (dashed) [kPa] with the band, and the inter-site heat flow y2 [MJ/s]."""
-    from districtfr.models.twosite.params import TwoSiteParams, derived
-
-    D = derived(params if params is not None else TwoSiteParams())
+    pressure (``sites``: the recorded columns, the first solid, the next dashed, …) [kPa] with the
+    band, and the inter-site heat flow y2 [MJ/s]."""
+    styles = ("-", "--", ":", "-.")
     fig = _figure((9.0, 7.2))
     axs = fig.subplots(3, 1, sharex=True)
     scale = 3600.0 if hours else 1.0
@@ -150,9 +148,9 @@ def plot_site_pressures(trajs: dict, *, band_kpa=PRESSURE_BAND_KPA, params=None,
         if i == 0:
             axs[0].plot(t, tr["y1_ref_mw"], color="0.5", lw=0.8, label="reference")
         axs[0].plot(t, tr["y1_mw"], color=c, lw=0.7, label=lab)
-        for site, ls in (("p1", "-"), ("p2", "--")):
-            p = (D.p_origin + D.p_r * tr[site].to_numpy(dtype=float)) / 1e3
-            axs[1].plot(t, p, color=c, lw=0.7, ls=ls, label=f"{lab}: {site}")
+        for j, site in enumerate(sites):
+            axs[1].plot(t, tr[site].to_numpy(dtype=float), color=c, lw=0.7, ls=styles[j % len(styles)],
+                        label=f"{lab}: {site.partition('_')[0]}")
         axs[2].plot(t, tr["y2_mjps"], color=c, lw=0.7, label=lab)
     lo, hi = band_kpa
     for v in (lo, hi):

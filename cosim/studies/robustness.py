@@ -24,7 +24,7 @@ moves more heat, per MW of regulation, and the pressure band binds more often) l
 only a gap between them is the estimator's. ``band_active`` is the fraction of steps (t ≥ 0)
 whose plan touches the backed-off band.
 
-The case parameters are computed from the nominal model (``TwoSiteParams()``), never typed in.
+The case parameters are computed from the base scenario's nominal model, never typed in.
 Writes ``robustness.csv`` and ``robustness.png`` in the output directory, one run directory per
 cell under ``runs/``, and prints the table.
 """
@@ -37,9 +37,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-
-from districtfr.core.contract import PRESSURE_BAND_KPA
-from districtfr.models.twosite.params import TwoSiteParams
 
 if TYPE_CHECKING:  # the return annotation only
     import pandas as pd
@@ -64,13 +61,13 @@ def noise_overrides(seed: int = 1) -> list[str]:
     return out
 
 
-def _scaled(names, factor) -> list[str]:
-    P = TwoSiteParams()
+def _scaled(P, names, factor) -> list[str]:
     return [f"plant.params.{n}={getattr(P, n) * factor!r}" for n in names]
 
 
-def cases(mid_run_s: float) -> dict[str, list[str]]:
-    """Case name -> scenario overrides (the true plant, disturbances, sensors)."""
+def cases(mid_run_s: float, params) -> dict[str, list[str]]:
+    """Case name -> scenario overrides (the true plant, disturbances, sensors); ``params`` the nominal
+    parameters the changes are relative to (the base scenario's plant model's)."""
     heat_step = [f'disturbances.events=[{{param="Q_L2", t_s={mid_run_s!r}, scale=1.1}}]']
     groups = {"k_e": (("k_e1", "k_e2"), 0.10), "k_h1": (("k_h1",), 0.10), "k_h2": (("k_h2",), 0.10),
               "Q_L1": (("Q_L1",), 0.10), "Q_L2": (("Q_L2",), 0.10), "L": (("L",), 0.20),
@@ -78,18 +75,18 @@ def cases(mid_run_s: float) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {"nominal": []}
     for g, (names, frac) in groups.items():
         for sign, tag in ((1, "+"), (-1, "-")):
-            out[f"{g} {tag}{int(frac * 100)}%"] = _scaled(names, 1 + sign * frac)
+            out[f"{g} {tag}{int(frac * 100)}%"] = _scaled(params, names, 1 + sign * frac)
     out["Q_L2 step +10% mid-run"] = heat_step
     out["noise 1 kPa, 0.5%"] = noise_overrides()
     for tag, sign in (("all +", 1), ("all -", -1)):
         ov = []
         for names, frac in groups.values():
-            ov += _scaled(names, 1 + sign * frac)
+            ov += _scaled(params, names, 1 + sign * frac)
         out[tag] = ov + heat_step + noise_overrides()
     return out
 
 
-def _cell_metrics(traj, metrics: dict, band=PRESSURE_BAND_KPA) -> dict:
+def _cell_metrics(traj, metrics: dict, band) -> dict:
     t = traj["t_s"].to_numpy(float)
     p = traj["pressure_kpa"].to_numpy(float)
     e = (traj["y1_mw"] - traj["y1_ref_mw"]).to_numpy(float)
@@ -97,7 +94,7 @@ def _cell_metrics(traj, metrics: dict, band=PRESSURE_BAND_KPA) -> dict:
     slack = np.zeros(len(traj)) if slack is None else np.nan_to_num(slack.to_numpy(float), nan=0.0)
     inactive = (t >= 0) & (p >= band[0] + INACTIVE_MARGIN_KPA) & (p <= band[1] - INACTIVE_MARGIN_KPA) \
         & (slack <= 1e-9)
-    status = traj["status"].astype(str)
+    reason = traj["reason"].astype(str) if "reason" in traj else traj["status"].astype(str)
     # the plan touches the backed-off band (within 0.05 kPa): the band limits the regulation there
     active = math.nan
     if "info_pred_pressure_min_kpa" in traj:
@@ -112,9 +109,8 @@ def _cell_metrics(traj, metrics: dict, band=PRESSURE_BAND_KPA) -> dict:
         "y1_offset_mw": float(np.mean(e[inactive])) if inactive.any() else math.nan,
         "y1_rms_mw": float(metrics.get("y1_err_rms_mw", math.nan)),
         "band_active": active,
-        "restarts": int((status == "FALLBACK_NOMINAL_RESTART").sum()),
-        "no_qp_steps": int(status.isin(["FALLBACK_NOMINAL_IRREGULAR", "FALLBACK_SOLVER_FAILED",
-                                        "FALLBACK_STALE", "FALLBACK_INPUT_NONFINITE"]).sum()),
+        "restarts": int((reason == "nominal_restart").sum()),
+        "no_qp_steps": int(reason.isin(["nominal_irregular", "solver_failed", "stale", "input_nonfinite"]).sum()),
         "pjm_composite": float(metrics.get("pjm_composite", math.nan)),
         "pjm_accuracy": float(metrics.get("pjm_accuracy", math.nan)),
         "pjm_delay": float(metrics.get("pjm_delay", math.nan)),
@@ -219,12 +215,12 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     sc0 = load_scenario(base, list(extra_overrides))
-    from districtfr.cosim.market.pjm import load_regd
-    n_steps = sc0.n_steps(load_regd(sc0.signal.file, column=sc0.signal.column))
+    n_steps = sc0.n_steps(sc0.market.load_signal(sc0.signal.file, column=sc0.signal.column))
     t_end = sc0.run.t_start_s + n_steps * sc0.run.ts_s
     mid = max(0.0, round(t_end / 2.0 / sc0.run.ts_s) * sc0.run.ts_s)   # mid-way through t >= 0
     rows = []
-    table = cases(mid)
+    table = cases(mid, sc0.plant_model.make_params())
+    band = sc0.constraints.pressure_band_kpa or sc0.plant_model.operating_point.band_kpa
     for est in estimators:
         for name in _names(est, table, only, reference_only):
             ov = [*extra_overrides, *cell_overrides(est, table[name], plant)]
@@ -238,7 +234,7 @@ def run_matrix(base: str | Path, out_dir: Path, *, extra_overrides=(), estimator
             res = run_scenario(sc, run_dir=run_dir, figures=False)
             traj = load_run(res.run_dir)[0]
             row = {"case": name, "estimator": est, "status": res.status,
-                   **_cell_metrics(traj, res.metrics), "wall_s": time.perf_counter() - t0}
+                   **_cell_metrics(traj, res.metrics, band), "wall_s": time.perf_counter() - t0}
             rows.append(row)
             progress(f"  {est:8s} {name:26s} band {row['band_excursion_kpa']:.3f} kPa, offset "
                      f"{row['y1_offset_mw']:+.4f} MW, restarts {row['restarts']}, no-QP "
@@ -254,15 +250,15 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
     import pandas as pd
 
     from districtfr.cosim.loop.recording import load_run
-    from districtfr.cosim.market.pjm import load_regd
     from districtfr.cosim.scenario import _parse_value, load_scenario
     from districtfr.cosim.studies.sweep import SweepProgress, parse_study, run_sweep
 
     out_dir = Path(out_dir)
     sc0 = load_scenario(base, list(extra_overrides))
-    n_steps = sc0.n_steps(load_regd(sc0.signal.file, column=sc0.signal.column))
+    n_steps = sc0.n_steps(sc0.market.load_signal(sc0.signal.file, column=sc0.signal.column))
     t_end = sc0.run.t_start_s + n_steps * sc0.run.ts_s
-    table = cases(max(0.0, round(t_end / 2.0 / sc0.run.ts_s) * sc0.run.ts_s))
+    table = cases(max(0.0, round(t_end / 2.0 / sc0.run.ts_s) * sc0.run.ts_s), sc0.plant_model.make_params())
+    band = sc0.constraints.pressure_band_kpa or sc0.plant_model.operating_point.band_kpa
     labels, entries = [], []
     for est in estimators:
         for name in _names(est, table, only, reference_only):
@@ -289,7 +285,7 @@ def run_matrix_sweep(base: str | Path, out_dir: Path, *, workers: int = 2, extra
             continue
         traj = load_run(out_dir / "sweep" / "runs" / case.id)[0]
         rows.append({"case": est[0], "estimator": est[1], "status": r["status"],
-                     **_cell_metrics(traj, r), "wall_s": float(r.get("wall_s", math.nan))})
+                     **_cell_metrics(traj, r, band), "wall_s": float(r.get("wall_s", math.nan))})
     return _finish(pd.DataFrame(rows), out_dir)
 
 

@@ -348,34 +348,17 @@ def case_id(scenario: Scenario) -> str:
 
 
 def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
-    """The run's metrics (``districtfr.cosim.runs.score``) plus what a regulation study ranks by.
-
-    * ``p1_*``, ``p2_*`` each site's pressure [kPa] (states p̃1, p̃2, p = p_origin + p_r·p̃): ``min``,
-      ``max``, ``max_excursion_kpa`` beyond the scored band, ``outside_band_time_s``;
-      ``site_pressure_max_excursion_kpa`` the larger of the two excursions;
-    * ``nominal_restarts``, ``fallbacks`` the controller's counters at the end of the run (if it
-      reports them), ``n_fallback_steps`` decisions not solved normally.
-    """
+    """The run's metrics (``districtfr.cosim.runs.score``: each site's pressure against the band among
+    them) plus what a regulation study ranks by: ``nominal_restarts``, ``fallbacks`` the controller's
+    counters at the end of the run (if it reports them), ``n_fallback_steps`` decisions not solved
+    normally, and the market's hourly composite (``pjm_hour_start_s``, ``pjm_hourly_composite``, JSON
+    lists: the market settles credits per hour)."""
     import numpy as np
 
-    from districtfr.cosim.runs import SCORED_BAND_KPA, score
-    from districtfr.models.twosite.params import derived
+    from districtfr.cosim.runs import run_settings, score
 
     m = dict(score(traj, scenario))
     sel = traj[traj["t_s"] >= -1e-9]
-    if len(sel):
-        d = derived(scenario.plant_params())   # the recorded states are the plant's
-        lo, hi = scenario.constraints.pressure_band_kpa or SCORED_BAND_KPA
-        exc = []
-        for site in ("p1", "p2"):
-            p = (d.p_origin + d.p_r * sel[site].to_numpy(dtype=float)) / 1e3
-            m[f"{site}_min_kpa"] = float(p.min())
-            m[f"{site}_max_kpa"] = float(p.max())
-            e = float(max(0.0, lo - p.min(), p.max() - hi))
-            m[f"{site}_max_excursion_kpa"] = e
-            m[f"{site}_outside_band_time_s"] = float(((p < lo) | (p > hi)).sum() * scenario.run.ts_s)
-            exc.append(e)
-        m["site_pressure_max_excursion_kpa"] = max(exc)
     for col, key in (("info_nominal_restarts", "nominal_restarts"), ("info_fallbacks", "fallbacks")):
         if col in traj.columns and len(traj):
             v = pd.to_numeric(traj[col], errors="coerce").to_numpy(dtype=float)
@@ -384,17 +367,17 @@ def case_metrics(traj: pd.DataFrame, scenario: Scenario) -> dict:
                 m[key] = int(v[-1])
     if "n_status_not_ok" in m:
         m["n_fallback_steps"] = m["n_status_not_ok"]
-    if m.get("pjm_n_windows"):
-        # hourly performance scores (PJM settles credits per hour), as JSON lists
-        from districtfr.cosim.metrics import pjm_performance_score
-        nominal, amp = scenario.signal.nominal_mw, scenario.signal.amplitude_mw
+    mk = scenario.market
+    if m.get(f"{mk.key}_n_windows"):
+        kw = run_settings(scenario)
+        power = kw["model"].roles.power
         t = sel["t_s"].to_numpy(dtype=float)
         try:
-            s = pjm_performance_score(sel["regd"].to_numpy(dtype=float),
-                                      (sel["y1_mw"].to_numpy(dtype=float) - nominal) / amp,
-                                      float(t[1] - t[0]), t0_s=float(t[0]))
-            m["pjm_hour_start_s"] = json.dumps([float(v) for v in s["hour_start_s"]])
-            m["pjm_hourly_composite"] = json.dumps([float(v) for v in s["hourly_composite"]])
+            s = mk.score(sel["signal"].to_numpy(dtype=float),
+                         (sel[power].to_numpy(dtype=float) - kw["nominal_mw"]) / kw["amplitude_mw"],
+                         float(t[1] - t[0]), t0_s=float(t[0]))
+            m[f"{mk.key}_hour_start_s"] = json.dumps([float(v) for v in s["hour_start_s"]])
+            m[f"{mk.key}_hourly_composite"] = json.dumps([float(v) for v in s["hourly_composite"]])
         except ValueError:
             pass
     return {k: v for k, v in m.items() if isinstance(v, (int, float, str, bool)) or v is None}
@@ -431,15 +414,13 @@ def _stop_check(rules: dict | None, plant, scenario: Scenario, settings, cancel_
     verdict is only ever a rule already broken; a run that breaks a rule between two checks still
     shows it in its metrics at the end. With ``cancel_path`` it also raises :class:`_Cancelled`
     once that file exists (the sweep cancelled the case: a running task cannot be stopped otherwise)."""
-    from districtfr.models.twosite.equations import STATE_NAMES
-    from districtfr.models.twosite.params import derived
+    from districtfr.cosim.loop.master import plant_readings
 
     rules = rules or {}
-    d = derived(scenario.plant_params())
-    i1, i2 = STATE_NAMES.index("p1"), STATE_NAMES.index("p2")
-    from districtfr.cosim.runs import SCORED_BAND_KPA
-
-    band = rules.get("band_kpa") or scenario.constraints.pressure_band_kpa or SCORED_BAND_KPA
+    model = scenario.plant_model
+    sites = tuple(model.roles.sites)
+    flow = model.roles.flows[0] if model.roles.flows else None
+    band = rules.get("band_kpa") or scenario.constraints.pressure_band_kpa or model.operating_point.band_kpa
     lo, hi = (float(v) for v in band)
     active = "tolerance_kpa" in rules or "band_kpa" in rules
     tol = float(rules.get("tolerance_kpa", 0.0))
@@ -457,17 +438,18 @@ def _stop_check(rules: dict | None, plant, scenario: Scenario, settings, cancel_
             raise _Cancelled(cancel_path)
         if t < 0:
             return
-        x = plant.x if active else None
-        if x is not None:
-            for name, i in (("p1", i1), ("p2", i2)):
-                p = (d.p_origin + d.p_r * float(x[i])) / 1e3
+        readings = plant_readings(plant) if active or y2_min is not None else {}
+        if active:
+            for name in sites:
+                p = float(readings.get(name, math.nan))
                 exc = max(lo - p, p - hi)
                 if exc > tol:
-                    raise _Verdict(f"{name} {p:.2f} kPa, {exc:.2f} kPa beyond the band at t = {t:.0f} s")
-        if y2_min is not None:
-            y2 = float(plant.outputs()["y2_mjps"])
+                    raise _Verdict(f"{name.partition('_')[0]} {p:.2f} kPa, {exc:.2f} kPa beyond the band "
+                                   f"at t = {t:.0f} s")
+        if y2_min is not None and flow is not None:
+            y2 = float(plant.outputs().get(flow, readings.get(flow, math.nan)))
             if y2 <= float(y2_min):
-                raise _Verdict(f"y2 {y2:.3f} MJ/s at t = {t:.0f} s")
+                raise _Verdict(f"{flow.partition('_')[0]} {y2:.3f} MJ/s at t = {t:.0f} s")
 
     return stop
 
@@ -482,9 +464,8 @@ def run_case(payload: dict) -> dict:
     ``"stopped: <reason>"``, it carries the rules (``stop_rules``, JSON) and only the site-pressure
     metrics of the part run. The row also splits the wall time: ``prepare_s`` (scenario, plant,
     controller build), ``loop_s`` (the closed loop), ``score_s`` (metrics and files)."""
-    from districtfr.cosim.loop.master import run
     from districtfr.cosim.loop.recording import RunRecorder
-    from districtfr.cosim.scenario import prepare
+    from districtfr.cosim.prepare import prepare
 
     t0 = time.perf_counter()
     rules = payload.get("stop_rules")
@@ -514,9 +495,7 @@ def run_case(payload: dict) -> dict:
                 try:
                     # supervised as `cosim run` is: a case whose plant left its safe region
                     # ends "tripped …", never "complete"
-                    result = run(prep.plant, prep.controller, prep.reference, prep.settings, rec,
-                                 sensors=prep.sensors, events=prep.events,
-                                 supervisor=prep.supervisor, stop=stop)
+                    result = prep.run(rec, stop=stop)
                 except _Verdict as exc:
                     verdict = str(exc)
             finally:
@@ -650,7 +629,7 @@ def prebuild(cases: Iterable[Case], log: Callable[[str], None] = lambda s: None)
     find them, so no two workers ever compile the same code. Returns the problems of configurations
     whose settings are rejected (e.g. by the controller's factory), each naming its case; any other
     failure is left to its cases (they fail with the reason)."""
-    from districtfr.cosim.scenario import prepare
+    from districtfr.cosim.prepare import prepare
 
     keys: dict[str, Case] = {}
     for c in cases:

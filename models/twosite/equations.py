@@ -44,6 +44,11 @@ STATE_DESCRIPTIONS = (
     "steam velocity in the pipe, scaled v/w_r",
 )
 INPUT_NAMES = ("u1", "u2")
+#: the integrator's sub-step [s] of the Python plant and of the FMU's co-simulation step
+DEFAULT_SUBSTEP_S = 0.01
+#: most RK4 sub-steps in one communication step (the FMU enforces the same bound); more is a
+#: mistyped sub-step (1e-9 s), not a finer simulation
+MAX_SUBSTEPS = 10_000_000
 
 
 @dataclass(frozen=True)

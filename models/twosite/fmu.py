@@ -90,7 +90,9 @@ def model(measured_only: bool = False) -> ModelSpec:
     import casadi as ca
 
     from districtfr.models.twosite.equations import (
+        DEFAULT_SUBSTEP_S,
         INPUT_NAMES,
+        MAX_SUBSTEPS,
         STATE_DESCRIPTIONS,
         STATE_NAMES,
         rhs_function,
@@ -99,7 +101,6 @@ def model(measured_only: bool = False) -> ModelSpec:
     )
     from districtfr.models.twosite.equilibrium import equilibrium
     from districtfr.models.twosite.params import TwoSiteParams
-    from districtfr.models.twosite.plant import DEFAULT_SUBSTEP_S, MAX_SUBSTEPS
 
     x0, u0 = equilibrium(P=TwoSiteParams())
     m = symbolic_model()

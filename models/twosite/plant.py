@@ -1,54 +1,48 @@
-"""Pure-Python two-site plant: fixed-step RK4 over one communication step, input held (ZOH).
+"""The two-site plant: its description (``PLANT``, :class:`districtfr.core.plant.PlantModel`: what the
+loop, the recorder, the scenario parser, the FMU adapter, the supervisor and the metrics know of it)
+and its simulation in Python (:class:`PythonPlant`: fixed-step RK4 over one communication step,
+input held).
 
-Accuracy (measured by ``tests/test_plant.py`` on the authors' 2,580-s open-loop run): with the
-default sub-step of 0.01 s the global error is about 2e-8 in the worst state (halving the sub-step
-changes the trajectory by 1.8e-8; successive halvings shrink the change 16-fold, RK4's order 4),
-far below the 1.3e-6 to which the model reproduces the authors' Simulink trajectory
-(``cosim bench plant`` times the 2,580-s run). The sub-step must also stay below the RK4
-stability limit of the fastest modes (−20 1/s: h < 0.139 s).
+Accuracy of the Python plant (measured by ``tests/test_plant.py`` on the authors' 2,580-s open-loop
+run): with the default sub-step of 0.01 s the global error is about 2e-8 in the worst state (halving the
+sub-step changes the trajectory by 1.8e-8; successive halvings shrink the change 16-fold, RK4's order
+4), far below the 1.3e-6 to which the model reproduces the authors' Simulink trajectory
+(``cosim bench plant`` times the 2,580-s run). The sub-step must also stay below the RK4 stability
+limit of the fastest modes (−20 1/s: h < 0.139 s).
 """
 from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
 
 import numpy as np
 
-from .equations import NU, NX, STATE_NAMES, outputs_function, zoh_step_function
-from .equilibrium import equilibrium
-from .params import TwoSiteParams
+from districtfr.core.clock import StepClock
+from districtfr.core.contract import Constraints
+from districtfr.core.model import Var
+from districtfr.core.plant import OperatingPoint, Roles
+from districtfr.core.schema import Field
 
-DEFAULT_SUBSTEP_S = 0.01
-#: most RK4 sub-steps in one communication step (the FMU enforces the same bound); more is a
-#: mistyped sub-step (1e-9 s), not a finer simulation
-MAX_SUBSTEPS = 10_000_000
+from .equations import (
+    DEFAULT_SUBSTEP_S,
+    INPUT_NAMES,
+    MAX_SUBSTEPS,
+    NU,
+    NX,
+    STATE_DESCRIPTIONS,
+    STATE_NAMES,
+    outputs_function,
+    zoh_step_function,
+)
+from .equilibrium import equilibrium
+from .params import FRICTION_LAWS, TwoSiteParams, numeric_names
+from .safety import SAFETY_FIELDS
+from .sensors import INPUT_SIGNALS, MEASURED_SIGNALS
+
 #: sub-step counts up to this are one unrolled, expanded function (fastest); larger ones loop
 _UNROLL_MAX = 2_000
-
-
-class StepClock:
-    """Communication time t = t_seg + k·dt from an integer step count while dt stays the same.
-
-    A running sum would drift off the grid for steps like 0.1 s; a new step length starts a new
-    segment at the current time. Shared by the Python plant and the FMU plant."""
-
-    __slots__ = ("t_s", "_t_seg", "_k", "_dt")
-
-    def __init__(self, t0_s: float = 0.0) -> None:
-        self.reset(t0_s)
-
-    def reset(self, t_s: float) -> None:
-        self.t_s = self._t_seg = float(t_s)
-        self._k, self._dt = 0, None
-
-    def advance(self, dt_s: float) -> float:
-        """The time after one more step of ``dt_s`` [s]."""
-        if dt_s != self._dt:
-            self._t_seg, self._k, self._dt = self.t_s, 0, dt_s
-        self._k += 1
-        self.t_s = self._t_seg + self._k * dt_s
-        return self.t_s
 
 
 @dataclass(frozen=True)
@@ -78,6 +72,11 @@ class PythonPlant:
     """
 
     name = "python"
+
+    @property
+    def model(self) -> "TwoSitePlant":
+        """The plant's description (``PLANT``)."""
+        return PLANT
 
     def __init__(self, params: TwoSiteParams | None = None, *, x0=None, t0_s: float = 0.0,
                  substep_s: float = DEFAULT_SUBSTEP_S) -> None:
@@ -171,3 +170,126 @@ def simulate_inputs(u_seq, dt_s: float, x0=None, params: TwoSiteParams | None = 
     for u in np.asarray(u_seq, dtype=float):
         out.append(plant.step(u, dt_s))
     return np.array(out)
+
+
+def _parameter_fields() -> tuple[Field, ...]:
+    """One field per TwoSiteParams field (unit, positivity and doc from its own declaration); the
+    default is None (not given: the model's own value)."""
+    out = []
+    for f in fields(TwoSiteParams):
+        if f.name == "friction_law":
+            out.append(Field(f.name, "str", None, choices=FRICTION_LAWS,
+                             doc=f.metadata["description"] + " (default: the plant's)"))
+        else:
+            positive = f.metadata["positive"]
+            out.append(Field(f.name, "float", None, unit=f.metadata["unit"], min=0.0 if positive else None,
+                             min_exclusive=positive, doc=f"{f.metadata['description']} (default {f.default:g})"))
+    return tuple(out)
+
+
+class TwoSitePlant:
+    """The paper's two-site benchmark: two gas-turbine CHP sites, a distribution line and a steam pipe
+    between them, both tied to an infinite bus; 13 states, 2 inputs (the fuel references)."""
+
+    name = "twosite"
+    description = "two CHP sites (gas turbine, generator, boiler), a line and a steam pipe, an infinite bus"
+    states = tuple(Var(n, "rad" if "[rad]" in d else "1", d) for n, d in zip(STATE_NAMES, STATE_DESCRIPTIONS))
+    inputs = tuple(Var(n, "1", f"normalized fuel reference of GT{i + 1}", min=0.0, max=1.0)
+                   for i, n in enumerate(INPUT_NAMES))
+    outputs = (Var("y1_mw", "MW", "active power into the infinite bus (spec y1)"),
+               Var("y2_mjps", "MJ/s", "heat transfer rate site 1 -> site 2 through the pipe (spec y2)"),
+               Var("pressure_kpa", "kPa", "mean steam pressure (p1 + p2)/2 (spec y3)"),
+               Var("p1_kpa", "kPa", "steam pressure at site 1"),
+               Var("p2_kpa", "kPa", "steam pressure at site 2"))
+    #: the outputs an FMU of this plant computes itself (the others are read from its readings)
+    interface_outputs = ("y1_mw", "y2_mjps", "pressure_kpa")
+    readings = tuple(Var(s.name, s.unit, s.description) for s in MEASURED_SIGNALS)
+    input_readings = tuple(Var(s.name, s.unit, s.description) for s in INPUT_SIGNALS)
+    roles = Roles(power="y1_mw", setpoints=("y2_mjps",), bands=("pressure_kpa",), sites=("p1_kpa", "p2_kpa"),
+                  flows=("y2_mjps",))
+    #: the paper's operating point: 5 MW nominal, ±2 MW of regulation, the 730–830 kPa supply band
+    operating_point = OperatingPoint(nominal_mw=5.0, amplitude_mw=2.0, band_kpa=(730.0, 830.0))
+    parameter_fields = _parameter_fields()
+    safety_fields = SAFETY_FIELDS
+    #: parameter fields that are modelling choices: the controller's model takes the plant's
+    modelling_choices = ("friction_law",)
+    #: the identifier of the plant's FMUs (fmus/TwoSiteDHC.fmu, …-fmi3.fmu, TwoSiteDHCMeasured.fmu)
+    fmu_identifier = "TwoSiteDHC"
+
+    @property
+    def default_constraints(self) -> Constraints:
+        """The operating limits of the paper: its supply band and the full input range."""
+        return Constraints(self.operating_point.band_kpa, tuple(v.min for v in self.inputs),
+                           tuple(v.max for v in self.inputs))
+
+    def make_params(self, **values) -> TwoSiteParams:
+        return TwoSiteParams(**values)
+
+    def parameter_values(self, params: TwoSiteParams) -> dict[str, float]:
+        return dict(zip(numeric_names(), params.vector()))
+
+    def nominal(self, params: TwoSiteParams) -> tuple[np.ndarray, np.ndarray]:
+        return equilibrium(P=params)
+
+    def setpoint(self, output: str, params: TwoSiteParams, power_mw: float) -> float:
+        """y2 on the equilibrium line of ``params`` at ``power_mw`` (1.687 MJ/s at 5 MW)."""
+        if output != "y2_mjps":
+            raise ValueError(f"{output!r} is not a set-point output of the two-site plant (y2_mjps)")
+        from .equilibrium import equilibrium_heat_flow_mjps
+        return equilibrium_heat_flow_mjps(power_mw / params.base_mw, params)
+
+    def read(self, x, params: TwoSiteParams) -> dict[str, float]:
+        from .sensors import _params_vector, _reader
+        return _reader()(x, _params_vector(params))
+
+    def state_from_readings(self, readings: Mapping[str, float], params: TwoSiteParams, default=None):
+        from .sensors import state_from_readings
+        return state_from_readings(readings, params, default=default)
+
+    def python_plant(self, params: TwoSiteParams, *, substep_s: float | None = None) -> "PythonPlant":
+        return PythonPlant(params, substep_s=DEFAULT_SUBSTEP_S if substep_s is None else substep_s)
+
+    default_substep_s = DEFAULT_SUBSTEP_S
+
+    def max_substep_s(self, params: TwoSiteParams) -> float:
+        from .equilibrium import max_stable_rk4_step_s
+        return max_stable_rk4_step_s(params)
+
+    def fmu_spec(self, *, measured_only: bool = False):
+        from .fmu import model
+        return model(measured_only=measured_only)
+
+    def safety(self, params, *, ts_s: float, band_kpa, u_min, u_max, settings: Mapping[str, Any]):
+        from .safety import TwoSiteSafety
+        return TwoSiteSafety(params, ts_s=ts_s, band_kpa=band_kpa, u_min=u_min, u_max=u_max, settings=settings)
+
+    def portrait_guides(self, params: TwoSiteParams, u_min, u_max) -> dict:
+        """What the (y1 [MW], y2 [MJ/s]) portrait of a run draws beside it (paper Fig. 9): the
+        equilibrium line, the input-limit lines for quasi-steady flows (each ``(a, b, c, label)``:
+        a·y1 + b·y2 = c) and the points A (the nominal equilibrium) and, for a reduced limit
+        u1_max < 1, B (where it meets the equilibrium line, when a synchronous equilibrium exists)."""
+        from .equations import outputs_function
+        from .equilibrium import equilibrium, equilibrium_at_input, equilibrium_line, input_limit_halfplanes
+
+        base_mw = params.base_mw
+        eq = equilibrium_line(params).scaled_to_mw(base_mw)
+        lines = [h.scaled_to_mw(base_mw) for h in input_limit_halfplanes(tuple(u_min), tuple(u_max), params)]
+
+        def point(x):
+            yp = np.asarray(outputs_function()(x, params.vector())[1]).ravel()
+            return (float(yp[0]), float(yp[1]))
+
+        points = {"A": point(equilibrium(P=params)[0])}
+        if u_max[0] < 1.0:
+            try:
+                points["B"] = point(equilibrium_at_input(u_max[0], P=params)[0])
+            except ValueError:  # no synchronous equilibrium at that input: no point B to mark
+                pass
+        return {"equilibrium_line": (eq.a, eq.b, eq.c, eq.label),
+                "input_limit_lines": [(h.a, h.b, h.c, h.label) for h in lines], "points": points}
+
+    def __repr__(self) -> str:
+        return "districtfr.models.twosite.PLANT"
+
+
+PLANT = TwoSitePlant()

@@ -94,22 +94,16 @@ class _Reader:
     """:func:`measured_signals_function` on numpy buffers (a few µs a call)."""
 
     def __init__(self) -> None:
-        import numpy as np
+        from districtfr.core.native import BufferFunction
 
-        f = measured_signals_function()
-        self._buf, self._eval = f.buffer()
-        self.x = np.zeros(f.nnz_in(0))
-        self.p = np.zeros(f.nnz_in(1))
-        self.y = np.zeros(f.nnz_out(0))
-        self._buf.set_arg(0, memoryview(self.x))
-        self._buf.set_arg(1, memoryview(self.p))
-        self._buf.set_res(0, memoryview(self.y))
+        self._f = BufferFunction(measured_signals_function())
+        self.x, self.p = self._f.inputs
 
     def __call__(self, x, p) -> dict[str, float]:
         self.x[:] = x
         self.p[:] = p
-        self._eval()
-        return dict(zip(SIGNAL_NAMES, self.y.tolist()))
+        self._f.call()
+        return dict(zip(SIGNAL_NAMES, self._f.outputs[0].tolist()))
 
 
 @functools.lru_cache(maxsize=1)
