@@ -37,15 +37,49 @@ import pandas as pd
 from districtfr.core.plant import reference_name, stem_unit
 from districtfr.cosim.market.signal import MarketSignal
 
-__all__ = ["compute_metrics", "required_columns"]
+__all__ = ["compute_metrics", "required_columns", "summary_rows"]
 
 # A sample counts as "at a limit" within this distance of it (inputs are clipped exactly by the
 # master loop, so anything closer than this is the clip, not a coincidence).
 _LIMIT_ATOL = 1e-9
 _GRID_RTOL = 1e-6
-#: the market's windows: a run shorter than one (300 s) gets no score
-_SCORE_WINDOW_S = 300.0
-_SCORE_SAMPLE_S = 10.0
+
+
+def summary_rows(model, market) -> list[tuple[str, str, str]]:
+    """(metric key, label, format) of the metrics a run's summary shows, in order, for a plant
+    described by ``model`` scored by ``market``: the power's tracking error, each set-point
+    output's deviation, minimum and (for a flow) reversal time, each band output's range, time
+    outside and excursion, each site's excursion, each input's time at a limit, the solve times and
+    fallbacks, and the market's score."""
+    units = {v.name: v.unit for v in model.outputs}
+    r = model.roles
+    rows = []
+    stem, unit = stem_unit(r.power)
+    for k, what in (("rms", "RMS"), ("mean_abs", "mean |e|"), ("max_abs", "max |e|")):
+        rows.append((f"{stem}_err_{k}_{unit}", f"{stem} error {what} [{units[r.power]}]", "{:.4f}"))
+    for name in r.setpoints:
+        stem, unit = stem_unit(name)
+        rows += [(f"{stem}_dev_rms_{unit}", f"{stem} deviation RMS [{units[name]}]", "{:.4f}"),
+                 (f"{stem}_min_{unit}", f"{stem} min [{units[name]}]", "{:.4f}")]
+        if name in r.flows:
+            rows.append((f"{stem}_reversal_time_s", f"{stem} reversal ({stem} <= 0) [s]", "{:.0f}"))
+    for name in r.bands:
+        stem, unit = stem_unit(name)
+        rows += [(f"{stem}_min_{unit}", f"{stem} min [{units[name]}]", "{:.2f}"),
+                 (f"{stem}_max_{unit}", f"{stem} max [{units[name]}]", "{:.2f}"),
+                 (f"{stem}_outside_band_time_s", f"{stem} outside band [s]", "{:.0f}"),
+                 (f"{stem}_max_excursion_{unit}", f"{stem} max excursion [{units[name]}]", "{:.3f}")]
+    for name in r.sites:   # each site's worst excursion (the rest is in metrics.json)
+        stem, unit = stem_unit(name)
+        rows.append((f"{stem}_max_excursion_{unit}", f"{stem} max excursion [{units[name]}]", "{:.3f}"))
+    rows += [(f"{v.name}_saturated_time_s", f"{v.name} at a limit [s]", "{:.0f}") for v in model.inputs]
+    rows += [("solve_time_median_ms", "solve time median [ms]", "{:.3f}"),
+             ("solve_time_p99_ms", "solve time p99 [ms]", "{:.3f}"),
+             ("solve_time_max_ms", "solve time max [ms]", "{:.3f}"),
+             ("deadline_misses", "deadline misses", "{:d}"),
+             ("n_status_not_ok", "fallback decisions", "{:d}")]
+    rows += [(f"{market.key}_{k}", f"{market.key.upper()} {k}", "{:.4f}") for k in market.score_keys]
+    return rows
 
 
 def required_columns(model) -> tuple[str, ...]:
@@ -252,13 +286,12 @@ def compute_metrics(
     if not amplitude_mw:     # no regulation offered: nothing to score against the signal
         return out
     response = (cols[roles.power] - nominal_mw) / amplitude_mw
-    if dt <= _SCORE_SAMPLE_S and int((n * dt) // _SCORE_WINDOW_S) > 0:
-        try:
-            score = market.score(sig, response, dt, t0_s=float(t[0]))
-        except ValueError:
-            score = None  # grid step does not divide 10 s, or too short after block averaging
-        if score is not None:
-            out[f"{key}_n_windows"] = score["n_windows"]
-            for k in market.score_keys:
-                out[f"{key}_{k}"] = score[k]
+    try:
+        score = market.score(sig, response, dt, t0_s=float(t[0]))
+    except ValueError:
+        score = None  # the market cannot score this run (too short, or a grid it does not take)
+    if score is not None:
+        out[f"{key}_n_windows"] = score["n_windows"]
+        for k in market.score_keys:
+            out[f"{key}_{k}"] = score[k]
     return out

@@ -4,13 +4,14 @@ thin lines, legend, grid.
 Everything here builds :class:`matplotlib.figure.Figure` objects with an Agg canvas attached, and
 never touches pyplot's global state or the process-wide backend: importing this module does not
 change how a user's own plots behave, and figures render headless. Inputs are trajectory DataFrames
-in the format of :mod:`districtfr.cosim.metrics`. The module is model-free: lines in the (y1, y2) portrait are
-passed in by the caller.
+in the format of :mod:`districtfr.cosim.metrics`. The panels of a run follow the plant's description
+(its outputs' roles); lines in the (y1, y2) portrait are passed in by the caller.
 """
 
 from __future__ import annotations
 
 import math
+import re
 import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -24,6 +25,8 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+
+from districtfr.core.plant import reference_name
 
 __all__ = ["plot_run", "plot_comparison", "plot_portrait", "save_figure", "RUN_COLORS"]
 
@@ -50,7 +53,8 @@ _REF_STYLE = {"color": "k", "linestyle": "--", "linewidth": 0.7}
 # The band is shaded with solid grey edges, so that it never reads as a reference (black dashed).
 _BAND_EDGE = {"color": "0.45", "linestyle": "-", "linewidth": 0.7}
 _BAND_FILL = {"color": "0.5", "alpha": 0.12, "linewidth": 0}
-_BAND_GID = "pressure band"
+#: line styles of the inputs of overlaid runs (u1 solid, u2 dash-dotted, …)
+_INPUT_STYLES = ("-", "-.", ":", "--")
 _DPI_PNG = 150
 # Overlaid runs in a portrait: the earlier runs are drawn wider and underneath, the later ones
 # narrower and in other line styles on top, so a run that coincides with another stays visible.
@@ -104,6 +108,29 @@ def _log_labels(ax, min_sep_pt: float) -> mpl.ticker.Formatter:
     return mpl.ticker.FuncFormatter(minor)
 
 
+def _label(model, name: str) -> str:
+    """The axis label of a variable: the description's own (``plot_labels``), else "stem [unit]"."""
+    own = (getattr(model, "plot_labels", None) or {}).get(name)
+    if own:
+        return own
+    unit = next((v.unit for v in (*model.outputs, *model.inputs) if v.name == name), "")
+    stem = name.split("_", 1)[0]
+    return f"{stem} [{unit}]" if unit and unit != "1" else stem
+
+
+def _input_label(name: str) -> str:
+    m = re.fullmatch(r"([A-Za-z]+)(\d+)", name)
+    return f"${m.group(1)}_{m.group(2)}$" if m else name
+
+
+def _panels(model) -> list[tuple[str, bool, bool]]:
+    """(output, with its reference, with the band) of each output panel: the power, each set-point
+    output, each band output (the plant description's roles)."""
+    r = model.roles
+    return ([(r.power, True, False)] + [(name, True, False) for name in r.setpoints]
+            + [(name, False, True) for name in r.bands])
+
+
 def _stacked(
     trajs: Mapping[str, pd.DataFrame],
     *,
@@ -111,68 +138,76 @@ def _stacked(
     band_kpa: tuple[float, float] | None,
     single: bool,
     figsize: tuple[float, float] | None,
+    model=None,
 ) -> Figure:
     if not trajs:
         raise ValueError("no trajectories to plot")
+    if model is None:
+        from districtfr.models import plant_model
+        model = plant_model()
+    panels = _panels(model)
+    inputs = [v.name for v in model.inputs]
+    need = ["t_s", *inputs]
+    for name, with_ref, _ in panels:
+        need += [reference_name(name), name] if with_ref else [name]
     for label, traj in trajs.items():
-        _check_columns(
-            traj, ("t_s", "y1_ref_mw", "y1_mw", "y2_ref_mjps", "y2_mjps", "pressure_kpa", "u1", "u2"), label
-        )
+        _check_columns(traj, need, label)
     with_solve = any("solve_time_s" in tr.columns for tr in trajs.values())
-    n_panels = 5 if with_solve else 4
+    n_out = len(panels)
+    n_panels = n_out + 1 + with_solve
     with mpl.rc_context(_STYLE):
         fig = _new_figure(figsize or (7.0, 1.45 * n_panels + 0.4))
-        axes = fig.subplots(n_panels, 1, sharex=True)
-        ax_y1, ax_y2, ax_p, ax_u = axes[:4]
+        axes = list(np.atleast_1d(fig.subplots(n_panels, 1, sharex=True)))
+        out_axes, ax_u = axes[:n_out], axes[n_out]
         first = next(iter(trajs.values()))
         t_ref = first["t_s"].to_numpy(float)
 
-        ax_y1.plot(t_ref, first["y1_ref_mw"], label="reference", **_REF_STYLE)
-        ax_y2.plot(t_ref, first["y2_ref_mjps"], label="reference", **_REF_STYLE)
+        for ax, (name, with_ref, _) in zip(out_axes, panels):
+            if with_ref:
+                ax.plot(t_ref, first[reference_name(name)], label="reference", **_REF_STYLE)
         for i, (label, traj) in enumerate(trajs.items()):
             t = traj["t_s"].to_numpy(float)
             c = _color(i)
-            ax_y1.plot(t, traj["y1_mw"], color=c, label=label)
-            ax_y2.plot(t, traj["y2_mjps"], color=c, label=label)
-            ax_p.plot(t, traj["pressure_kpa"], color=c, label=label)
-            if single:
-                ax_u.plot(t, traj["u1"], color=_color(0), label="$u_1$", drawstyle="steps-post")
-                ax_u.plot(t, traj["u2"], color=_color(1), label="$u_2$", drawstyle="steps-post")
-            else:
-                ax_u.plot(t, traj["u1"], color=c, label=f"{label}: $u_1$", drawstyle="steps-post")
-                ax_u.plot(
-                    t, traj["u2"], color=c, linestyle="-.", label=f"{label}: $u_2$", drawstyle="steps-post"
-                )
+            for ax, (name, _, _) in zip(out_axes, panels):
+                ax.plot(t, traj[name], color=c, label=label)
+            for j, u in enumerate(inputs):
+                if single:
+                    ax_u.plot(t, traj[u], color=_color(j), label=_input_label(u), drawstyle="steps-post")
+                else:
+                    ax_u.plot(t, traj[u], color=c, linestyle=_INPUT_STYLES[j % len(_INPUT_STYLES)],
+                              label=f"{label}: {_input_label(u)}", drawstyle="steps-post")
             if with_solve and "solve_time_s" in traj.columns:
                 st = pd.to_numeric(traj["solve_time_s"], errors="coerce").to_numpy(float) * 1e3
                 ok = np.isfinite(st) & (st > 0)  # log axis: drop steps without a solve
-                axes[4].plot(t[ok], st[ok], color=c, linestyle="none", marker=".", markersize=1.5, label=label)
+                axes[-1].plot(t[ok], st[ok], color=c, linestyle="none", marker=".", markersize=1.5, label=label)
 
-        band_handle = None
+        band_handles: dict = {}
         if band_kpa is not None:
             lo, hi = sorted(float(b) for b in band_kpa)
-            ax_p.axhspan(lo, hi, zorder=0.5, **_BAND_FILL)
-            for bound in (lo, hi):
-                ax_p.axhline(bound, gid=_BAND_GID, zorder=1.5, **_BAND_EDGE)
-            band_handle = mpl.patches.Patch(facecolor=mpl.colors.to_rgba(_BAND_FILL["color"], 0.25),
-                                            edgecolor=_BAND_EDGE["color"], linewidth=0.7, label="pressure band")
+            for ax, (name, _, banded) in zip(out_axes, panels):
+                if not banded:
+                    continue
+                band_label = f"{name.split('_', 1)[0]} band"
+                ax.axhspan(lo, hi, zorder=0.5, **_BAND_FILL)
+                for bound in (lo, hi):
+                    ax.axhline(bound, gid=band_label, zorder=1.5, **_BAND_EDGE)
+                band_handles[ax] = mpl.patches.Patch(facecolor=mpl.colors.to_rgba(_BAND_FILL["color"], 0.25),
+                                                     edgecolor=_BAND_EDGE["color"], linewidth=0.7, label=band_label)
 
-        ax_y1.set_ylabel("$y_1$ [MW]")
-        ax_y2.set_ylabel("$y_2$ [MJ/s]")
-        ax_p.set_ylabel("pressure [kPa]")
-        ax_u.set_ylabel("input $u$ [-]")
-        panels = ["(a)", "(b)", "(c)", "(d)"]
+        for ax, (name, _, _) in zip(out_axes, panels):
+            ax.set_ylabel(_label(model, name))
+        ax_u.set_ylabel("input $u$ [-]" if all(re.fullmatch(r"u\d+", u) for u in inputs) else "input [-]")
+        panel_tags = [f"({chr(ord('a') + i)})" for i in range(n_panels)]
         if with_solve:
-            axes[4].set_yscale("log")
+            ax_st = axes[-1]
+            ax_st.set_yscale("log")
             # Plain numbers ("2", "5", "10") read better than "2×10^0" over the narrow spans of
             # solve times.
-            ax_st = axes[4]
             ax_st.yaxis.set_major_locator(mpl.ticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
             ax_st.yaxis.set_major_formatter(mpl.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
             ax_st.yaxis.set_minor_formatter(_log_labels(ax_st, 1.6 * _STYLE["ytick.labelsize"]))
-            axes[4].set_ylabel("solve time [ms]")
-            panels.append("(e)")
-        for ax, tag in zip(axes, panels):
+            ax_st.set_ylabel("solve time [ms]")
+        for ax, tag in zip(axes, panel_tags):
             ax.grid(True, which="major")
             ax.text(0.005, 0.96, tag, transform=ax.transAxes, va="top", ha="left", fontweight="bold",
                     bbox={"boxstyle": "square,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.7})
@@ -180,23 +215,22 @@ def _stacked(
             # Legends beside their panels: inside, they cover the curves wherever those go.
             for ax in axes:
                 handles, labels = ax.get_legend_handles_labels()
-                if ax is ax_p and band_handle is not None:
-                    handles.append(band_handle)
+                if ax in band_handles:
+                    handles.append(band_handles[ax])
                 if handles:
                     ax.legend(handles=handles, **_LEGEND_BESIDE)
         else:
             # One legend of the runs above the panels: per-panel legends with several long run
-            # labels would cover the curves. Panel (d) only says which line style is which input,
-            # beside the panel.
-            handles, labels = ax_y1.get_legend_handles_labels()
-            if band_handle is not None:
-                handles.append(band_handle)
+            # labels would cover the curves. The inputs' panel only says which line style is which
+            # input, beside the panel.
+            handles, labels = out_axes[0].get_legend_handles_labels()
+            handles += list(band_handles.values())
             # the title goes on the legend: constrained layout stacks a suptitle and an outside
             # legend on top of each other
             fig.legend(handles=handles, loc="outside upper center", ncol=min(len(handles), 3),
                        title=title, title_fontsize=9)
-            ax_u.legend(handles=[Line2D([], [], color="k", label="$u_1$"),
-                                 Line2D([], [], color="k", linestyle="-.", label="$u_2$")],
+            ax_u.legend(handles=[Line2D([], [], color="k", linestyle=_INPUT_STYLES[j % len(_INPUT_STYLES)],
+                                        label=_input_label(u)) for j, u in enumerate(inputs)],
                         **_LEGEND_BESIDE)
         axes[-1].set_xlabel("time [s]")
         axes[-1].set_xlim(min(tr["t_s"].min() for tr in trajs.values()), max(tr["t_s"].max() for tr in trajs.values()))
@@ -212,17 +246,22 @@ def plot_run(
     band_kpa: tuple[float, float] | None = None,
     label: str | None = None,
     figsize: tuple[float, float] | None = None,
+    model=None,
 ) -> Figure:
-    """One run as stacked panels over time [s].
+    """One run as stacked panels over time [s], laid out from the plant's description ``model``
+    (:class:`~districtfr.core.plant.PlantModel`; default: the default plant's).
 
-    (a) y1 [MW] with its reference, (b) y2 [MJ/s] with its reference, (c) mean pressure [kPa] with
-    the band ``band_kpa`` (shaded; ``None``, the default: none drawn), (d) inputs u1, u2 [-] (held per step), and
-    (e) solve time per step [ms], log scale, if ``traj`` has ``solve_time_s``.
+    One panel per output role: the power with its reference, each set-point output with its
+    reference, each band output with the band ``band_kpa`` (shaded; ``None``, the default: none
+    drawn); then the inputs (held per step) and, if ``traj`` has ``solve_time_s``, the solve time per
+    step [ms], log scale. For the two-site plant: (a) y1 [MW], (b) y2 [MJ/s], (c) mean pressure
+    [kPa], (d) u1, u2, (e) solve time.
 
     ``traj`` is a trajectory DataFrame (see :mod:`districtfr.cosim.metrics`); ``label`` names the run in the
     legend (default "run"); ``figsize`` in inches (default 7 in wide, double column).
     """
-    return _stacked({label or "run": traj}, title=title, band_kpa=band_kpa, single=True, figsize=figsize)
+    return _stacked({label or "run": traj}, title=title, band_kpa=band_kpa, single=True, figsize=figsize,
+                    model=model)
 
 
 def plot_comparison(
@@ -231,14 +270,15 @@ def plot_comparison(
     title: str | None = None,
     band_kpa: tuple[float, float] | None = None,
     figsize: tuple[float, float] | None = None,
+    model=None,
 ) -> Figure:
     """Several runs overlaid on the panels of :func:`plot_run` (the paper's Figs. 6–8 style).
 
     ``trajs`` maps legend label → trajectory DataFrame; colours follow :data:`RUN_COLORS` in the
     mapping's order (blue, green, orange, …). The references drawn are those of the first run. In
-    panel (d) u1 is solid and u2 dash-dotted, in each run's colour.
+    the inputs' panel each input has its line style (u1 solid, u2 dash-dotted), in each run's colour.
     """
-    return _stacked(dict(trajs), title=title, band_kpa=band_kpa, single=False, figsize=figsize)
+    return _stacked(dict(trajs), title=title, band_kpa=band_kpa, single=False, figsize=figsize, model=model)
 
 
 def _normalize_line(spec: Sequence, what: str) -> LineSpec:

@@ -109,7 +109,8 @@ def _build_plant(sc: Scenario, kind: str, problems: list[str], notes: list[str])
                         substep_s=sc.plant.substep_s)
             return plant, info
     plant = model.python_plant(params, substep_s=sc.plant.substep_s)
-    info["substep_s"] = plant.substep_s
+    # (a plant integrated exactly has no sub-step to record)
+    info["substep_s"] = getattr(plant, "substep_s", None)
     return plant, info
 
 

@@ -98,7 +98,8 @@ def draw_figures(traj, fig_dir: Path, scenario, *, label: str | None = None, tit
     :func:`run_settings`)."""
     kw = run_settings(scenario)
     title = title or kw["name"]
-    written = list(save_figure(plot_run(traj, title=title, band_kpa=kw["band_kpa"], label=label),
+    written = list(save_figure(plot_run(traj, title=title, band_kpa=kw["band_kpa"], label=label,
+                                        model=kw["model"]),
                                Path(fig_dir) / "run"))
     fig = portrait({label or "run": traj}, kw, title=title)
     if fig is not None:
@@ -182,7 +183,8 @@ def draw_paper_figure(trajs: Mapping, resolved: Mapping, fig_dir: Path) -> list[
     limits and model from the main run's ``resolved`` scenario."""
     kw = run_settings(resolved)
     title = ((resolved or {}).get("figure") or {}).get("title") or kw["name"]
-    written = list(save_figure(plot_comparison(trajs, title=title, band_kpa=kw["band_kpa"]), Path(fig_dir) / "paper"))
+    fig = plot_comparison(trajs, title=title, band_kpa=kw["band_kpa"], model=kw["model"])
+    written = list(save_figure(fig, Path(fig_dir) / "paper"))
     fig = portrait(trajs, kw, title=title)
     if fig is not None:
         written += save_figure(fig, Path(fig_dir) / "paper_portrait")

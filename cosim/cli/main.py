@@ -42,30 +42,6 @@ __all__ = ["main"]
 
 BENCH_NAMES = ("plant", "fmu", "master", "controller", "compare", "sweep", "day", "qp", "estimator")
 
-# metrics shown in the summary and the report table: (key, label, format)
-_TABLE = (
-    ("y1_err_rms_mw", "y1 error RMS [MW]", "{:.4f}"),
-    ("y1_err_mean_abs_mw", "y1 error mean |e| [MW]", "{:.4f}"),
-    ("y1_err_max_abs_mw", "y1 error max |e| [MW]", "{:.4f}"),
-    ("y2_dev_rms_mjps", "y2 deviation RMS [MJ/s]", "{:.4f}"),
-    ("y2_min_mjps", "y2 min [MJ/s]", "{:.4f}"),
-    ("y2_reversal_time_s", "y2 reversal (y2 <= 0) [s]", "{:.0f}"),
-    ("pressure_min_kpa", "pressure min [kPa]", "{:.2f}"),
-    ("pressure_max_kpa", "pressure max [kPa]", "{:.2f}"),
-    ("pressure_outside_band_time_s", "pressure outside band [s]", "{:.0f}"),
-    ("pressure_max_excursion_kpa", "pressure max excursion [kPa]", "{:.3f}"),
-    ("u1_saturated_time_s", "u1 at a limit [s]", "{:.0f}"),
-    ("u2_saturated_time_s", "u2 at a limit [s]", "{:.0f}"),
-    ("solve_time_median_ms", "solve time median [ms]", "{:.3f}"),
-    ("solve_time_p99_ms", "solve time p99 [ms]", "{:.3f}"),
-    ("solve_time_max_ms", "solve time max [ms]", "{:.3f}"),
-    ("deadline_misses", "deadline misses", "{:d}"),
-    ("n_status_not_ok", "fallback decisions", "{:d}"),
-    ("pjm_accuracy", "PJM accuracy", "{:.4f}"),
-    ("pjm_delay", "PJM delay", "{:.4f}"),
-    ("pjm_precision", "PJM precision", "{:.4f}"),
-    ("pjm_composite", "PJM composite", "{:.4f}"),
-)
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -86,13 +62,22 @@ def _fmt(v, fmt: str) -> str:
         return str(v)
 
 
-def metrics_table(columns: dict[str, dict]) -> str:
-    """A text table: one row per metric of :data:`_TABLE`, one column per run (label → metrics)."""
+def metrics_table(columns: dict[str, dict], settings=None) -> str:
+    """A text table: one row per metric of :func:`~districtfr.cosim.metrics.summary_rows` that some
+    run has, one column per run (label → metrics); plant and market from ``settings``
+    (:func:`~districtfr.cosim.runs.run_settings` of a run; default: the default plant and market)."""
+    from districtfr.cosim.metrics import summary_rows
+    if settings is None:
+        from districtfr.cosim.market.base import market
+        from districtfr.models import plant_model
+        rows = summary_rows(plant_model(), market())
+    else:
+        rows = summary_rows(settings["model"], settings["market"])
     labels = list(columns)
-    w0 = max(len(lab) for _, lab, _ in _TABLE)
+    w0 = max(len(lab) for _, lab, _ in rows)
     widths = [max(12, len(lab)) for lab in labels]
     out = [" " * w0 + "  " + "  ".join(lab.rjust(w) for lab, w in zip(labels, widths))]
-    for key, lab, fmt in _TABLE:
+    for key, lab, fmt in rows:
         if not any(key in m for m in columns.values()):
             continue
         cells = [_fmt(columns[r].get(key), fmt).rjust(w) for r, w in zip(labels, widths)]
@@ -231,7 +216,7 @@ def _interruptible():
 def _paper_figure(args, scenario, result, overrides, stop=None) -> None:
     """The scenario's ``[figure]``: run the other runs it overlays and draw the paper's figure."""
     from districtfr.cosim.loop.progress import ProgressBar
-    from districtfr.cosim.runs import run_figure
+    from districtfr.cosim.runs import run_figure, run_settings
 
     others = [r.label for r in scenario.figure.runs if not r.is_main]
     print(f"\n{scenario.figure.title or scenario.name}: {len(others)} more run(s) for the figure: "
@@ -241,7 +226,7 @@ def _paper_figure(args, scenario, result, overrides, stop=None) -> None:
         warnings.simplefilter("ignore", RuntimeWarning)
         metrics = run_figure(scenario, result, overrides=overrides, progress_factory=factory, stop=stop,
                              plant_kind=args.plant)
-    print(metrics_table(metrics))
+    print(metrics_table(metrics, run_settings(scenario)))
     for label, m in metrics.items():
         _reversal_warning(label, m)
     fig_dir = result.run_dir / "figures"
@@ -266,6 +251,8 @@ def _print_saved(exc: BaseException) -> None:
 
 
 def _summary(result, scenario) -> None:
+    from districtfr.cosim.runs import run_settings
+
     meta = result.metadata
     m = result.metrics
     plant = meta.get("plant", {})
@@ -280,7 +267,7 @@ def _summary(result, scenario) -> None:
     if "note" in m:
         print(f"  {m['note']}")
     else:
-        print(metrics_table({scenario.name: m}))
+        print(metrics_table({scenario.name: m}, run_settings(scenario)))
         _reversal_warning(scenario.name, m)
     d = result.run_dir
     print(f"files in {d}/:")
@@ -370,14 +357,15 @@ def _cmd_report(args) -> int:
                 draw_paper_figure(trajs, meta.get("scenario") or {}, d / "figures")
                 print(f"  paper figure redrawn: {d / 'figures' / 'paper.png'}, paper_portrait.png "
                       f"({len(members)} runs)")
-    print(metrics_table({k: v for k, v in tables.items() if "note" not in v}) if any(
+    first_settings = settings_from_metadata(next(iter(runs.values()))[2]) if runs else None
+    print(metrics_table({k: v for k, v in tables.items() if "note" not in v}, first_settings) if any(
         "note" not in v for v in tables.values()) else "no run has metrics")
     if len(runs) > 1 and not args.no_figures:
         out = Path(args.out) if args.out else _comparison_dir([d for d, _, _ in runs.values()])
         trajs = {label: traj for label, (_, traj, _) in runs.items() if len(traj)}
         first_meta = next(iter(runs.values()))[2]
         kw = settings_from_metadata(first_meta)
-        png, _ = save_figure(plot_comparison(trajs, band_kpa=kw["band_kpa"]), out / "comparison")
+        png, _ = save_figure(plot_comparison(trajs, band_kpa=kw["band_kpa"], model=kw["model"]), out / "comparison")
         fig = portrait(trajs, kw)
         if fig is not None:
             save_figure(fig, out / "comparison_portrait")

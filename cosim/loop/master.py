@@ -57,7 +57,7 @@ from districtfr.core.contract import (
     same_sampling_time,
 )
 from districtfr.core.errors import DistrictfrError
-from districtfr.core.plant import reference_name
+from districtfr.core.plant import reference_name, stem_unit
 from districtfr.core.schema import is_finite_number
 
 __all__ = [
@@ -537,7 +537,10 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     lo_l, hi_l = lo.tolist(), hi.tolist()
     cmd_names = [name + "_cmd" for name in input_names]
     budget = settings.budget_s
-    progress.start(n_steps=n, k_start=k0, k_stop=k_stop, t0_s=settings.t0_s, ts_s=ts)
+    units = {v.name: v.unit for v in model.outputs}
+    progress.start(n_steps=n, k_start=k0, k_stop=k_stop, t0_s=settings.t0_s, ts_s=ts,
+                   power=(stem_unit(power)[0], units[power]),
+                   band=(stem_unit(band)[0], units[band]) if band is not None else ("-", ""))
     misses = 0
     k = k_done = k0         # k_done: steps whose rows are recorded (the plant is at t_{k_done})
     advancing = False       # between plant.step and the recorded row: the state is t_{k+1}'s

@@ -2,15 +2,17 @@
 
 ::
 
-    fig6 [#########.........]  47%  t = 1032/2400 s | y1 RMS 0.153 MW | p 781.2 kPa | decide 0.02 ms (max 0.9) | …
+    fig6 [#########.........]  47%  t = 1032/2400 s | y1 RMS 0.153 MW | pressure 781.2 kPa | decide 0.02 ms …
 
 The line starts with the run's ``label`` (e.g. the scenario name, or a figure run's label), so
 that the progress of the several runs of a figure can be told apart. y1 RMS is the root-mean-square
-of y1 − y1_ref over the steps so far with t ≥ 0 (the warm-up is excluded, as in ``districtfr.cosim.metrics``);
-during the lead-in (t < 0) the line says ``lead-in`` instead; it ends with the number of late
-decisions and the time left. On a terminal the line is redrawn at most every ``interval_s``;
-elsewhere (logs, CI) a line is printed at every 10 % of the run. The per-step cost is a few
-arithmetic operations, so the bar does not slow the run down.
+error of the power output against its reference over the steps so far with t ≥ 0 (the warm-up is
+excluded, as in ``districtfr.cosim.metrics``); during the lead-in (t < 0) the line says ``lead-in``
+instead; then the band output's last value, the decision times, the number of late decisions and
+the time left. The names (y1, pressure) are the plant description's power and band outputs. On a
+terminal the line is redrawn at most every ``interval_s``; elsewhere (logs, CI) a line is printed
+at every 10 % of the run. The per-step cost is a few arithmetic operations, so the bar does not
+slow the run down.
 """
 from __future__ import annotations
 
@@ -32,8 +34,13 @@ class ProgressBar:
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
 
     def start(self, *, n_steps: int, k_start: int = 0, k_stop: int | None = None, t0_s: float = 0.0,
-              ts_s: float = 1.0, **_: object) -> None:
+              ts_s: float = 1.0, power: tuple[str, str] = ("y1", "MW"), band: tuple[str, str] = ("p", "kPa"),
+              **_: object) -> None:
+        """``power``, ``band``: (short name, unit) of the power output and of the band output the
+        line shows (the plant description's roles; the master passes them)."""
         self.n, self.k0 = int(n_steps), int(k_start)
+        self.power_name, self.power_unit = power
+        self.band_name, self.band_unit = band
         self.k_stop = int(k_stop if k_stop is not None else n_steps)
         self.t0, self.ts = float(t0_s), float(ts_s)
         self.sq, self.cnt = 0.0, 0
@@ -70,7 +77,9 @@ class ProgressBar:
         now = time.perf_counter() if now is None else now
         frac = self._k / max(1, self.n)
         fill = int(round(frac * self.width))
-        rms = f"y1 RMS {math.sqrt(self.sq / self.cnt):.3f} MW" if self.cnt else "y1 RMS - (lead-in)"
+        name = self.power_name
+        rms = (f"{name} RMS {math.sqrt(self.sq / self.cnt):.3f} {self.power_unit}" if self.cnt
+               else f"{name} RMS - (lead-in)")
         t_end = self.t0 + self.n * self.ts
         done = self._k - self.k0
         left = (now - self.wall0) / done * (self.k_stop - self._k) if done else math.nan
@@ -78,7 +87,8 @@ class ProgressBar:
         head = f"{self.label} " if self.label else ""
         return (f"{head}[{'#' * fill}{'.' * (self.width - fill)}] {frac * 100:3.0f}%  "
                 f"t = {self.t_last + self.ts:.0f}/{t_end:.0f} s | {rms} | "
-                f"p {self.p_last:.1f} kPa | decide {self.dec_last * 1e3:.2f} ms (max {self.dec_max * 1e3:.2f}) | "
+                f"{self.band_name} {self.p_last:.1f} {self.band_unit} | "
+                f"decide {self.dec_last * 1e3:.2f} ms (max {self.dec_max * 1e3:.2f}) | "
                 f"{self.late} late | {left}")
 
     def _draw(self, now: float, end: str) -> None:

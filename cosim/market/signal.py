@@ -1,7 +1,7 @@
 """A market's regulation signal: a normalized signal on a uniform grid, and its CSV loader.
 
 A signal file is a comma-separated CSV with one header line naming at least ``t_s`` (seconds from the
-first sample) and the signal column (``regd`` for PJM's RegD); extra columns are allowed. Values are
+first sample) and the market's signal column (``regd`` for PJM's RegD); extra columns are allowed. Values are
 normalized, dimensionless, in [-1, 1] (+1 = the full regulation capability up, -1 = full down).
 
 Line numbers in error messages are 1-based line numbers of the file, the header being line 1, so the
@@ -183,7 +183,7 @@ def _parse_slow(path: Path, names: list[str], t_col: int, v_col: int) -> tuple[n
     return t, v
 
 
-def load_signal(path: str | os.PathLike, *, column: str = "regd") -> MarketSignal:
+def load_signal(path: str | os.PathLike, *, column: str) -> MarketSignal:
     """Load a normalized regulation signal from a CSV file.
 
     Parameters
@@ -191,7 +191,7 @@ def load_signal(path: str | os.PathLike, *, column: str = "regd") -> MarketSigna
     path : path-like
         CSV with one header line containing ``t_s`` and ``column``; extra columns are allowed.
     column : str
-        Name of the signal column (default ``"regd"``).
+        Name of the signal column (the market's: ``Market.signal_column``, ``regd`` for PJM).
 
     Returns
     -------

@@ -207,6 +207,8 @@ class TwoSitePlant:
     input_readings = tuple(Var(s.name, s.unit, s.description) for s in INPUT_SIGNALS)
     roles = Roles(power="y1_mw", setpoints=("y2_mjps",), bands=("pressure_kpa",), sites=("p1_kpa", "p2_kpa"),
                   flows=("y2_mjps",))
+    #: axis labels of the run figures (the paper's symbols)
+    plot_labels = {"y1_mw": "$y_1$ [MW]", "y2_mjps": "$y_2$ [MJ/s]", "pressure_kpa": "pressure [kPa]"}
     #: the paper's operating point: 5 MW nominal, ±2 MW of regulation, the 730–830 kPa supply band
     operating_point = OperatingPoint(nominal_mw=5.0, amplitude_mw=2.0, band_kpa=(730.0, 830.0))
     parameter_fields = _parameter_fields()
