@@ -94,16 +94,46 @@ def test_coincident_delay_rule_on_delayed_response(paper):
     assert score["delay"] >= by_corr["delay"] - EXACT
 
 
+def _blocks(x):
+    """10-s averages of a 2-s series (an incomplete last block dropped)."""
+    n = x.size // 5 * 5
+    return x[:n].reshape(-1, 5).mean(axis=1)
+
+
 @needs_data
 def test_response_scaled_by_0p8(paper):
     """r = 0.8·s. Averaging is linear, so r10 = 0.8·s10: correlation is 1 at δ = 0 (Pearson ignores
-    scale), hence delay score 1, and precision = 1 − mean|0.8s − s| / mean|s| = 1 − 0.2 = 0.8 in
-    every window. Composite = (1 + 1 + 0.8)/3 = 0.9333…"""
+    scale), hence delay score 1, and the hour's precision = 1 − mean|0.8s − s| / mean|s| = 1 − 0.2 =
+    0.8 (the 40-min signal is one hour). Composite = (1 + 1 + 0.8)/3 = 0.9333… A window's own share,
+    against the hour's average |s|, is 1 − 0.2·mean_w|s| / mean_hour|s|: below 0.8 where the signal
+    is larger than the hour's average."""
     score = pjm_performance_score(paper, 0.8 * paper, 2.0)
     np.testing.assert_allclose(score["window_accuracy"], 1.0, rtol=0, atol=EXACT)
     np.testing.assert_allclose(score["window_delay"], 1.0, rtol=0, atol=EXACT)
-    np.testing.assert_allclose(score["window_precision"], 0.8, rtol=0, atol=EXACT)
+    np.testing.assert_allclose(score["hourly_precision"], [0.8], rtol=0, atol=EXACT)
+    assert score["precision"] == pytest.approx(0.8, abs=EXACT)
+    s10 = np.abs(_blocks(paper))[:240].reshape(8, 30)
+    np.testing.assert_allclose(score["window_precision"], 1 - 0.2 * s10.mean(axis=1) / s10.mean(), atol=EXACT)
     assert score["composite"] == pytest.approx(2.8 / 3.0, abs=EXACT)
+
+
+def test_precision_is_normalized_by_the_hours_average_signal():
+    """PJM Manual 12: precision = 1 − (1/n)·Σ|response − signal| / (hourly average |signal|), n the
+    hour's samples. An hour whose first half moves the signal by ±1 and second half by ±0.1, answered
+    with a constant error of 0.05: by the hour, 1 − 0.05 / mean|s| over the hour; normalizing each
+    5-min window by its own average would give the quiet windows 1 − 0.05 / mean|s_w| ≈ 0.2 and
+    the hour ≈ 0.57 instead."""
+    t = np.arange(0.0, 3600.0, 2.0)
+    s = np.where(t < 1800.0, 1.0, 0.1) * np.sin(2 * np.pi * t / 300.0)
+    score = pjm_performance_score(s, s + 0.05, 2.0)
+    s10 = _blocks(s)
+    by_hour = 1.0 - 0.05 / np.mean(np.abs(s10))
+    assert score["hourly_precision"][0] == pytest.approx(by_hour, abs=1e-12)
+    assert score["precision"] == pytest.approx(by_hour, abs=1e-12)
+    per_window = np.mean(np.clip(1.0 - 0.05 / np.abs(s10).reshape(12, 30).mean(axis=1), 0, 1))
+    assert per_window < by_hour - 0.25          # the rule makes a difference here
+    assert score["hourly_composite"][0] == pytest.approx(
+        (score["hourly_accuracy"][0] + score["hourly_delay"][0] + by_hour) / 3, abs=1e-12)
 
 
 @needs_data
@@ -141,7 +171,8 @@ def test_flat_signal_window_has_no_nan():
 @needs_data
 def test_hourly_and_overall_averages():
     """Two hours of the real 2020-07-16 signal with a 20-s delayed, 0.9-scaled response: each hour
-    averages its 12 windows, overall averages all 24."""
+    averages its 12 windows' accuracy and delay, its precision is over its own samples, overall
+    averages all 24 windows."""
     s = load_regd(shared_data_dir() / "regd_pjm_2020-07-16_2s.csv").values[: 2 * 1800]
     r = 0.9 * np.concatenate([np.full(10, s[0]), s[:-10]])
     score = pjm_performance_score(s, r, 2.0, t0_s=100.0)
@@ -150,8 +181,13 @@ def test_hourly_and_overall_averages():
     np.testing.assert_array_equal(score["hourly_n_windows"], [12, 12])
     for name in ("accuracy", "delay", "precision", "composite"):
         w = score[f"window_{name}"]
-        np.testing.assert_allclose(score[f"hourly_{name}"], [w[:12].mean(), w[12:].mean()], rtol=1e-15)
-        assert score[name] == pytest.approx(w.mean(), rel=1e-15)
+        # (no window clipped here: the hour's precision is the mean of its windows' shares too)
+        np.testing.assert_allclose(score[f"hourly_{name}"], [w[:12].mean(), w[12:].mean()], rtol=1e-14)
+        assert score[name] == pytest.approx(w.mean(), rel=1e-14)
+    # each hour's precision from its 10-s samples directly: 1 − mean|r − s| / mean|s|
+    s10, r10 = _blocks(s).reshape(2, 360), _blocks(r).reshape(2, 360)
+    np.testing.assert_allclose(score["hourly_precision"],
+                               1 - np.abs(r10 - s10).mean(axis=1) / np.abs(s10).mean(axis=1), rtol=1e-13)
     np.testing.assert_allclose(
         score["window_composite"],
         (score["window_accuracy"] + score["window_delay"] + score["window_precision"]) / 3,

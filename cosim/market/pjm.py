@@ -124,9 +124,12 @@ def pjm_performance_score(
     * accuracy (correlation) score = max over δ ∈ {0, 10, …, 300 s} of the Pearson correlation
       between signal(t) and response(t + δ), t over the window, clipped to [0, 1];
     * delay score = |(δ* − 5 min) / 5 min|;
-    * precision score = 1 − (1/n) Σ |response − signal| / mean|signal|, over the window's n = 30
-      samples without shift, clipped to [0, 1];
-    * composite = (accuracy + delay + precision) / 3.
+    * precision score, per hour as Manual 12 defines it: 1 − (1/n) Σ |response − signal| / (the
+      hour's average |signal|), over the hour's n samples without shift, clipped to [0, 1] (the
+      hour's samples are those of its complete windows). Normalizing each 5-min window by its own
+      average |signal| instead would weigh a quiet window's error as much as a busy one's;
+    * composite = (accuracy + delay + precision) / 3, per hour; accuracy and delay of an hour are
+      the means of its windows'.
 
     Choices where the manual leaves room (none lets NaN out):
 
@@ -136,7 +139,7 @@ def pjm_performance_score(
     * flat response to a moving signal: correlation 0 (Pearson is 0/0 there);
     * no delay with a positive correlation (max correlation 0): delay score 0, since no delay can be
       identified; otherwise a resource that does nothing would earn full delay credit;
-    * mean|signal| below 1e-6 in a window: the precision denominator is 1 (the full capability);
+    * the hour's average |signal| below 1e-6: the precision denominator is 1 (the full capability);
     * near the end of the data, see ``min_overlap_fraction``; δ = 0 is always available;
     * the manual's 10-s allowance for signal propagation is not applied (the response here is
       measured at the plant, with no telemetry path);
@@ -145,11 +148,13 @@ def pjm_performance_score(
     Returns
     -------
     dict
-        ``accuracy``, ``delay``, ``precision``, ``composite`` (float, mean over all complete
-        windows), ``n_windows`` (int); per-window arrays of shape (n_windows,):
-        ``window_start_s``, ``window_accuracy``, ``window_delay``, ``window_precision``,
-        ``window_composite``, ``window_delay_s`` (δ* [s]); per-hour arrays (hour h averages the
-        windows starting in [t0 + 3600h, t0 + 3600(h+1)); the last hour may be partial):
+        ``accuracy``, ``delay``, ``precision``, ``composite`` (float: the hours' values weighted by
+        their numbers of windows, i.e. accuracy and delay the means over all complete windows),
+        ``n_windows`` (int); per-window arrays of shape (n_windows,): ``window_start_s``,
+        ``window_accuracy``, ``window_delay``, ``window_precision`` (the window's own precision
+        against its *hour's* average |signal|: the hour's precision is their mean, before
+        clipping), ``window_composite``, ``window_delay_s`` (δ* [s]); per-hour arrays (hour h holds
+        the windows starting in [t0 + 3600h, t0 + 3600(h+1)); the last hour may be partial):
         ``hour_start_s``, ``hourly_accuracy``, ``hourly_delay``, ``hourly_precision``,
         ``hourly_composite``, ``hourly_n_windows``.
 
@@ -187,7 +192,8 @@ def pjm_performance_score(
 
     acc = np.zeros(n_win)
     dly = np.zeros(n_win)
-    prec = np.zeros(n_win)
+    err = np.zeros(n_win)      # mean |response − signal| of each window, unshifted
+    mag = np.zeros(n_win)      # mean |signal| of each window
     dly_s = np.zeros(n_win)
     # every full-length shifted response window at once (rows: start sample a + d)
     shifted = np.lib.stride_tricks.sliding_window_view(r10, win) if r10.size >= win else None
@@ -222,13 +228,9 @@ def pjm_performance_score(
         dly[w] = delay_scores[best] if corr[best] > 0.0 else 0.0
         dly_s[w] = best * _PJM_SAMPLE_S
 
-        r_now = r10[a : a + win]
-        denom = np.mean(np.abs(s_w))
-        if denom < 1e-6:
-            denom = 1.0
-        prec[w] = float(np.clip(1.0 - np.mean(np.abs(r_now - s_w)) / denom, 0.0, 1.0))
+        err[w] = np.mean(np.abs(r10[a : a + win] - s_w))
+        mag[w] = np.mean(np.abs(s_w))
 
-    comp = (acc + dly + prec) / 3.0
     start = t0_s + np.arange(n_win) * _PJM_WINDOW_S
     hour = ((start - t0_s) // 3600.0).astype(int)
     hours = np.unique(hour)
@@ -236,11 +238,20 @@ def pjm_performance_score(
     def hourly(x: np.ndarray) -> np.ndarray:
         return np.array([x[hour == h].mean() for h in hours])
 
+    # precision per hour (Manual 12): the hour's mean absolute error over its average |signal|
+    # (windows are of equal length, so means of window means are means over the hour's samples)
+    hour_mag = hourly(mag)
+    hour_mag = np.where(hour_mag < 1e-6, 1.0, hour_mag)
+    hour_prec = np.clip(1.0 - hourly(err) / hour_mag, 0.0, 1.0)
+    prec = np.clip(1.0 - err / hour_mag[np.searchsorted(hours, hour)], 0.0, 1.0)
+    comp = (acc + dly + prec) / 3.0
+    n_per_hour = np.array([int((hour == h).sum()) for h in hours])
+    precision = float(np.dot(n_per_hour, hour_prec) / n_win)
     return {
         "accuracy": float(acc.mean()),
         "delay": float(dly.mean()),
-        "precision": float(prec.mean()),
-        "composite": float(comp.mean()),
+        "precision": precision,
+        "composite": float((acc.mean() + dly.mean() + precision) / 3.0),
         "n_windows": int(n_win),
         "window_start_s": start,
         "window_accuracy": acc,
@@ -251,9 +262,9 @@ def pjm_performance_score(
         "hour_start_s": t0_s + hours * 3600.0,
         "hourly_accuracy": hourly(acc),
         "hourly_delay": hourly(dly),
-        "hourly_precision": hourly(prec),
-        "hourly_composite": hourly(comp),
-        "hourly_n_windows": np.array([int((hour == h).sum()) for h in hours]),
+        "hourly_precision": hour_prec,
+        "hourly_composite": (hourly(acc) + hourly(dly) + hour_prec) / 3.0,
+        "hourly_n_windows": n_per_hour,
     }
 
 
