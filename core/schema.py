@@ -74,8 +74,6 @@ def is_finite_number(v) -> bool:
         and math.isfinite(v)
 
 
-_is_number = is_finite_number
-
 
 @dataclasses.dataclass(frozen=True)
 class Field:
@@ -145,7 +143,7 @@ class Field:
             return None
         k = self.kind
         if k == "float":
-            if not _is_number(value):
+            if not is_finite_number(value):
                 raise ValueError(f"must be a finite number, got {value!r}")
             value = float(value)
             self._bounds(value)
@@ -177,12 +175,12 @@ class Field:
 
     def _floats(self, value) -> tuple[float, ...]:
         n = self.lengths
-        if self.scalar and _is_number(value):
+        if self.scalar and is_finite_number(value):
             value = [value] * (n[0] if n else 1)
         want = ("a list of " + (" or ".join(map(str, n)) if n else "") + " finite numbers").replace("  ", " ")
         if self.scalar:
             want += " or one number"
-        if not (isinstance(value, (list, tuple)) and all(_is_number(v) for v in value)):
+        if not (isinstance(value, (list, tuple)) and all(is_finite_number(v) for v in value)):
             raise ValueError(f"must be {want}, got {value!r}")
         if n is not None and len(value) not in n:
             raise ValueError(f"must be {want}, got {len(value)} numbers")

@@ -100,8 +100,8 @@ def test_capacity_study_validation_lists_every_problem(tmp_path):
                               "formulations": [{"label": "x", "scenario": "nope.toml", "bad": 1}]},
                              source=tmp_path / "c.toml")
     text = "\n".join(ei.value.problems)
-    for part in ("colour: unknown key", "days: must be a non-empty list", "amplitude_mw: needs low < high",
-                 "min_score: must be in [0, 1]", "formulations[0].bad: unknown key",
+    for part in ("colour: unknown key", "days: must be a non-empty list", "amplitude_mw: must be increasing",
+                 "min_score: must be ≤ 1", "formulations[0].bad: unknown key",
                  "formulations[0].scenario: 'nope.toml' not found"):
         assert part in text, text
     # a bad day is found through the scenario validation, with its path
@@ -110,6 +110,7 @@ def test_capacity_study_validation_lists_every_problem(tmp_path):
             {"label": "paper", "scenario": "fig6.toml"}]}, source=tmp_path / "c.toml")
 
 
+@pytest.mark.slow
 def test_capacity_end_to_end_on_a_tiny_study(tmp_path):
     """Two 6-min slices of the paper's signal, two heat levels, the Fig. 6 formulation, a score
     threshold that binds: the capacity found is feasible on both days and the next bracket end is

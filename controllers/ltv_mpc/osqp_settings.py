@@ -11,6 +11,8 @@ from __future__ import annotations
 import functools
 import math
 
+from districtfr.core.schema import is_finite_number
+
 __all__ = ["osqp_problems"]
 
 _FLAGS = {"adaptive_rho", "polishing", "verbose", "scaled_termination", "warm_starting",
@@ -66,8 +68,7 @@ def osqp_problems(opts, path: str = "osqp.") -> list[str]:
                 problems.append(f"{where}: must be true or false, got {str(v)[:80]!r}")
             continue
         if name in _RANGES or name in _INTS:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) and not (
-                    name == "time_limit" and v == math.inf):
+            if not is_finite_number(v) and not (name == "time_limit" and v == math.inf):
                 problems.append(f"{where}: must be a finite number, got {str(v)[:80]!r}")
                 continue
             if name in _INTS and float(v) != int(v):

@@ -174,11 +174,11 @@ class MasterSettings:
         bad = []
         if isinstance(self.n_steps, bool) or not isinstance(self.n_steps, (int, np.integer)) or self.n_steps < 1:
             bad.append(f"n_steps={self.n_steps!r} must be a positive integer")
-        if not (_finite(self.ts_s) and self.ts_s > 0):
+        if not (is_finite_number(self.ts_s) and self.ts_s > 0):
             bad.append(f"ts_s={self.ts_s!r} must be a positive number of seconds")
-        if not _finite(self.t0_s):
+        if not is_finite_number(self.t0_s):
             bad.append(f"t0_s={self.t0_s!r} must be a finite number of seconds")
-        if self.deadline_s is not None and not (_finite(self.deadline_s) and self.deadline_s > 0):
+        if self.deadline_s is not None and not (is_finite_number(self.deadline_s) and self.deadline_s > 0):
             bad.append(f"deadline_s={self.deadline_s!r} must be a positive number of seconds or None")
         if (self.u_min is None) != (self.u_max is None):
             bad.append("u_min and u_max must both be given or both be None")
@@ -197,7 +197,6 @@ class MasterSettings:
         return self.t0_s + k * self.ts_s
 
 
-_finite = is_finite_number
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from districtfr.core.clock import StepClock
+from districtfr.core.schema import is_finite_number
 from districtfr.core.units import SI_BASE, UNITS
 from districtfr.cosim.plants.fmi import FMUInstance, FMUInterfaceError, FMUStepError, extract_checked, read_checked
 
@@ -376,7 +377,7 @@ def _split_overrides(model, overrides: Mapping[str, Any]) -> tuple[Any, dict[str
     default = model.parameter_values(model.make_params())
     to_set = {n: v for n, v in model.parameter_values(params).items() if n in model_kw or v != default[n]}
     for k, v in extra.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not is_finite_number(v):
             problems.append(f"parameter {k}={v!r} must be a finite number")
         else:
             to_set[k] = v

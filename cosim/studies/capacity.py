@@ -11,6 +11,7 @@ A **capacity study** (TOML)::
     band_tolerance_kpa = 0.5      # largest excursion of either site's pressure beyond the band
     set = ["run.duration_s=86400"]   # overrides for every formulation
     prices = "prices.csv"         # optional: hourly regulation prices → revenue
+    market = "pjm_regd"           # the market that scores and settles (the default)
 
     [[formulations]]
     label = "paper"
@@ -41,16 +42,17 @@ criterion needs a whole day. A stopped row is reused by a restarted study with t
 
 **Revenue** (PJM Manual 28, regulation market settlement): for each hour h of a day,
 capability credit = A · s_h · RMCCP_h and performance credit = A · s_h · mileage_h · RMPCP_h,
-A the capacity [MW], s_h the hour's performance score (composite of its 5-min windows), RMCCP and
+A the capacity [MW], s_h the hour's performance score (its composite), RMCCP and
 RMPCP the capability and performance clearing prices [$/MW-h] and mileage_h the mileage ratio
 (RegD mileage / RegA mileage) of the price file. The price CSV has columns ``hour`` (0–23, hour
 from the signal's start), ``capability_usd_per_mwh``, ``performance_usd_per_mwh``,
 ``mileage_ratio``; the same hours apply to each chosen day.
+
+The keys are validated by :data:`CAPACITY_SCHEMA` (every problem listed at once).
 """
 from __future__ import annotations
 
 import json
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,9 +61,11 @@ from typing import Callable, Hashable, Iterable
 import pandas as pd
 
 from districtfr.core.paths import REPO
+from districtfr.core.schema import REQUIRED, Field, Section
 from districtfr.cosim.market.base import DEFAULT_MARKET, market
 from districtfr.cosim.scenario import ScenarioError
 from districtfr.cosim.studies.sweep import (
+    SET_FIELD,
     STOPPED,
     Case,
     Study,
@@ -74,9 +78,6 @@ from districtfr.cosim.studies.sweep import (
 
 __all__ = ["CapacityStudy", "Formulation", "load_capacity_study", "bisect_many", "feasible",
            "run_capacity", "CapacityResult", "capacity_table"]
-
-_KEYS = {"name", "description", "days", "heat_levels", "amplitude_mw", "tolerance_mw", "min_score",
-         "band_tolerance_kpa", "set", "prices", "formulations"}
 
 
 @dataclass(frozen=True)
@@ -107,8 +108,45 @@ class CapacityStudy:
 # --------------------------------------------------------------------------------------------------
 
 
-def _num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+def _days(v) -> str | None:
+    if isinstance(v, list) and v and all(isinstance(d, str) for d in v):
+        return None
+    return f"must be a non-empty list of signal files, got {v!r}"
+
+
+def _non_empty(v) -> str | None:
+    return None if len(v) else "must not be empty"
+
+
+def _known_market(v) -> str | None:
+    try:
+        market(v)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+#: the capacity study file (module docstring)
+CAPACITY_SCHEMA = Section("capacity", (
+    Field("name", "str", None, doc="the study's name (default: the file's stem)"),
+    Field("description", "str", ""),
+    Field("days", "any", REQUIRED, check=_days, doc="the signal files every amplitude must pass"),
+    Field("heat_levels", "floats", (1.0,), min=0.0, min_exclusive=True, check=_non_empty,
+          doc="heat demand as a fraction of the nominal, in the plant and the controller's model"),
+    Field("amplitude_mw", "floats", (0.5, 4.0), length=2, min=0.0, min_exclusive=True, increasing=True,
+          unit="MW", doc="the bracket bisected"),
+    Field("tolerance_mw", "float", 0.1, min=0.0, min_exclusive=True, unit="MW", doc="the bisection's resolution"),
+    Field("min_score", "float", 0.75, min=0.0, max=1.0, doc="the market's composite a day must reach"),
+    Field("band_tolerance_kpa", "float", 0.5, min=0.0, unit="kPa", doc="how far a site may leave the band"),
+    SET_FIELD,
+    Field("prices", "str", None, doc="hourly price file: also settle the credits"),
+    Field("market", "str", DEFAULT_MARKET, check=_known_market, doc="the market that scores and settles"),
+), sections=(Section("formulations", (
+    Field("label", "str", REQUIRED, check=lambda v: None if v else "must be a non-empty string",
+          doc="the curve's legend text"),
+    Field("scenario", "str", REQUIRED, doc="a scenario file"),
+    SET_FIELD,
+), array=True, doc="the formulations compared"),))
 
 
 def load_capacity_study(path, *, min_score: float | None = None, prices=None,
@@ -132,83 +170,41 @@ def load_capacity_study(path, *, min_score: float | None = None, prices=None,
 def parse_capacity_study(raw: dict, *, source: Path | None = None, overrides=()) -> CapacityStudy:
     where = str(source) if source else "capacity study"
     base = source.parent if source else Path.cwd()
-    bad: list[str] = [f"{k}: unknown key (known: {', '.join(sorted(_KEYS))})" for k in raw if k not in _KEYS]
-
-    def numbers(key, default, *, n=None, positive=False):
-        v = raw.get(key, default)
-        vals = v if isinstance(v, list) else [v]
-        if not vals or not all(_num(a) for a in vals) or (n is not None and len(vals) != n) or (
-                positive and any(a <= 0 for a in vals)):
-            need = f"{n} " if n else ""
-            bad.append(f"{key}: must be {'a list of ' + need if isinstance(default, list) else 'a '}"
-                       f"{'positive ' if positive else ''}finite number{'s' if isinstance(default, list) else ''}, "
-                       f"got {v!r}")
-            return default
-        return [float(a) for a in vals] if isinstance(default, list) else float(vals[0])
-
-    name = raw.get("name", source.stem if source else "capacity")
-    days = raw.get("days", [])
-    if not (isinstance(days, list) and days and all(isinstance(d, str) for d in days)):
-        bad.append(f"days: must be a non-empty list of signal files, got {days!r}")
-        days = []
-    levels = numbers("heat_levels", [1.0], positive=True)
-    bracket = numbers("amplitude_mw", [0.5, 4.0], n=2, positive=True)
-    if len(bracket) == 2 and not bracket[0] < bracket[1]:
-        bad.append(f"amplitude_mw: needs low < high, got {bracket}")
-    tol = numbers("tolerance_mw", 0.1, positive=True)
-    score = numbers("min_score", 0.75)
-    if not 0 <= score <= 1:
-        bad.append(f"min_score: must be in [0, 1], got {score}")
-    band_tol = numbers("band_tolerance_kpa", 0.5)
-    sets = raw.get("set", [])
-    if not (isinstance(sets, list) and all(isinstance(s, str) and "=" in s for s in sets)):
-        bad.append(f"set: must be a list of \"key=value\" strings, got {sets!r}")
-        sets = []
-    sets = [*sets, *overrides]
+    bad: list[str] = []
+    v = CAPACITY_SCHEMA.parse(raw, "", bad)
+    name = v["name"] if v["name"] is not None else (source.stem if source else "capacity")
+    days = v["days"] or []
+    levels, bracket = list(v["heat_levels"]), list(v["amplitude_mw"])
+    sets = [*v["set"], *overrides]
     prices = None
-    if raw.get("prices") is not None:
-        p = Path(str(raw["prices"])).expanduser()
+    if v["prices"] is not None:
+        p = Path(v["prices"]).expanduser()
         p = p if p.is_absolute() else base / p
         if not p.is_file():
             bad.append(f"prices: file {str(p)!r} not found")
         else:
             prices = p
-    forms = []
-    entries = raw.get("formulations", [])
-    if not (isinstance(entries, list) and entries and all(isinstance(e, dict) for e in entries)):
+    if not v["formulations"] and not any(b.startswith("formulations") for b in bad):
         bad.append("formulations: must be a non-empty array of tables ([[formulations]])")
-        entries = []
-    for i, e in enumerate(entries):
-        for k in e:
-            if k not in ("label", "scenario", "set"):
-                bad.append(f"formulations[{i}].{k}: unknown key (known: label, scenario, set)")
-        label, sc = e.get("label"), e.get("scenario")
-        if not isinstance(label, str) or not label:
-            bad.append(f"formulations[{i}].label: missing (the curve's legend text)")
-            label = f"formulation {i + 1}"
-        fsets = e.get("set", [])
-        if not (isinstance(fsets, list) and all(isinstance(s, str) and "=" in s for s in fsets)):
-            bad.append(f"formulations[{i}].set: must be a list of \"key=value\" strings")
-            fsets = []
+    forms = []
+    for i, e in enumerate(v["formulations"]):
         path = None
-        if not isinstance(sc, str):
-            bad.append(f"formulations[{i}].scenario: missing (a scenario file)")
-        else:
+        if e["scenario"] is not None:
             for d in (base, REPO, REPO / "scenarios"):
-                if (d / sc).is_file():
-                    path = (d / sc).resolve()
+                if (d / e["scenario"]).is_file():
+                    path = (d / e["scenario"]).resolve()
                     break
             if path is None:
-                bad.append(f"formulations[{i}].scenario: {sc!r} not found")
-        if path is not None:
-            forms.append(Formulation(label=label, scenario=path, sets=tuple(fsets)))
+                bad.append(f"formulations[{i}].scenario: {e['scenario']!r} not found")
+        if path is not None and e["label"]:
+            forms.append(Formulation(label=e["label"], scenario=path, sets=tuple(e["set"])))
     labels = [f.label for f in forms]
     if len(set(labels)) != len(labels):
         bad.append(f"formulations: labels must differ, got {labels}")
     study = CapacityStudy(name=str(name), days=tuple(days), heat_levels=tuple(levels),
-                          bracket_mw=tuple(bracket), tolerance_mw=tol, min_score=score,
-                          band_tolerance_kpa=band_tol, sets=tuple(sets), formulations=tuple(forms),
-                          prices=prices, source=source)
+                          bracket_mw=tuple(bracket), tolerance_mw=v["tolerance_mw"], min_score=v["min_score"],
+                          band_tolerance_kpa=v["band_tolerance_kpa"], sets=tuple(sets),
+                          formulations=tuple(forms), prices=prices, source=source, market=v["market"])
     if not bad:
         # every (formulation, day, heat level) at both ends of the bracket must be a valid scenario
         try:

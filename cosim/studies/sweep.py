@@ -66,8 +66,9 @@ from typing import Any, Callable, Iterable
 
 import pandas as pd
 
+from districtfr.core.paths import REPO
+from districtfr.core.schema import REQUIRED, Field, Section
 from districtfr.cosim.scenario import (
-    REPO,
     Scenario,
     ScenarioError,
     apply_overrides,
@@ -84,7 +85,30 @@ __all__ = ["StudyError", "Study", "Case", "load_study", "parse_study", "expand_c
 CASES_DIR = "cases"
 RESULTS_NAME = "results.parquet"
 RUNS_DIR = "runs"
-_STUDY_KEYS = {"name", "description", "base", "set", "trajectories", "grid", "cases"}
+
+
+def _overrides(v) -> str | None:
+    """A list of ``"key=value"`` strings (scenario overrides)."""
+    if isinstance(v, list) and all(isinstance(a, str) and "=" in a for a in v):
+        return None
+    return f"must be a list of \"key=value\" strings, got {v!r}"
+
+
+def _non_empty(v) -> str | None:
+    return None if v else "must be a non-empty string"
+
+
+#: one ``set`` key, as a study and a capacity study declare it
+SET_FIELD = Field("set", "any", [], check=_overrides, doc="overrides of every case's scenario (\"key=value\")")
+#: the sweep study file (module docstring)
+STUDY_SCHEMA = Section("study", (
+    Field("name", "str", None, check=_non_empty, doc="the study's name (default: the file's stem)"),
+    Field("description", "str", ""),
+    Field("base", "str", REQUIRED, doc="the scenario file every case varies"),
+    SET_FIELD,
+    Field("trajectories", "bool", False, doc="keep every case's trajectory"),
+    Field("grid", "table", {}, doc="axis = [values]: every combination is a case"),
+), sections=(Section("cases", array=True, extra=True, doc="listed cases: key = value each"),))
 #: resolved-scenario entries that do not change what a case computes (left out of its hash)
 _NOT_HASHED = ("name", "description", "source", "figure")
 
@@ -191,63 +215,34 @@ def parse_study(raw: dict, *, source: Path | None = None, overrides: Iterable[st
     """Validate a study table (see the module docstring) and expand its cases."""
     where = str(source) if source else "study"
     problems: list[str] = []
-    for k in raw:
-        if k not in _STUDY_KEYS:
-            problems.append(f"{k}: unknown key (known: {', '.join(sorted(_STUDY_KEYS))})")
-    name = raw.get("name", source.stem if source else "study")
-    if not isinstance(name, str) or not name:
-        problems.append(f"name: must be a non-empty string, got {name!r}")
-        name = "study"
-    description = raw.get("description", "")
-    if not isinstance(description, str):
-        problems.append(f"description: must be a string, got {description!r}")
-        description = ""
-    trajectories = raw.get("trajectories", False)
-    if not isinstance(trajectories, bool):
-        problems.append(f"trajectories: must be true or false, got {trajectories!r}")
-        trajectories = False
-    sets = raw.get("set", [])
-    if not (isinstance(sets, list) and all(isinstance(s, str) and "=" in s for s in sets)):
-        problems.append(f"set: must be a list of \"key=value\" strings, got {sets!r}")
-        sets = []
-    sets = [*sets, *overrides]
+    v = STUDY_SCHEMA.parse(raw, "", problems)
+    name = v["name"] if v["name"] is not None else (source.stem if source else "study")
+    description, trajectories = v["description"], v["trajectories"]
+    sets = [*v["set"], *overrides]
     base_path = None
     base_raw: dict = {}
-    if "base" not in raw:
-        problems.append("base: missing (the scenario file every case varies)")
-    elif not isinstance(raw["base"], str):
-        problems.append(f"base: must be a scenario file name, got {raw['base']!r}")
-    else:
-        base_path = _find_base(raw["base"], source.parent if source else None)
+    if v["base"] is not None:
+        base_path = _find_base(v["base"], source.parent if source else None)
         if base_path is None:
-            problems.append(f"base: scenario {raw['base']!r} not found")
+            problems.append(f"base: scenario {v['base']!r} not found")
         else:
             try:
                 base_raw = tomllib.loads(base_path.read_text(encoding="utf-8"))
             except tomllib.TOMLDecodeError as exc:
                 problems.append(f"base: {base_path} is not valid TOML: {exc}")
-    grid = raw.get("grid", {})
     axes: dict[str, list] = {}
-    if not isinstance(grid, dict):
-        problems.append(f"grid: must be a table of axis = [values], got {grid!r}")
-    else:
-        for axis, values in flatten(grid).items():
-            if not isinstance(values, list) or not values:
-                problems.append(f"grid.{axis}: must be a non-empty list of values, got {values!r}")
-            else:
-                axes[axis] = values
-    listed = raw.get("cases", [])
-    entries: list[dict] = []
-    if not (isinstance(listed, list) and all(isinstance(e, dict) for e in listed)):
-        problems.append("cases: must be an array of tables ([[cases]])")
-    else:
-        entries = [flatten(e) for e in listed]
-        for i, e in enumerate(entries):
-            if not e:
-                problems.append(f"cases[{i}]: empty (give at least one key = value)")
-            for k in e:
-                if k in axes:
-                    problems.append(f"cases[{i}].{k}: also a grid axis; vary it in one place only")
+    for axis, values in flatten(v["grid"]).items():
+        if not isinstance(values, list) or not values:
+            problems.append(f"grid.{axis}: must be a non-empty list of values, got {values!r}")
+        else:
+            axes[axis] = values
+    entries = [flatten(e) for e in v["cases"]]
+    for i, e in enumerate(entries):
+        if not e:
+            problems.append(f"cases[{i}]: empty (give at least one key = value)")
+        for k in e:
+            if k in axes:
+                problems.append(f"cases[{i}].{k}: also a grid axis; vary it in one place only")
     if base_path is None:
         raise StudyError(where, problems)
 
