@@ -107,6 +107,7 @@ def test_ctrl_c_saves_the_completed_steps(tmp_path, capsys, monkeypatch):
     assert len(traj) == 7 and meta["status"] == "interrupted at step 7: KeyboardInterrupt"
 
 
+@pytest.mark.slow
 def test_report_tabulates_and_compares(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     assert main(["run", OPEN_LOOP, *SHORT, "--plant", "python", "--no-figures", "--out", str(a)]) == 0
@@ -179,3 +180,15 @@ def test_controller_for_another_sampling_time_is_exit_code_2_naming_both(tmp_pat
     assert err.startswith("error:") and "Traceback" not in err
     assert "Ts = 1 s" in err and "every 2 s" in err and "run.ts_s" in err
     assert not out.exists()
+
+
+def test_resolved_prints_every_default_a_scenario_leaves_out(capsys):
+    """The shipped scenarios state only what differs from the plant's and market's defaults;
+    ``--resolved`` shows the rest, as the run's metadata records it."""
+    assert main(["run", str(REPO / "scenarios" / "fig6.toml"), "--resolved", "--plant", "python"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    text = (REPO / "scenarios" / "fig6.toml").read_text()
+    assert "ts_s" not in text and "pressure_band_kpa" not in text.split("[figure]")[0]
+    assert shown["run"]["ts_s"] == 2.0 and shown["run"]["t_start_s"] == -180.0
+    assert shown["constraints"] == {"pressure_band_kpa": [730.0, 830.0], "u_min": [0.0, 0.0], "u_max": [1.0, 1.0]}
+    assert shown["signal"]["file"].endswith("regd_paper_40min_2s.csv") and shown["signal"]["amplitude_mw"] == 2.0

@@ -28,6 +28,7 @@ import argparse
 import contextlib
 import importlib
 import importlib.util
+import json
 import math
 import os
 import signal
@@ -97,10 +98,13 @@ def _cmd_run(args) -> int:
     path = find_scenario(args.scenario) if args.scenario else default_scenario_path()
     overrides = list(args.set or [])
     scenario = load_scenario(path, overrides)
-    if args.check:
+    if args.check or args.resolved:
         prep = prepare(scenario, plant_kind=args.plant)
         prep.plant.close()
         st = prep.settings
+        if args.resolved:
+            print(json.dumps(prep.resolved, indent=2, default=str))
+            return 0
         print(f"{path}: valid; {st.n_steps} steps of {st.ts_s:g} s from t = {st.t0_s:g} s to "
               f"t = {st.t_at(st.n_steps):g} s; plant {prep.plant_info.get('kind')}; "
               f"controller {scenario.controller.type}")
@@ -608,6 +612,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--no-figures", action="store_true", help="do not draw figures")
     r.add_argument("--check", action="store_true", help="validate the scenario (and build its objects), do not run")
+    r.add_argument("--resolved", action="store_true",
+                   help="print the scenario as it would run (every default filled in, JSON), do not run")
     r.add_argument("--main-only", action="store_true",
                    help="skip the other runs of the scenario's [figure] (the paper's overlay figure)")
     r.set_defaults(func=_cmd_run)
