@@ -90,13 +90,22 @@ def test_nan_and_inf_settings_are_exit_2_naming_the_key(key, value, capsys):
     assert key in err and ("finite" in err or "nan" in err)
 
 
-def test_horizon_and_substep_bounds_are_exit_2_before_building(capsys):
-    import time
+def test_horizon_and_substep_bounds_are_exit_2_before_building(capsys, monkeypatch):
+    from districtfr.controllers.ltv_mpc import controller as ltv
+
+    built = []
+
+    class Refuse:
+        def __init__(self, *a, **k):   # a horizon of 2000 took > 300 s to build
+            built.append(a)
+            raise AssertionError("the linearization was built")
+
+    monkeypatch.setattr(ltv, "HorizonLinearizer", Refuse)
     fig6 = str(REPO / "scenarios" / "fig6.toml")
-    t0 = time.perf_counter()
     assert main(["run", fig6, "--plant", "python", "--check", "--set", "controller.horizon=2000"]) == 2
     assert "horizon must be in 1…100" in capsys.readouterr().err
-    assert time.perf_counter() - t0 < 60          # refused, not built (2000 took > 300 s)
+    assert built == []                            # refused from the settings, nothing built
+    monkeypatch.undo()
     assert main(["run", fig6, "--plant", "python", "--check", "--set", "controller.substep_s=0.3"]) == 2
     assert "stable RK4 step 0.139 s" in capsys.readouterr().err
     assert main(["run", OPEN_LOOP, "--plant", "python", "--check", "--set", "plant.substep_s=0.3"]) == 2

@@ -17,6 +17,8 @@ from districtfr.controllers.peers.dompc import dompc_available
 from districtfr.cosim.bench.compare import TARGETS, latency_ms, verdicts
 from districtfr.cosim.cli.main import main as cli_main
 
+pytestmark = pytest.mark.slow
+
 DURATION_S = 20.0   # t = −180 … 20 s
 
 

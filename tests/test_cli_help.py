@@ -105,6 +105,7 @@ def test_missing_signal_names_the_shared_data_variable(tmp_path):
     assert "DISTRICTFR_SHARED_DATA" in str(exc.value)
 
 
+@pytest.mark.slow
 def test_report_labels_by_scenario_writes_beside_the_runs_and_redraws_the_paper_figure(tmp_path, monkeypatch,
                                                                                       capsys):
     """A shortened open-loop figure run (two runs), then ``cosim report`` from another directory."""

@@ -233,6 +233,7 @@ def _step_input_signal(u):
     return sig
 
 
+@pytest.mark.slow
 def test_model_exchange_with_cvode_matches_python_plant(fmu_path):
     """ME FMU integrated by fmpy's CVode (BDF, rtol 1e-10, abstol 1e-10 from nominal 1) over the
     golden inputs vs the Python plant's outputs on the 2-s grid. Different integrators: the Python

@@ -132,6 +132,7 @@ def test_a_broken_fmu_in_a_scenario_is_exit_2_with_the_path(fmu_path, tmp_path, 
 
 
 @pytest.mark.skipif(fb.find_compiler() is None, reason="needs a C compiler")
+@pytest.mark.slow
 def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_path, tmp_path):
     """An FMU whose binary dereferences NULL in its 10th fmi2DoStep (the plant FMU rebuilt from its
     own sources with that one line added): `cosim run` ends with exit code 139 (128 + SIGSEGV), a

@@ -18,6 +18,8 @@ import pytest
 
 from districtfr.core.paths import shared_data_dir
 
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 _TREE = ("pyproject.toml", "README.md", "core", "cosim", "models", "controllers", "fmus", "scenarios")
 _SKIP = shutil.ignore_patterns("__pycache__", "*.pyc", "*.fmu", "build", "*.so", "*.egg-info")

@@ -17,6 +17,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+pytestmark = pytest.mark.slow
+
 # An interactive shell gives the command the default SIGINT handler; a test runner started in the
 # background may have SIGINT ignored, which the child would inherit, so the child sets it back.
 _CHILD = """

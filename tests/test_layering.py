@@ -36,6 +36,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 NS = "districtfr"
 #: the top-level folders and the name each has in the installed namespace
@@ -189,6 +191,7 @@ print(json.dumps(failed))
 """
 
 
+@pytest.mark.slow
 def test_every_module_imports_alone():
     """One interpreter for all modules (third-party libraries stay loaded, which is what keeps it
     fast); before each import every module of the project is removed from ``sys.modules``. Run from

@@ -21,6 +21,8 @@ from districtfr.models.twosite.plant import PythonPlant
 from tests.golden import shared_data_dir
 from tests.helpers import measurement, preview
 
+pytestmark = pytest.mark.slow
+
 TS = 2.0
 T0 = -180.0
 N_STEPS = 180

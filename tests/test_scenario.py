@@ -282,8 +282,18 @@ def test_no_compiler_falls_back_to_the_python_plant_with_a_warning(monkeypatch):
         prepare(sc)
 
 
-def test_default_scenario_is_fig6_when_it_exists():
-    from districtfr.cosim.scenario import default_scenario_path
+def test_cosim_run_without_a_scenario_runs_fig6_else_the_open_loop(monkeypatch, tmp_path, capsys):
+    """`cosim run` alone: the paper's Fig. 6 case; a package that ships only the open-loop scenario
+    runs that one instead."""
+    import shutil
 
-    fig6 = REPO / "scenarios" / "fig6.toml"
-    assert default_scenario_path() == (fig6 if fig6.is_file() else REPO / "scenarios" / "open_loop.toml")
+    from districtfr.cosim import scenario as scenario_module
+    from districtfr.cosim.cli.main import main
+
+    assert main(["run", "--check", "--plant", "python"]) == 0
+    assert capsys.readouterr().out.startswith(str(REPO / "scenarios" / "fig6.toml") + ": valid; 1290 steps")
+    shutil.copy(REPO / "scenarios" / "open_loop.toml", tmp_path / "open_loop.toml")
+    monkeypatch.setattr(scenario_module, "scenarios_dir", lambda: tmp_path)
+    assert main(["run", "--check", "--plant", "python"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(str(tmp_path / "open_loop.toml") + ": valid") and "controller feedforward" in out

@@ -90,6 +90,7 @@ base = "fig6.toml"
     assert [c.sources for c in st.cases] == [(0, 1), (2,)]     # the grid points each case stands for
 
 
+@pytest.mark.slow
 def test_failed_case_is_a_row_and_the_sweep_goes_on_then_resume_skips_finished(tmp_path):
     # the 40-min signal has 2,400 s: a 3,000-s case fails when its worker loads the signal
     p = _study(tmp_path, f"""
@@ -116,6 +117,7 @@ set = {SHORT[:1]!r}
     assert retry.ran == [bad["case_id"]] and len(retry.skipped) == 2
 
 
+@pytest.mark.slow
 def test_sweep_killed_part_way_resumes_with_only_the_unfinished_cases(tmp_path):
     p = _study(tmp_path, f"""
 base = "fig6.toml"
@@ -154,6 +156,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_sweep_on_a_separately_started_scheduler_and_worker(tmp_path):
     port = _free_port()
     addr = f"tcp://127.0.0.1:{port}"
