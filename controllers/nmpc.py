@@ -1,4 +1,4 @@
-"""The standard nonlinear MPC baseline (paper Sec. IV-B; ``shared/spec/controller.md``, "Baseline").
+"""The standard nonlinear MPC baseline (paper Sec. IV-B).
 
 At each sampling instant t_k the controller solves, with CasADi + IPOPT (exact Hessian),
 
@@ -24,12 +24,14 @@ and applies u_0 for the whole step (zero-order hold).
   in steady state v = (y1, y2) = M u + c, so the two terms agree at every equilibrium, and the term
   weights the same quantity (in p.u. and units of Q_r) with the same R.
 * p(x) is the mean pressure in kPa from the model's physical output map (y_phys[2]); the slack σ_l is in
-  kPa with an exact L1 penalty ρ per kPa (default 10 × max diag Q, the spec's choice for the soft band).
+  kPa with an exact L1 penalty ρ per kPa (default 10 × max diag Q for the soft band,
+  :func:`~districtfr.controllers.tracking.default_penalty_per_kpa`).
 
-Reference (spec, "QP"): the preview (6 samples r₀…r₅ from t_k on, Ts apart) is padded with r₅ and
+Reference (built as in the proposed controller's QP, :func:`~districtfr.controllers.tracking.reference_trajectory`):
+the preview (6 samples r₀…r₅ from t_k on, Ts apart) is padded with r₅ and
 z_d,i = (s_i, Δs_i/Ts, Δ²s_i/Ts², Δ³s_i/Ts³, Δ⁴s_i/Ts⁴, Y2_i, Δ(Y2)_i/Ts, Δ²/Ts², Δ³/Ts³), v_d,i = (s_i, Y2_i)
 with forward differences, i = 0..N (s in p.u. of the power base, Y2 in units of Q_r). For a constant
-heat-flow reference this is the spec's (…, Y2, 0, 0, 0); differencing the y2 preview too keeps z_d
+heat-flow reference this is (…, Y2, 0, 0, 0); differencing the y2 preview too keeps z_d
 consistent should a scenario ever vary it.
 
 Warm start: the previous solution shifted by one stage (primal, and the IPOPT multipliers lam_x/lam_g),

@@ -1,6 +1,6 @@
 """Formulation terms for regulation on real days (registered names for scenario files).
 
-Why these exist (``../shared/spec/regulation.md``, measured on the real 24-h RegD days): the paper's
+Why these exist (measured on the real 24-h RegD days): the paper's
 formulation keeps the inter-site heat flow y2 tight, so the only store is the network's steam, and on a
 day that is not energy-neutral the pressure rides a band edge. The two units' power-to-heat ratios
 differ (k_e1 = 1.5, k_e2 = 0.6 p.u.), so moving fuel between them changes power at nearly constant total

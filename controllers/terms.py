@@ -283,8 +283,9 @@ def input_limits(halfplanes, parametric: bool = False) -> Term:
 def pressure_band(penalty_per_kpa: float | None = None, soft: bool = True) -> Term:
     """The mean-pressure band on w4 at l = 1…N (paper Eq. (14f)) between this step's ``w4_band``
     Parameter (lo, hi) in w4 units; ``soft`` (default) with a slack s_l ≥ 0 [kPa] and the exact L1
-    penalty ρ·Σ s_l, ρ = ``penalty_per_kpa`` [cost per kPa] (the spec's defect fix); hard otherwise (the
-    authors'). The slack is the term's variable ``slack`` (``MPCVariables.slack``).
+    penalty ρ·Σ s_l, ρ = ``penalty_per_kpa`` [cost per kPa] (the fix for the hard band, which can
+    leave the QP infeasible); hard otherwise (the authors'). The slack is the term's variable
+    ``slack`` (``MPCVariables.slack``).
     NMPC: p_lo − σ_l ≤ p(x_l) ≤ p_hi + σ_l is built in there (its σ are NLP variables)."""
     if soft and (penalty_per_kpa is None or not penalty_per_kpa > 0):
         raise ValueError(f"pressure_band: a soft band needs penalty_per_kpa > 0, got {penalty_per_kpa!r}")

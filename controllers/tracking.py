@@ -3,8 +3,7 @@
 One definition for the proposed LTV-MPC (:mod:`districtfr.controllers.ltv_mpc`) and the NMPC baseline
 (:mod:`districtfr.controllers.nmpc`), so that "the same cost" is true by construction:
 
-* the **reference** z_d (N+1, 9) and v_d (N, 2) from the preview (:func:`reference_trajectory`,
-  ``shared/spec/controller.md`` step 5);
+* the **reference** z_d (N+1, 9) and v_d (N, 2) from the preview (:func:`reference_trajectory`);
 * the default **weights** Q_z on z = ξ and R on v (the paper's Fig. 6 setting);
 * the **terminal weight** P_z: the DARE solution for the ZOH of the inner closed-loop chain
   (:func:`outer_model`, :func:`terminal_weight`);
@@ -36,7 +35,7 @@ DEFAULT_R = (0.01, 0.01)
 
 def default_penalty_per_kpa(Q_z) -> float:
     """ρ of the soft band [cost per kPa]: 10·max diag Q_z. The L1 penalty is exact above the largest
-    band multiplier, which scales with Q_z (≈ 0.6–0.7·max Q_z per kPa on the paper's runs, spec);
+    band multiplier, which scales with Q_z (≈ 0.6–0.7·max Q_z per kPa on the paper's runs);
     10·max Q_z is ≥ 10× that margin."""
     return 10.0 * float(np.max(np.asarray(Q_z, dtype=float)))
 
@@ -55,7 +54,7 @@ def _difference_operator(n_stages: int, ts_s: float, r: int, n: int) -> np.ndarr
 
 def reference_trajectory(y1_pu: np.ndarray, y2: np.ndarray, n_stages: int, ts_s: float,
                          r: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """(z_d (N+1, 9), v_d (N, 2)) from reference previews (spec step 5).
+    """(z_d (N+1, 9), v_d (N, 2)) from reference previews.
 
     ``y1_pu`` and ``y2`` are the preview samples (now, now + Ts, …) in the QP's units; both are padded
     with their last sample to 2N+1 (at least N + r₁) samples, i.e. the reference is held past the

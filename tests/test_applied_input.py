@@ -25,7 +25,7 @@ def test_stage_average_equals_an_independent_quadrature():
     """u_mean against scipy's RK45 (rtol 1e-10) of the closed loop with ∫u dt as an extra state.
 
     Off-equilibrium start and set-point so that u varies strongly within the step; the RK4 at
-    0.05 s of the prediction is accurate to ≈1e-5 per stage (spec), which bounds the difference."""
+    0.05 s of the prediction is accurate to ≈1e-5 per stage, which bounds the difference."""
     s = inner_loop_symbols()
     cl = ca.Function("cl", [s.x, s.v, s.p, s.c], [s.xdot_cl, s.u])
     x0, _ = equilibrium(1.0)

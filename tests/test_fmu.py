@@ -4,7 +4,8 @@ The FMU is built once per test session (tests/conftest.py) and driven through fm
 low-level ``FMU2Slave`` / ``FMU2Model`` API for co-simulation and the FMI calls themselves, and
 ``fmpy.simulate_fmu`` with CVode for model exchange. The references are
 ``districtfr.models.twosite.plant.PythonPlant`` (same equations, same RK4: agreement to round-off), the authors'
-Simulink run ``shared/data/authors_open_loop.csv`` (``tests.golden``) and the spec's equilibria.
+Simulink run ``shared/data/authors_open_loop.csv`` (``tests.golden``) and the model's equilibria
+(checked against reference values computed independently from the paper's equations in ``tests/test_model.py``).
 """
 from __future__ import annotations
 
@@ -174,7 +175,7 @@ def test_model_description_is_generated_from_the_parameter_object(md, fmu_path):
 def test_cosimulation_matches_python_plant_on_golden_inputs(md, unzipdir):
     """CS FMU vs PythonPlant over the authors' open-loop inputs (1,290 steps of 2 s from the nominal
     equilibrium): both take 200 RK4 sub-steps of 0.01 s per step of the same CasADi expression, so
-    only compiler rounding may differ; bound 1e-10 in every state (the issue's bound)."""
+    only compiler rounding may differ; bound 1e-10 in every state (the acceptance bound)."""
     u = golden_inputs()
     fmu = open_fmu(md, unzipdir)
     try:
@@ -190,9 +191,10 @@ def test_cosimulation_matches_python_plant_on_golden_inputs(md, unzipdir):
 def test_cosimulation_reproduces_golden_outputs(md, unzipdir):
     """FMU outputs on the 2-s grid vs the authors' Simulink samples at those exact times (the golden
     file has a sample at every one of the 1,291 grid points, so nothing is interpolated). The model
-    replays the golden run to about 1e-6 (spec); the bound 1e-5 in y1 [p.u.], y2 [MJ/s] and
-    y3 [scaled] is the spec's "about 1e-5" and 10× tighter than the plant-model issue's 1e-4.
-    The physical outputs are checked against the scaled ones through the spec's conversions."""
+    replays the golden run to about 1e-6; the bound 1e-5 in y1 [p.u.], y2 [MJ/s] and y3 [scaled] is
+    the agreement expected of a correct transcription of the equations ("about 1e-5") and 10×
+    tighter than the plant model's acceptance bound 1e-4. The physical outputs are checked against
+    the scaled ones through the model's unit conversions."""
     u = golden_inputs()
     g = golden()
     fmu = open_fmu(md, unzipdir, t0=T0_S)
@@ -238,7 +240,7 @@ def test_model_exchange_with_cvode_matches_python_plant(fmu_path):
     """ME FMU integrated by fmpy's CVode (BDF, rtol 1e-10, abstol 1e-10 from nominal 1) over the
     golden inputs vs the Python plant's outputs on the 2-s grid. Different integrators: the Python
     RK4's global error is ~2e-8 (plant docstring), CVode's at this tolerance ~1e-7 MW measured;
-    bound 1e-5 in MW, MJ/s and kPa (the issue's bound)."""
+    bound 1e-5 in MW, MJ/s and kPa (the acceptance bound)."""
     u = golden_inputs()
     res = simulate_fmu(str(fmu_path), fmi_type="ModelExchange", solver="CVode", relative_tolerance=1e-10,
                        start_time=0.0, stop_time=DT_S * len(u), output_interval=DT_S,

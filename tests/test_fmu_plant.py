@@ -34,7 +34,7 @@ def _inputs(n=40, seed=3):
 
 def test_satisfies_plant_protocol_and_matches_python_plant(fmu_path):
     """Same inputs through the FMU and the Python plant: same RK4 with the same sub-step, so the
-    states agree to round-off (1e-12 over 80 s; the FMU issue's own bound is 1e-10)."""
+    states agree to round-off (1e-12 over 80 s; the FMU's own acceptance bound is 1e-10)."""
     u = _inputs()
     with FMUPlant(PLANT, fmu_path) as fmu:
         assert isinstance(fmu, Plant)

@@ -3,8 +3,8 @@
 Oracles are independent of the code under test: binomial expansions for the pole polynomials,
 A⁻¹(F − I)B for the ZOH input matrix, the LQR gain for the unconstrained first move, central finite
 differences of the nonlinear stage map, an adaptive high-accuracy integrator for the nominal,
-a fresh problem and CVXPY's standard solve path (Clarabel) for the re-solve, the spec's printed
-sensitivities at the nominal point.
+a fresh problem and CVXPY's standard solve path (Clarabel) for the re-solve, independently
+computed reference sensitivities at the nominal point.
 """
 from __future__ import annotations
 
@@ -158,9 +158,9 @@ def test_sensitivities_match_central_differences_of_the_stage_map():
         assert err < 1e-6, f"stage {l}: relative difference {err:.2e}"
 
 
-def test_sensitivities_at_the_nominal_point_match_the_spec():
+def test_sensitivities_at_the_nominal_point_match_the_reference():
     """G_w's w₄ row at the nominal equilibrium with v = v_d: (0.320, −0.087) correct, (0.049, −0.556)
-    with the authors' open-chain variational equation (spec, printed to 3 decimals → tol 1e-3)."""
+    with the authors' open-chain variational equation (reference values printed to 3 decimals → tol 1e-3)."""
     om = outer_model(TS)
     x0 = equilibrium()[0]
     V = np.tile([1.0, Y2], (5, 1))
@@ -173,8 +173,8 @@ def test_sensitivities_at_the_nominal_point_match_the_spec():
 
 
 def test_nominal_equals_an_accurate_integration_and_the_ltv_prediction_reproduces_it():
-    """(a) The RK4 nominal vs an adaptive RK45 at rtol 1e-12 of the same closed-loop field: the spec
-    estimates ≈ 3e-5 per 2-s stage for RK4 at 0.05 s (the 0.95-Hz mode; measured 1.6e-5 after 5
+    """(a) The RK4 nominal vs an adaptive RK45 at rtol 1e-12 of the same closed-loop field: the expected
+    error is ≈ 3e-5 per 2-s stage for RK4 at 0.05 s (the 0.95-Hz mode; measured 1.6e-5 after 5
     stages here, 16× less at half the step) → tolerance 1e-4 in x over 5 stages.
     (b) Along the accurate solution ξ(x(t)) is exactly the linear chain z_{l+1} = F z_l + G v_l
     (the inner loop's purpose; measured 1e-10) → 1e-8.
@@ -336,7 +336,7 @@ def _no_failed_solve(out):
 
 
 def test_start_outside_the_band_recovers_with_slacks_reported():
-    """3 kPa below the band (spec: the hard QP is then infeasible for 3 steps, the soft one recovers
+    """3 kPa below the band (expected: the hard QP is then infeasible for 3 steps, the soft one recovers
     in 4): the run continues, slacks are reported, the pressure returns into the band (measured:
     inside after 5 steps; 15 allowed)."""
     x0 = equilibrium(mean_pressure_kpa=727.0)[0]

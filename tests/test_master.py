@@ -98,7 +98,7 @@ def open_loop_runs(tmp_path_factory):
 
 def test_open_loop_fmu_equals_python_plant(open_loop_runs):
     """Through the FMU and through the Python plant: the same trajectory to ≤ 1e-9 (same RK4 and
-    sub-step in both; the bound is the issue's)."""
+    sub-step in both; 1e-9 is the acceptance bound)."""
     (rf, tf, mf), (rp, tp, mp) = open_loop_runs["fmu"], open_loop_runs["python"]
     assert mf["plant"]["kind"] == "fmu" and mp["plant"]["kind"] == "python"
     assert rf.status == rp.status == "complete"

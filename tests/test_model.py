@@ -1,7 +1,7 @@
-"""The symbolic model against the reference values of ``shared/spec/plant-model.md``.
+"""The symbolic model against reference values computed independently of this code.
 
-Each reference value there was computed independently of this code (by the spec's authors from the
-paper authors' equations); matching it checks our transcription of the equations and the
+Each reference value was computed independently of this code, from the paper authors' equations
+(paper Eq. (1)) and physical parameters; matching it checks our transcription of the equations and the
 derivation of the normalized coefficients from the physical parameters.
 """
 import math
@@ -26,8 +26,8 @@ P0 = TwoSiteParams()
 p0 = P0.vector()
 
 
-def test_derived_coefficients_match_spec():
-    """w_r, p_r, t_h, k_Q, k_F from the physical parameters (spec, "Derived constants"; to print precision)."""
+def test_derived_coefficients_match_the_reference():
+    """w_r, p_r, t_h, k_Q, k_F from the physical parameters (reference values to their printed precision)."""
     D = derived(P0)
     assert D.w_r == pytest.approx(31.25, rel=1e-12)
     assert D.p_r == pytest.approx(4062.5, rel=1e-12)
@@ -35,7 +35,7 @@ def test_derived_coefficients_match_spec():
     assert D.t_h3 == pytest.approx(6.4, rel=1e-12)
     assert D.k_Q == pytest.approx(8.360092, abs=1e-6)
     assert D.k_F == pytest.approx(8.0, rel=1e-12)
-    # the spec's closed forms, evaluated independently of Derived
+    # the closed forms, evaluated independently of Derived
     h_r = 800e3 / 4.16
     assert D.t_h1 == pytest.approx(1e6 * 3800 / (0.2**4 * h_r**2 * 4.16), rel=1e-12)
     assert D.t_h3 == pytest.approx(0.2**2 * 200 * 4.16 * h_r / 1e6, rel=1e-12)
@@ -44,8 +44,9 @@ def test_derived_coefficients_match_spec():
     assert D.p_r / (2 * D.t_h1) == pytest.approx(131.6, abs=0.05)
 
 
-def test_numeric_vector_field_matches_spec():
-    """The spec prints the vector field with numbers; compare at random states and inputs (6 digits)."""
+def test_numeric_vector_field_matches_the_reference():
+    """The vector field with the parameters' numbers substituted (reference values to 6 digits), at
+    random states and inputs."""
     rng = np.random.default_rng(1)
     f = rhs_function()
     for _ in range(5):
@@ -78,7 +79,7 @@ def test_physical_friction_law_opposes_reversed_flow():
     assert float(f(x, [0.5, 0.5], pa)[12]) == float(f(x, [0.5, 0.5], pp)[12])
 
 
-def test_nominal_equilibrium_matches_spec():
+def test_nominal_equilibrium_matches_the_reference():
     x, u = equilibrium()
     np.testing.assert_allclose(u, [0.4992784993, 0.4184704185], atol=1e-10)
     np.testing.assert_allclose(x[0:3], 0.6144444444, atol=1e-10)
@@ -97,7 +98,7 @@ def test_nominal_equilibrium_matches_spec():
 
 
 def test_eigenvalues_at_equilibrium():
-    """Jacobian eigenvalues (spec): an exact zero (mean pressure integrates the imbalance) and 12 others."""
+    """Jacobian eigenvalues (reference values): an exact zero (mean pressure integrates the imbalance) and 12 others."""
     m = symbolic_model()
     J = ca.Function("J", [m.x, m.u, m.p], [ca.jacobian(m.xdot, m.x)])
     x, u = equilibrium()
@@ -105,7 +106,7 @@ def test_eigenvalues_at_equilibrium():
     ref = np.array([-20, -20, -10, -10, -2.5, -2.5, -0.25219 + 0.32501j, -0.25219 - 0.32501j,
                     -0.108696 + 5.871385j, -0.108696 - 5.871385j,
                     -0.108696 + 4.008964j, -0.108696 - 4.008964j, 0.0])
-    for r in ref:  # each spec eigenvalue is matched by one of ours to the printed precision
+    for r in ref:  # each reference eigenvalue is matched by one of ours to the printed precision
         assert np.min(np.abs(ev - r)) < 1e-5, r
     assert np.min(np.abs(ev)) < 1e-12
 
@@ -122,7 +123,7 @@ def test_equilibria_along_the_line(y1, R):
     assert float(yp[2]) == pytest.approx(R, abs=1e-9)
 
 
-def test_equilibrium_line_matches_spec():
+def test_equilibrium_line_matches_the_reference():
     line = equilibrium_line()
     assert -line.a == pytest.approx(5.1333, abs=1e-4)
     assert line.c == pytest.approx(-3.4467, abs=1e-4)
@@ -137,10 +138,10 @@ def test_steady_map_agrees_with_full_model():
         np.testing.assert_allclose(M @ u + c, [float(yp[0]) / 5.0, float(yp[1])], atol=1e-12)
 
 
-def test_input_limit_lines_match_spec():
+def test_input_limit_lines_match_the_reference():
     hp = {h.label: h for h in input_limit_halfplanes(u_max=(0.6, 1.0))}
     hp1 = {h.label: h for h in input_limit_halfplanes()}
-    # spec: u1 ≤ 0.6 ⇒ y2 + 3.85 y1 ≤ 6.351; u1 ≤ 1 ⇒ … ≤ 9.585; u1 ≥ 0 ⇒ … ≥ 1.5;
+    # reference: u1 ≤ 0.6 ⇒ y2 + 3.85 y1 ≤ 6.351; u1 ≤ 1 ⇒ … ≤ 9.585; u1 ≥ 0 ⇒ … ≥ 1.5;
     #       u2 ≤ 1 ⇒ y2 ≥ 1.54 y1 − 1.734; u2 ≥ 0 ⇒ y2 ≤ 1.54 y1 + 1.5
     h = hp["u1 <= 0.6"]
     assert (h.a, h.b, h.c) == pytest.approx((3.85, 1.0, 6.351), abs=1e-9)

@@ -1,6 +1,6 @@
 """The NMPC baseline (controllers/nmpc.py) in short closed loops with the Python plant.
 
-Scenario of every run (spec "Figure settings"): start at t = −180 s at the nominal equilibrium, power
+Scenario of every run (the paper's figure settings): start at t = −180 s at the nominal equilibrium, power
 reference held at 1.0 p.u. until t = 0, then y1_ref = 5 + 2·regd MW from the paper's RegD signal;
 y2_ref = Y2. Runs end at t = +180 s (180 steps of 2 s), so 90 steps follow the RegD signal.
 """
@@ -152,7 +152,7 @@ def test_settings_are_applied():
     assert c.settings.horizon == 3 and c.settings.n_substeps == 15 and c.settings.rho == 70.0
     assert c.settings.R == (0.01, 0.02) and c.band == (730.0, 830.0)
     assert from_settings({"R": 1.0}, _ctx()).settings.R == (1.0, 1.0)
-    # default penalty: 10 × the largest state weight per kPa (spec: 5–10 × max diag Q)
+    # default penalty: 10 × the largest state weight per kPa (the recommended range is 5–10 × max diag Q)
     assert from_settings(FIG5, _ctx()).settings.rho == 10.0 * max(FIG5_Q_DIAG)
 
 
@@ -361,7 +361,7 @@ def test_fig4_scenario_builds_the_nmpc_with_the_fig5_settings():
 def test_unstable_prediction_step_is_refused():
     with pytest.raises(ValueError, match="n_substeps=10"):
         from_settings({"n_substeps": 10}, _ctx())   # h = 0.2 s > 0.139 s: RK4 unstable at −20 1/s
-    from_settings({"n_substeps": 15}, _ctx())       # the spec's stability minimum is accepted
+    from_settings({"n_substeps": 15}, _ctx())       # the stability minimum (h = 2/15 s) is accepted
 
 
 def test_compiled_nlp_gives_the_same_decisions(fig5_run, tmp_path, monkeypatch):

@@ -8,7 +8,7 @@ only if no C compiler can build it).
 
 Band tolerance 0.5 kPa: the QP holds the band on its prediction exactly, but the plant sees
 the inner law's input held for 2 s (zero-order hold) while the prediction runs the inner loop
-continuously (spec, step 6), so the plant may cross the band by a fraction of a kPa
+continuously, so the plant may cross the band by a fraction of a kPa
 (measured 0.13 kPa).
 """
 from __future__ import annotations
@@ -99,8 +99,8 @@ def test_without_pressure_constraint_the_pressure_leaves_the_band():
 
 
 def test_authors_input_weight_sign_biases_y2():
-    """The authors' sign of the input-weight term settles y2 at their published 1.6791 MJ/s (spec;
-    tolerance 1e-4, the printed precision). The bias is the QP's fixed point at constant reference,
+    """The authors' sign of the input-weight term settles y2 at their published 1.6791 MJ/s
+    (tolerance 1e-4, the printed precision). The bias is the QP's fixed point at constant reference,
     reached within the 180-s warm-up, so the run stops at t = 0 (the full 40-min run ends at the same
     value to 5 digits)."""
     t = trajectory("fig5", ("run.duration_s=0.0", "controller.authors_input_weight_sign=true"))
@@ -187,7 +187,7 @@ def test_pause_and_resume_continue_exactly():
 
 
 def test_backoff_margin_keeps_the_plant_inside_the_band():
-    """The remedy the spec offers for the ZOH mismatch: a 0.5-kPa back-off on the prediction keeps the
+    """A remedy for the ZOH mismatch: a 0.5-kPa back-off on the prediction keeps the
     plant itself inside 730–830 kPa (no tolerance), where the plain Fig. 6 run crosses it by
     0.13 kPa (above). Shortened to t = 900 s: the upper band is active over ≈ 520–850 s; the margin,
     larger than the measured crossing, is what the claim rests on."""

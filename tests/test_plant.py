@@ -12,8 +12,8 @@ def test_reproduces_authors_simulink_run():
     """Replaying the golden inputs reproduces the authors' y1, y2, y3 within 1e-4 over all 2,580 s.
 
     The reference is an independent implementation (their Simulink model, variable-step solver);
-    the spec expects a correct model to agree to about 1e-5, and we reach ≈1.3e-6 (the rounding of
-    their printed equilibrium inputs sets that floor). 1e-4 is the issue's acceptance bound.
+    a correct model is expected to agree to about 1e-5, and we reach ≈1.3e-6 (the rounding of
+    their printed equilibrium inputs sets that floor). 1e-4 is the acceptance bound.
     """
     t, y = replay()
     g = golden()
@@ -21,7 +21,7 @@ def test_reproduces_authors_simulink_run():
     for i, col in enumerate(("y1_pu", "y2_MJps", "y3_scaled")):
         err = np.max(np.abs(y[:, i] - g[col].to_numpy()))
         assert err < 1e-4, (col, err)
-        assert err < 1e-5, (col, err)  # the spec's figure for a correct transcription
+        assert err < 1e-5, (col, err)  # the expected agreement of a correct transcription
 
 
 def test_integrator_convergence_order_and_accuracy():

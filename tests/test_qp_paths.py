@@ -155,7 +155,7 @@ def test_closed_loop_trajectories_agree():
                      ("pressure_kpa", 1e-4)):
         np.testing.assert_allclose(cvx[col].to_numpy(), direct[col].to_numpy(), atol=tol, rtol=0,
                                    err_msg=col)
-    # the band holds on the plant on both (within the 0.5 kPa for the ZOH input)
+    # the band holds on the plant on both (within the 0.5-kPa tolerance for the ZOH input of test_paper_scenarios)
     assert cvx["pressure_kpa"].max() <= BAND_HI_KPA + 0.5
 
 

@@ -62,7 +62,7 @@ def test_defaults(tmp_path):
     assert sc.plant.kind == "fmu" and sc.plant.fallback
     assert (sc.run.ts_s, sc.run.t_start_s, sc.run.duration_s) == (2.0, -180.0, None)
     assert sc.constraints == PLANT.default_constraints == Constraints((730.0, 830.0), (0.0, 0.0), (1.0, 1.0))
-    # y2 reference: the model's equilibrium at nominal power, the spec's 1.686667 MJ/s
+    # y2 reference: the model's equilibrium at nominal power, 1.686667 MJ/s (the independently computed reference)
     assert sc.setpoints() == {"y2_mjps": pytest.approx(1.686667, abs=1e-6)}
     # duration from the signal: its last sample (t = 2400 s) is used by the last decision
     from districtfr.cosim.market.pjm import load_regd

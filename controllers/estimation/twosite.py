@@ -52,7 +52,7 @@ from .observability import excited_identifiability, hautus
 
 #: disturbance states that can be chosen: parameter name -> (unit, random-walk σ per Ts, prior σ =
 #: the plausible error the observability tests judge on).
-#: Defaults from the tuning that worked on this plant (``../shared/spec/estimation.md``).
+#: Defaults from the tuning that worked on this plant.
 DISTURBANCE_CHOICES: dict[str, tuple[str, float, float]] = {
     "Q_L1": ("MJ/s", 0.01, 0.5),
     "Q_L2": ("MJ/s", 0.01, 0.5),

@@ -7,11 +7,11 @@ verifies the plan (:mod:`.verify`) the same way for every back-end and decides o
 * ``"direct"`` (:class:`OSQPDirect`): OSQP driven on the tabulated data map (:mod:`.datamap`). It
   owns the OSQP instance: q, l and u are always updated together, A keeps one sparsity pattern, every
   vector's length is checked before it is handed over (OSQP 1.x accepts a wrong length without an
-  error and keeps its old data), and every return code is looked at (the stale-data failure of the
-  spec).
+  error and keeps its old data), and every return code is looked at (OSQP's stale-data failure, see
+  :meth:`OSQPDirect._update`).
 * ``"cvxpy"`` (:class:`CVXPYSolve`): the plain CVXPY route, ``problem.solve(solver=cp.OSQP,
   warm_start=True, enforce_dpp=True, **osqp settings)``. CVXPY's warm re-solve can hand OSQP partial
-  or differently-sized updates that OSQP silently ignores (spec, "Tool pitfalls"); this path cannot
+  or differently-sized updates that OSQP silently ignores; this path cannot
   prevent that, only detect it (the verification).
 
 The paths by name are one explicit map, :mod:`.solvers` (no path registers itself on import).
@@ -131,7 +131,7 @@ class OSQPDirect(Backend):
         """Update q, l, u together and A's values; False if OSQP refused anything.
 
         Always passing l with u avoids OSQP comparing a new u with its stored *scaled* l (the
-        stale-data failure of the spec); the return codes are checked where the wrapper exposes them.
+        stale-data failure); the return codes are checked where the wrapper exposes them.
         """
         self._check_lengths(q, Ax, l, u)
         big = 1e30   # OSQP_INFTY

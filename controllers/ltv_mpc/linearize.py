@@ -75,7 +75,7 @@ from .transform import NV, NW, NZ, inner_loop_symbols, phi_jacobian_function, se
 
 NX = 13
 #: RK4 sub-step of the prediction [s]: the 0.95-Hz zero-dynamics mode and the −20 1/s lags need
-#: h ≲ 0.1 s; 0.05 s gives ≈ 3e-5 error per 2-s stage (spec)
+#: h ≲ 0.1 s; 0.05 s gives ≈ 3e-5 error per 2-s stage
 DEFAULT_SUBSTEP_S = 0.05
 #: RK4 sub-step of the controller's sensitivities [s] (the nominal keeps DEFAULT_SUBSTEP_S; a
 #: :class:`HorizonLinearizer` differentiates its own RK4 map exactly unless given one). Measured

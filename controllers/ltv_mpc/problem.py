@@ -6,7 +6,8 @@ Decision variables (shapes; units are the model's scaled units unless named):
 * ``z`` (N+1, 9) predicted ξ, ``w`` (N+1, 4) predicted internal state;
 * ``slack`` (N,) pressure-band violation [kPa] at l = 1…N (made by the soft ``pressure_band`` term).
 
-Problem (paper Eq. (9) and (14), with the spec's corrections)::
+Problem (paper Eq. (9) and (14), with corrections of the authors' formulation, e.g. the softened band;
+see ``soft_band`` and ``authors_input_weight_sign`` of :class:`QPSettings`)::
 
     min  Σ_{l=1}^{N−1} ‖z_l − z_d,l‖²_{Q_z} + ‖z_N − z_d,N‖²_{P_z} + Σ_{l=0}^{N−1} ‖v_l − v_d,l‖²_R + ρ Σ_l s_l
     s.t. z_0 = z_k, w_0 = w_k,
@@ -117,7 +118,7 @@ class MPCVariables:
 
 @dataclass
 class QPSettings:
-    """Options of :class:`MPCProblem` (all keyword, all with the paper's / spec's defaults).
+    """Options of :class:`MPCProblem` (all keyword; the defaults are the paper's, corrected as in the module docstring).
 
     ``Q_z`` (9,) and ``R`` (2,) diagonal weights; ``P_z`` (9,9) the terminal weight (DARE);
     ``halfplanes`` input-limit half-planes (:class:`districtfr.models.twosite.equilibrium.HalfPlane`, y1 in p.u.,

@@ -2,7 +2,7 @@
 
 * Φ: x ↦ (z, w), z = ξ = (ξ_e, ξ_h) ∈ R⁹ (Lie derivatives of y1 and y2, paper Eq. (4)), w ∈ R⁴ the
   internal state (x3, x8, x7, x11 + x12); from :func:`districtfr.models.twosite.structure.structure`.
-* Inner loop (``../shared/spec/controller.md`` step 2):
+* Inner loop:
   u = A(x)⁻¹ (−b(x) + s(z, v)) with s₁ = −Σ_j c_e,j (ξ_e,j+1 − δ_j0 v₁), s₂ likewise, where
   sʳ + c_{r−1}sʳ⁻¹ + … + c₀ is the characteristic polynomial of the chosen poles ((s+5)⁵ and (s+1)⁴
   by default). Then ż = A_z z + B_z v (paper Eq. (5a,b)) with A_z the block companion matrices and

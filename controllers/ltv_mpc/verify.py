@@ -1,10 +1,10 @@
 """Verification of a returned plan against this step's numbers, whichever path solved the QP.
 
-A solver can report "solved" for data it never used (OSQP's stale-data failure, spec "Tool
-pitfalls"), and a new back-end can be wrong in ways its own status does not show. So every plan is
-checked against *this step's* data before it is used: initial conditions, both dynamics, and every
-term's constraints (a term's own fast ``residual`` where it has one, CVXPY's ``violation()``
-otherwise). The result is the largest residual in units of its tolerance; ≤ 1 accepts the plan.
+A solver can report "solved" for data it never used (OSQP's stale-data failure), and a new
+back-end can be wrong in ways its own status does not show. So every plan is checked against
+*this step's* data before it is used: initial conditions, both dynamics, and every term's constraints
+(a term's own fast ``residual`` where it has one, CVXPY's ``violation()`` otherwise). The result is
+the largest residual in units of its tolerance; ≤ 1 accepts the plan.
 Tolerance: ``tol_abs + tol_rel·scale`` with scale the magnitude of the terms in that row (OSQP stops
 at eps_abs + eps_rel·scale).
 

@@ -2,7 +2,7 @@
 
 ``cosim bench plant [--repeat N]`` prints the first run (which includes building the CasADi step
 function) and the median / p99 / max of the repeated runs and of a single 2-s step.
-Target (plant-model issue): the whole run under 2 s on a 2-core machine.
+Target: the whole run under 2 s on a 2-core machine.
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Everything that needs the equations — the Python plant, the C code inside the FMU, the controller's
 Lie derivatives and linearizations, the NMPC baseline — gets them from :func:`symbolic_model`.
-The equations are those of ``../shared/spec/plant-model.md`` (paper Eq. (1)); the physical parameters
+The equations are those of paper Eq. (1); the physical parameters
 enter as a symbolic vector ``p`` (order: :func:`districtfr.models.twosite.params.numeric_names`), so the
 generated C code keeps every parameter settable at run time.
 

@@ -3,8 +3,8 @@ the generic FMU builder.
 
 Variables: the 13 states (normalized units, ``STATE_DESCRIPTIONS``; outputs with
 ``initial="exact"`` — or locals in the measured-only variant), ``u1``, ``u2`` in [0, 1], the outputs
-``y1_mw`` [MW], ``y2_mjps`` [MJ/s], ``pressure_kpa`` [kPa] (spec y1, y2, y3) and their scaled
-forms ``y1_pu``, ``y2_scaled``, ``y3_scaled`` (locals), and every entry of
+``y1_mw`` [MW], ``y2_mjps`` [MJ/s], ``pressure_kpa`` [kPa] (the paper's y1, y2 and the model's y3)
+and their scaled forms ``y1_pu``, ``y2_scaled``, ``y3_scaled`` (locals), and every entry of
 ``districtfr.models.twosite.params.numeric_names()`` as a parameter (scaling references fixed, the rest
 tunable). Start values are the nominal equilibrium computed by the Python model at build time;
 the co-simulation sub-step is ``districtfr.models.twosite.equations.rk4_step_function``, the one
@@ -27,9 +27,9 @@ MODEL_IDENTIFIER = "TwoSiteDHC"
 # a run would silently reinterpret the state, so they are fixed after initialization.
 FIXED_PARAMETERS = frozenset({"p_origin", "Q_r", "rho_r", "h_r", "P_base"})
 
-OUTPUTS = (("y1_mw", "MW", "active power into the infinite bus (spec y1)"),
-           ("y2_mjps", "MJ/s", "heat transfer rate site 1 -> site 2 through the pipe (spec y2)"),
-           ("pressure_kpa", "kPa", "mean steam pressure (p1 + p2)/2 (spec y3)"))
+OUTPUTS = (("y1_mw", "MW", "active power into the infinite bus (the paper's y1)"),
+           ("y2_mjps", "MJ/s", "heat transfer rate site 1 -> site 2 through the pipe (the paper's y2)"),
+           ("pressure_kpa", "kPa", "mean steam pressure (p1 + p2)/2 (the model's y3)"))
 SCALED = (("y1_pu", "y1 in p.u. of P_base"),
           ("y2_scaled", "y2 in units of Q_r"),
           ("y3_scaled", "mean pressure, scaled (p - p_origin)/p_r"))
@@ -62,8 +62,9 @@ def _documentation() -> str:
 <html><head><meta charset="utf-8"><title>{MODEL_IDENTIFIER}</title></head><body>
 <h1>{MODEL_IDENTIFIER}: two-site district-energy plant</h1>
 <p>Two CHP sites (gas turbine, synchronous generator, heat-recovery boiler) tied by a distribution
-line and a steam pipe, both tied to an infinite bus. Equations: shared/spec/plant-model.md; C code
-generated with CasADi from models/twosite/equations.py.</p>
+line and a steam pipe, both tied to an infinite bus. Equations: Eq. (1) of Hoshino, Koo, Chu and Susuki,
+<i>Model Predictive Control of Smart Districts Participating in Frequency Regulation Market</i>
+(arXiv 2305.07198); C code generated with CasADi from models/twosite/equations.py.</p>
 <p>Co-simulation: fixed-step classical RK4 inside the step function, n = ceil(dt/substep_s)
 sub-steps of dt/n, inputs held. Model exchange: 13 continuous states, no events.</p>
 <p>Start values: the nominal equilibrium (5.0 MW, 1.687 MJ/s, 780 kPa). After changing a parameter,
@@ -121,7 +122,7 @@ def model(measured_only: bool = False) -> ModelSpec:
     return ModelSpec(
         identifier=MODEL_IDENTIFIER + ("Measured" if measured_only else ""),
         description=("Two-site district-energy plant (two CHP sites, distribution line, steam pipe, "
-                     "infinite bus); 13 states, 2 inputs; equations: shared/spec/plant-model.md"
+                     "infinite bus); 13 states, 2 inputs; equations: Hoshino et al. (arXiv 2305.07198), Eq. (1)"
                      + ("; measured outputs only" if measured_only else "")),
         states=states, inputs=inputs, outputs=outputs, parameters=_parameters(),
         rhs=rhs_function(), outputs_fn=y, step=rk4_step_function(),

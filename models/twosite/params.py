@@ -6,7 +6,7 @@ the friction factor ``k_F``, the reference velocity and pressure) are *computed*
 :func:`derived`, which works on floats and on CasADi symbols alike, so the symbolic model, the
 C code inside the FMU and the Python plant all share the same derivation.
 
-Scaling (``../shared/spec/plant-model.md``): heat flows are in units of ``Q_r`` (1 MJ/s), steam
+Scaling: heat flows are in units of ``Q_r`` (1 MJ/s), steam
 velocity in units of ``w_r = Q_r / (d² h_r ρ_r)``, pressure deviations in units of
 ``p_r = ρ_r w_r²`` around ``p_origin``; electric power in p.u. of ``P_base`` (5 MW).
 """

@@ -196,9 +196,9 @@ class TwoSitePlant:
     states = tuple(Var(n, "rad" if "[rad]" in d else "1", d) for n, d in zip(STATE_NAMES, STATE_DESCRIPTIONS))
     inputs = tuple(Var(n, "1", f"normalized fuel reference of GT{i + 1}", min=0.0, max=1.0)
                    for i, n in enumerate(INPUT_NAMES))
-    outputs = (Var("y1_mw", "MW", "active power into the infinite bus (spec y1)"),
-               Var("y2_mjps", "MJ/s", "heat transfer rate site 1 -> site 2 through the pipe (spec y2)"),
-               Var("pressure_kpa", "kPa", "mean steam pressure (p1 + p2)/2 (spec y3)"),
+    outputs = (Var("y1_mw", "MW", "active power into the infinite bus (the paper's y1)"),
+               Var("y2_mjps", "MJ/s", "heat transfer rate site 1 -> site 2 through the pipe (the paper's y2)"),
+               Var("pressure_kpa", "kPa", "mean steam pressure (p1 + p2)/2 (the model's y3)"),
                Var("p1_kpa", "kPa", "steam pressure at site 1"),
                Var("p2_kpa", "kPa", "steam pressure at site 2"))
     #: the outputs an FMU of this plant computes itself (the others are read from its readings)

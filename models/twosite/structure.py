@@ -2,7 +2,7 @@
 
 Paper Sec. II-C / Eq. (3): ξ_e = (h1, L_f h1, …, L_f⁴ h1), ξ_h = (h2, …, L_f³ h2) with vector relative
 degree (5, 4), detected from the symbolic model (:func:`districtfr.models.lie.normal_form`). The internal state
-is w = (x3, x8, x7, x11 + x12) = (P_gg1, ω1, δ1, p̃1 + p̃2) (``../shared/spec/controller.md``).
+is w = (x3, x8, x7, x11 + x12) = (P_gg1, ω1, δ1, p̃1 + p̃2).
 """
 from __future__ import annotations
 
