@@ -6,7 +6,8 @@ with ``estimator = "ekf"`` and with ``estimator = "perfect"`` alternately in one
 1. the EKF's own time per step (``info_t_est_s``: predict over 2 s with 40 RK4 sub-steps and their
    Jacobian, correct with the 11 readings, the offset-free parameter write): median / p99 / max.
    Target: median ≤ 0.2 ms.
-2. the whole decision (estimator + controller) per step for both, and their ratio.
+2. the whole decision per step for both, the estimator stage (``info_t_est_s``) plus the
+   controller's ``decide`` (as the master timed it), and their ratio.
    Target: median ≤ 1.5 ms with the EKF.
 
 Times are wall-clock on a shared machine: compare ratios, not single numbers.
@@ -44,7 +45,9 @@ def main(argv=None) -> dict:
         for e in ("ekf", "perfect"):
             ov = plant_overrides(args.plant, e) + [f"controller.estimator={e}"]
             traj, res, *_ = run_once(Path(args.scenario), None, ov)
-            dec[e].append(res.timing.decide_s)
+            # the estimator is the loop stage before the decision: a step's decision costs both
+            t_est = np.nan_to_num(traj["info_t_est_s"].to_numpy(float)) if "info_t_est_s" in traj else 0.0
+            dec[e].append(res.timing.decide_s + t_est)
             if e == "ekf":
                 est.append(traj["info_t_est_s"].to_numpy(float))
     s_est = stats(np.concatenate(est))
