@@ -11,9 +11,9 @@ The cache is ``$DISTRICTFR_CACHE``, else ``$XDG_CACHE_HOME``, else ``~/.cache``,
   that has no record is deleted and rebuilt, never loaded;
 * **written atomically**: built under a temporary name in the same directory, its hash recorded,
   then renamed into place, so concurrent builds race harmlessly and half a library is never seen;
-* **private**: the ``districtfr`` directory and its subdirectories must be owned by the user and
-  not writable by group or others (they are created with mode 0700); otherwise nothing is loaded
-  and :class:`CacheError` says what to fix.
+* **private**: the cache root, the ``districtfr`` directory in it and its subdirectories must be
+  owned by the user and not writable by group or others (they are created with mode 0700);
+  otherwise nothing is loaded and :class:`CacheError` says what to fix.
 
 Beside the libraries, :func:`store_data` / :func:`load_data` keep data files under the same rules
 (content-keyed by the caller, hash-recorded, written atomically, private; e.g. the LTV-MPC's
@@ -105,8 +105,10 @@ def _check_private(path: Path, what: str) -> None:
 
 
 def _private_dir(d: Path) -> None:
-    """Create ``…/districtfr/<kind>`` with mode 0700 if missing and check both levels."""
-    for p in (d.parent, d):
+    """Create ``<root>/districtfr/<kind>`` with mode 0700 if missing and check all three levels:
+    a root others may write to (e.g. ``DISTRICTFR_CACHE=/tmp``) would let them swap the
+    ``districtfr`` directory under us."""
+    for p in (d.parent.parent, d.parent, d):
         try:
             p.mkdir(mode=0o700, parents=True, exist_ok=True)
         except FileExistsError:

@@ -158,6 +158,17 @@ scenario = "fig6.toml"
     assert m.loc[0.9, "model.Q_L2"] == pytest.approx(0.9 * P.Q_L2)
     assert (tmp_path / "out" / "capacity.csv").is_file() and res.figure.is_file()
     assert not pd.read_parquet(tmp_path / "out" / "runs.parquet").empty
+    assert (t["unpriced_hours"] == 0).all()
+    # prices without the hour the runs scored: no credit, and the unpriced hours are counted in the
+    # table, capacity.csv and the metadata (read from the journal, nothing run again)
+    (tmp_path / "later.csv").write_text(
+        "hour,capability_usd_per_mwh,performance_usd_per_mwh,mileage_ratio\n5,10,2,3\n")
+    st2 = load_capacity_study(study, prices=tmp_path / "later.csv")
+    res2 = run_capacity(st2, tmp_path / "out", journal_only=True, log=lambda s: None)
+    assert (res2.table["total_usd_per_day"] == 0).all() and (res2.table["unpriced_hours"] == 2).all()
+    assert (pd.read_csv(tmp_path / "out" / "capacity.csv")["unpriced_hours"] == 2).all()
+    meta = json.loads((tmp_path / "out" / "metadata.json").read_text())
+    assert meta["unpriced_hours"] == 4 and meta["prices"].endswith("later.csv")
 
 
 def test_sweep_report_draws_heat_map_and_curves(tmp_path, capsys):
@@ -165,13 +176,18 @@ def test_sweep_report_draws_heat_map_and_curves(tmp_path, capsys):
     from districtfr.cosim.studies.sweep import CASES_DIR
     d = tmp_path / "sw"
     (d / CASES_DIR).mkdir(parents=True)
+    import hashlib
     i = 0
     for a in (1.0, 2.0, 3.0):
         for q in (5.0, 5.5):
-            row = {"signal.amplitude_mw": a, "plant.params.Q_L2": q, "case_id": f"{i:016x}", "case_index": i,
+            # a journal row as a sweep writes it: keyed by the hash of the scenario it carries
+            text = json.dumps({"signal": {"amplitude_mw": a}, "plant": {"params": {"Q_L2": q}}})
+            sha = hashlib.sha256(text.encode()).hexdigest()
+            row = {"signal.amplitude_mw": a, "plant.params.Q_L2": q, "case_id": sha[:16], "case_index": i,
                    "overrides": json.dumps({"signal.amplitude_mw": a, "plant.params.Q_L2": q}),
-                   "status": "complete", "pjm_composite": 0.9 - 0.05 * a + 0.01 * q}
-            pd.DataFrame([row]).to_parquet(d / CASES_DIR / f"{i:016x}.parquet")
+                   "status": "complete", "pjm_composite": 0.9 - 0.05 * a + 0.01 * q,
+                   "scenario_sha256": sha, "scenario_resolved": text}
+            pd.DataFrame([row]).to_parquet(d / CASES_DIR / f"{sha[:16]}.parquet")
             i += 1
     assert main(["report", str(d), "--out", str(tmp_path / "fig")]) == 0
     out = capsys.readouterr().out

@@ -60,7 +60,10 @@ def test_garbage_missing_and_foreign_binaries_are_named(fmu_path, tmp_path):
     """Without a recorded hash (a third-party FMU), the loader's failure is wrapped: garbage bytes
     → "cannot be loaded … rebuild"; no binary → "no binary for this platform" and which platforms
     the FMU has; a Windows-only FMU → the same, naming win64."""
-    no_sums = {fb.CHECKSUMS_PATH: None}
+    # a third-party FMU: another generator, no recorded hashes
+    xml = _read(fmu_path, "modelDescription.xml").decode()
+    xml = re.sub(r'generationTool="[^"]*"', 'generationTool="another tool 1.0"', xml, count=1)
+    no_sums = {fb.CHECKSUMS_PATH: None, "modelDescription.xml": xml.encode()}
     garbage = rewrite(fmu_path, tmp_path / "Garbage.fmu", replace={**no_sums, BINARY: b"\x7fELF" + b"x" * 4000})
     with pytest.raises(FMUInterfaceError, match="cannot be loaded") as exc:
         FMUPlant(PLANT, garbage)
@@ -72,6 +75,15 @@ def test_garbage_missing_and_foreign_binaries_are_named(fmu_path, tmp_path):
                       add={"binaries/win64/TwoSiteDHC.dll": b"MZ" + b"\0" * 100})
     with pytest.raises(FMUInterfaceError, match="win64"):
         FMUPlant(PLANT, foreign)
+
+
+def test_a_project_fmu_without_its_checksums_is_refused(fmu_path, tmp_path):
+    """Deleting the checksum file does not switch the check off: an FMU whose generator is this
+    project must carry it (its binary is intact here, and still refused)."""
+    stripped = rewrite(fmu_path, tmp_path / "NoSums.fmu", replace={fb.CHECKSUMS_PATH: None})
+    with pytest.raises(FMUInterfaceError, match="carries no extra/districtfr/SHA256SUMS") as exc:
+        FMUPlant(PLANT, stripped)
+    assert "rebuild" in str(exc.value)
 
 
 def test_a_guid_mismatch_is_named(fmu_path, tmp_path):
@@ -151,8 +163,10 @@ def test_an_fmu_that_crashes_the_process_is_reported_with_the_steps_kept(fmu_pat
     crash_at_10 = "    { static int n = 0; if (++n == 10) { volatile int *p = 0; *p = 1; } }\n"
     c.write_text(code.replace(anchor, anchor + crash_at_10))
     fb._compile(src / "sources", src / BINARY, fb.find_compiler(), 2)
-    crash = rewrite(fmu_path, tmp_path / "Crash.fmu", replace={BINARY: (src / BINARY).read_bytes(),
-                                                               fb.CHECKSUMS_PATH: None})
+    import hashlib
+    binary = (src / BINARY).read_bytes()   # signed as the builder signs it: a project FMU needs its hashes
+    crash = rewrite(fmu_path, tmp_path / "Crash.fmu", replace={
+        BINARY: binary, fb.CHECKSUMS_PATH: f"{hashlib.sha256(binary).hexdigest()}  {BINARY}\n".encode()})
     out = tmp_path / "run"
     from districtfr.core.paths import REPO
     proc = subprocess.run([sys.executable, "-m", "districtfr.cosim.cli", "run",

@@ -182,8 +182,34 @@ def test_a_full_disk_reports_the_steps_on_disk_and_keeps_metadata_consistent(tmp
         run(PythonPlant(), FeedForward(), _reference(), MasterSettings(n_steps=10), rec)
     traj, meta = load_run(out)
     assert len(traj) == meta["steps_completed"] == 4
-    assert meta["status"].startswith("interrupted at step") and "disk is full" in meta["status"]
+    assert meta["status"] == "failed: disk full after 4 steps"
+    assert meta["interruption"].startswith("interrupted at step") and "disk is full" in meta["interruption"]
     assert meta["resume"] is None and "4 steps on disk" in meta["disk_error"]
+
+
+def test_a_disk_too_full_for_a_new_file_still_gets_the_final_status(tmp_path, monkeypatch):
+    """With no room for a new metadata file the final status goes into the old one's blocks."""
+    from districtfr.cosim.loop import recording
+    from districtfr.models.twosite.plant import PythonPlant
+    out = tmp_path / "run"
+    rec = RunRecorder(out)
+    begin = rec.begin
+
+    def begin_then_fill(*a, **kw):
+        cols = begin(*a, **kw)
+        rec._writer = _FullDisk(rec._writer, rec._fh, 3)
+
+        def no_new_file(path, obj, **kw):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        monkeypatch.setattr(recording, "_write_json", no_new_file)
+        return cols
+    monkeypatch.setattr(rec, "begin", begin_then_fill)
+    with pytest.raises(RecordingError, match="3 steps are on disk"):
+        run(PythonPlant(), FeedForward(), _reference(), MasterSettings(n_steps=10), rec)
+    monkeypatch.undo()
+    traj, meta = load_run(out)
+    assert len(traj) == meta["steps_completed"] == 3
+    assert meta["status"] == "failed: disk full after 3 steps" and meta["ended"]
 
 
 # ----------------------------------------------------------------------------------- hostile paths

@@ -253,7 +253,7 @@ def test_early_stop_rules_end_a_case_at_the_first_check_that_breaks_one_and_canc
     # journalled: it counts as finished for the same rules only
     from districtfr.cosim.studies.sweep import _write_row
     (tmp_path / "sw" / "cases").mkdir(parents=True)
-    _write_row(tmp_path / "sw", r, {})
+    _write_row(tmp_path / "sw", r, c)
     assert finished_ids(tmp_path / "sw", [c], False, rules) == {c.id}
     assert finished_ids(tmp_path / "sw", [c], False, {**rules, "tolerance_kpa": 0.5}) == set()
     assert finished_ids(tmp_path / "sw", [c], False, None) == set()

@@ -385,9 +385,21 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from districtfr.cosim.studies.sweep import SweepProgress, load_study, run_sweep, summary_table
+    from districtfr.cosim.studies.sweep import (
+        NoWorkersError,
+        SweepProgress,
+        check_workers,
+        load_study,
+        run_sweep,
+        summary_table,
+    )
 
-    study = load_study(args.study, list(args.set or []))
+    check_workers(args.workers)
+    if args.no_worker_timeout is not None and not args.no_worker_timeout > 0:
+        print(f"error: --no-worker-timeout: must be a positive number of seconds, got {args.no_worker_timeout}",
+              file=sys.stderr)
+        return 2
+    study = load_study(args.study, list(args.set or []), max_cases=args.max_cases)
     out = Path(args.out) if args.out else Path("sweeps") / study.name
     if args.check:
         print(f"{args.study}: valid; {len(study.cases)} case(s) of {study.base} over "
@@ -396,11 +408,17 @@ def _cmd_sweep(args) -> int:
     progress = SweepProgress(None if args.quiet else sys.stderr)
     try:
         res = run_sweep(study, out, workers=args.workers, scheduler=args.scheduler,
-                        retry_failed=args.retry_failed, progress=progress)
+                        retry_failed=args.retry_failed, progress=progress,
+                        no_worker_timeout_s=args.no_worker_timeout or 120.0)
     except KeyboardInterrupt:
         print(f"interrupted: finished cases are kept in {out}/cases/; rerun the same command to "
               f"run only the unfinished ones", file=sys.stderr)
         return 130
+    except NoWorkersError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    for name, why in res.rejected.items():
+        print(f"note: {out / 'cases' / name} did not count ({why}); its case was run again", file=sys.stderr)
     print(summary_table(res.results, study.axes))
     print(f"{len(res.ran)} case(s) run, {len(res.skipped)} already finished, {len(res.failed)} failed; "
           f"results: {out / 'results.parquet'}")
@@ -419,10 +437,16 @@ def _sweep_report(args) -> int:
     if len(args.run_dirs) != 1:
         print("error: give one sweep directory (results of several sweeps are not merged)", file=sys.stderr)
         return 2
+    from districtfr.cosim.studies.sweep import REJECTED_KEY
+
     d = Path(args.run_dirs[0])
     df = read_results(d)
+    rejected = df.attrs.get(REJECTED_KEY, {})
+    for name, why in rejected.items():
+        print(f"rejected: {d / 'cases' / name}: {why}", file=sys.stderr)
     if df.empty:
-        print(f"error: {d}: no finished case yet", file=sys.stderr)
+        print(f"error: {d}: no finished case" + (f" that counts ({len(rejected)} rejected)" if rejected else " yet"),
+              file=sys.stderr)
         return 2
     axes = [a for a in (df.attrs.get(AXIS_COLUMNS_KEY) or []) if a in df.columns]
     metrics = args.metric or ["pjm_composite"]
@@ -433,8 +457,13 @@ def _sweep_report(args) -> int:
               f"metrics: {', '.join(c for c in df.columns if c not in axes)}", file=sys.stderr)
         return 2
     print(summary_table(df, axes, metrics=[m for m in metrics if m != "status"]))
+    # bad files in the journal are bad input: named above, left out of the table and the figures
+    rc = 2 if rejected else 0
+    if rejected:
+        print(f"{len(rejected)} case file(s) rejected; the table and figures use the {len(df)} verified",
+              file=sys.stderr)
     if args.no_figures:
-        return 0
+        return rc
     vary = varying_axes(df, axes)
     x = args.x or (vary[0] if vary else None)
     y = args.y or next((a for a in vary if a != x), None)
@@ -452,7 +481,7 @@ def _sweep_report(args) -> int:
                                        out / f"curves_{slug}_vs_{a.replace('.', '_')}")[0])
     for p in written:
         print(f"figure: {p} (and .pdf)")
-    return 0
+    return rc
 
 
 # ------------------------------------------------------------------------------------------ capacity
@@ -460,7 +489,9 @@ def _sweep_report(args) -> int:
 
 def _cmd_capacity(args) -> int:
     from districtfr.cosim.studies.capacity import capacity_table, load_capacity_study, run_capacity
-    from districtfr.cosim.studies.sweep import SweepProgress
+    from districtfr.cosim.studies.sweep import SweepProgress, check_workers
+
+    check_workers(args.workers)
 
     study = load_capacity_study(args.study, min_score=args.score, prices=args.prices,
                                 overrides=list(args.set or []))
@@ -475,7 +506,11 @@ def _cmd_capacity(args) -> int:
               file=sys.stderr)
         return 130
     print(capacity_table(res.table))
-    print(f"table: {out / 'capacity.csv'}; runs: {out / 'runs.parquet'}"
+    if "unpriced_hours" in res.table and res.table["unpriced_hours"].sum():
+        print(f"note: {int(res.table['unpriced_hours'].sum())} scored hour(s) had no price in {study.prices} "
+              f"and earned nothing (column unpriced_hours)", file=sys.stderr)
+    runs = out / "runs.parquet"
+    print(f"table: {out / 'capacity.csv'}" + (f"; runs: {runs}" if runs.is_file() else "")
           + (f"; figure: {res.figure} (and .pdf)" if res.figure else ""))
     return 0
 
@@ -546,9 +581,12 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_robustness(args) -> int:
+    from districtfr.core.lock import FolderLock
     from districtfr.cosim.scenario import load_scenario
     from districtfr.cosim.studies import robustness as rb
+    from districtfr.cosim.studies.sweep import check_workers
 
+    check_workers(args.workers)
     base = Path(args.scenario) if args.scenario else REPO / "scenarios" / "fig6.toml"
     try:
         rb._order(rb.cases(0.0, load_scenario(base).plant_model.make_params()), args.case or None)
@@ -569,6 +607,14 @@ def _cmd_robustness(args) -> int:
         print(f"error: --estimators: unknown {', '.join(map(repr, bad))}; choose from "
               f"{', '.join(rb.ESTIMATORS)}", file=sys.stderr)
         return 2
+    if out.exists() and not out.is_dir():
+        print(f"error: --out {out}: exists and is not a folder; choose another --out", file=sys.stderr)
+        return 2
+    with FolderLock(out, "robustness matrix"):
+        return _robustness_locked(args, rb, base, out, day, overrides, ests)
+
+
+def _robustness_locked(args, rb, base, out, day, overrides, ests) -> int:
     print(f"robustness matrix on {base.name}{' with ' + args.day if day else ''}: "
           f"estimators {', '.join(ests)}; run directories in {out / 'runs'}")
     if args.workers:
@@ -666,6 +712,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a key of the base scenario for every case (repeatable)")
     sw.add_argument("--retry-failed", action="store_true", help="rerun cases whose row says failed")
+    sw.add_argument("--max-cases", type=int, metavar="N",
+                    help="allow a study of up to N cases (default: the file's max_cases, else 1000)")
+    sw.add_argument("--no-worker-timeout", type=float, metavar="S",
+                    help="end the sweep (exit 1, journal kept) after S seconds without a live worker "
+                         "(default 120)")
     sw.add_argument("--check", action="store_true", help="validate the study, do not run")
     sw.add_argument("--quiet", action="store_true", help="no progress lines")
     sw.set_defaults(func=_cmd_sweep)
@@ -723,6 +774,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 _CHILD = "COSIM_GUARDED_CHILD"
 _RUN_NOTE = "COSIM_RUN_NOTE"
+_PARENT = "COSIM_GUARD_PID"
+
+
+def _follow_parent(parent_pid: int, poll_s: float = 0.5) -> None:
+    """In the guarded child: end as if terminated (SIGTERM: the completed steps are saved, metadata
+    "interrupted") once the guarding parent is gone — killed with SIGKILL, it cannot pass a signal
+    on, and a run left going in the background would hold its run directory and the CPU."""
+    import time
+
+    def watch():
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+
+    if os.getppid() != parent_pid:   # already orphaned before the watch began
+        os.kill(os.getpid(), signal.SIGTERM)
+    threading.Thread(target=watch, name="cosim-parent-watch", daemon=True).start()
 
 
 def _guarded_run(argv: list[str]) -> int:
@@ -739,7 +809,8 @@ def _guarded_run(argv: list[str]) -> int:
     fd, note = tempfile.mkstemp(prefix="cosim-run-", suffix=".txt")
     os.close(fd)
     crash = note + ".crash"
-    env = dict(os.environ, **{_CHILD: "1", _RUN_NOTE: note, "COSIM_CRASH_LOG": crash})
+    env = dict(os.environ, **{_CHILD: "1", _RUN_NOTE: note, "COSIM_CRASH_LOG": crash,
+                              _PARENT: str(os.getpid())})
     proc = subprocess.Popen([sys.executable, "-m", "districtfr.cosim.cli", *argv], env=env, process_group=0)
     forwarded = {}
 
@@ -777,10 +848,13 @@ def _report_crash(signum: int, run_dir: str, crash_log: str) -> None:
     import re
     where = ""
     try:  # the frames faulthandler wrote, innermost first: which call was in native code
-        frames = re.findall(r'File "([^"]+)", line (\d+) in (\S+)',
-                            Path(crash_log).read_text(errors="replace"))
+        text = Path(crash_log).read_text(errors="replace")
     except OSError:
-        frames = []
+        text = ""
+    # all threads are dumped; the crashing one is "Current thread" (the others, e.g. the parent
+    # watch, were only sleeping)
+    cur = re.search(r"Current thread[^\n]*\n(.*?)(?:\n\s*\n|\Z)", text, re.S)
+    frames = re.findall(r'File "([^"]+)", line (\d+) in (\S+)', cur.group(1) if cur else text)
     if frames:
         def show(f):
             return f"{Path(f[0]).name}:{f[1]} in {f[2]}"
@@ -837,6 +911,8 @@ def main(argv=None) -> int:
     if argv is None and sys.argv[1:2] == ["run"] and not os.environ.get(_CHILD) \
             and not os.environ.get("COSIM_NO_GUARD"):
         return _guarded_run(sys.argv[1:])
+    if os.environ.get(_CHILD) and os.environ.get(_PARENT, "").isdigit():
+        _follow_parent(int(os.environ[_PARENT]))
     if os.environ.get("COSIM_CRASH_LOG"):
         import faulthandler
         # the guarding parent reads the innermost frame from this file after a crash

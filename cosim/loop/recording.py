@@ -185,9 +185,38 @@ def _json_default(o):
     return str(o)
 
 
-def _write_json(path: Path, obj) -> None:
+#: blank space kept at the end of a running run's metadata.json [bytes]: room for its final status
+#: when a full disk leaves no room for a new file (:func:`_write_json_in_place`)
+RESERVE_BYTES = 1024
+
+
+def _write_json(path: Path, obj, *, reserve: int = 0) -> None:
     text = json.dumps(obj, indent=2, default=_json_default, allow_nan=True) + "\n"
+    if reserve:
+        text += " " * reserve + "\n"   # trailing whitespace is valid JSON
     _atomic_write(path, lambda fh: fh.write(text))
+
+
+def _write_json_in_place(path: Path, obj) -> bool:
+    """Overwrite ``path`` with ``obj`` as compact JSON inside the space the file already holds,
+    when a new file cannot be written (a full disk): never longer than the old file, so no block is
+    allocated. False (nothing changed) if it would not fit or the file cannot be opened."""
+    text = json.dumps(obj, separators=(",", ":"), default=_json_default, allow_nan=True).encode()
+    try:
+        fd = os.open(path, os.O_WRONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return False
+    try:
+        if len(text) > os.fstat(fd).st_size:
+            return False
+        os.write(fd, text)
+        os.ftruncate(fd, len(text))   # shrinking never needs space
+        os.fsync(fd)
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
 
 
 def _jsonable_metrics(metrics: dict) -> dict:
@@ -340,7 +369,7 @@ class RunRecorder(MemoryRecorder):
             "git": git_commit(),
             "command": " ".join(sys.argv),
         }
-        _write_json(self.run_dir / META_NAME, self.metadata)
+        _write_json(self.run_dir / META_NAME, self.metadata, reserve=RESERVE_BYTES)
         return self.columns
 
     def _check_same_scenario(self, previous: dict) -> None:
@@ -421,7 +450,7 @@ class RunRecorder(MemoryRecorder):
         pad = [""] * len(names)
         self._rewrite_csv([r + pad for r in rows])
         self.metadata["columns"] = self.columns
-        _write_json(self.run_dir / META_NAME, self.metadata)
+        _write_json(self.run_dir / META_NAME, self.metadata, reserve=RESERVE_BYTES)
 
     def finish(self, status: str, *, resume=None) -> None:
         """Close the CSV, write the Parquet copy and the final metadata (status, end time, resume point).
@@ -452,6 +481,11 @@ class RunRecorder(MemoryRecorder):
             # the metadata describes what is on disk: the complete CSV rows, not the steps run
             resume = None
             self.metadata["disk_error"] = f"{disk_error.strerror or disk_error}: {n} steps on disk"
+            what = {errno.ENOSPC: "disk full", errno.EROFS: "read-only file system",
+                    errno.EDQUOT: "disk quota exceeded"}.get(disk_error.errno,
+                                                              f"cannot write ({disk_error.strerror or disk_error})")
+            self.metadata["interruption"] = status
+            status = f"failed: {what} after {n} steps"
         self.metadata.update(status=status, ended=_now(), steps_completed=n, resume=resume)
         try:
             table = _read_trajectory_csv(self.run_dir / CSV_NAME)
@@ -463,6 +497,15 @@ class RunRecorder(MemoryRecorder):
         try:
             _write_json(self.run_dir / META_NAME, self.metadata)
         except OSError as exc:
+            # no room for a new file: overwrite the old one in the blocks it already has — all of
+            # the metadata if it fits, else the old file's own content with the final status
+            if _write_json_in_place(self.run_dir / META_NAME, self.metadata):
+                return
+            old = self._read_meta()
+            keys = ("status", "ended", "steps_completed", "resume", "disk_error", "interruption")
+            if old is not None and _write_json_in_place(
+                    self.run_dir / META_NAME, {**old, **{k: self.metadata.get(k) for k in keys if k in self.metadata}}):
+                return
             # the previous metadata.json is intact (atomic write); say why it is not updated
             warnings.warn(f"{self.run_dir / META_NAME}: not updated ({exc.strerror or exc}); it still "
                           f"says {self._read_meta_status()!r}; {n} steps are in {CSV_NAME}",

@@ -273,22 +273,88 @@ def pjm_performance_score(
 # --------------------------------------------------------------------------------------------------
 
 
+#: a price file larger than this is refused [bytes] (24 hours of prices are a few hundred bytes)
+MAX_PRICE_FILE_BYTES = 1_000_000
+#: above any clearing price a regulation market has paid [$/MW-h]; a larger one is a unit mistake
+MAX_PRICE_USD_PER_MWH = 100_000.0
+#: RegD/RegA mileage ratios in PJM's data lie between about 1 and 10
+MAX_MILEAGE_RATIO = 100.0
+
+
 def load_prices(path) -> pd.DataFrame:
-    """The hourly price table (columns :data:`PRICE_COLUMNS`), indexed by hour; ValueError if unusable."""
+    """The hourly price table (columns :data:`PRICE_COLUMNS`), indexed by hour.
+
+    ValueError listing every problem, each with its line: a missing column, a value that is not
+    a finite number, a negative price or mileage ratio (or one beyond :data:`MAX_PRICE_USD_PER_MWH`
+    / :data:`MAX_MILEAGE_RATIO`), an hour that is not a whole number 0–23, an hour given twice, no
+    row at all. Hours may be missing: they earn nothing and are reported (``unpriced_hours``)."""
+    import csv
+    import os
+
     try:
-        df = pd.read_csv(path)
-    except Exception as exc:   # noqa: BLE001 — any unreadable file is the same user error
+        size = os.path.getsize(path)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc.strerror})") from None
+    if size > MAX_PRICE_FILE_BYTES:
+        raise ValueError(f"{path}: {size:,} bytes, more than the {MAX_PRICE_FILE_BYTES:,} an hourly price file may be")
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            lines = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ValueError(f"{path}: cannot read ({exc})") from None
-    missing = [c for c in PRICE_COLUMNS if c not in df.columns]
+    while lines and not any(c.strip() for c in lines[-1]):
+        lines.pop()
+    if not lines:
+        raise ValueError(f"{path}: empty (need a header: {', '.join(PRICE_COLUMNS)})")
+    header = [c.strip() for c in lines[0]]
+    missing = [c for c in PRICE_COLUMNS if c not in header]
     if missing:
-        raise ValueError(f"{path}: missing column(s) {missing} (need {', '.join(PRICE_COLUMNS)})")
-    vals = df[list(PRICE_COLUMNS)].apply(pd.to_numeric, errors="coerce")
-    bad = vals.index[vals.isna().any(axis=1)].tolist()
-    if bad:
-        raise ValueError(f"{path}: non-numeric or empty values on line(s) {[i + 2 for i in bad]}")
-    if vals["hour"].duplicated().any():
-        raise ValueError(f"{path}: an hour appears twice")
-    return vals.set_index(vals["hour"].astype(int))
+        raise ValueError(f"{path}: line 1: missing column(s) {missing} (need {', '.join(PRICE_COLUMNS)})")
+    col = {c: header.index(c) for c in PRICE_COLUMNS}
+    problems: list[str] = []
+    rows: dict[int, list[float]] = {}
+    line_of: dict[int, int] = {}
+    for n, cells in enumerate(lines[1:], start=2):
+        if not any(c.strip() for c in cells):
+            continue
+        vals, ok = {}, True
+        for c, i in col.items():
+            text = cells[i].strip() if i < len(cells) else ""
+            try:
+                v = float(text)
+            except ValueError:
+                problems.append(f"line {n}: {c} {text!r} is not a number")
+                ok = False
+                continue
+            if not math.isfinite(v):
+                problems.append(f"line {n}: {c} {text!r} is not a finite number")
+                ok = False
+                continue
+            vals[c] = v
+        if not ok:
+            continue
+        h = vals["hour"]
+        if h != int(h) or not 0 <= h <= 23:
+            problems.append(f"line {n}: hour {cells[col['hour']].strip()!r} is not a whole hour 0–23")
+            continue
+        h = int(h)
+        for c in PRICE_COLUMNS[1:]:
+            cap = MAX_MILEAGE_RATIO if c == "mileage_ratio" else MAX_PRICE_USD_PER_MWH
+            if vals[c] < 0:
+                problems.append(f"line {n}: {c} {vals[c]:g} is negative")
+            elif vals[c] > cap:
+                problems.append(f"line {n}: {c} {vals[c]:g} is beyond {cap:g} (a unit mistake?)")
+        if h in rows:
+            problems.append(f"line {n}: hour {h} already given on line {line_of[h]}")
+            continue
+        rows[h], line_of[h] = [vals[c] for c in PRICE_COLUMNS], n
+    if not rows and not problems:
+        problems.append("no price row below the header")
+    if problems:
+        raise ValueError(f"{path}: " + "; ".join(problems[:20])
+                         + (f"; … {len(problems) - 20} more" if len(problems) > 20 else ""))
+    df = pd.DataFrame(sorted(rows.values()), columns=list(PRICE_COLUMNS))
+    return df.set_index(df["hour"].astype(int))
 
 
 def revenue(capacity_mw: float, hourly_score, prices: pd.DataFrame, hours=None) -> dict:

@@ -8,8 +8,9 @@ An FMU is a zip file from somewhere else that carries native code. Before anythi
   and raises :class:`FMUArchiveError` naming the entry and the limit otherwise;
 * :func:`verify_checksums` compares every file listed in ``extra/districtfr/SHA256SUMS`` (written
   by ``fmus/build.py``; ``sha256sum`` format) with its SHA-256, so a truncated or altered binary
-  inside a well-formed zip is refused instead of crashing the process on load. FMUs without that
-  file (third-party FMUs) are not checked.
+  inside a well-formed zip is refused instead of crashing the process on load. An FMU whose
+  ``generationTool`` names this project must carry that file (deleting it does not switch the check
+  off: such an FMU is refused); other FMUs without it (third-party FMUs) are not checked.
 """
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ from pathlib import Path, PurePosixPath
 from districtfr.core.errors import InputError
 
 __all__ = ["FMUArchiveError", "MAX_ENTRIES", "MAX_TOTAL_BYTES", "CHECKSUMS_PATH", "safe_extract",
-           "read_checksums", "verify_checksums", "sha256_file", "entry_problem"]
+           "read_checksums", "verify_checksums", "sha256_file", "entry_problem",
+           "built_by_this_project", "PROJECT_GENERATOR_PREFIX"]
 
 # A plant FMU is a few hundred kB to a few tens of MB (binaries for several platforms, resources);
 # the limits leave ample room for that and stop an archive that would fill the disk.
@@ -136,6 +138,21 @@ def read_checksums(text: str) -> dict[str, str]:
     return out
 
 
+#: how this project's FMU builder signs ``generationTool`` (fmus/build.py)
+PROJECT_GENERATOR_PREFIX = "districtfr "
+
+
+def built_by_this_project(unzipdir: str | os.PathLike) -> bool:
+    """Whether the extracted FMU's ``modelDescription.xml`` names this project as its generator."""
+    import re
+    try:
+        head = (Path(unzipdir) / "modelDescription.xml").read_bytes()[:65536].decode("utf-8", "replace")
+    except OSError:
+        return False
+    m = re.search(r"""generationTool\s*=\s*(["'])(.*?)\1""", head, re.S)
+    return bool(m) and m.group(2).startswith(PROJECT_GENERATOR_PREFIX)
+
+
 def verify_checksums(unzipdir: str | os.PathLike, path: str = "FMU") -> list[str]:
     """Problems with the files listed in ``extra/districtfr/SHA256SUMS`` of an extracted FMU.
 
@@ -145,6 +162,10 @@ def verify_checksums(unzipdir: str | os.PathLike, path: str = "FMU") -> list[str
     root = Path(unzipdir)
     sums = root / CHECKSUMS_PATH
     if not sums.is_file():
+        if built_by_this_project(root):
+            return [f"{path}: says it was built by this project (generationTool) but carries no "
+                    f"{CHECKSUMS_PATH}, so its binaries cannot be verified: rebuild it "
+                    f"(cosim fmu build --force)"]
         return []
     problems = []
     for rel, digest in read_checksums(sums.read_text(errors="replace")).items():

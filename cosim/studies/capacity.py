@@ -53,7 +53,6 @@ The keys are validated by :data:`CAPACITY_SCHEMA` (every problem listed at once)
 from __future__ import annotations
 
 import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Hashable, Iterable
@@ -70,9 +69,13 @@ from districtfr.cosim.studies.sweep import (
     Case,
     Study,
     StudyError,
+    check_workers,
     finished_ids,
     parse_study,
+    plain_name,
+    probe_scheduler,
     read_results,
+    read_study_file,
     run_sweep,
 )
 
@@ -128,7 +131,7 @@ def _known_market(v) -> str | None:
 
 #: the capacity study file (module docstring)
 CAPACITY_SCHEMA = Section("capacity", (
-    Field("name", "str", None, doc="the study's name (default: the file's stem)"),
+    Field("name", "str", None, check=plain_name, doc="the study's name (default: the file's stem)"),
     Field("description", "str", ""),
     Field("days", "any", REQUIRED, check=_days, doc="the signal files every amplitude must pass"),
     Field("heat_levels", "floats", (1.0,), min=0.0, min_exclusive=True, check=_non_empty,
@@ -154,12 +157,7 @@ def load_capacity_study(path, *, min_score: float | None = None, prices=None,
     """Read and validate a capacity study; ``min_score``/``prices`` override the file's, ``overrides``
     ("key=value") apply to every formulation's scenario. Raises :class:`StudyError` (all problems)."""
     path = Path(path)
-    if not path.is_file():
-        raise StudyError(str(path), ["capacity study file not found"])
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(str(path), [f"not valid TOML: {exc}"]) from None
+    raw = read_study_file(path, "capacity study file")
     if min_score is not None:
         raw["min_score"] = min_score
     if prices is not None:
@@ -173,6 +171,8 @@ def parse_capacity_study(raw: dict, *, source: Path | None = None, overrides=())
     bad: list[str] = []
     v = CAPACITY_SCHEMA.parse(raw, "", bad)
     name = v["name"] if v["name"] is not None else (source.stem if source else "capacity")
+    if v["name"] is None and plain_name(name) is not None:
+        bad.append(f"name: the file's stem {name!r} is not a plain name; give name = \"…\"")
     days = v["days"] or []
     levels, bracket = list(v["heat_levels"]), list(v["amplitude_mw"])
     sets = [*v["set"], *overrides]
@@ -362,12 +362,36 @@ class CapacityResult:
 def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None, progress=None,
                  log=print, journal_only: bool = False) -> CapacityResult:
     """Bisect every (formulation, heat level) on the sweep machinery; write ``capacity.csv``,
-    ``runs.parquet`` and the capability figure into ``out_dir`` (runs journalled in ``sweep/``).
+    ``runs.parquet``, ``metadata.json`` and the capability figure into ``out_dir`` (runs journalled
+    in ``sweep/``). ``out_dir`` is held for the whole study (a second study or sweep on it is
+    refused); bad workers, scheduler or folder raise an InputError before anything is written.
 
     ``journal_only``: run nothing, follow the bisection through the runs already journalled (an
     interrupted study's state); a (formulation, heat level) whose next point has no verdict yet is
-    reported ``resolved`` False with the bracket learnt so far."""
+    reported ``resolved`` False with the bracket learnt so far. An ``out_dir`` without any
+    journalled run is an InputError (there is nothing to report)."""
+    from districtfr.core.errors import InputError
+    from districtfr.core.lock import FolderLock
+
     out_dir = Path(out_dir)
+    if journal_only:
+        if not (out_dir / "sweep" / "cases").is_dir() or not any((out_dir / "sweep" / "cases").glob("*.parquet")):
+            raise InputError(f"{out_dir}: no journalled run of a capacity study there; run the study "
+                             f"without --journal-only (or give its --out)")
+    else:
+        check_workers(workers)
+        if scheduler is not None:
+            probe_scheduler(scheduler)
+    created = not out_dir.exists()
+    lock = FolderLock(out_dir, "capacity study").acquire()
+    try:
+        return _run_capacity(study, out_dir, workers=workers, scheduler=scheduler, progress=progress, log=log,
+                             journal_only=journal_only, created=created)
+    finally:
+        lock.release()
+
+
+def _run_capacity(study, out_dir, *, workers, scheduler, progress, log, journal_only, created) -> CapacityResult:
     sweep_dir = out_dir / "sweep"
     rows_by_point: dict[tuple, list[dict]] = {}
     round_no = [0]
@@ -434,7 +458,8 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
 
         st = Study(name=f"{study.name}-round{round_no[0]}", description="", source=None,
                    base=study.formulations[0].scenario, sets=(), axes=("signal.file", "signal.amplitude_mw"),
-                   cases=tuple(Case(index=i, overrides=c.overrides, scenario=c.scenario, raw=c.raw, id=c.id)
+                   cases=tuple(Case(index=i, overrides=c.overrides, scenario=c.scenario, raw=c.raw, id=c.id,
+                                    digest=c.digest)
                                for i, c in enumerate(run_cases)), stop_rules=rules)
         res = run_sweep(st, sweep_dir, client=client, progress=progress, on_row=on_row)
         df = res.results.set_index("case_id") if len(res.results) else pd.DataFrame()
@@ -458,8 +483,13 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
     if journal_only:
         state = bisect_many(keys, lo, hi, study.tolerance_mw, from_journal)
     else:
-        from districtfr.cosim.studies.sweep import open_client
-        client, closer = open_client(workers=workers, scheduler=scheduler)
+        from districtfr.cosim.studies.sweep import _remove_if_only_lock, open_client
+        try:
+            client, closer = open_client(workers=workers, scheduler=scheduler)
+        except BaseException:
+            if created:
+                _remove_if_only_lock(out_dir)
+            raise
         try:
             state = bisect_many(keys, lo, hi, study.tolerance_mw, evaluate)
         finally:
@@ -487,19 +517,31 @@ def run_capacity(study: CapacityStudy, out_dir, *, workers=None, scheduler=None,
             row[f"site_exc_kpa[{tag}]"] = r.get("site_pressure_max_excursion_kpa")
         if prices is not None and day_rows:
             tot = {"capability_usd": 0.0, "performance_usd": 0.0, "total_usd": 0.0}
+            unpriced = 0
             for r in day_rows:
                 sc = json.loads(r.get("pjm_hourly_composite") or "[]")
                 hrs = [int(h // 3600) for h in json.loads(r.get("pjm_hour_start_s") or "[]")]
                 rv = mk.settle(cap, sc, prices, hours=hrs or None)
                 for k in tot:
                     tot[k] += rv[k]
+                unpriced += int(rv.get("unpriced_hours", 0))
             n = len(day_rows)
             row.update({f"{k.removesuffix('_usd')}_usd_per_day": v / n for k, v in tot.items()})
+            # an hour without a price (or without a score) earns nothing: say how many, never hide it
+            row["unpriced_hours"] = unpriced
         rows.append(row)
     table = pd.DataFrame(rows)
     runs = pd.DataFrame([r for rs in rows_by_point.values() for r in rs])
     out_dir.mkdir(parents=True, exist_ok=True)
     table.to_csv(out_dir / "capacity.csv", index=False)
+    meta = {"study": study.name, "source": str(study.source) if study.source else None,
+            "days": list(study.days), "market": study.market,
+            "prices": str(study.prices) if study.prices else None,
+            "unpriced_hours": int(table["unpriced_hours"].sum()) if "unpriced_hours" in table else None,
+            "resolved": bool(table["resolved"].all()) if len(table) else False,
+            "journal_only": bool(journal_only)}
+    from districtfr.cosim.loop.recording import _write_json
+    _write_json(out_dir / "metadata.json", meta)
     if len(runs):
         runs.astype({c: str for c in runs.columns if runs[c].dtype == object}).to_parquet(
             out_dir / "runs.parquet", index=False)

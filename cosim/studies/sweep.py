@@ -6,6 +6,7 @@ A **study file** (TOML) names a base scenario and the axes to vary::
     base = "../scenarios/fig6.toml"     # relative to the study file, the repository, or scenarios/
     set = ["run.duration_s=600"]        # overrides of the base applied to every case (--set syntax)
     trajectories = false                # keep each case's run directory (trajectory, metadata)
+    max_cases = 1000                    # refuse a study that expands to more (the default)
 
     [grid]                              # every combination of the axes (Cartesian product)
     "signal.amplitude_mw" = [1.0, 2.0, 3.0]
@@ -44,6 +45,16 @@ controller's compiled linearization) is built once in the calling process before
 dispatched, so workers only load it from the cache. A case that raises becomes a ``"failed"`` row
 with its error; the sweep goes on. Rerunning an interrupted sweep into the same directory runs only
 the cases without a row (``retry_failed`` also reruns failed ones).
+
+**Integrity.** The output directory is held by one sweep at a time (:class:`~districtfr.core.lock.FolderLock`;
+a second one is refused naming the holder). A journal file counts only if :func:`check_case_file`
+accepts it: one row, its ``case_id`` the file's name, its ``scenario_resolved`` hashing to its
+``scenario_sha256``, that hash the case's own. Rows are written to a temporary file and renamed into
+place; ``results.parquet`` is rebuilt from verified rows only. Bad input — workers below 1, a
+scheduler that does not answer as one (:func:`probe_scheduler`), a study name that is not a plain
+name, more cases than ``max_cases`` (default :data:`MAX_CASES`, counted before expanding) — is an
+:class:`InputError` before anything is created. A cluster without a live worker for
+``no_worker_timeout_s`` ends the sweep (:class:`NoWorkersError`), journal kept.
 """
 from __future__ import annotations
 
@@ -55,6 +66,7 @@ import itertools
 import json
 import math
 import os
+import re
 import shutil
 import socket
 import time
@@ -66,6 +78,7 @@ from typing import Any, Callable, Iterable
 
 import pandas as pd
 
+from districtfr.core.errors import DistrictfrError, InputError
 from districtfr.core.paths import REPO
 from districtfr.core.schema import REQUIRED, Field, Section
 from districtfr.cosim.scenario import (
@@ -80,7 +93,9 @@ from districtfr.cosim.scenario import (
 __all__ = ["StudyError", "Study", "Case", "load_study", "parse_study", "expand_cases", "case_id",
            "run_case", "run_sweep", "SweepResult", "SweepProgress", "case_metrics", "read_results", "set_path",
            "prebuild", "summary_table", "open_client", "is_sweep_dir", "AXIS_COLUMNS_KEY",
-           "flatten", "finished_ids", "STOPPED", "CANCELLED"]
+           "flatten", "finished_ids", "STOPPED", "CANCELLED", "check_case_file", "scenario_digest",
+           "REJECTED_KEY", "NoWorkersError", "check_workers", "probe_scheduler", "plain_name", "read_study_file",
+           "MAX_CASES"]
 
 CASES_DIR = "cases"
 RESULTS_NAME = "results.parquet"
@@ -98,15 +113,51 @@ def _non_empty(v) -> str | None:
     return None if v else "must be a non-empty string"
 
 
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
+
+
+def plain_name(v) -> str | None:
+    """A study's name becomes a folder under ``sweeps/``: one plain path component (letters,
+    digits, ``. _ -``, not starting with a dot, at most 100 characters), never a path."""
+    if isinstance(v, str) and _PLAIN_NAME.fullmatch(v):
+        return None
+    return (f"must be a plain name (letters, digits, '.', '_', '-'; not a path), got {v!r}; "
+            f"choose the folder with --out")
+
+
+#: the most cases a study may expand to unless it says otherwise (``max_cases``)
+MAX_CASES = 1000
+#: the largest study file read [bytes]
+MAX_STUDY_FILE_BYTES = 1_000_000
+
+
+def read_study_file(path: Path, what: str = "study file") -> dict:
+    """A study file's TOML table; :class:`StudyError` if missing, too large or not TOML."""
+    path = Path(path)
+    if not path.is_file():
+        raise StudyError(str(path), [f"{what} not found"])
+    size = path.stat().st_size
+    if size > MAX_STUDY_FILE_BYTES:
+        raise StudyError(str(path), [f"{size:,} bytes: larger than the {MAX_STUDY_FILE_BYTES:,} a {what} may be "
+                                     f"(write the axes as lists in [grid] instead of one [[cases]] per run)"])
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise StudyError(str(path), [f"not UTF-8 text ({exc.reason} at byte {exc.start})"]) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(str(path), [f"not valid TOML: {exc}"]) from None
+
+
 #: one ``set`` key, as a study and a capacity study declare it
 SET_FIELD = Field("set", "any", [], check=_overrides, doc="overrides of every case's scenario (\"key=value\")")
 #: the sweep study file (module docstring)
 STUDY_SCHEMA = Section("study", (
-    Field("name", "str", None, check=_non_empty, doc="the study's name (default: the file's stem)"),
+    Field("name", "str", None, check=plain_name, doc="the study's name (default: the file's stem)"),
     Field("description", "str", ""),
     Field("base", "str", REQUIRED, doc="the scenario file every case varies"),
     SET_FIELD,
     Field("trajectories", "bool", False, doc="keep every case's trajectory"),
+    Field("max_cases", "int", MAX_CASES, min=1, doc="refuse a study that expands to more cases"),
     Field("grid", "table", {}, doc="axis = [values]: every combination is a case"),
 ), sections=(Section("cases", array=True, extra=True, doc="listed cases: key = value each"),))
 #: resolved-scenario entries that do not change what a case computes (left out of its hash)
@@ -130,6 +181,8 @@ class Case:
     raw: dict
     id: str
     sources: tuple[int, ...] = ()
+    #: the full SHA-256 of the resolved scenario (:func:`scenario_digest`); ``id`` is its start
+    digest: str = ""
 
 
 @dataclass(frozen=True)
@@ -198,25 +251,24 @@ def _find_base(value, study_dir: Path | None) -> Path | None:
     return None
 
 
-def load_study(path, overrides: Iterable[str] = ()) -> Study:
+def load_study(path, overrides: Iterable[str] = (), *, max_cases: int | None = None) -> Study:
     """Read and validate a study file; ``overrides`` ("key=value") apply to the base scenario of
     every case (after the study's own ``set``). Raises :class:`StudyError` listing every problem."""
     path = Path(path)
-    if not path.is_file():
-        raise StudyError(str(path), ["study file not found"])
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(str(path), [f"not valid TOML: {exc}"]) from None
-    return parse_study(raw, source=path.resolve(), overrides=overrides)
+    raw = read_study_file(path)
+    return parse_study(raw, source=path.resolve(), overrides=overrides, max_cases=max_cases)
 
 
-def parse_study(raw: dict, *, source: Path | None = None, overrides: Iterable[str] = ()) -> Study:
-    """Validate a study table (see the module docstring) and expand its cases."""
+def parse_study(raw: dict, *, source: Path | None = None, overrides: Iterable[str] = (),
+                max_cases: int | None = None) -> Study:
+    """Validate a study table (see the module docstring) and expand its cases. ``max_cases``
+    overrides the file's ``max_cases`` (the size limit)."""
     where = str(source) if source else "study"
     problems: list[str] = []
     v = STUDY_SCHEMA.parse(raw, "", problems)
     name = v["name"] if v["name"] is not None else (source.stem if source else "study")
+    if v["name"] is None and plain_name(name) is not None:
+        problems.append(f"name: the file's stem {name!r} is not a plain name; give name = \"…\"")
     description, trajectories = v["description"], v["trajectories"]
     sets = [*v["set"], *overrides]
     base_path = None
@@ -244,6 +296,12 @@ def parse_study(raw: dict, *, source: Path | None = None, overrides: Iterable[st
             if k in axes:
                 problems.append(f"cases[{i}].{k}: also a grid axis; vary it in one place only")
     if base_path is None:
+        raise StudyError(where, problems)
+    limit = max_cases if max_cases is not None else (v["max_cases"] or MAX_CASES)
+    n = math.prod(len(x) for x in axes.values()) * max(1, len(entries))
+    if n > limit:   # counted before anything is expanded: a million-case grid is refused at once
+        problems.append(f"the study expands to {n:,} cases, more than max_cases = {limit:,}; set max_cases "
+                        f"in the study file (or --max-cases) to run it anyway")
         raise StudyError(where, problems)
 
     base_raw, set_problems = apply_overrides(base_raw, sets)
@@ -305,13 +363,15 @@ def expand_cases(base_raw: dict, base_path: Path, axes: dict[str, list],
                 continue
             if bad:
                 continue
-            cid = case_id(sc)
+            digest = scenario_digest(sc)[1]
+            cid = digest[:16]
             if cid in seen:
                 j = seen[cid]
                 cases[j] = dataclasses.replace(cases[j], sources=cases[j].sources + (pos,))
                 continue
             seen[cid] = index
-            cases.append(Case(index=index, overrides=over, scenario=sc, raw=raw, id=cid, sources=(pos,)))
+            cases.append(Case(index=index, overrides=over, scenario=sc, raw=raw, id=cid, sources=(pos,),
+                              digest=digest))
             index += 1
     out = []
     for item in problems:
@@ -326,15 +386,21 @@ def expand_cases(base_raw: dict, base_path: Path, axes: dict[str, list],
     return cases, out
 
 
-def case_id(scenario: Scenario) -> str:
-    """16 hex digits of the SHA-256 of the resolved scenario (JSON, sorted keys), without the
-    entries that do not change the run (name, description, source, figure, output directory)."""
+def scenario_digest(scenario: Scenario) -> tuple[str, str]:
+    """(text, sha256 hex) of the resolved scenario as JSON with sorted keys, without the entries
+    that do not change the run (name, description, source, figure, output directory): what a case
+    computes, and the hash its journal file must carry to count."""
     res = resolve(scenario)
     for k in _NOT_HASHED:
         res.pop(k, None)
     res.get("run", {}).pop("output_dir", None)
     text = json.dumps(res, sort_keys=True, default=str, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return text, hashlib.sha256(text.encode()).hexdigest()
+
+
+def case_id(scenario: Scenario) -> str:
+    """16 hex digits of the SHA-256 of the resolved scenario (:func:`scenario_digest`)."""
+    return scenario_digest(scenario)[1][:16]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -473,6 +539,11 @@ def run_case(payload: dict) -> dict:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             sc = parse_scenario(payload["raw"], source=Path(payload["source"]))
+            text, digest = scenario_digest(sc)
+            if payload.get("digest") and digest != payload["digest"]:
+                raise RuntimeError("this worker resolves the case to another scenario than the sweep did "
+                                   "(a different version of the package or of its files on this worker?)")
+            row["scenario_sha256"], row["scenario_resolved"] = digest, text
             prep = prepare(sc)
             t1 = time.perf_counter()
             row["prepare_s"] = t1 - t0
@@ -542,21 +613,57 @@ class SweepResult:
     wall_s: float = 0.0
     dispatch_s: float = 0.0
     workers: int = 0
+    #: journal files that did not count (:func:`check_case_file`): name → reason
+    rejected: dict = field(default_factory=dict)
 
 
 def _journal(out_dir: Path, cid: str) -> Path:
     return out_dir / CASES_DIR / f"{cid}.parquet"
 
 
-def _write_row(out_dir: Path, row: dict, axes_values: dict) -> None:
+def _write_row(out_dir: Path, row: dict, case: Case) -> None:
     """One case's row as a one-row Parquet file, written next to its place and renamed into it (a
-    killed sweep never leaves a half-written row that would count as finished)."""
-    full = {**{f"{a}": _cell(v) for a, v in axes_values.items()}, **row}
+    killed sweep never leaves a half-written row that would count as finished). The row carries
+    the case's key and its resolved scenario with the scenario's hash (:func:`check_case_file`)."""
+    row = dict(row)
+    if not row.get("scenario_sha256"):   # a row the worker could not write (it died)
+        row["scenario_resolved"], row["scenario_sha256"] = scenario_digest(case.scenario)
+    full = {**{f"{a}": _cell(v) for a, v in case.overrides.items()}, **row}
     df = pd.DataFrame([full])
     path = _journal(out_dir, row["case_id"])
-    part = path.with_name(f".{path.name}.part")
-    df.to_parquet(part, index=False)
-    os.replace(part, path)
+    part = path.with_name(f".{path.name}.{os.getpid()}.part")
+    try:
+        df.to_parquet(part, index=False)
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)
+
+
+def check_case_file(path: Path, case: Case | None = None) -> tuple[pd.DataFrame | None, str | None]:
+    """``(row, None)`` for a journal file that counts, ``(None, reason)`` for one that does not.
+
+    A file counts when it is readable, holds exactly one row, that row's ``case_id`` is the file's
+    name, its ``scenario_resolved`` hashes to its ``scenario_sha256`` which starts with the case id,
+    and (given ``case``) that hash is the case's own: a row copied from another case, another study
+    or another version of the package, or edited by hand, never counts as this case's result."""
+    try:
+        df = pd.read_parquet(path)
+    except Exception as exc:   # noqa: BLE001 — any unreadable file is rejected, with why
+        return None, f"unreadable ({type(exc).__name__}: {str(exc)[:80]})"
+    if len(df) != 1:
+        return None, f"holds {len(df)} rows instead of one"
+    r = df.iloc[0]
+    cid = r.get("case_id")
+    if cid != path.stem:
+        return None, f"holds the row of case {cid!r}, not of {path.stem}"
+    sha, text = r.get("scenario_sha256"), r.get("scenario_resolved")
+    if not isinstance(sha, str) or not isinstance(text, str):
+        return None, "carries no scenario hash (written by another version, or by hand)"
+    if hashlib.sha256(text.encode()).hexdigest() != sha or not sha.startswith(str(cid)):
+        return None, "its scenario does not match its hash (edited or corrupted)"
+    if case is not None and case.digest and sha != case.digest:
+        return None, "holds a run of another scenario than this study's case"
+    return df, None
 
 
 def _cell(v):
@@ -575,39 +682,70 @@ def is_sweep_dir(path) -> bool:
     return (Path(path) / CASES_DIR).is_dir()
 
 
-def read_results(out_dir, case_ids: Iterable[str] | None = None) -> pd.DataFrame:
-    """The journal rows of ``out_dir`` (those of ``case_ids`` if given), one per case, by case index;
-    ``df.attrs["axes"]`` lists the axis columns (the keys of the cases' overrides)."""
+#: ``DataFrame.attrs`` key of :func:`read_results`: rejected journal files, name → reason
+REJECTED_KEY = "rejected"
+
+
+def read_results(out_dir, cases: Iterable[Case | str] | None = None) -> pd.DataFrame:
+    """The verified journal rows of ``out_dir`` (only those of ``cases`` if given: :class:`Case`
+    objects, checked against their scenario hash, or case ids), one per case, by case index.
+
+    ``df.attrs["axes"]`` lists the axis columns (the keys of the cases' overrides),
+    ``df.attrs["rejected"]`` the journal files that did not count (:func:`check_case_file`), each
+    with its reason. A given :class:`Case` also sets its row's ``case_index`` (a row may come from
+    another study that shared the case)."""
     out_dir = Path(out_dir)
-    files = sorted((out_dir / CASES_DIR).glob("*.parquet"))
-    if case_ids is not None:
-        wanted = set(case_ids)
-        files = [f for f in files if f.stem in wanted]
-    if not files:
-        return pd.DataFrame()
-    frames = [pd.read_parquet(f) for f in files]
-    df = pd.concat(frames, ignore_index=True, sort=False)
-    df = df.sort_values("case_index", kind="stable").reset_index(drop=True)
+    folder = out_dir / CASES_DIR
+    if cases is None:
+        wanted = {f.stem: None for f in sorted(folder.glob("*.parquet"))}
+    else:
+        wanted = {}
+        for c in cases:
+            wanted[c.id if isinstance(c, Case) else str(c)] = c if isinstance(c, Case) else None
+    frames, rejected = [], {}
+    for cid, c in wanted.items():
+        f = folder / f"{cid}.parquet"
+        if not f.is_file():
+            continue
+        df1, why = check_case_file(f, c)
+        if why is not None:
+            rejected[f.name] = why
+            continue
+        if c is not None:
+            df1["case_index"] = c.index
+        frames.append(df1)
+    if not frames:
+        df = pd.DataFrame()
+    else:
+        df = pd.concat(frames, ignore_index=True, sort=False)
+        df = df.sort_values("case_index", kind="stable").reset_index(drop=True)
     axes: dict[str, None] = {}
-    for text in df["overrides"].dropna():
+    for text in (df["overrides"].dropna() if "overrides" in df else ()):
         axes.update(dict.fromkeys(json.loads(text)))
     df.attrs[AXIS_COLUMNS_KEY] = list(axes)
+    df.attrs[REJECTED_KEY] = rejected
     return df
 
 
+def _rejection(out_dir: Path, case: Case) -> str | None:
+    p = _journal(out_dir, case.id)
+    return check_case_file(p, case)[1] if p.is_file() else None
+
+
 def finished_ids(out_dir: Path, cases, retry_failed: bool, stop_rules: dict | None = None) -> set[str]:
-    """Ids of the cases with a journal row; a failed row does not count with ``retry_failed``, a
-    stopped one only if it was stopped under the same ``stop_rules`` (else it is run again)."""
+    """Ids of the cases with a verified journal row (:func:`check_case_file`); a failed row does
+    not count with ``retry_failed``, a stopped one only if it was stopped under the same
+    ``stop_rules`` (else it is run again)."""
     done = set()
     rules = json.dumps(stop_rules, sort_keys=True) if stop_rules else None
     for c in cases:
         p = _journal(out_dir, c.id)
         if not p.is_file():
             continue
-        try:
-            row = pd.read_parquet(p).iloc[0]
-        except Exception:
+        df1, why = check_case_file(p, c)
+        if why is not None:
             continue
+        row = df1.iloc[0]
         status = str(row.get("status"))
         if retry_failed and status == "failed":
             continue
@@ -690,118 +828,282 @@ class SweepProgress:
         return line
 
 
+#: how long a sweep waits with no live worker before it ends (exit 1, journal kept) [s]
+NO_WORKER_TIMEOUT_S = 120.0
+
+
+class NoWorkersError(DistrictfrError):
+    """The cluster had no live worker for longer than the sweep's ``no_worker_timeout_s``: the
+    sweep ends (exit 1) with every finished case journalled; rerunning continues it."""
+
+
+def check_workers(workers, option: str = "--workers") -> None:
+    """``workers`` must be None (the CPU count) or a whole number ≥ 1; :class:`InputError` else."""
+    if workers is None:
+        return
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InputError(f"{option}: must be a whole number of at least 1, got {workers!r}")
+
+
 def run_sweep(study: Study, out_dir, *, workers: int | None = None, scheduler: str | None = None,
               retry_failed: bool = False, progress: SweepProgress | None = None,
               cluster_kwargs: dict | None = None, client=None,
-              on_row: Callable[[dict], Iterable[str]] | None = None) -> SweepResult:
+              on_row: Callable[[dict], Iterable[str]] | None = None,
+              no_worker_timeout_s: float | None = NO_WORKER_TIMEOUT_S) -> SweepResult:
     """Run every unfinished case of ``study`` into ``out_dir`` on Dask; see the module docstring.
 
     ``workers`` local worker processes (default: the CPU count; ignored with ``scheduler``);
-    ``scheduler`` the address of a running Dask scheduler (e.g. ``tcp://10.0.0.5:8786``).
+    ``scheduler`` the address of a running Dask scheduler (e.g. ``tcp://10.0.0.5:8786``), probed
+    before anything is written (:func:`probe_scheduler`).
     ``client`` an open ``distributed.Client`` to use (and leave open) instead of either.
     ``on_row(row)`` is called with each row as it is written and returns the ids of cases no longer
     needed (e.g. the other days of a point a capacity study already knows to be infeasible): those
     not finished yet are cancelled and get no row (a rerun would run them).
+    ``no_worker_timeout_s``: with no live worker for this long the sweep ends with
+    :class:`NoWorkersError` (None: wait for ever).
+
+    ``out_dir`` is held for the whole call (:class:`~districtfr.core.lock.FolderLock`): a second
+    sweep on it is refused with :class:`~districtfr.core.lock.FolderBusyError` naming the holder.
+    Bad input (workers, scheduler, folder, settings the controller rejects) raises an
+    :class:`InputError` before anything is left in ``out_dir``.
     On KeyboardInterrupt the rows written so far stay; rerunning continues from them.
     """
     from distributed import wait
 
+    from districtfr.core.lock import FolderLock
+
     out_dir = Path(out_dir)
     progress = progress or SweepProgress(None)
+    check_workers(workers)
+    if client is None and scheduler is not None:
+        probe_scheduler(scheduler)
+    created = not out_dir.exists()
+    lock = FolderLock(out_dir, "sweep").acquire()
+    try:
+        return _run_locked(study, out_dir, workers=workers, scheduler=scheduler, retry_failed=retry_failed,
+                           progress=progress, cluster_kwargs=cluster_kwargs, client=client, on_row=on_row,
+                           no_worker_timeout_s=no_worker_timeout_s, created=created, wait=wait)
+    finally:
+        lock.release()
+
+
+def _remove_if_only_lock(out_dir: Path) -> None:
+    """Undo the folder a refused sweep created: only its lock file is in it."""
+    from districtfr.core.lock import LOCK_NAME
+    try:
+        if {p.name for p in out_dir.iterdir()} <= {LOCK_NAME}:
+            (out_dir / LOCK_NAME).unlink(missing_ok=True)
+            out_dir.rmdir()
+    except OSError:
+        pass
+
+
+def _run_locked(study, out_dir, *, workers, scheduler, retry_failed, progress, cluster_kwargs, client,
+                on_row, no_worker_timeout_s, created, wait) -> SweepResult:
     done_ids = finished_ids(out_dir, study.cases, retry_failed, study.stop_rules)
     todo = [c for c in study.cases if c.id not in done_ids]
     t_start = time.perf_counter()
     result = SweepResult(out_dir=out_dir, results=pd.DataFrame(), skipped=sorted(done_ids))
-    if todo:
-        bad = prebuild(todo, log=lambda s: progress.stream and print(s, file=progress.stream))
-        if bad:   # before anything is written: a rejected study leaves no output directory
-            raise StudyError(str(study.source or study.name), bad)
-    (out_dir / CASES_DIR).mkdir(parents=True, exist_ok=True)
-    for c in todo:   # a cancel mark left by an earlier call would end the case at once
-        (out_dir / CANCEL_DIR / c.id).unlink(missing_ok=True)
-    if study.source is not None and study.source.is_file():
-        shutil.copyfile(study.source, out_dir / "study.toml")
-    if todo:
-        if client is None:
-            client, closer = open_client(workers=workers, scheduler=scheduler, cluster_kwargs=cluster_kwargs)
-        else:
-            closer = lambda: None   # noqa: E731 — the caller's client stays open
-        try:
-            n_workers = max(1, len(client.scheduler_info().get("workers", {})))
-            result.workers = n_workers
-            progress.start(study.name, len(study.cases), len(done_ids), n_workers)
-            by_key = {}
-            futures = []
-            t_dispatch = time.perf_counter()
-            for c in todo:
-                payload = {"raw": c.raw, "source": str(c.scenario.source or study.base), "id": c.id,
-                           "index": c.index, "overrides": c.overrides,
-                           "run_dir": str(out_dir / RUNS_DIR / c.id) if study.trajectories else None,
-                           "stop_rules": study.stop_rules,
-                           "cancel_path": str(out_dir / CANCEL_DIR / c.id) if on_row is not None else None}
-                fut = client.submit(run_case, payload, key=f"case-{c.id}", pure=False)
-                by_key[fut.key] = c
-                futures.append(fut)
-            pending = set(futures)
-            fut_of = {by_key[f.key].id: f for f in futures}
-            walls: list[float] = []
-            n_done = n_failed = 0
-            while pending:
-                try:
-                    finished, pending = wait(pending, timeout=min(progress.interval_s, 10.0),
-                                             return_when="FIRST_COMPLETED")
-                except TimeoutError:
-                    finished = set()
-                for fut in finished:
-                    c = by_key[fut.key]
-                    try:
-                        row = fut.result()
-                    except Exception as exc:   # the worker died (e.g. a crash in compiled code)
-                        row = {"case_id": c.id, "case_index": c.index, "status": "failed",
-                               "overrides": json.dumps(c.overrides, sort_keys=True, default=str),
-                               "error": f"{type(exc).__name__}: {exc}", "worker": None, "wall_s": math.nan,
-                               "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
-                    if row.get("status") == CANCELLED:   # not a result: a rerun runs the case
-                        fut.release()
-                        result.cancelled.append(c.id)
-                        continue
-                    _write_row(out_dir, row, c.overrides)
-                    fut.release()
-                    n_done += 1
-                    walls.append(float(row.get("wall_s") or 0.0))
-                    result.ran.append(c.id)
-                    if row["status"] == "failed":
-                        n_failed += 1
-                    for cid in (on_row(row) if on_row is not None else ()):
-                        f = fut_of.get(cid)
-                        if f is not None and f in pending:
-                            # a queued task is dropped; a running one sees its cancel file and ends
-                            (out_dir / CANCEL_DIR).mkdir(exist_ok=True)
-                            (out_dir / CANCEL_DIR / cid).touch()
-                            f.cancel()
-                            pending.discard(f)
-                            result.cancelled.append(cid)
-                running = _n_running(client, {f.key for f in pending})
-                progress.update(n_done + len(result.cancelled), running, n_failed, walls, force=bool(finished))
-            result.dispatch_s = time.perf_counter() - t_dispatch
-        finally:
-            closer()
-    df = read_results(out_dir, [c.id for c in study.cases])
-    if len(df):
-        df.to_parquet(out_dir / RESULTS_NAME, index=False)
-        result.failed = df.loc[df["status"] == "failed", "case_id"].tolist()
-    result.results = df
-    result.wall_s = time.perf_counter() - t_start
+    # journal files that do not count for their case: named, and their cases run again
+    rejected0 = {c.id: why for c in todo if (why := _rejection(out_dir, c)) is not None}
+    result.rejected = {f"{cid}.parquet": why for cid, why in rejected0.items()}
+    closer = lambda: None   # noqa: E731 — the caller's client stays open
+    try:
+        if todo:
+            bad = prebuild(todo, log=lambda s: progress.stream and print(s, file=progress.stream))
+            if bad:   # before anything is written: a rejected study leaves no output directory
+                raise StudyError(str(study.source or study.name), bad)
+            if client is None:
+                client, closer = open_client(workers=workers, scheduler=scheduler, cluster_kwargs=cluster_kwargs)
+    except BaseException:
+        if created:
+            _remove_if_only_lock(out_dir)
+        raise
+    try:
+        (out_dir / CASES_DIR).mkdir(parents=True, exist_ok=True)
+        for c in todo:   # a cancel mark left by an earlier call would end the case at once
+            (out_dir / CANCEL_DIR / c.id).unlink(missing_ok=True)
+        if study.source is not None and study.source.is_file():
+            _copy_atomic(study.source, out_dir / "study.toml")
+        if todo:
+            _dispatch(study, out_dir, todo, done_ids, client, progress, on_row, no_worker_timeout_s,
+                      result, wait)
+    finally:
+        closer()
+        df = read_results(out_dir, study.cases)
+        result.rejected.update(df.attrs.get(REJECTED_KEY, {}))
+        if len(df):
+            part = out_dir / f".{RESULTS_NAME}.{os.getpid()}.part"
+            try:   # only verified rows, renamed into place: never half a table
+                df.to_parquet(part, index=False)
+                os.replace(part, out_dir / RESULTS_NAME)
+            except OSError:
+                part.unlink(missing_ok=True)
+            result.failed = df.loc[df["status"] == "failed", "case_id"].tolist()
+        result.results = df
+        result.wall_s = time.perf_counter() - t_start
     return result
 
 
+def _copy_atomic(src: Path, dst: Path) -> None:
+    part = dst.with_name(f".{dst.name}.{os.getpid()}.part")
+    try:
+        shutil.copyfile(src, part)
+        os.replace(part, dst)
+    finally:
+        part.unlink(missing_ok=True)
+
+
+def _live_workers(client) -> int | None:
+    """Workers the scheduler knows now (None: the scheduler does not answer)."""
+    try:
+        return len(client.nthreads())
+    except Exception:   # noqa: BLE001 — a scheduler that is gone has no workers
+        return None
+
+
+def _dispatch(study, out_dir, todo, done_ids, client, progress, on_row, no_worker_timeout_s, result,
+              wait) -> None:
+    n_workers = _live_workers(client) or 0
+    result.workers = n_workers
+    progress.start(study.name, len(study.cases), len(done_ids), n_workers)
+    by_key = {}
+    futures = []
+    t_dispatch = time.perf_counter()
+    for c in todo:
+        payload = {"raw": c.raw, "source": str(c.scenario.source or study.base), "id": c.id,
+                   "digest": c.digest,
+                   "index": c.index, "overrides": c.overrides,
+                   "run_dir": str(out_dir / RUNS_DIR / c.id) if study.trajectories else None,
+                   "stop_rules": study.stop_rules,
+                   "cancel_path": str(out_dir / CANCEL_DIR / c.id) if on_row is not None else None}
+        fut = client.submit(run_case, payload, key=f"case-{c.id}", pure=False)
+        by_key[fut.key] = c
+        futures.append(fut)
+    pending = set(futures)
+    fut_of = {by_key[f.key].id: f for f in futures}
+    walls: list[float] = []
+    n_done = n_failed = 0
+    no_worker_since = None if n_workers else time.monotonic()
+    while pending:
+        try:
+            finished, pending = wait(pending, timeout=min(progress.interval_s, 10.0, no_worker_timeout_s or 10.0),
+                                     return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            finished = set()
+        for fut in finished:
+            c = by_key[fut.key]
+            try:
+                row = fut.result()
+            except Exception as exc:   # the worker died (e.g. a crash in compiled code)
+                row = {"case_id": c.id, "case_index": c.index, "status": "failed",
+                       "overrides": json.dumps(c.overrides, sort_keys=True, default=str),
+                       "error": f"{type(exc).__name__}: {exc}", "worker": None, "wall_s": math.nan,
+                       "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+            if row.get("status") == CANCELLED:   # not a result: a rerun runs the case
+                fut.release()
+                result.cancelled.append(c.id)
+                continue
+            _write_row(out_dir, row, c)
+            fut.release()
+            n_done += 1
+            walls.append(float(row.get("wall_s") or 0.0))
+            result.ran.append(c.id)
+            if row["status"] == "failed":
+                n_failed += 1
+            for cid in (on_row(row) if on_row is not None else ()):
+                f = fut_of.get(cid)
+                if f is not None and f in pending:
+                    # a queued task is dropped; a running one sees its cancel file and ends
+                    (out_dir / CANCEL_DIR).mkdir(exist_ok=True)
+                    (out_dir / CANCEL_DIR / cid).touch()
+                    f.cancel()
+                    pending.discard(f)
+                    result.cancelled.append(cid)
+        if not pending:
+            break
+        live = _live_workers(client)
+        if live:
+            no_worker_since = None
+        elif no_worker_since is None:
+            no_worker_since = time.monotonic()
+        elif no_worker_timeout_s is not None and time.monotonic() - no_worker_since > no_worker_timeout_s:
+            for f in pending:
+                f.cancel()
+            raise NoWorkersError(
+                f"sweep {study.name}: no live worker for {no_worker_timeout_s:g} s "
+                f"({'the scheduler does not answer' if live is None else 'the cluster has none'}); "
+                f"{len(pending)} case(s) unfinished, the {n_done} finished in this call are in "
+                f"{out_dir / CASES_DIR}/: rerun the same command when workers are back")
+        running = _n_running(client, {f.key for f in pending})
+        progress.update(n_done + len(result.cancelled), running, n_failed, walls, force=bool(finished))
+    result.dispatch_s = time.perf_counter() - t_dispatch
+
+
+#: how long the scheduler probe waits for a connection and for the scheduler's greeting [s]
+PROBE_TIMEOUT_S = 10.0
+
+
+def probe_scheduler(address: str, timeout_s: float | None = None) -> None:
+    """Check that ``address`` is a Dask scheduler that answers, within ``timeout_s``:
+    :class:`InputError` naming what is wrong otherwise (not an address, no such host, nothing
+    listening, something that is not a Dask scheduler, e.g. its dashboard's HTTP port). A Dask
+    server greets a new connection first, so a silent peer is not one (Dask's own client would
+    wait for ever there)."""
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    timeout_s = PROBE_TIMEOUT_S if timeout_s is None else float(timeout_s)
+    where = f"--scheduler {address!r}"
+    try:
+        proto, loc = parse_address(address)
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"{where}: not a scheduler address ({exc}); e.g. tcp://10.0.0.5:8786") from None
+    if proto not in ("tcp", "tls"):
+        if proto == "inproc":
+            return
+        raise InputError(f"{where}: protocol {proto!r} is not supported here; use tcp:// or tls://")
+    try:
+        host, port = parse_host_port(loc)
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"{where}: not a host:port ({exc}); e.g. tcp://10.0.0.5:8786") from None
+    if port is None:
+        raise InputError(f"{where}: no port; e.g. tcp://{host}:8786")
+    try:
+        sock = socket.create_connection((host, int(port)), timeout=timeout_s)
+    except socket.gaierror as exc:
+        raise InputError(f"{where}: unknown host {host!r} ({exc.strerror})") from None
+    except (socket.timeout, TimeoutError):
+        raise InputError(f"{where}: no answer within {timeout_s:g} s (host down or port filtered?)") from None
+    except OSError as exc:
+        raise InputError(f"{where}: cannot connect ({exc.strerror or exc}); is a scheduler running there?") from None
+    with sock:
+        if proto != "tcp":
+            return   # a TLS server speaks after the TLS handshake, which the client does
+        sock.settimeout(timeout_s)
+        try:
+            greeting = sock.recv(16)
+        except (socket.timeout, TimeoutError):
+            raise InputError(f"{where}: something listens there but it is not a Dask scheduler (it did "
+                             f"not greet within {timeout_s:g} s; a dashboard's HTTP port?)") from None
+        except OSError as exc:
+            raise InputError(f"{where}: connection dropped ({exc.strerror or exc})") from None
+        if not greeting:
+            raise InputError(f"{where}: the server there closed the connection: not a Dask scheduler?")
+
+
 def open_client(*, workers: int | None = None, scheduler: str | None = None, cluster_kwargs=None):
-    """(client, close): a client of the running scheduler at ``scheduler``, or of a new local
-    cluster of ``workers`` processes (default: the CPU count) with one thread each."""
+    """(client, close): a client of the running scheduler at ``scheduler`` (probed first:
+    :func:`probe_scheduler`), or of a new local cluster of ``workers`` processes (default: the
+    CPU count) with one thread each."""
     from distributed import Client, LocalCluster
 
+    check_workers(workers)
     if scheduler is not None:
-        client = Client(scheduler, timeout=30)
+        probe_scheduler(scheduler)
+        try:
+            client = Client(scheduler, timeout=30)
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"--scheduler {scheduler!r}: {type(exc).__name__}: {exc}") from None
         return client, client.close
     n = int(workers or os.cpu_count() or 1)
     # processes, one thread each: the controllers hold the GIL and keep solver state
