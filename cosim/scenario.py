@@ -34,6 +34,9 @@ default plant, generated from the one declaration of the schema, :func:`scenario
     [sensors.p1_kpa]                   # per signal, all optional (the signal's unit):
     std = 1.0                          #   noise σ; rel_std = 0.005 (σ relative to the reading);
                                        #   bias = 0.1; quantum = 0.1 (quantization step)
+    fault_t_s = 600.0                  #   a fault from this run time (to fault_end_s): fault_bias = 3.0,
+    fault_stuck = true                 #   fault_drift_per_s, fault_stuck, fault_dropout (NaN),
+                                       #   fault_spike = 1e6 every fault_spike_every_s = 60
 
     [disturbances]                     # changes of the true plant's parameters during the run
     told = false                       # true: the controller's model takes each change too (a reference)
@@ -540,6 +543,14 @@ def scenario_schema(model) -> Section:
         Field("rel_std", "float", 0.0, unit="1", min=0.0, doc="noise σ relative to the reading"),
         Field("bias", "float", 0.0, unit=unit, doc="constant offset"),
         Field("quantum", "float", 0.0, unit=unit, min=0.0, doc="quantization step (0: none)"),
+        Field("fault_t_s", "float", None, nullable=True, unit="s", doc="a fault starts at this run time"),
+        Field("fault_end_s", "float", None, nullable=True, unit="s", doc="… and ends here (default: never)"),
+        Field("fault_bias", "float", 0.0, unit=unit, doc="fault: a step of this size"),
+        Field("fault_drift_per_s", "float", 0.0, unit=f"{unit}/s", doc="fault: a ramp"),
+        Field("fault_stuck", "bool", False, doc="fault: the reading freezes at its last value"),
+        Field("fault_dropout", "bool", False, doc="fault: no reading (NaN)"),
+        Field("fault_spike", "float", 0.0, unit=unit, doc="fault: a spike of this size every fault_spike_every_s"),
+        Field("fault_spike_every_s", "float", 60.0, unit="s", min=0.0, min_exclusive=True),
     ), doc=f"the readings of {name}") for name, unit in units.items()),
         doc="imperfect readings (the plant's reading names), per signal")
     disturbances = Section("disturbances", (

@@ -47,6 +47,7 @@ from districtfr.models.twosite.equilibrium import equilibrium
 from districtfr.models.twosite.params import TwoSiteParams, derived, numeric_names
 from districtfr.models.twosite.sensors import SIGNAL_NAMES, UNITS, signal_expressions, state_from_readings
 
+from .health import EstimatorHealth, HealthSettings
 from .kalman import ExtendedKalmanFilter
 from .observability import excited_identifiability, hautus
 
@@ -191,6 +192,7 @@ class TwoSiteEKF:
                  prior_std: Mapping[str, float] | None = None,
                  state_std: float = DEFAULT_STATE_STD, substep_s: float = 0.05,
                  gain_settle_s: float = DEFAULT_GAIN_SETTLE_S,
+                 health: HealthSettings | None = None,
                  compiled: bool = True, check: bool = True) -> None:
         self.params = params if params is not None else TwoSiteParams()
         self.ts_s = float(ts_s)
@@ -234,7 +236,8 @@ class TwoSiteEKF:
         self._settle_steps = int(math.ceil(float(gain_settle_s) / self.ts_s - 1e-9))
         self._steps = 0
         x0 = np.concatenate([equilibrium(P=self.params)[0], np.zeros(nd)])
-        self.kf = ExtendedKalmanFilter(f_sub, n_sub, h, self._theta, np.diag(q ** 2),
+        self._q_full = np.diag(q ** 2)
+        self.kf = ExtendedKalmanFilter(f_sub, n_sub, h, self._theta, self._q_full,
                                        np.diag(self.noise_std ** 2), x0, self._prior_cov(),
                                        compiled=compiled, name=f"twosite_ekf_{n_sub}_{nd}_{len(self.sensors)}")
         D = derived(self.params)
@@ -245,10 +248,17 @@ class TwoSiteEKF:
         self._k_est = tuple(f"est_{n}" for n in self.names)
         self._k_var = tuple(f"est_var_{n}" for n in self.names)
         self._k_innov = tuple(f"innov_{s}" for s in self.sensors)
-        self.info_keys = ["estimator", "est_sigma_pressure_kpa", *self._k_est, *self._k_var,
-                          *self._k_innov]
+        self.info_keys = ["estimator", "est_sigma_pressure_kpa", "est_event", "est_isolated", "est_failed",
+                          *self._k_est, *self._k_var, *self._k_innov]
         self.detectability = None
         self.identifiability = None
+        self.health = EstimatorHealth(self.sensors, self.noise_std, health or HealthSettings())
+        self._prior_var = self.prior_std ** 2
+        self._obs_cache: dict = {}
+        self._since_reset = 0
+        self._eq_jac = None
+        #: offsets no longer estimated (only an isolated sensor revealed them), held at their value
+        self.frozen: frozenset = frozenset()
         if check:
             self.check_observability()
 
@@ -320,6 +330,11 @@ class TwoSiteEKF:
             x = equilibrium(P=self.params)[0]
         self.kf.reset(np.concatenate([x, np.zeros(len(self.estimated))]), self._prior_cov())
         self._steps = 0
+        self._since_reset = 0
+        self.health.reset()
+        if getattr(self, "frozen", None):
+            self.frozen = frozenset()
+            self.kf.Q = self._q_full
 
     def prior_state(self) -> np.ndarray:
         """The state (13,) the filter holds now (after :meth:`reset`: its prior)."""
@@ -354,14 +369,110 @@ class TwoSiteEKF:
         """The filter's reading vector from a mapping signal name -> value (missing: NaN)."""
         return np.array([float(signals.get(s, math.nan)) for s in self.sensors])
 
+    def _detect(self, dropped: np.ndarray, frozen: frozenset) -> "Any":
+        """The Hautus test of :meth:`check_observability` with the sensors ``dropped`` (m,) bool
+        left out and the offsets ``frozen`` held as known parameters (cached per case)."""
+        key = (np.asarray(dropped, bool).tobytes(), frozen)
+        if key not in self._obs_cache:
+            if self._eq_jac is None:
+                x_eq, u_eq = equilibrium(P=self.params)
+                xa = np.concatenate([x_eq, np.zeros(len(self.estimated))])
+                self._eq_jac = self.kf.jacobians(xa, np.asarray(u_eq, float))[1:]
+            A, C = self._eq_jac
+            n = NX + len(self.disturbances)
+            cols = [i for i in range(n) if self.names[i][2:] not in frozen or i < NX]
+            keep = ~np.asarray(dropped, bool)
+            Cw = (C / self.noise_std[:, None])[keep]
+            self._obs_cache[key] = hautus(A[np.ix_(cols, cols)], Cw[:, cols], [self.names[i] for i in cols],
+                                          scale=self._check_scale[cols])
+        return self._obs_cache[key]
+
+    def spare(self, dropped: np.ndarray) -> str | None:
+        """Go on without the sensors ``dropped`` (m,) bool: None if the rest still tell every plant
+        state — offsets that only the dropped sensors revealed are then **frozen** at their current
+        estimate (no longer estimated; said in the returned text's absence by :attr:`frozen`) — else
+        why not."""
+        if not keep_any(dropped):
+            return "no sensor left"
+        det = self._detect(dropped, self.frozen)
+        if det.ok:
+            return None
+        # an offset in an unobservable mode aliases with a state: held known, the state may show
+        freeze = self.frozen | frozenset(n[2:] for n in det.unobservable if n.startswith("d_"))
+        det2 = self._detect(dropped, freeze) if freeze != self.frozen else det
+        if not det2.ok:
+            return ("the remaining sensors cannot tell the plant states "
+                    f"{', '.join(n for n in det2.unobservable if not n.startswith('d_')) or '(offsets)'}")
+        self._freeze(freeze - self.frozen)
+        return None
+
+    def _freeze(self, names) -> None:
+        """Hold the offsets ``names`` at their current estimate: no process noise, no covariance."""
+        idx = [NX + self.estimated.index(n) for n in names]
+        Q = self.kf.Q.copy()
+        P = self.kf.P.copy()
+        for i in idx:
+            Q[i, :] = Q[:, i] = 0.0
+            P[i, :] = P[:, i] = 0.0
+            P[i, i] = 1e-18
+        self.kf.Q, self.kf.P = Q, P
+        self.frozen = self.frozen | frozenset(names)
+        self.health.step_notes.append(f"frozen offsets {', '.join(sorted(names))} at their estimates")
+
     def update(self, measurement, u_prev) -> Estimate:
         """Predict over the last step with ``u_prev`` (the input applied over it) and correct with
-        ``measurement.signals`` (physical units)."""
-        ks = self.kf.step(np.asarray(u_prev, dtype=float), self.readings(measurement.signals))
+        ``measurement.signals`` (physical units), under the health checks of
+        :mod:`~districtfr.controllers.estimation.health`: readings beyond the gate are left out of
+        this step, isolated sensors out of every step, a diverged filter is re-initialized from the
+        readings."""
+        kf, health = self.kf, self.health
+        health.step_notes = []
+        k, t = int(getattr(measurement, "k", self._steps)), float(getattr(measurement, "t_s", math.nan))
+        u = np.asarray(u_prev, dtype=float)
+        y = self.readings(measurement.signals)
+        y[health.isolated] = math.nan
+        x0, P0, first = kf.x.copy(), kf.P.copy(), kf.first
+        ks = kf.step(u, y)
+        rejected = health.gate(ks.innovation, ks.innovation_var, self._since_reset)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z = np.abs(ks.innovation) / np.sqrt(ks.innovation_var)
+        prediction = y - ks.innovation
+        if rejected.any():   # the step again without the readings it cannot believe
+            kf.x, kf.P, kf.first = x0, P0, first
+            y_used = y.copy()
+            y_used[rejected] = math.nan
+            ks = kf.step(u, y_used)
+        # a sensor isolated now is left out from the next step on
+        health.after_step(k, t, y, rejected, prediction, z, self.spare)
+        why = health.diverged(kf.x, kf.P, self._prior_var)
+        if why is not None:
+            good = {n: v for n, v, iso in zip(self.sensors, y, health.isolated) if not iso and math.isfinite(v)}
+            try:
+                x = self.state_from_readings({**measurement.signals, **good})
+            except Exception:   # noqa: BLE001 — readings that imply no state: the nominal point
+                x = None
+            if x is None or not np.all(np.isfinite(x)):
+                x = equilibrium(P=self.params)[0]
+            kf.reset(np.concatenate([x, np.zeros(len(self.estimated))]), self._prior_cov())
+            kf.first = False
+            self._steps = 0
+            health.note_reset(k, t, why)
+            ks = type(ks)(kf.x.copy(), ks.innovation, ks.innovation_var, np.diag(kf.P).copy())
         self._steps += 1
+        self._since_reset = 0 if why is not None else self._since_reset + 1
         if self._steps == self._settle_steps and self._gain_idx.size:
             self._release_gains()
         return self._estimate(ks)
+
+    @property
+    def failed(self) -> str | None:
+        """Why the estimator cannot be trusted any more (:class:`EstimatorHealth`), or None."""
+        return self.health.failed
+
+    def summary(self) -> dict:
+        """What the run's metadata records of the estimator (``estimator``): its health events."""
+        return {"name": self.name, "sensors": list(self.sensors), "frozen_offsets": sorted(self.frozen),
+                **self.health.summary()}
 
     def _estimate(self, ks) -> Estimate:
         xa = ks.x
@@ -372,11 +483,19 @@ class TwoSiteEKF:
         P = self.kf.P
         var_mean = float(P[i, i] + P[j, j] + 2 * P[i, j])
         sigma = self._c_mean * math.sqrt(max(var_mean, 0.0))
-        info: dict[str, Any] = {"estimator": self.name, "est_sigma_pressure_kpa": sigma}
+        h = self.health
+        info: dict[str, Any] = {"estimator": self.name, "est_sigma_pressure_kpa": sigma,
+                                "est_event": "; ".join(h.step_notes),
+                                "est_isolated": ",".join(s for s, i in zip(self.sensors, h.isolated) if i),
+                                "est_failed": h.failed is not None}
         info.update(zip(self._k_est, xa.tolist()))
         info.update(zip(self._k_var, ks.P_diag.tolist()))
         info.update(zip(self._k_innov, ks.innovation.tolist()))
         return Estimate(x=xa[:NX].copy(), d=d, params_vector=p, sigma_pressure_kpa=sigma, info=info)
+
+
+def keep_any(dropped) -> bool:
+    return not bool(np.all(dropped))
 
 
 def sensor_units(sensors=DEFAULT_SENSORS) -> dict[str, str]:

@@ -495,7 +495,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         for name, u in zip(input_names, u_applied):
             sig[name] = u
         if sensors is not None:
-            sig = sensors.read(sig, k)
+            sig = sensors.read(sig, k, t_k)
         return Measurement(k=k, t_s=t_k, x=plant.x, outputs=outputs, signals=sig)
 
     def estimate(m: Measurement) -> tuple[Measurement, Any, float]:
@@ -581,7 +581,12 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
             safe, event = False, ""
             if supervisor is not None:
                 fb = status.is_fallback if isinstance(status, SolveStatus) else str(status).startswith("FALLBACK")
+                held = ""
+                failed = getattr(estimator, "failed", None) if estimator is not None else None
+                if failed:   # an estimate that cannot be trusted: the safe law, until the end
+                    held = supervisor.hold(m, f"estimator failed: {failed}")
                 sv_u, event = supervisor.supervise(m, applied, fb)
+                event = "; ".join(e for e in (held, event) if e)
                 applied = [float(v) for v in sv_u]
                 safe = supervisor.tripped
             advancing = True
@@ -632,7 +637,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
         k = k_stop
     except BaseException as exc:
         interrupt.restore()
-        _supervisor_metadata(recorder, supervisor)
+        _supervisor_metadata(recorder, supervisor, estimator)
         reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         status_text = f"interrupted at step {k_done}: {reason}"
         # The plant is at t_{k_done} unless the exception came between its step and the row.
@@ -652,7 +657,7 @@ def run(plant: Plant, controller: Controller, signal_source: ReferenceSource, se
     tripped = supervisor.status_suffix() if supervisor is not None else None
     if tripped:   # a run whose plant left its safe region is not "complete" (see districtfr.cosim.loop.supervisor)
         status_text = f"tripped: {tripped}" if k_stop == n else f"{status_text}, tripped: {tripped}"
-    _supervisor_metadata(recorder, supervisor)
+    _supervisor_metadata(recorder, supervisor, estimator)
     cp = _checkpoint(plant, controller, k_stop, settings.t_at(k_stop))
     recorder.finish(status_text, resume=cp)
     progress.finish(status_text)
@@ -669,9 +674,13 @@ def _prior(m: Measurement, estimator) -> Measurement:
                        outputs=m.outputs, signals=m.signals)
 
 
-def _supervisor_metadata(recorder, supervisor) -> None:
-    if supervisor is not None and isinstance(getattr(recorder, "metadata", None), dict):
+def _supervisor_metadata(recorder, supervisor, estimator=None) -> None:
+    if not isinstance(getattr(recorder, "metadata", None), dict):
+        return
+    if supervisor is not None:
         recorder.metadata["supervisor"] = supervisor.summary()
+    if callable(getattr(estimator, "summary", None)):
+        recorder.metadata["estimator"] = estimator.summary()
 
 
 def check_sampling_time(controller, ts_s: float) -> None:

@@ -3,7 +3,9 @@ plant whose parameters change during the run.
 
 * :class:`SensorModel` — per-signal noise (absolute σ in the signal's unit, or relative to the
   reading), bias and quantization, from a seed: step k draws from ``numpy.random.default_rng((seed,
-  k))``, so the same seed gives the same readings bit for bit, also across a pause and resume.
+  k))``, so the same seed gives the same readings bit for bit, also across a pause and resume. And
+  sensor *faults* from a start time ``fault_t_s`` to ``fault_end_s``: a bias step, a drift, a stuck
+  reading (the last good value held), a dropout (no reading: NaN) and spikes.
 * :class:`PlantEvents` — parameter changes of the true plant at given times: steps (``value``,
   ``delta`` or ``scale``), ramps (``ramp_s``) and time profiles read from a CSV; heat-demand changes
   (``Q_L1``, ``Q_L2``) are the common case. The plant must offer ``set_params(**changes)``.
@@ -28,6 +30,20 @@ class SignalNoise:
     rel_std: float = 0.0
     bias: float = 0.0
     quantum: float = 0.0
+    #: the fault, active for fault_t_s <= t < fault_end_s (run time [s]):
+    fault_t_s: float | None = None
+    fault_end_s: float | None = None
+    fault_bias: float = 0.0            # a step of this size [the signal's unit]
+    fault_drift_per_s: float = 0.0     # plus a ramp from fault_t_s [unit/s]
+    fault_stuck: bool = False          # the reading freezes at its last value before fault_t_s
+    fault_dropout: bool = False        # no reading at all (NaN)
+    fault_spike: float = 0.0           # a spike of this size every fault_spike_every_s
+    fault_spike_every_s: float = 60.0
+
+    @property
+    def has_fault(self) -> bool:
+        return self.fault_t_s is not None and bool(
+            self.fault_bias or self.fault_drift_per_s or self.fault_stuck or self.fault_dropout or self.fault_spike)
 
     def sigma_at(self, value: float) -> float:
         """Total noise σ at a reading of ``value`` (quantization as a uniform error q/√12)."""
@@ -42,8 +58,10 @@ class SensorModel:
         self.noise = dict(sorted(noise.items()))
         self.seed = int(seed)
         self._names = list(self.noise)
+        self._last: dict[str, float] = {}      # each signal's last reading (what a stuck one holds)
 
-    def read(self, signals: Mapping[str, float], k: int) -> dict[str, float]:
+    def read(self, signals: Mapping[str, float], k: int, t_s: float | None = None) -> dict[str, float]:
+        """The readings at step ``k`` (run time ``t_s`` [s], needed for faults)."""
         out = dict(signals)
         if not self._names:
             return out
@@ -56,8 +74,26 @@ class SensorModel:
             r = v + sn.bias + (sn.std + sn.rel_std * abs(v)) * float(n)
             if sn.quantum > 0:
                 r = round(r / sn.quantum) * sn.quantum
+            if (t_s is not None and sn.fault_t_s is not None and sn.fault_t_s <= t_s
+                    and (sn.fault_end_s is None or t_s < sn.fault_end_s)):
+                r = self._faulty(name, sn, r, t_s)
+            else:
+                self._last[name] = r
             out[name] = r
         return out
+
+    def _faulty(self, name: str, sn: SignalNoise, r: float, t_s: float) -> float:
+        if sn.fault_dropout:
+            return math.nan
+        if sn.fault_stuck:
+            return self._last.get(name, r)
+        dt = t_s - sn.fault_t_s
+        r += sn.fault_bias + sn.fault_drift_per_s * dt
+        if sn.fault_spike and sn.fault_spike_every_s > 0:
+            # one sample every period carries the spike (the first at the fault's start)
+            if (dt % sn.fault_spike_every_s) < 1e-9 or sn.fault_spike_every_s - (dt % sn.fault_spike_every_s) < 1e-9:
+                r += sn.fault_spike
+        return r
 
     def describe(self) -> dict[str, Any]:
         return {"seed": self.seed, **{k: vars(v) for k, v in self.noise.items()}}

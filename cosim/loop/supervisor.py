@@ -154,7 +154,22 @@ class Supervisor:
         self._fb_hist: list[bool] = []
         self._fb_high = False
         self._calm = 0
+        self._held: str | None = None
         self.n_trips = self.n_recoveries = self.n_safe_steps = 0
+
+    def hold(self, m, reason: str) -> str:
+        """Trip for a cause outside the plant that does not pass by itself (a failed estimator:
+        the controller would act on an estimate that cannot be trusted), and stay on the safe law
+        for the rest of the run. Returns the event text ("" if already held)."""
+        if self._held is not None:
+            return ""
+        self._held = reason
+        if self.tripped:
+            return self._event(m, "hold", reason)
+        self.tripped = True
+        self.n_trips += 1
+        self._calm = 0
+        return self._event(m, "trip", reason)
 
     # ------------------------------------------------------------------ checks
     def _chattering(self, history, u_range: np.ndarray) -> str | None:
@@ -205,7 +220,7 @@ class Supervisor:
                 notes.append(self._event(m, "trip", reason))
         else:
             # sane: no fallback, and the commands it would have applied do not chatter either
-            sane = (not is_fallback and self.safety.recovery_ok(m, x)
+            sane = (self._held is None and not is_fallback and self.safety.recovery_ok(m, x)
                     and self._chattering(self._cmd_hist, u_range) is None)
             self._calm = self._calm + 1 if sane else 0
             if self._calm >= s.recover_steps:
