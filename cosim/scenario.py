@@ -911,6 +911,27 @@ def scenarios_dir() -> Path:
     return here
 
 
+def studies_dir() -> Path:
+    """The study files that come with the package: ``studies/`` of a source checkout, else the
+    installed copy (``<prefix>/share/districtfr/studies``, beside its scenarios)."""
+    here = REPO / "studies"
+    if here.is_dir():
+        return here
+    return scenarios_dir().parent / "studies"
+
+
+def find_study(path) -> Path:
+    """``path`` if it is a file, else a bare name of a study that comes with the package
+    (``cosim capacity capability.toml``); unchanged if neither exists (the caller reports it)."""
+    p = Path(path).expanduser()
+    if p.is_file() or p.is_absolute() or len(p.parts) != 1:
+        return p
+    for name in (p.name, p.name + ".toml"):
+        if (studies_dir() / name).is_file():
+            return studies_dir() / name
+    return p
+
+
 def find_scenario(path) -> Path:
     """``path`` if it is a file, else a bare name of a scenario that comes with the package
     (``cosim run fig8_u1limit.toml`` finds ``scenarios/fig8_u1limit.toml``; the suffix may be left

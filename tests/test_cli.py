@@ -192,3 +192,28 @@ def test_resolved_prints_every_default_a_scenario_leaves_out(capsys):
     assert shown["run"]["ts_s"] == 2.0 and shown["run"]["t_start_s"] == -180.0
     assert shown["constraints"] == {"pressure_band_kpa": [730.0, 830.0], "u_min": [0.0, 0.0], "u_max": [1.0, 1.0]}
     assert shown["signal"]["file"].endswith("regd_paper_40min_2s.csv") and shown["signal"]["amplitude_mw"] == 2.0
+
+
+def test_plant_fmu_measured_runs_the_measured_only_fmu_with_the_ekf(tmp_path, capsys):
+    """`cosim run --plant fmu-measured`: the FMU exposing only inputs and measured outputs, and the
+    EKF in place of the full-state read (said on stderr)."""
+    from districtfr.cosim.cli.main import main
+
+    out = tmp_path / "run"
+    rc = main(["run", "fig6.toml", "--plant", "fmu-measured", "--set", "run.duration_s=-170", "--main-only",
+               "--no-figures", "--quiet", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert 'estimator set to "ekf"' in err
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["scenario"]["plant"]["fmu"].endswith("TwoSiteDHCMeasured.fmu")
+    assert meta["scenario"]["controller"]["estimator"] == "ekf"
+
+
+def test_a_bare_study_name_finds_the_shipped_studies(tmp_path, monkeypatch):
+    from districtfr.cosim.scenario import find_study, studies_dir
+
+    monkeypatch.chdir(tmp_path)
+    assert find_study("capability") == studies_dir() / "capability.toml"
+    assert find_study("capability.toml").is_file()
+    assert find_study("no_such_study.toml") == Path("no_such_study.toml")

@@ -21,7 +21,8 @@ from districtfr.core.paths import shared_data_dir
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-_TREE = ("pyproject.toml", "README.md", "core", "cosim", "models", "controllers", "fmus", "scenarios")
+_TREE = ("pyproject.toml", "README.md", "LICENSE", "core", "cosim", "models", "controllers", "fmus", "scenarios",
+         "studies")
 _SKIP = shutil.ignore_patterns("__pycache__", "*.pyc", "*.fmu", "build", "*.so", "*.egg-info")
 
 
@@ -48,6 +49,10 @@ def test_pip_install_then_cosim_run_from_a_foreign_directory(tmp_path):
     with zipfile.ZipFile(wheel) as zf:   # one import namespace: nothing named models, cosim, … at the top
         tops = {n.split("/")[0] for n in zf.namelist()}
     assert {t for t in tops if not t.startswith("districtfr-")} == {"districtfr"}, sorted(tops)
+    with zipfile.ZipFile(wheel) as zf:   # the licence and the studies travel with it
+        names = zf.namelist()
+    assert any(n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE") for n in names), names
+    assert any(n.endswith("share/districtfr/studies/capability.toml") for n in names)
 
     venv = tmp_path / "venv"
     _sh([sys.executable, "-m", "venv", "--without-pip", venv])

@@ -89,6 +89,29 @@ def metrics_table(columns: dict[str, dict], settings=None) -> str:
 # ---------------------------------------------------------------------------------------------- run
 
 
+def _measured_plant_overrides(scenario, overrides=()) -> list[str]:
+    """``--plant fmu-measured``: the plant's FMU that exposes only its inputs and measured outputs,
+    and (the plant's state being hidden) the EKF where the scenario reads the state directly."""
+    from districtfr.cosim.scenario import named_fmus
+
+    measured = [p for p, (only, version) in named_fmus(scenario.plant_model).items() if only and version == 2]
+    if not measured:
+        from districtfr.core.errors import InputError
+        raise InputError(f"--plant fmu-measured: the plant model {scenario.plant_model.name!r} has no "
+                         f"measured-only FMU of its own; name one with --set plant.fmu=PATH")
+    from districtfr.cosim.scenario import ScenarioError, load_scenario
+
+    out = ["plant.kind=fmu", f"plant.fmu={measured[0]}"]
+    if scenario.controller.settings.get("estimator", "perfect") == "perfect":
+        try:   # a controller with an estimator stage (one that reads no state needs none)
+            load_scenario(scenario.source, [*overrides, *out, "controller.estimator=ekf"])
+        except ScenarioError:
+            return out
+        out.append("controller.estimator=ekf")
+        print("note: --plant fmu-measured exposes no plant state: estimator set to \"ekf\"", file=sys.stderr)
+    return out
+
+
 def _cmd_run(args) -> int:
     from districtfr.cosim.loop.progress import ProgressBar
     from districtfr.cosim.prepare import prepare
@@ -97,6 +120,9 @@ def _cmd_run(args) -> int:
 
     path = find_scenario(args.scenario) if args.scenario else default_scenario_path()
     overrides = list(args.set or [])
+    if args.plant == "fmu-measured":
+        overrides = _measured_plant_overrides(load_scenario(path, overrides), overrides) + overrides
+        args.plant = None
     scenario = load_scenario(path, overrides)
     if args.check or args.resolved:
         prep = prepare(scenario, plant_kind=args.plant)
@@ -399,7 +425,9 @@ def _cmd_sweep(args) -> int:
         print(f"error: --no-worker-timeout: must be a positive number of seconds, got {args.no_worker_timeout}",
               file=sys.stderr)
         return 2
-    study = load_study(args.study, list(args.set or []), max_cases=args.max_cases)
+    from districtfr.cosim.scenario import find_study
+
+    study = load_study(find_study(args.study), list(args.set or []), max_cases=args.max_cases)
     out = Path(args.out) if args.out else Path("sweeps") / study.name
     if args.check:
         print(f"{args.study}: valid; {len(study.cases)} case(s) of {study.base} over "
@@ -493,7 +521,9 @@ def _cmd_capacity(args) -> int:
 
     check_workers(args.workers)
 
-    study = load_capacity_study(args.study, min_score=args.score, prices=args.prices,
+    from districtfr.cosim.scenario import find_study
+
+    study = load_capacity_study(find_study(args.study), min_score=args.score, prices=args.prices,
                                 overrides=list(args.set or []))
     out = Path(args.out) if args.out else Path("sweeps") / f"capacity-{study.name}"
     progress = SweepProgress(None if args.quiet else sys.stderr)
@@ -653,7 +683,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a scenario entry (repeatable), e.g. --set run.duration_s=600: the run "
                         "ends at t = 600 s, after the lead-in from run.t_start_s (-180 s in the paper's "
                         "scenarios)")
-    r.add_argument("--plant", choices=("python", "fmu"), help="override plant.kind")
+    r.add_argument("--plant", choices=("python", "fmu", "fmu-measured"),
+                   help="override plant.kind; fmu-measured: the FMU exposing only its inputs and measured "
+                        "outputs, with the EKF")
     r.add_argument("--out", metavar="DIR", help="run directory (default: <run.output_dir>/<name>-<time>)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--no-figures", action="store_true", help="do not draw figures")
