@@ -49,8 +49,8 @@ def summary_rows(model, market) -> list[tuple[str, str, str]]:
     """(metric key, label, format) of the metrics a run's summary shows, in order, for a plant
     described by ``model`` scored by ``market``: the power's tracking error, each set-point
     output's deviation, minimum and (for a flow) reversal time, each band output's range, time
-    outside and excursion, each site's excursion, each input's time at a limit, the solve times and
-    fallbacks, and the market's score."""
+    outside and excursion, each site's range, time outside and excursion, each input's time at a
+    limit, the solve times and fallbacks, and the market's score."""
     units = {v.name: v.unit for v in model.outputs}
     r = model.roles
     rows = []
@@ -69,9 +69,12 @@ def summary_rows(model, market) -> list[tuple[str, str, str]]:
                  (f"{stem}_max_{unit}", f"{stem} max [{units[name]}]", "{:.2f}"),
                  (f"{stem}_outside_band_time_s", f"{stem} outside band [s]", "{:.0f}"),
                  (f"{stem}_max_excursion_{unit}", f"{stem} max excursion [{units[name]}]", "{:.3f}")]
-    for name in r.sites:   # each site's worst excursion (the rest is in metrics.json)
+    for name in r.sites:   # each site's pressure against the band: the supply contract is per site
         stem, unit = stem_unit(name)
-        rows.append((f"{stem}_max_excursion_{unit}", f"{stem} max excursion [{units[name]}]", "{:.3f}"))
+        rows += [(f"{stem}_min_{unit}", f"{stem} min [{units[name]}]", "{:.2f}"),
+                 (f"{stem}_max_{unit}", f"{stem} max [{units[name]}]", "{:.2f}"),
+                 (f"{stem}_outside_band_time_s", f"{stem} outside band [s]", "{:.0f}"),
+                 (f"{stem}_max_excursion_{unit}", f"{stem} max excursion [{units[name]}]", "{:.3f}")]
     rows += [(f"{v.name}_saturated_time_s", f"{v.name} at a limit [s]", "{:.0f}") for v in model.inputs]
     rows += [("solve_time_median_ms", "solve time median [ms]", "{:.3f}"),
              ("solve_time_p99_ms", "solve time p99 [ms]", "{:.3f}"),

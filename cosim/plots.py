@@ -118,6 +118,9 @@ def _label(model, name: str) -> str:
     return f"{stem} [{unit}]" if unit and unit != "1" else stem
 
 
+_SITE_STYLES = (":", "-.", (0, (5, 1)))
+
+
 def _input_label(name: str) -> str:
     m = re.fullmatch(r"([A-Za-z]+)(\d+)", name)
     return f"${m.group(1)}_{m.group(2)}$" if m else name
@@ -168,8 +171,13 @@ def _stacked(
         for i, (label, traj) in enumerate(trajs.items()):
             t = traj["t_s"].to_numpy(float)
             c = _color(i)
-            for ax, (name, _, _) in zip(out_axes, panels):
-                ax.plot(t, traj[name], color=c, label=label)
+            for ax, (name, _, banded) in zip(out_axes, panels):
+                with_sites = single and banded and any(s in traj.columns for s in model.roles.sites)
+                ax.plot(t, traj[name], color=c, label=f"{label} (mean)" if with_sites else label)
+                if with_sites:   # each site against the band: the supply contract is per site
+                    for j, site in enumerate(s for s in model.roles.sites if s in traj.columns):
+                        ax.plot(t, traj[site], color=_color(j + 1), linewidth=0.8,
+                                linestyle=_SITE_STYLES[j % len(_SITE_STYLES)], label=site.split("_", 1)[0])
             for j, u in enumerate(inputs):
                 if single:
                     ax_u.plot(t, traj[u], color=_color(j), label=_input_label(u), drawstyle="steps-post")

@@ -217,3 +217,26 @@ def test_a_bare_study_name_finds_the_shipped_studies(tmp_path, monkeypatch):
     assert find_study("capability") == studies_dir() / "capability.toml"
     assert find_study("capability.toml").is_file()
     assert find_study("no_such_study.toml") == Path("no_such_study.toml")
+
+
+def test_each_site_pressure_in_kpa_in_the_table_the_metrics_and_the_run_figure(tmp_path, capsys):
+    """The supply contract is per site: the run table and metrics.json give each site's range, time
+    outside the band and excursion in kPa (equal to the trajectory's own p1_kpa, p2_kpa), and the
+    run figure draws each site in the pressure panel."""
+    from districtfr.cosim.plots import plot_run
+    from districtfr.models import plant_model
+
+    out = tmp_path / "run"
+    assert main(["run", "fig6.toml", "--plant", "python", "--set", "run.duration_s=60", "--main-only",
+                 "--no-figures", "--quiet", "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    traj, _ = load_run(out)
+    m = json.loads((out / "metrics.json").read_text())
+    sel = traj[traj["t_s"] >= 0]
+    for site in ("p1", "p2"):
+        lo, hi = float(sel[f"{site}_kpa"].min()), float(sel[f"{site}_kpa"].max())
+        assert m[f"{site}_min_kpa"] == pytest.approx(lo) and m[f"{site}_max_kpa"] == pytest.approx(hi)
+        assert f"{site} min [kPa]" in table and f"{lo:.2f}" in table and f"{site} outside band [s]" in table
+    fig = plot_run(traj, band_kpa=(730.0, 830.0), model=plant_model())
+    labels = {ln.get_label() for ax in fig.axes for ln in ax.get_lines()}
+    assert {"p1", "p2", "run (mean)"} <= labels
