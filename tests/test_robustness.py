@@ -29,6 +29,10 @@ def test_judge_marks_each_criterion():
     assert rb.judge(dict(row, y1_offset_mw=math.nan), 0.82)["offset"] == "not judged"
     assert rb.judge(dict(row, pjm_composite=0.90), 0.82)["pjm"] == "met"     # better is not a miss
     assert rb.judge(dict(row, pjm_composite=math.nan), 0.82)["pjm"] == "not judged"  # too short to score
+    # an offset over fewer band-inactive steps than MIN_INACTIVE_STEPS is not one to judge
+    short = dict(row, y1_offset_mw=0.05, inactive_steps=rb.MIN_INACTIVE_STEPS - 1)
+    assert rb.judge(short, 0.82)["offset"] == "not judged"
+    assert rb.judge(dict(short, inactive_steps=rb.MIN_INACTIVE_STEPS), 0.82)["offset"] == "missed"
 
 
 def test_command_writes_table_and_figure(tmp_path, capsys):
@@ -43,7 +47,9 @@ def test_command_writes_table_and_figure(tmp_path, capsys):
     assert set(df.band) <= {"met", "missed"} and (out / "robustness.png").stat().st_size > 1000
     assert list(df.pjm_reference_run[df.estimator == "ekf"]) == ["known", "known"]
     assert set(df.pjm) == {"not judged"}                 # 40 s: no PJM window, nothing to judge it on
+    assert set(df.offset) == {"not judged"}              # … nor an offset
     printed = capsys.readouterr().out
+    assert "offset not judged in 2" in printed
     assert "Q_L2 +10%" in printed and f"EKF cells meeting every criterion: {met} of 2" in printed
     assert (out / "runs" / "ekf_Q_L2_p10_").is_dir()
 

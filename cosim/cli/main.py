@@ -662,10 +662,13 @@ def _robustness_locked(args, rb, base, out, day, overrides, ests) -> int:
     met, n, missed = rb.summary(df)
     if n:
         unjudged = int((df.pjm[df.estimator == "ekf"] == "not judged").sum())
+        off_unjudged = int((df.offset[df.estimator == "ekf"] == "not judged").sum())
         print(f"EKF cells meeting every criterion: {met} of {n}"
               + (f"; missed: {', '.join(missed)}" if missed else "")
               + (f"; PJM not judged in {unjudged} (no perfect-model run to compare with, or too short "
-                 "for a score)" if unjudged else ""))
+                 "for a score)" if unjudged else "")
+              + (f"; offset not judged in {off_unjudged} (fewer than {rb.MIN_INACTIVE_STEPS} band-inactive "
+                 f"steps: too short to tell an offset from the signal's trend)" if off_unjudged else ""))
     return 1 if missed else 0
 
 

@@ -9,7 +9,8 @@ assumption (``estimator = "perfect"``, nominal model). Each EKF cell is marked m
 
 * ``band``: the TRUE mean pressure leaves the band by at most 0.5 kPa;
 * ``offset``: when the band is not active, the mean y1 tracking error is at most 0.02 MW (steps at
-  t ≥ 0 whose true pressure is ≥ 2 kPa inside the band and whose soft-band slack is zero);
+  t ≥ 0 whose true pressure is ≥ 2 kPa inside the band and whose soft-band slack is zero); "not
+  judged" over fewer than :data:`MIN_INACTIVE_STEPS` such steps (a run too short to tell);
 * ``fallbacks``: no nominal restart and no step without a solved QP;
 * ``pjm``: the PJM composite at most 0.03 below the perfect-model run's: the cell's own ``known``
   run (below) when it ran, else the full-state run on the nominal plant (``pjm_reference_run``
@@ -43,6 +44,9 @@ if TYPE_CHECKING:  # the return annotation only
 
 BAND_TOL_KPA = 0.5
 OFFSET_TOL_MW = 0.02
+#: the offset is a mean over band-inactive steps; over fewer than this many (20 min) it measures the
+#: signal's short-term trend and the estimator's start, not an offset: "not judged" (too short)
+MIN_INACTIVE_STEPS = 600
 PJM_TOL = 0.03
 #: a step counts as "band inactive" when the true pressure is at least this far inside [kPa]
 INACTIVE_MARGIN_KPA = 2.0
@@ -107,6 +111,7 @@ def _cell_metrics(traj, metrics: dict, band) -> dict:
         "band_excursion_kpa": float(metrics.get("pressure_max_excursion_kpa", math.nan)),
         "outside_band_s": float(metrics.get("pressure_outside_band_time_s", math.nan)),
         "y1_offset_mw": float(np.mean(e[inactive])) if inactive.any() else math.nan,
+        "inactive_steps": int(inactive.sum()),
         "y1_rms_mw": float(metrics.get("y1_err_rms_mw", math.nan)),
         "band_active": active,
         "restarts": int((reason == "nominal_restart").sum()),
@@ -127,8 +132,8 @@ def judge(row: dict, pjm_ref: float) -> dict:
     off = row["y1_offset_mw"]
     return {
         "band": "met" if row["band_excursion_kpa"] <= BAND_TOL_KPA else "missed",
-        "offset": "met" if (math.isfinite(off) and abs(off) <= OFFSET_TOL_MW) else
-                  ("not judged" if not math.isfinite(off) else "missed"),
+        "offset": ("not judged" if not math.isfinite(off) or row.get("inactive_steps", MIN_INACTIVE_STEPS)
+                   < MIN_INACTIVE_STEPS else "met" if abs(off) <= OFFSET_TOL_MW else "missed"),
         "fallbacks": "met" if row["restarts"] == 0 and row["no_qp_steps"] == 0 else "missed",
         # "within 0.03 of the perfect-model run": not worse by more than that (a better score is met);
         # a run too short for a PJM score (or without its reference) cannot be judged on it
