@@ -4,7 +4,8 @@
 
 1. **per control step** (``controller.decide``: reference, linearization, QP update, solve,
    verification, inner law) over the 1,290 steps: median / p99 / max, and the breakdown
-   linearization / QP update (Parameter values → OSQP data) / solve (OSQP) / overhead (the rest).
+   linearization / QP update (the parameter values into the QP solver's data) / solve (the
+   scenario's QP path: the condensed QP on DAQP by default) / overhead (the rest).
    Targets: median ≤ 5 ms, max ≤ 50 ms (the paper: 180 ms mean, 250 ms max in MATLAB).
 2. **the whole 40-min closed-loop run**: load + prepare (controller build, warm-up) + run, in memory.
    Target: ≤ 15 s. The first repeat may include compiling the linearization to C (cached on disk
