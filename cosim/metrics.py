@@ -60,6 +60,8 @@ def summary_rows(model, market) -> list[tuple[str, str, str]]:
     for name in r.setpoints:
         stem, unit = stem_unit(name)
         rows += [(f"{stem}_dev_rms_{unit}", f"{stem} deviation RMS [{units[name]}]", "{:.4f}"),
+                 (f"{stem}_dev_rms_vs_nominal_{unit}", f"{stem} deviation RMS from the nominal target "
+                                                        f"[{units[name]}]", "{:.4f}"),
                  (f"{stem}_min_{unit}", f"{stem} min [{units[name]}]", "{:.4f}")]
         if name in r.flows:
             rows.append((f"{stem}_reversal_time_s", f"{stem} reversal ({stem} <= 0) [s]", "{:.0f}"))
@@ -83,6 +85,18 @@ def summary_rows(model, market) -> list[tuple[str, str, str]]:
              ("n_status_not_ok", "fallback decisions", "{:d}")]
     rows += [(f"{market.key}_{k}", f"{market.key.upper()} {k}", "{:.4f}") for k in market.score_keys]
     return rows
+
+
+def target_shift(traj: pd.DataFrame, name: str):
+    """The shift the controller applied to the reference of set-point output ``name`` (its
+    decision info ``<stem>_target_shift_<unit>``, e.g. the EKF's offset-free y2 target), as an
+    array over ``traj``'s rows, or None where it recorded none or never shifted."""
+    stem, unit = stem_unit(name)
+    col = f"info_{stem}_target_shift_{unit}"
+    if col not in traj.columns:
+        return None
+    v = np.nan_to_num(pd.to_numeric(traj[col], errors="coerce").to_numpy(dtype=float))
+    return v if np.any(v != 0.0) else None
 
 
 def required_columns(model) -> tuple[str, ...]:
@@ -222,7 +236,12 @@ def compute_metrics(
     for name in roles.setpoints:
         stem, unit = stem_unit(name)
         y = cols[name]
-        e = y - cols[reference_name(name)]
+        ref = cols[reference_name(name)]
+        shift = target_shift(sel, name)
+        if shift is not None:   # the target the controller used (an offset-free shift): scored against it
+            out[f"{stem}_dev_rms_vs_nominal_{unit}"] = float(np.sqrt(np.mean((y - ref) ** 2)))
+            ref = ref + shift
+        e = y - ref
         out[f"{stem}_dev_rms_{unit}"] = float(np.sqrt(np.mean(e**2)))
         out[f"{stem}_dev_max_abs_{unit}"] = float(np.max(np.abs(e)))
         out[f"{stem}_min_{unit}"] = float(np.min(y))

@@ -27,6 +27,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from districtfr.core.plant import reference_name
+from districtfr.cosim.metrics import target_shift
 
 __all__ = ["plot_run", "plot_comparison", "plot_portrait", "save_figure", "RUN_COLORS"]
 
@@ -168,6 +169,10 @@ def _stacked(
         for ax, (name, with_ref, _) in zip(out_axes, panels):
             if with_ref:
                 ax.plot(t_ref, first[reference_name(name)], label="reference", **_REF_STYLE)
+                shift = target_shift(first, name) if single else None
+                if shift is not None:   # the target the controller moved to (offset-free), drawn
+                    ax.plot(t_ref, first[reference_name(name)].to_numpy(float) + shift, color="0.45",
+                            linestyle=(0, (1, 1)), linewidth=1.0, label="target used")
         for i, (label, traj) in enumerate(trajs.items()):
             t = traj["t_s"].to_numpy(float)
             c = _color(i)

@@ -410,3 +410,16 @@ def test_the_shifted_correlations_at_once_equal_the_one_window_function():
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
     assert got[5] == pytest.approx(1.0) and got[6] == 0.0 and got[7] == 0.0
+
+
+def test_a_set_point_is_scored_against_the_target_the_controller_used():
+    """An offset-free controller that moved the y2 target (decision info y2_target_shift_mjps):
+    the deviation is y2 − (y2_ref + shift), the deviation from the nominal target is kept beside."""
+    tr = _synthetic()
+    shift = np.where(tr["t_s"] >= 0, -0.6, 0.0)
+    tr["info_y2_target_shift_mjps"] = shift
+    tr["y2_mjps"] = tr["y2_ref_mjps"] + shift + 0.01   # 0.01 MJ/s off the target used
+    m = compute_metrics(tr)
+    assert m["y2_dev_rms_mjps"] == pytest.approx(0.01)
+    assert m["y2_dev_rms_vs_nominal_mjps"] == pytest.approx(0.59)
+    assert "y2_dev_rms_vs_nominal_mjps" not in compute_metrics(_synthetic())   # no shift recorded
