@@ -78,6 +78,7 @@ def summary_rows(model, market) -> list[tuple[str, str, str]]:
                  (f"{stem}_outside_band_time_s", f"{stem} outside band [s]", "{:.0f}"),
                  (f"{stem}_max_excursion_{unit}", f"{stem} max excursion [{units[name]}]", "{:.3f}")]
     rows += [(f"{v.name}_saturated_time_s", f"{v.name} at a limit [s]", "{:.0f}") for v in model.inputs]
+    rows += [(f"{v.name}_chatter_max_per_10min", f"{v.name} reversals, most in 10 min", "{:d}") for v in model.inputs]
     rows += [("solve_time_median_ms", "solve time median [ms]", "{:.3f}"),
              ("solve_time_p99_ms", "solve time p99 [ms]", "{:.3f}"),
              ("solve_time_max_ms", "solve time max [ms]", "{:.3f}"),
@@ -85,6 +86,26 @@ def summary_rows(model, market) -> list[tuple[str, str, str]]:
              ("n_status_not_ok", "fallback decisions", "{:d}")]
     rows += [(f"{market.key}_{k}", f"{market.key.upper()} {k}", "{:.4f}") for k in market.score_keys]
     return rows
+
+
+#: a move of an input counts towards chattering when at least this fraction of its range …
+CHATTER_MOVE = 0.01
+#: … and the run's summary warns when some 10-min window holds more reversals than this (one
+#: every 6 s: a valve that hunts, which wears it, whatever the tracking)
+CHATTER_WARN_PER_10MIN = 100
+
+
+def chatter(u: np.ndarray, dt_s: float, u_range: float) -> int:
+    """The most direction reversals of ``u`` in any 10-min window, counting moves of at least
+    :data:`CHATTER_MOVE` of its range ``u_range`` (smaller moves are ignored, not merged)."""
+    d = np.diff(np.asarray(u, float))
+    idx = np.flatnonzero(np.abs(d) >= CHATTER_MOVE * max(float(u_range), 1e-12))
+    if idx.size < 2:
+        return 0
+    flips = idx[1:][np.sign(d[idx[1:]]) != np.sign(d[idx[:-1]])]   # step index of each reversal
+    win = max(1, int(round(600.0 / dt_s)))
+    # for each reversal, how many fall within the window ending there
+    return int(np.max(np.arange(1, flips.size + 1) - np.searchsorted(flips, flips - win + 1))) if flips.size else 0
 
 
 def target_shift(traj: pd.DataFrame, name: str):
@@ -273,6 +294,7 @@ def compute_metrics(
         out[f"{name}_at_max_time_s"] = duration(at_max)
         out[f"{name}_at_min_time_s"] = duration(at_min)
         out[f"{name}_saturated_time_s"] = duration(at_max | at_min)
+        out[f"{name}_chatter_max_per_10min"] = chatter(u, dt, u_max[i] - u_min[i])
 
     if "solve_time_s" in sel.columns:
         st = pd.to_numeric(sel["solve_time_s"], errors="coerce").to_numpy(dtype=float)

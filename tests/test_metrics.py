@@ -423,3 +423,18 @@ def test_a_set_point_is_scored_against_the_target_the_controller_used():
     assert m["y2_dev_rms_mjps"] == pytest.approx(0.01)
     assert m["y2_dev_rms_vs_nominal_mjps"] == pytest.approx(0.59)
     assert "y2_dev_rms_vs_nominal_mjps" not in compute_metrics(_synthetic())   # no shift recorded
+
+
+def test_chattering_counts_reversals_of_real_moves_in_the_worst_10_minutes():
+    from districtfr.cosim.metrics import chatter
+
+    dt = 2.0
+    u = np.full(1000, 0.5)
+    u[400:500] += 0.05 * (np.arange(100) % 2)      # ±0.05 every step for 200 s: 100 moves (back to 0.5
+    #                                                at 500 too), 99 reversals
+    u[700:720] += 0.001 * (np.arange(20) % 2)      # below 1 % of the range: not counted
+    assert chatter(u, dt, 1.0) == 99
+    assert chatter(np.linspace(0, 1, 500), dt, 1.0) == 0           # a ramp never reverses
+    assert chatter(np.sin(np.arange(3000) * dt * 2 * np.pi / 120.0), dt, 2.0) == 10  # 2 per period of 2 min
+    m = compute_metrics(_synthetic())
+    assert isinstance(m["u1_chatter_max_per_10min"], int)

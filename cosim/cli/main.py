@@ -280,6 +280,16 @@ def _print_saved(exc: BaseException) -> None:
         print(note, file=sys.stderr)
 
 
+def _chatter_warning(label: str, m: dict, model) -> None:
+    from districtfr.cosim.metrics import CHATTER_WARN_PER_10MIN
+
+    for v in model.inputs:
+        n = m.get(f"{v.name}_chatter_max_per_10min")
+        if isinstance(n, int) and n > CHATTER_WARN_PER_10MIN:
+            print(f"warning: {label}: {v.name} reversed direction {n} times within 10 min (moves of at least "
+                  f"1 % of its range): the input chatters, which wears the actuator", file=sys.stderr)
+
+
 def _summary(result, scenario) -> None:
     from districtfr.cosim.runs import run_settings
 
@@ -299,6 +309,7 @@ def _summary(result, scenario) -> None:
     else:
         print(metrics_table({scenario.name: m}, run_settings(scenario)))
         _reversal_warning(scenario.name, m)
+        _chatter_warning(scenario.name, m, scenario.plant_model)
     d = result.run_dir
     print(f"files in {d}/:")
     for name in ("trajectory.csv", "trajectory.parquet", "metadata.json", "metrics.json"):
