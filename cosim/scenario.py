@@ -635,8 +635,9 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
         hit = next((c for c in cands if c.is_file()), None)
         if hit is not None:
             fmu = hit.resolve()
-        elif not p.is_absolute() and (REPO / p).resolve() in named:
-            fmu = named[(REPO / p).resolve()]  # the repository's own FMUs: built on demand
+        elif (p if p.is_absolute() else REPO / p).resolve() in named:
+            # the repository's own FMUs (by relative or absolute path): built on demand
+            fmu = named[(p if p.is_absolute() else REPO / p).resolve()]
         elif kind == "fmu":
             chk.bad("plant.fmu", f"FMU {pl['fmu']!r} not found (looked in {', '.join(map(str, cands))})")
     init = pl["initial_state"]
