@@ -393,7 +393,8 @@ def _variable_name(v) -> str | None:
     return None if isinstance(v, str) and v else f"must be an FMU variable name (string), got {v!r}"
 
 
-def _overrides_list(v) -> str | None:
+def overrides_problem(v) -> str | None:
+    """A schema ``check``: a list of "key=value" strings (scenario overrides), else what is wrong."""
     if isinstance(v, list) and all(isinstance(x, str) and "=" in x for x in v):
         return None
     return f"must be a list of \"key=value\" strings, got {v!r}"
@@ -407,7 +408,8 @@ def _known_plant(v) -> str | None:
     return None
 
 
-def _known_market(v) -> str | None:
+def market_problem(v) -> str | None:
+    """A schema ``check``: a registered market's name, else what is wrong."""
     try:
         market(v)
     except ValueError as exc:
@@ -454,7 +456,7 @@ FIGURE = Section("figure", (
     Section("runs", (
         Field("label", "str", REQUIRED, doc="the legend text of this run"),
         Field("scenario", "str", None, doc="another scenario file (relative to this one); default: this scenario"),
-        Field("set", "any", (), check=_overrides_list, doc="overrides \"key=value\" of that scenario"),
+        Field("set", "any", (), check=overrides_problem, doc="overrides \"key=value\" of that scenario"),
     ), array=True, doc="one entry per run, in colour order (blue, green, orange, …)"),
 ), doc="optional: the paper's overlay figure of several runs")
 
@@ -503,7 +505,7 @@ def scenario_schema(model) -> Section:
                             doc=f"reference of {name} (default: the model's steady value at nominal power)")
                       for name in model.roles.setpoints)
     signal = Section("signal", (
-        Field("market", "str", DEFAULT_MARKET, check=_known_market,
+        Field("market", "str", DEFAULT_MARKET, check=market_problem,
               doc="the regulation market: " + ", ".join(sorted(MARKETS)) + ", or \"module:attribute\""),
         Field("file", "str", "regd_paper_40min_2s.csv",
               doc="signal file, relative to the scenario file, the repository or the shared data directory"),
@@ -924,12 +926,16 @@ def studies_dir() -> Path:
 def find_study(path) -> Path:
     """``path`` if it is a file, else a bare name of a study that comes with the package
     (``cosim capacity capability.toml``); unchanged if neither exists (the caller reports it)."""
+    return _find_shipped(path, studies_dir())
+
+
+def _find_shipped(path, folder: Path) -> Path:
     p = Path(path).expanduser()
     if p.is_file() or p.is_absolute() or len(p.parts) != 1:
         return p
     for name in (p.name, p.name + ".toml"):
-        if (studies_dir() / name).is_file():
-            return studies_dir() / name
+        if (folder / name).is_file():
+            return folder / name
     return p
 
 
@@ -937,13 +943,7 @@ def find_scenario(path) -> Path:
     """``path`` if it is a file, else a bare name of a scenario that comes with the package
     (``cosim run fig8_u1limit.toml`` finds ``scenarios/fig8_u1limit.toml``; the suffix may be left
     out). Unchanged if neither exists (the caller reports it)."""
-    p = Path(path).expanduser()
-    if p.is_file() or p.is_absolute() or len(p.parts) != 1:
-        return p
-    for name in (p.name, p.name + ".toml"):
-        if (scenarios_dir() / name).is_file():
-            return scenarios_dir() / name
-    return p
+    return _find_shipped(path, scenarios_dir())
 
 
 def load_scenario(path, overrides=()) -> Scenario:

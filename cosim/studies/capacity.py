@@ -62,7 +62,7 @@ import pandas as pd
 from districtfr.core.paths import REPO
 from districtfr.core.schema import REQUIRED, Field, Section
 from districtfr.cosim.market.base import DEFAULT_MARKET, market
-from districtfr.cosim.scenario import ScenarioError
+from districtfr.cosim.scenario import ScenarioError, market_problem
 from districtfr.cosim.studies.sweep import (
     SET_FIELD,
     STOPPED,
@@ -121,14 +121,6 @@ def _non_empty(v) -> str | None:
     return None if len(v) else "must not be empty"
 
 
-def _known_market(v) -> str | None:
-    try:
-        market(v)
-    except ValueError as exc:
-        return str(exc)
-    return None
-
-
 #: the capacity study file (module docstring)
 CAPACITY_SCHEMA = Section("capacity", (
     Field("name", "str", None, check=plain_name, doc="the study's name (default: the file's stem)"),
@@ -143,7 +135,7 @@ CAPACITY_SCHEMA = Section("capacity", (
     Field("band_tolerance_kpa", "float", 0.5, min=0.0, unit="kPa", doc="how far a site may leave the band"),
     SET_FIELD,
     Field("prices", "str", None, doc="hourly price file: also settle the credits"),
-    Field("market", "str", DEFAULT_MARKET, check=_known_market, doc="the market that scores and settles"),
+    Field("market", "str", DEFAULT_MARKET, check=market_problem, doc="the market that scores and settles"),
 ), sections=(Section("formulations", (
     Field("label", "str", REQUIRED, check=lambda v: None if v else "must be a non-empty string",
           doc="the curve's legend text"),

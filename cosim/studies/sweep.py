@@ -85,6 +85,7 @@ from districtfr.cosim.scenario import (
     Scenario,
     ScenarioError,
     apply_overrides,
+    overrides_problem,
     parse_scenario,
     resolve,
     scenarios_dir,
@@ -100,13 +101,6 @@ __all__ = ["StudyError", "Study", "Case", "load_study", "parse_study", "expand_c
 CASES_DIR = "cases"
 RESULTS_NAME = "results.parquet"
 RUNS_DIR = "runs"
-
-
-def _overrides(v) -> str | None:
-    """A list of ``"key=value"`` strings (scenario overrides)."""
-    if isinstance(v, list) and all(isinstance(a, str) and "=" in a for a in v):
-        return None
-    return f"must be a list of \"key=value\" strings, got {v!r}"
 
 
 def _non_empty(v) -> str | None:
@@ -149,7 +143,7 @@ def read_study_file(path: Path, what: str = "study file") -> dict:
 
 
 #: one ``set`` key, as a study and a capacity study declare it
-SET_FIELD = Field("set", "any", [], check=_overrides, doc="overrides of every case's scenario (\"key=value\")")
+SET_FIELD = Field("set", "any", [], check=overrides_problem, doc="overrides of every case's scenario (\"key=value\")")
 #: the sweep study file (module docstring)
 STUDY_SCHEMA = Section("study", (
     Field("name", "str", None, check=plain_name, doc="the study's name (default: the file's stem)"),
