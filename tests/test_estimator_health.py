@@ -40,17 +40,17 @@ def _health(m=3, **kw):
 def test_the_gate_and_isolation_after_consecutive_rejections():
     h = _health(isolate_after=3)
     z = np.array([0.5, 20.0, 1.0])
-    rej = h.gate(z * 0.1, np.full(3, 0.01))
-    assert list(rej) == [False, True, False]
+    rej, zz = h.gate(z * 0.1, np.full(3, 0.01))
+    assert list(rej) == [False, True, False] and zz == pytest.approx(z)
     spared = []
     for k in range(3):
-        h.after_step(k, 2.0 * k, np.array([1.0 + k, 9.0, 2.0 - k]), rej, np.array([1.0, 1.0, 1.0]), z,
+        h.after_step(k, 2.0 * k, np.array([1.0 + k, 9.0, 2.0 - k]), rej, z,
                      lambda d: spared.append(d.copy()) or None)
     assert list(h.isolated) == [False, True, False] and h.failed is None
     assert [e.kind for e in h.events] == ["rejected", "isolated"] and h.events[-1].sensor == "s1"
     # a sensor that cannot be spared fails the estimator instead
     h2 = _health(isolate_after=1)
-    h2.after_step(0, 0.0, np.array([1.0, 9.0, 2.0]), rej, np.ones(3), z, lambda d: "s0 alone tells nothing")
+    h2.after_step(0, 0.0, np.array([1.0, 9.0, 2.0]), rej, z, lambda d: "s0 alone tells nothing")
     assert h2.failed == "s1: rejected on 1 consecutive steps (a bias, a drift or a wrong reading); " \
                         "without it s0 alone tells nothing" and not h2.isolated.any()
 
@@ -59,11 +59,10 @@ def test_stuck_needs_the_plant_to_move_and_resets_fail_when_repeated():
     h = _health(stuck_steps=4, stuck_move_sigma=5.0)
     never = np.zeros(3, bool)
     for k in range(8):   # the plant at rest: every reading constant, nothing is stuck
-        h.after_step(k, 2.0 * k, np.array([1.0, 2.0, 3.0]), never, np.ones(3), np.zeros(3), lambda d: None)
+        h.after_step(k, 2.0 * k, np.array([1.0, 2.0, 3.0]), never, np.zeros(3), lambda d: None)
     assert not h.isolated.any()
     for k in range(8, 16):   # s0 frozen while s2 moves by far more than 5 σ
-        h.after_step(k, 2.0 * k, np.array([1.0, 2.0, 3.0 + (k - 8)]), never, np.ones(3), np.zeros(3),
-                     lambda d: None)
+        h.after_step(k, 2.0 * k, np.array([1.0, 2.0, 3.0 + (k - 8)]), never, np.zeros(3), lambda d: None)
     assert list(h.isolated) == [True, True, False]
     assert "stuck" in h.events[0].cause and "s2" in h.events[0].cause
     r = _health(max_resets=2, reset_window_steps=10)

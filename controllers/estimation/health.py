@@ -11,10 +11,11 @@ innovations z_i = ν_i / √S_ii (what the filter expected of each reading):
   time: with more than ``gate_max`` readings beyond the gate at once the estimate is off, not the
   sensors, and all are used; no gating during the first ``warmup_steps`` after a (re)start;
 * **isolate** — a sensor rejected on ``isolate_after`` consecutive steps, or **stuck** (its reading
-  repeated exactly for ``stuck_steps`` steps while the filter's prediction of it moved by more than
-  ``stuck_move_sigma`` of its noise σ), or **missing** (no reading) for ``isolate_after`` steps, is
-  dropped from the filter for the rest of the run if the remaining sensors keep every estimated
-  quantity observable (the caller's ``observable_without``); otherwise the estimator is **failed**;
+  repeated exactly for ``stuck_steps`` steps while another sensor's reading moved by more than
+  ``stuck_move_sigma`` of that sensor's noise σ: the plant is not at rest), or **missing** (no
+  reading) for ``isolate_after`` steps, is dropped from the filter for the rest of the run if the
+  remaining sensors can still tell the plant (the filter's ``spare``, which may freeze offsets only
+  that sensor revealed); otherwise the estimator is **failed**;
 * **guard** — an estimate or covariance that is not finite, a negative variance or one beyond
   ``var_max_factor`` times its prior: the filter is re-initialized from the readings; more than
   ``max_resets`` re-initializations within ``reset_window_steps`` steps fail the estimator.
@@ -25,7 +26,7 @@ re-initialization and failure is an event with its step, time, sensor and cause.
 """
 from __future__ import annotations
 
-import warnings
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -79,8 +80,6 @@ class EstimatorHealth:
         self._missing_run = np.zeros(self.m, dtype=int)
         self._stuck_run = np.zeros(self.m, dtype=int)
         self._prev_y = np.full(self.m, np.nan)
-        self._pred_lo = np.full(self.m, np.inf)
-        self._pred_hi = np.full(self.m, -np.inf)
         self._resets: list[int] = []
         self._missing_said = np.zeros(self.m, dtype=bool)
         self._hist: list[np.ndarray] = []
@@ -91,47 +90,53 @@ class EstimatorHealth:
         self.events.append(HealthEvent(int(k), float(t_s), kind, sensor, cause))
         self.step_notes.append(f"{kind} {sensor}: {cause}" if sensor else f"{kind}: {cause}")
 
-    def gate(self, innovation: np.ndarray, s_diag: np.ndarray, steps_since_reset: int = 10**9) -> np.ndarray:
-        """The readings to drop this step (m,) bool: finite and beyond ``gate_sigma``, unless the
-        filter is still warming up or more than ``gate_max`` readings are beyond it at once."""
+    def gate(self, innovation: np.ndarray, s_diag: np.ndarray,
+             steps_since_reset: int = 10**9) -> tuple[np.ndarray, np.ndarray]:
+        """(the readings to drop this step (m,) bool, |z| (m,)): finite and beyond ``gate_sigma``,
+        unless the filter is still warming up or more than ``gate_max`` readings are beyond it at once."""
         s = self.settings
         with np.errstate(invalid="ignore", divide="ignore"):
             z = np.abs(innovation) / np.sqrt(s_diag)
         out = np.isfinite(innovation) & ~(z <= s.gate_sigma)
         if steps_since_reset < s.warmup_steps or out.sum() > s.gate_max:
             out[:] = False
-        return out
+        return out, z
 
-    def after_step(self, k: int, t_s: float, y: np.ndarray, rejected: np.ndarray, prediction: np.ndarray,
+    def after_step(self, k: int, t_s: float, y: np.ndarray, rejected: np.ndarray,
                    innovation_z: np.ndarray, spare) -> list[int]:
-        """Update the counters with step k's readings ``y`` (m,), the ones ``rejected`` by the gate,
-        the filter's ``prediction`` of each reading; returns the sensors isolated now (already
-        marked), failing the estimator where one cannot be spared. ``spare(dropped (m,) bool)``
-        is the filter's: None if it can go on without those sensors, else why not."""
+        """Update the counters with step k's readings ``y`` (m,) and the ones ``rejected`` by the
+        gate; returns the sensors isolated now (already marked), failing the estimator where one
+        cannot be spared. ``spare(dropped (m,) bool)`` is the filter's: None if it can go on
+        without those sensors, else why not. Runs every step: vector counters, and a loop over
+        sensors only where a counter has reached its limit."""
         s = self.settings
-        newly: list[int] = []
-        missing = ~np.isfinite(y) & ~self.isolated
+        live = ~self.isolated
+        finite = np.isfinite(y)
+        missing = ~finite & live
         self._missing_run = np.where(missing, self._missing_run + 1, 0)
-        self._rejected_run = np.where(rejected & ~self.isolated, self._rejected_run + 1, 0)
-        same = np.isfinite(y) & (y == self._prev_y)
-        self._stuck_run = np.where(same, self._stuck_run + 1, 0)
-        pred = np.where(np.isfinite(prediction), prediction, np.nan)
-        self._pred_lo = np.where(same, np.fmin(self._pred_lo, pred), pred)
-        self._pred_hi = np.where(same, np.fmax(self._pred_hi, pred), pred)
+        self._rejected_run = np.where(rejected & live, self._rejected_run + 1, 0)
+        self._stuck_run = np.where(finite & (y == self._prev_y), self._stuck_run + 1, 0)
         self._prev_y = y.copy()
-        self._hist = (self._hist + [y.copy()])[-(s.stuck_steps + 1):]
-        for i in np.flatnonzero(rejected & ~self.isolated):
-            if self._rejected_run[i] == 1:
-                self.event(k, t_s, "rejected", self.sensors[i],
-                           f"reading {y[i]:.6g} is {innovation_z[i]:.1f} σ from the filter's prediction")
-        for i in range(self.m):
-            if self.isolated[i]:
-                continue
+        self._hist.append(self._prev_y)
+        if len(self._hist) > s.stuck_steps + 1:
+            del self._hist[0]
+        for i in np.flatnonzero(self._rejected_run == 1):
+            self.event(k, t_s, "rejected", self.sensors[i],
+                       f"reading {y[i]:.6g} is {innovation_z[i]:.1f} σ from the filter's prediction")
+        stuck = live & (self._stuck_run >= s.stuck_steps)
+        span = None
+        if stuck.any():   # repeats are a fault only while another reading moves (not at rest)
+            span = self._span()
+            movers = live & (span / self.noise_std > s.stuck_move_sigma)
+            stuck &= (movers.sum() - movers) > 0
+        due = stuck | (live & ((self._rejected_run >= s.isolate_after) | (self._missing_run >= s.isolate_after)))
+        newly: list[int] = []
+        for i in np.flatnonzero(due):
             cause = None
             if self._rejected_run[i] >= s.isolate_after:
                 cause = (f"rejected on {self._rejected_run[i]} consecutive steps (a bias, a drift or a "
                          f"wrong reading)")
-            elif self._stuck_run[i] >= s.stuck_steps and (moved := self._others_moved(i)):
+            elif stuck[i] and (moved := self._others_moved(i, span)):
                 cause = (f"the same reading {y[i]:.6g} for {self._stuck_run[i] + 1} steps while "
                          f"{moved} moved (stuck)")
             elif self._missing_run[i] >= s.isolate_after:
@@ -148,7 +153,7 @@ class EstimatorHealth:
             why = spare(self.isolated | (np.arange(self.m) == i))
             if why is None:
                 self.isolated[i] = True
-                newly.append(i)
+                newly.append(int(i))
                 self.event(k, t_s, "isolated", self.sensors[i], cause + "; dropped from the filter")
             else:
                 self._fail(k, t_s, self.sensors[i], f"{cause}; without it {why}")
@@ -156,20 +161,31 @@ class EstimatorHealth:
             self._missing_said[:] = False
         return newly
 
-    def _others_moved(self, i: int) -> str | None:
+    def _others_moved(self, i: int, span: np.ndarray) -> str | None:
         """A sensor other than ``i`` whose reading moved by more than ``stuck_move_sigma`` of its σ
-        over the stuck run (the plant is not at rest, so an exact repeat is a frozen sensor)."""
-        h = np.array(self._hist[-(self.settings.stuck_steps + 1):])
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)   # a sensor without any reading
-            span = np.nanmax(h, axis=0) - np.nanmin(h, axis=0)
-        for j in np.argsort(-(span / self.noise_std)):
-            if j != i and not self.isolated[j] and span[j] > self.settings.stuck_move_sigma * self.noise_std[j]:
-                return f"{self.sensors[j]} ({span[j]:.3g})"
-        return None
+        over the stuck run (``span`` (m,): each reading's range over it; the plant is not at rest,
+        so an exact repeat is a frozen sensor): the one that moved most, in its σ."""
+        ratio = span / self.noise_std
+        ok = ~self.isolated & (ratio > self.settings.stuck_move_sigma)   # NaN: not moved
+        ok[i] = False
+        if not ok.any():
+            return None
+        j = int(np.argmax(np.where(ok, ratio, -np.inf)))
+        return f"{self.sensors[j]} ({span[j]:.3g})"
+
+    def _span(self) -> np.ndarray:
+        """Each reading's range over the last ``stuck_steps`` + 1 steps, missing readings ignored
+        (fmax/fmin skip NaN; a sensor with none at all gives NaN, which moved nowhere)."""
+        h = np.array(self._hist)
+        return np.fmax.reduce(h, axis=0) - np.fmin.reduce(h, axis=0)
 
     def diverged(self, x: np.ndarray, P: np.ndarray, prior_var: np.ndarray) -> str | None:
         """Why the filter's state is unusable, or None."""
+        d = P.diagonal()
+        # every step: one sum catches any NaN or inf, two reductions the variances' bounds
+        if math.isfinite(float(x.sum() + P.sum())) and d.min() >= 0.0 and \
+                (d <= self.settings.var_max_factor * prior_var).all():
+            return None
         if not np.all(np.isfinite(x)):
             return "non-finite estimate"
         d = np.diag(P)
@@ -199,9 +215,4 @@ class EstimatorHealth:
         return {"settings": asdict(self.settings), "failed": self.failed,
                 "isolated": [s for s, i in zip(self.sensors, self.isolated) if i],
                 "events": [asdict(e) for e in self.events]}
-
-
-def finite_or(x: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """``x`` where finite, else ``fallback``."""
-    return np.where(np.isfinite(x), x, fallback)
 

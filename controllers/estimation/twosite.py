@@ -392,7 +392,7 @@ class TwoSiteEKF:
         state — offsets that only the dropped sensors revealed are then **frozen** at their current
         estimate (no longer estimated; said in the returned text's absence by :attr:`frozen`) — else
         why not."""
-        if not keep_any(dropped):
+        if np.all(dropped):
             return "no sensor left"
         det = self._detect(dropped, self.frozen)
         if det.ok:
@@ -433,17 +433,14 @@ class TwoSiteEKF:
         y[health.isolated] = math.nan
         x0, P0, first = kf.x.copy(), kf.P.copy(), kf.first
         ks = kf.step(u, y)
-        rejected = health.gate(ks.innovation, ks.innovation_var, self._since_reset)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            z = np.abs(ks.innovation) / np.sqrt(ks.innovation_var)
-        prediction = y - ks.innovation
+        rejected, z = health.gate(ks.innovation, ks.innovation_var, self._since_reset)
         if rejected.any():   # the step again without the readings it cannot believe
             kf.x, kf.P, kf.first = x0, P0, first
             y_used = y.copy()
             y_used[rejected] = math.nan
             ks = kf.step(u, y_used)
         # a sensor isolated now is left out from the next step on
-        health.after_step(k, t, y, rejected, prediction, z, self.spare)
+        health.after_step(k, t, y, rejected, z, self.spare)
         why = health.diverged(kf.x, kf.P, self._prior_var)
         if why is not None:
             good = {n: v for n, v, iso in zip(self.sensors, y, health.isolated) if not iso and math.isfinite(v)}
@@ -492,10 +489,6 @@ class TwoSiteEKF:
         info.update(zip(self._k_var, ks.P_diag.tolist()))
         info.update(zip(self._k_innov, ks.innovation.tolist()))
         return Estimate(x=xa[:NX].copy(), d=d, params_vector=p, sigma_pressure_kpa=sigma, info=info)
-
-
-def keep_any(dropped) -> bool:
-    return not bool(np.all(dropped))
 
 
 def sensor_units(sensors=DEFAULT_SENSORS) -> dict[str, str]:
