@@ -40,7 +40,7 @@ the shifted previous plan's first input (status FALLBACK, reason ``solver_failed
 
 Compilation (setting ``compile``): the NLP functions can be generated as C and built with the system
 C compiler into a shared library that IPOPT then calls; the library is cached on disk by the hash
-of its source (``$DISTRICTFR_CACHE``/``$XDG_CACHE_HOME``/``~/.cache``, ``districtfr/nmpc``), so the
+of its source (``$DISTRICTFR_CACHE`` or the user cache, ``districtfr/nmpc``), so the
 compiler runs once per formulation.
 ``"auto"`` compiles if a compiler is found and falls back to CasADi's virtual machine otherwise (or
 if the build fails); ``true`` insists. The default is ``false``: the fully expanded exact-Hessian code

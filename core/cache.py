@@ -1,7 +1,9 @@
 """Compiled controller code: where it is cached, how it is built, and why it can be trusted.
 
-The cache is ``$DISTRICTFR_CACHE``, else ``$XDG_CACHE_HOME``, else ``~/.cache``, then
-``districtfr/<name>``. A library is loaded into the process, so the cache is treated as code:
+The cache is ``$DISTRICTFR_CACHE/districtfr/<name>``, else the platform's user cache
+(platformdirs: ``$XDG_CACHE_HOME/districtfr`` or ``~/.cache/districtfr`` on Linux,
+``~/Library/Caches/districtfr`` on macOS, ``%LOCALAPPDATA%\\districtfr\\Cache`` on Windows), then
+``<name>``. A library is loaded into the process, so the cache is treated as code:
 
 * **keyed by content**: the file name carries a hash of the C source, the compiler flags, the CasADi
   version, the platform (OS, machine) and, for ``-march=native`` builds, the CPU, so a stale or
@@ -13,7 +15,8 @@ The cache is ``$DISTRICTFR_CACHE``, else ``$XDG_CACHE_HOME``, else ``~/.cache``,
   then renamed into place, so concurrent builds race harmlessly and half a library is never seen;
 * **private**: the cache root, the ``districtfr`` directory in it and its subdirectories must be
   owned by the user and not writable by group or others (they are created with mode 0700);
-  otherwise nothing is loaded and :class:`CacheError` says what to fix.
+  otherwise nothing is loaded and :class:`CacheError` says what to fix (on Windows, where access is
+  governed by ACLs rather than mode bits, the symlink check only).
 
 Beside the libraries, :func:`store_data` / :func:`load_data` keep data files under the same rules
 (content-keyed by the caller, hash-recorded, written atomically, private; e.g. the LTV-MPC's
@@ -48,9 +51,11 @@ class CacheError(InputError, RuntimeError):
 
 
 def cache_dir(name: str) -> Path:
-    base = os.environ.get("DISTRICTFR_CACHE") or os.environ.get("XDG_CACHE_HOME") \
-        or str(Path.home() / ".cache")
-    return Path(base) / "districtfr" / name
+    base = os.environ.get("DISTRICTFR_CACHE")
+    if base:
+        return Path(base) / "districtfr" / name
+    import platformdirs
+    return Path(platformdirs.user_cache_dir("districtfr", appauthor=False)) / name
 
 
 def host_identity() -> str:
@@ -96,6 +101,8 @@ def _check_private(path: Path, what: str) -> None:
            "directory")
     if stat.S_ISLNK(st.st_mode):
         raise CacheError(f"refusing to load compiled code: the cache {what} {path} is a symlink; {fix}")
+    if os.name == "nt":   # pragma: no cover — ACLs, not mode bits, say who may write there
+        return
     if hasattr(os, "geteuid") and st.st_uid != os.geteuid():
         raise CacheError(f"refusing to load compiled code: the cache {what} {path} is owned by uid "
                          f"{st.st_uid}, not by you (uid {os.geteuid()}); {fix}")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from districtfr.core.errors import InputError
 
-__all__ = ["FolderLock", "FolderBusyError", "LOCK_NAME", "ensure_writable_folder"]
+__all__ = ["FolderLock", "FolderBusyError", "LOCK_NAME", "ensure_writable_folder", "try_lock"]
 
 LOCK_NAME = ".lock"
 
@@ -27,7 +27,9 @@ class FolderBusyError(InputError):
     """The folder is held by another live process (exit 2: choose another folder or wait)."""
 
 
-def _try_lock(fd: int) -> bool:
+def try_lock(fd: int) -> bool:
+    """Lock the open file ``fd`` exclusively without waiting (``flock`` on POSIX, ``msvcrt.locking``
+    on Windows); False if another process holds it. Closing ``fd`` releases it."""
     if os.name == "nt":   # pragma: no cover — exercised on Windows only
         import msvcrt
         try:
@@ -100,7 +102,7 @@ class FolderLock:
                 raise InputError(f"{self.path}: is a symlink; refusing to write through it") from None
             raise InputError(f"{self.folder}: cannot lock the folder ({exc.strerror}); "
                              f"choose another {self.option}") from None
-        if not _try_lock(fd):
+        if not try_lock(fd):
             os.close(fd)
             raise FolderBusyError(f"{self.folder} is in use by another {self.what} ({self.holder()}); "
                                   f"wait for it to end or choose another {self.option}")

@@ -14,6 +14,7 @@ compiler rejects them.
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,7 +23,8 @@ import numpy as np
 
 from districtfr.core.cache import build_shared
 
-__all__ = ["NATIVE_FLAGS", "PORTABLE_FLAGS", "DEFAULT_FLAG_SETS", "compile_function", "BufferFunction"]
+__all__ = ["NATIVE_FLAGS", "PORTABLE_FLAGS", "DEFAULT_FLAG_SETS", "compile_function", "BufferFunction",
+           "quiet_exit_leak_reports"]
 
 NATIVE_FLAGS = ("-O2", "-march=native")
 PORTABLE_FLAGS = ("-O2",)
@@ -102,3 +104,30 @@ class BufferFunction:
             dst[:] = a
         self._eval()
         return self.outputs[0].copy()
+
+
+_QUIET_EXIT = False
+
+
+def quiet_exit_leak_reports() -> None:
+    """Silence the lists of "leaked" functions that nanobind extensions (proxsuite) print to stderr
+    while the interpreter shuts down. They report the extension's own bookkeeping of objects that
+    live until exit, after everything the project printed (a test summary, a benchmark table), and
+    read like an error. Called where such a module is imported: from then on, stderr is pointed at
+    the null device by the last exit handler (the exit status is unchanged)."""
+    global _QUIET_EXIT
+    if _QUIET_EXIT:
+        return
+    _QUIET_EXIT = True
+    import atexit
+
+    def _quiet() -> None:
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, 2)
+        os.close(fd)
+
+    atexit.register(_quiet)

@@ -25,8 +25,8 @@ from districtfr.cosim.prepare import prepare
 from districtfr.cosim.scenario import Scenario, load_scenario, resolve
 from districtfr.models import DEFAULT_PLANT, plant_model
 
-__all__ = ["run_scenario", "score", "draw_figures", "portrait", "run_figure", "run_settings",
-           "figure_run_slug", "figure_runs_on_disk", "draw_paper_figure",
+__all__ = ["run_scenario", "measured_plant_overrides", "score", "draw_figures", "portrait", "run_figure",
+           "run_settings", "figure_run_slug", "figure_runs_on_disk", "draw_paper_figure",
            "settings_from_metadata", "SHARED_OVERRIDE_PREFIXES"]
 
 
@@ -69,6 +69,29 @@ def run_scenario(scenario, *, run_dir=None, progress=None, plant_kind: str | Non
             recorder.metadata.setdefault("warnings", []).append(msg)
     result.metadata = recorder.metadata
     return result
+
+
+def measured_plant_overrides(scenario: Scenario, overrides=()) -> tuple[list[str], str | None]:
+    """What ``--plant fmu-measured`` adds to a scenario's overrides: the plant's FMU that exposes only
+    its inputs and measured outputs, and (the plant's state being hidden) the EKF where the scenario
+    reads the state directly. Returns (overrides, a note to show the user or None); an
+    :class:`~districtfr.core.errors.InputError` for a plant without a measured-only FMU of its own."""
+    from districtfr.cosim.scenario import ScenarioError, named_fmus
+
+    measured = [p for p, (only, version) in named_fmus(scenario.plant_model).items() if only and version == 2]
+    if not measured:
+        from districtfr.core.errors import InputError
+        raise InputError(f"--plant fmu-measured: the plant model {scenario.plant_model.name!r} has no "
+                         f"measured-only FMU of its own; name one with --set plant.fmu=PATH")
+    out = ["plant.kind=fmu", f"plant.fmu={measured[0]}"]
+    if scenario.controller.settings.get("estimator", "perfect") == "perfect":
+        try:   # a controller with an estimator stage (one that reads no state needs none)
+            load_scenario(scenario.source, [*overrides, *out, "controller.estimator=ekf"])
+        except ScenarioError:
+            return out, None
+        out.append("controller.estimator=ekf")
+        return out, '--plant fmu-measured exposes no plant state: estimator set to "ekf"'
+    return out, None
 
 
 def score(traj, scenario) -> dict:

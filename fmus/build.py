@@ -68,7 +68,7 @@ SRC_DIR = FMUS_DIR / "src"
 def _build_home() -> Path:
     """Where the FMUs are built: ``fmus/`` of a source checkout (beside its sources, git-ignored),
     else, for an installed package (whose directory may be read-only and is shared by its users),
-    the user cache (``$DISTRICTFR_CACHE``/``$XDG_CACHE_HOME``/``~/.cache``, ``districtfr/fmu``)."""
+    the user cache (:func:`districtfr.core.cache.cache_dir`, ``fmu``)."""
     if is_checkout():
         return FMUS_DIR
     from districtfr.core.cache import cache_dir

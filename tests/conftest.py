@@ -28,3 +28,13 @@ def fmu3_path() -> Path:
     if path is None:
         pytest.skip("no C compiler: the plant FMU cannot be built here")
     return Path(path)
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Checks that exist but could not run here are named after the summary, not only in the list of
+    skips: an FMU check by an independent importer that silently never ran would be worth nothing."""
+    import sys
+    mod = sys.modules.get("tests.test_fmu_thirdparty")
+    for why in getattr(mod, "NOT_RUN", []):
+        terminalreporter.write_sep("!", "NOT RUN", red=True, bold=True)
+        terminalreporter.write_line(why, red=True)

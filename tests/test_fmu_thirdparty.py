@@ -152,12 +152,18 @@ def test_an_invalid_fmu_is_refused_unless_allowed(fmu_path, tmp_path, capsys):
                  "--out", str(tmp_path / "r2")]) == 0
 
 
+#: checks that could not run on this machine, reported by tests/conftest.py after the summary
+NOT_RUN: list[str] = []
+
+
 def _ecospy():
     try:
         import ecospy
         return ecospy
     except (ImportError, OSError) as exc:  # OSError: its native library needs the TBB runtime
-        pytest.skip(f"ecospy (libecos, an independent FMI importer) not usable here: {exc}")
+        why = f"ecospy (libecos, an independent FMI importer) not usable here: {exc}"
+        NOT_RUN.append(why + " — on Debian: apt-get install libtbb12")   # said again after the summary
+        pytest.skip(why)
 
 
 def test_an_independent_importer_reproduces_the_golden_run_with_both_fmus(fmu_path, fmu3_path):

@@ -13,7 +13,7 @@
       ↑
     cosim.studies              many runs: sweeps, capacity, robustness
       ↑
-    cosim.bench                the speed figures (of runs and of studies)
+    cosim.bench, cosim.api     the speed figures (of runs and of studies); the Python API
       ↑
     cosim.cli                  the ``cosim`` command
 
@@ -55,6 +55,7 @@ FLOORS = {
     "districtfr.cosim": 4,
     "districtfr.cosim.studies": 5,
     "districtfr.cosim.bench": 6,
+    "districtfr.cosim.api": 6,
     "districtfr.cosim.cli": 7,
 }
 #: packages that may import a concrete plant package (``districtfr.models.<plant>``)

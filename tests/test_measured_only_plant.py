@@ -79,10 +79,13 @@ def test_closed_loop_through_the_measured_only_fmu_equals_the_full_fmu(tmp_path,
     decisions = ["u1", "u2", "u1_cmd", "u2_cmd", "status"] + [
         c for c in full.columns if c.startswith("info_") and not c.startswith("info_t_")
         and c not in ("info_decide_time_s",) and pd.api.types.is_numeric_dtype(full[c])]
-    compared = ["y1_mw", "y2_mjps", "pressure_kpa"] + readings + decisions
+    # the plant's truth of every site beside the readings, in kPa, for the plant without state too
+    compared = ["y1_mw", "y2_mjps", "pressure_kpa", "p1_kpa", "p2_kpa"] + readings + decisions
     assert set(compared) <= set(meas.columns)
     assert len(decisions) > 40 and "info_est_d_Q_L2" in decisions and "info_innov_p1_kpa" in decisions
     assert (full["meas_pressure_kpa"] - full["pressure_kpa"]).abs().max() > 0.1   # noisy readings
+    assert (meas["meas_p1_kpa"] - meas["p1_kpa"]).abs().max() > 0.1
+    assert meas["p1_kpa"].between(700, 860).all() and meas["p2_kpa"].between(700, 860).all()
     for c in compared:
         a, b = full[c].to_numpy(), meas[c].to_numpy()
         if a.dtype.kind == "f":

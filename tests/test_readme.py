@@ -1,4 +1,4 @@
-"""The README's Python snippets run as written (the second builds a run the first then loads)."""
+"""The README's Python snippets run as written."""
 import re
 
 import pytest
@@ -33,12 +33,16 @@ def test_readme_python_snippets_run(tmp_path, monkeypatch, capsys):
     assert binding["y2_mjps"].min() == pytest.approx(1.65, abs=2e-5)
     printed = re.search(r"min y2 over t = 1300-1500 s: ([0-9.]+) MJ/s", capsys.readouterr().out)
     assert printed and float(printed.group(1)) == pytest.approx(1.65, abs=2e-5)
-    # the load snippet on a run directory written by the CLI
-    from districtfr.cosim.cli.main import main
-    run_dir = tmp_path / "run"
-    assert main(["run", "scenarios/open_loop.toml", "--set", "run.t_start_s=0", "--set", "run.duration_s=20",
-                 "--out", str(run_dir),
-                 "--quiet", "--plant", "python"]) == 0
-    ns = {"run_dir": run_dir}
-    exec(compile(load_snippet, "README.md[load]", "exec"), ns)
-    assert len(ns["traj"]) == 10
+    # the API snippet, in an empty folder (its run goes to runs/ there)
+    monkeypatch.chdir(tmp_path)
+    ns = {}
+    exec(compile(load_snippet, "README.md[api]", "exec"), ns)
+    run = ns["run"]
+    assert run.ok and run.run_dir.parent == (tmp_path / "runs").resolve() and len(run.trajectory) == 390
+    out = capsys.readouterr().out
+    first = out.splitlines()[0].split()
+    assert first[0] == "True"
+    assert float(first[1]) == pytest.approx(run.metrics["p1_max_kpa"]) == pytest.approx(run.trajectory["p1_kpa"][
+        run.trajectory["t_s"] >= 0].max())
+    assert float(first[2]) == pytest.approx(run.metrics["pjm_composite"])
+    assert "p1" in out and "p2" in out and "mean" in out   # the sites' describe() table

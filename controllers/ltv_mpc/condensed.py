@@ -214,6 +214,9 @@ class _ProxSuite(_DenseSolver):
 
     def solve(self, H, f, C, b):
         import proxsuite
+
+        from districtfr.core.native import quiet_exit_leak_reports
+        quiet_exit_leak_reports()
         ny, m = H.shape[0], C.shape[0]
         lo = np.full(m, -1e20)
         if self._qp is None:

@@ -88,6 +88,9 @@ class SparseBackend(Backend):
             return (np.array(solver.solution.x) if ok else None, True, f"qpalm {info.status}",
                     int(info.iter))
         import proxsuite
+
+        from districtfr.core.native import quiet_exit_leak_reports
+        quiet_exit_leak_reports()
         qp = proxsuite.proxqp.sparse.QP(n, len(eq), len(h))
         qp.settings.eps_abs, qp.settings.eps_rel = TOL, 0.0
         qp.init(self.P_sym, q, Aeq.tocsc(), beq, G.tocsc(), np.full(len(h), -1e20), h)

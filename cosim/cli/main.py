@@ -89,29 +89,6 @@ def metrics_table(columns: dict[str, dict], settings=None) -> str:
 # ---------------------------------------------------------------------------------------------- run
 
 
-def _measured_plant_overrides(scenario, overrides=()) -> list[str]:
-    """``--plant fmu-measured``: the plant's FMU that exposes only its inputs and measured outputs,
-    and (the plant's state being hidden) the EKF where the scenario reads the state directly."""
-    from districtfr.cosim.scenario import named_fmus
-
-    measured = [p for p, (only, version) in named_fmus(scenario.plant_model).items() if only and version == 2]
-    if not measured:
-        from districtfr.core.errors import InputError
-        raise InputError(f"--plant fmu-measured: the plant model {scenario.plant_model.name!r} has no "
-                         f"measured-only FMU of its own; name one with --set plant.fmu=PATH")
-    from districtfr.cosim.scenario import ScenarioError, load_scenario
-
-    out = ["plant.kind=fmu", f"plant.fmu={measured[0]}"]
-    if scenario.controller.settings.get("estimator", "perfect") == "perfect":
-        try:   # a controller with an estimator stage (one that reads no state needs none)
-            load_scenario(scenario.source, [*overrides, *out, "controller.estimator=ekf"])
-        except ScenarioError:
-            return out
-        out.append("controller.estimator=ekf")
-        print("note: --plant fmu-measured exposes no plant state: estimator set to \"ekf\"", file=sys.stderr)
-    return out
-
-
 def _cmd_run(args) -> int:
     from districtfr.cosim.loop.progress import ProgressBar
     from districtfr.cosim.prepare import prepare
@@ -121,7 +98,11 @@ def _cmd_run(args) -> int:
     path = find_scenario(args.scenario) if args.scenario else default_scenario_path()
     overrides = list(args.set or [])
     if args.plant == "fmu-measured":
-        overrides = _measured_plant_overrides(load_scenario(path, overrides), overrides) + overrides
+        from districtfr.cosim.runs import measured_plant_overrides
+        extra, note = measured_plant_overrides(load_scenario(path, overrides), overrides)
+        if note:
+            print(f"note: {note}", file=sys.stderr)
+        overrides = extra + overrides
         args.plant = None
     scenario = load_scenario(path, overrides)
     if args.check or args.resolved:

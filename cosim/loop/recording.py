@@ -264,7 +264,7 @@ class RunRecorder(MemoryRecorder):
         """Claim the run directory for this run, atomically: the claim file is created exclusively
         (a second run on the directory is refused, whichever starts first) and locked while the
         run goes (a resume of a directory another process is writing is refused too)."""
-        import fcntl
+        from districtfr.core.lock import try_lock
 
         d = self.run_dir
         try:
@@ -298,9 +298,7 @@ class RunRecorder(MemoryRecorder):
             if exc.errno == errno.ELOOP:
                 raise RunDirError(f"{claim}: is a symlink; refusing to write through it") from None
             raise RunDirError(f"{d}: cannot claim the run directory ({exc.strerror})") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        if not try_lock(fd):
             os.close(fd)
             raise RunDirError(f"{d} is being written by another run ({_claim_owner(claim)}); "
                               f"choose another directory") from None
