@@ -162,3 +162,35 @@ def test_rows_linearized_along_the_nominal_are_the_same_on_the_condensed_and_cvx
         _plan_against_the_model(ctrl)
         plans[path] = np.asarray(ctrl._plan)
     np.testing.assert_allclose(plans["condensed"], plans["cvxpy"], rtol=0, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_the_heat_flow_range_bounds_the_set_point_so_the_fuel_valves_do_not_chatter_at_the_floor(tmp_path):
+    """regulation_day_keep_out on 07-16 to t = 1,500 s: y2 reaches its 0.15-MJ/s floor at t ≈ 1,200 s.
+    With the floor on the sampled prediction only (min_heat_flow, the same 0.15 MJ/s) the plan swings
+    y2's set-point between ≈ 0 and 0.33 MJ/s every step: both inputs reverse on most steps and y2
+    dips below the floor between the samples' checks. The heat_flow_range term also bounds the
+    set-point: no reversal, y2 at or above its floor."""
+    from districtfr.cosim.runs import run_scenario
+
+    base = ["run.duration_s=1500", "plant.kind=python"]
+    only_samples = ['controller.terms=[{name = "min_heat_flow", floor_mjps = 0.15}, '
+                    '{name = "site_pressure_band", penalty_per_kpa = 100.0, linearization = "nominal"}, '
+                    '{name = "pressure_keep_out", margin_kpa = 25.0, weight = 0.01}]']
+    runs = {}
+    for label, sets in (("range", base), ("samples only", [*base, *only_samples])):
+        sc = load_scenario(REPO / "scenarios" / "regulation_day_keep_out.toml", sets)
+        res = run_scenario(sc, run_dir=tmp_path / label.replace(" ", "_"), figures=False)
+        assert res.status == "complete", (label, res.status)
+        runs[label] = res
+    traj = runs["range"].trajectory()
+    late = traj[traj["t_s"] >= 1100]
+    assert late["y2_mjps"].min() < 0.16                   # the floor is reached in this window
+    du = np.diff(late["u2"].to_numpy())
+    reversals = int(((du[1:] * du[:-1] < 0) & (np.abs(du[1:]) > 0.01)).sum())
+    assert reversals <= 2 and runs["range"].metrics["u2_chatter_max_per_10min"] <= 10
+    assert traj.loc[traj["t_s"] >= 0, "y2_mjps"].min() >= 0.15 - 1e-6
+    # the formulation that bounds only the samples chatters in the same window
+    assert runs["samples only"].metrics["u2_chatter_max_per_10min"] > 50
+    assert runs["samples only"].metrics["y1_err_rms_mw"] == pytest.approx(runs["range"].metrics["y1_err_rms_mw"],
+                                                                          rel=0.1)
