@@ -141,7 +141,8 @@ def heat_flow_range(min_mjps: float = 0.3, max_mjps: float = 3.5) -> Term:
     both fuel valves chattered (``regulation_day_keep_out``, 07-16, t = 1,200–1,500 s: 113 reversals
     of u2 in 10 min, y2 down to 0.1476 MJ/s; with the set-point bounded: none, y2 ≥ 0.1500). The
     ceiling stays on the samples only: bounding the set-point there as well left OSQP (the CVXPY
-    reference path) unconverged after 20,000 iterations on a case where the bound is inactive."""
+    reference path) unconverged after 20,000 iterations on a case where the bound is inactive. A
+    smaller cycle remains at the ceiling (07-17, y2 at 3.0 MJ/s near t = 36,000 s: u2 ± 0.015)."""
     lo, hi = float(min_mjps), float(max_mjps)
     if not lo < hi:
         raise ValueError(f"heat_flow_range: needs min_mjps < max_mjps, got {[lo, hi]}")

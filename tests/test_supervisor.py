@@ -210,3 +210,53 @@ def test_a_plant_without_state_is_supervised_on_what_its_readings_imply():
     fast = dict(sig, f1_dev_hz=1.5 * 0.05)   # the plant's default max_speed_dev_hz
     reason = sv.trip_reason(SimpleNamespace(**{**vars(m), "signals": fast}))
     assert reason is not None and reason.startswith("loss of synchronism: generator 1 speed deviation")
+
+
+def test_the_heat_balance_law_gives_the_equilibrium_inputs_where_the_heat_balances():
+    """At any equilibrium of the model (here 5 and 6.5 MW, pressures at the band's middle) each
+    site's boiler heat equals its demand ± the pipe flow, so the heat-balance law returns exactly the
+    equilibrium's inputs; with site 1 10 kPa high both sites get less fuel, by the same pressure rate."""
+    for y1_pu in (1.0, 1.3):
+        x, u = (np.asarray(a, float) for a in equilibrium(y1_pu, mean_pressure_kpa=780.0, P=P))
+        law = SafeLaw(P, band_kpa=(730.0, 830.0))
+        np.testing.assert_allclose(law.heat_balance(x), u, atol=1e-12)
+        high = x.copy()
+        high[10] += 10e3 / D.p_r
+        u_high = law.heat_balance(high)
+        assert u_high[0] < u[0] and u_high[1] < u[1]
+        # each site's pressure rate (model right-hand side at rest in the fuel states) is the same
+        rates = []
+        for uu in (u, u_high):
+            xs = high.copy()
+            xs[[0, 3]] = [P.alpha1 + (1 - P.alpha1) * uu[0], P.alpha2 + (1 - P.alpha2) * uu[1]]
+            xs[[1, 2, 4, 5]] = xs[[0, 0, 3, 3]]
+            rates.append(np.asarray(rhs_function()(xs, uu, P.vector())).ravel()[[10, 11]])
+        dp = rates[1]
+        assert dp[0] == pytest.approx(dp[1], rel=1e-9) and dp[0] == pytest.approx(
+            -5e3 / D.p_r / law.pressure_time_constant_s, rel=1e-9)
+
+
+def _weak_tie_run(law_margin_kpa, n_steps=600):
+    """Generator 1 on a tie too weak for its power (B10 = 0.6 p.u.): it slips poles from the start."""
+    weak = TwoSiteParams(B10=0.6)
+    sup = Supervisor.for_plant(PLANT, weak, band_kpa=(730.0, 830.0))
+    sup.safety.law._margin_kpa = law_margin_kpa
+    ref = paper_reference(load_regd(shared_data_dir() / "regd_paper_40min_2s.csv"))
+    res = run(PythonPlant(weak), LTVMPC(P), ref, MasterSettings(n_steps=n_steps, x0=X_EQ, t0_s=0.0),
+              supervisor=sup)
+    return sup, res.trajectory()
+
+
+def test_after_a_pole_slip_the_safe_law_holds_every_site_pressure():
+    """The LQR of the nominal linearization alone (the heat-balance mode never entered) drives both
+    fuel valves open and the pressure far above anything a network survives; with the heat balance
+    beyond the trip margin every site stays within 700-860 kPa for the 20 min, the run tripped."""
+    lqr_only_sup, lqr_only = _weak_tie_run(law_margin_kpa=1e9)
+    assert lqr_only[["p1_kpa", "p2_kpa"]].to_numpy().max() > 950.0        # and rising 0.4 kPa/s
+    sup, tr = _weak_tie_run(law_margin_kpa=15.0)
+    assert sup.n_trips >= 1 and "loss of synchronism" in sup.events[0].reason
+    assert tr["delta1"].abs().max() > 10 * math.pi              # it does slip poles all along
+    p = tr[["p1_kpa", "p2_kpa"]].to_numpy()
+    assert 700.0 < p.min() and p.max() < 860.0
+    assert p.max() < 830.0 + 15.0 + 1.0                          # the law's own margin, overshoot < 1 kPa
+    assert sup.safety.summary()["heat_balance_steps"] > 0

@@ -14,12 +14,28 @@ of it (:class:`districtfr.core.plant.Safety`). The plant is outside its safe reg
 The **recovery region** is smaller: the pressure within the band shrunk by ``recover_margin_kpa``,
 speed deviations below half the trip limit, rotor angles below the limit, y2 in its nominal direction.
 
-The **safe law** (:class:`SafeLaw`) is u = u_eq − K·(x − x_eq), saturated to the input limits, with K
-the discrete LQR gain of the model linearized at its nominal equilibrium (x_eq, u_eq) and discretized
-(ZOH) at Ts; the weights follow Bryson's rule from the supervisor's own limits (each state weighted by
-1/(its admissible deviation)²), so nothing is hand tuned. The mean pressure is an integrator of the
-model under held inputs (the heat balance does not depend on the pressure level), so the open-loop law
-would hold a pressure outside the band there; the LQR brings it back.
+The **safe law** (:class:`SafeLaw`) has two parts. While both generators are in step it is
+u = u_eq − K·(x − x_eq), saturated to the input limits, with K the discrete LQR gain of the model
+linearized at its nominal equilibrium (x_eq, u_eq) and discretized (ZOH) at Ts; the weights follow
+Bryson's rule from the supervisor's own limits (each state weighted by 1/(its admissible deviation)²),
+so nothing is hand tuned. The mean pressure is an integrator of the model under held inputs (the heat
+balance does not depend on the pressure level), so the open-loop law would hold a pressure outside the
+band there; the LQR brings it back.
+
+Far from the nominal equilibrium the linearization says nothing about the plant: with a generator
+slipping poles on a tie too weak for its power, or a reference beyond the district's capacity, the LQR
+saturated both fuel valves open and the pressure rose without bound (0.66 kPa/s, measured). So while a
+generator is off synchronous speed by more than the trip limit, once a site's pressure is more than
+``margin_kpa`` outside the band (the supervisor's trip margin) and until every site is
+``recover_margin_kpa`` back inside it, the law is the **heat balance** of each site, exact for any
+electrical state: the fuel that makes each boiler's heat
+equal its demand plus (site 1) or minus (site 2) the measured pipe flow, and moves both header
+pressures alike so that their mean returns to the band's middle at the rate 1/``pressure_time_constant_s``
+(the pipe's pressure drop between the sites is left as the flow sets it: pulling each site to the
+middle would stop the flow), Q_i = q_L,i ± k_Q·U − t_h,i·(p̄ − p_mid)/τ, inverted through the turbine's static fuel map
+(V = α + (1 − α)·u at rest, Q = q_h·(P_g + β)/(1 + β)). The electrical side is left to the grid:
+with the mechanical power back near its balance, a slipping rotor is pulled back into step by the
+tie (or, on a tie too weak to carry it, keeps slipping with the pressure held).
 """
 from __future__ import annotations
 
@@ -63,18 +79,29 @@ class SafeLaw:
     equilibrium angle; speeds: the trip limit; fuel states: the full input range; pipe velocity: its
     equilibrium value, i.e. no reversal), R = diag(1/Δu²) with Δu the input ranges.
     ``gain`` K (2, 13), ``closed_loop_radius`` the spectral radius of A_d − B_d·K (< 1).
+    Far outside the band (``margin_kpa``, back at ``recover_margin_kpa`` inside) each site's heat
+    balance instead (:meth:`heat_balance`, module docstring); the law keeps that mode between calls.
     """
 
     def __init__(self, params=None, *, ts_s: float = TS_S, band_kpa=(730.0, 830.0), u_min=(0.0, 0.0),
-                 u_max=(1.0, 1.0), max_angle_rad: float = math.pi / 2, max_speed_dev_hz: float = 0.05) -> None:
+                 u_max=(1.0, 1.0), max_angle_rad: float = math.pi / 2, max_speed_dev_hz: float = 0.05,
+                 margin_kpa: float = 15.0, recover_margin_kpa: float = 5.0) -> None:
         import casadi as ca
         import scipy.linalg
 
         self.params = params if params is not None else TwoSiteParams()
         D = derived(self.params)
+        self._derived = D
+        self._band = (float(band_kpa[0]), float(band_kpa[1]))
+        self._margin_kpa, self._recover_kpa = float(margin_kpa), float(recover_margin_kpa)
+        self._balancing = False
+        self._max_speed_dev_hz = float(max_speed_dev_hz)
+        #: steps on which the heat-balance law acted
+        self.n_balance_steps = 0
         self.u_min, self.u_max = np.asarray(u_min, float), np.asarray(u_max, float)
         lo, hi = band_kpa
         mid_kpa = 0.5 * (lo + hi)
+        self._p_mid = (mid_kpa * 1e3 - D.p_origin) / D.p_r
         self.x_eq, self.u_eq = (np.asarray(a, float) for a in equilibrium(mean_pressure_kpa=mid_kpa,
                                                                          P=self.params))
         f = rhs_function()
@@ -132,7 +159,56 @@ class SafeLaw:
                                                 np.min(d_lim / d_peak)))
         self.max_pressure_error_kpa = self.max_pressure_error * D.p_r / 1e3
 
+    #: time constant of the heat-balance law's pressure return [s] (slow against the fuel lags,
+    #: ≈ 0.5 s, so that their transient does not matter; fast against the minutes the band spans)
+    pressure_time_constant_s = 60.0
+
+    def balancing(self, x) -> bool:
+        """Whether the heat-balance law acts at state ``x``: while a generator is off synchronous
+        speed by more than the trip limit, with hysteresis on the site pressures (in beyond
+        ``margin_kpa`` outside the band, out ``recover_margin_kpa`` inside it). With the generators
+        in step the LQR acts, whose limited pressure error keeps them in step (the heat balance's
+        faster fuel swing slipped a pole from 690 kPa, measured)."""
+        x = np.asarray(x, float)
+        p = (self._derived.p_origin + self._derived.p_r * x[list(_P)]) / 1e3
+        lo, hi = self._band
+        slipping = any(abs(x[wi]) / (2 * math.pi * te) > self._max_speed_dev_hz
+                       for wi, te in zip(_OMEGA, (self.params.t_e1, self.params.t_e2)))
+        if not np.all(np.isfinite(p)):
+            self._balancing = True
+        elif self._balancing:
+            self._balancing = slipping and not bool(np.all((p >= lo + self._recover_kpa)
+                                                           & (p <= hi - self._recover_kpa)))
+        else:
+            self._balancing = slipping and bool(np.any((p < lo - self._margin_kpa) | (p > hi + self._margin_kpa)))
+        return self._balancing
+
+    def reset(self) -> None:
+        self._balancing = False
+
+    def heat_balance(self, x) -> np.ndarray:
+        """The fuel of each site that balances its heat demand and the pipe flow and returns the mean
+        header pressure to the band's middle (module docstring), saturated to the input limits."""
+        x = np.asarray(x, float)
+        P, D = self.params, self._derived
+        qn = D.k_Q * x[_U]
+        tau = self.pressure_time_constant_s
+        err = 0.5 * (x[_P[0]] + x[_P[1]]) - self._p_mid
+        u = np.empty(2)
+        for i, (q_l, q_h, t_h, alpha, beta, sign) in enumerate((
+                (D.q_L1, D.q_h1, D.t_h1, P.alpha1, P.beta1, 1.0),
+                (D.q_L2, D.q_h2, D.t_h2, P.alpha2, P.beta2, -1.0))):
+            q = q_l + sign * qn - t_h * err / tau
+            pg = q * (1 + beta) / q_h - beta
+            u[i] = (pg - alpha) / (1 - alpha)
+        if not np.all(np.isfinite(u)):
+            return self.u_eq.copy()
+        return np.clip(u, self.u_min, self.u_max)
+
     def __call__(self, x) -> np.ndarray:
+        if self.balancing(x):
+            self.n_balance_steps += 1
+            return self.heat_balance(x)
         e = np.asarray(x, float) - self.x_eq
         for i in _DELTA:
             e[i] = (e[i] + math.pi) % (2 * math.pi) - math.pi
@@ -159,7 +235,8 @@ class TwoSiteSafety:
         self.max_angle_rad, self.max_speed_dev_hz = float(s["max_angle_rad"]), float(s["max_speed_dev_hz"])
         self.reversal_tol_mjps = float(s["reversal_tol_mjps"])
         self.law = SafeLaw(self.params, ts_s=ts_s, band_kpa=self.band_kpa or (730.0, 830.0), u_min=u_min,
-                           u_max=u_max, max_angle_rad=self.max_angle_rad, max_speed_dev_hz=self.max_speed_dev_hz)
+                           u_max=u_max, max_angle_rad=self.max_angle_rad, max_speed_dev_hz=self.max_speed_dev_hz,
+                           margin_kpa=self.margin_kpa, recover_margin_kpa=self.recover_margin_kpa)
         self.y2_nominal_mjps = equilibrium_heat_flow_mjps(1.0, self.params)
         self.t_e = (self.params.t_e1, self.params.t_e2)
         self._x_missing = None
@@ -218,5 +295,7 @@ class TwoSiteSafety:
         return law(x) if x is not None else np.clip(law.u_eq, law.u_min, law.u_max)
 
     def summary(self) -> dict:
-        return {"type": "LQR at the nominal equilibrium (Bryson weights)",
-                "closed_loop_spectral_radius": self.law.closed_loop_radius}
+        return {"type": "LQR at the nominal equilibrium (Bryson weights); each site's heat balance "
+                        "while a site pressure is beyond the trip margin",
+                "closed_loop_spectral_radius": self.law.closed_loop_radius,
+                "heat_balance_steps": self.law.n_balance_steps}
