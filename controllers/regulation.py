@@ -134,22 +134,21 @@ def heat_flow_range(min_mjps: float = 0.3, max_mjps: float = 3.5) -> Term:
     """y2[k+l|k] in [``min_mjps``, ``max_mjps``] [MJ/s] for l = 1…N, hard: the floor keeps the steam
     flowing from site 1 to site 2 (no reversal, no stagnation), the ceiling is the pipe's capacity.
 
-    The floor holds for y2's set-point v2 of each stage too (the inner loop gives v unit DC gain, and
+    The range holds for y2's set-point v2 of each stage too (the inner loop gives v unit DC gain, and
     with its real poles y2 approaches a set-point without overshoot). Bounding only the sampled
     prediction let a plan command y2 through the floor within a stage and catch it at the next
     sample: with y2 at its floor the set-point then swung between ≈ 0 and 0.33 MJ/s every step and
     both fuel valves chattered (``regulation_day_keep_out``, 07-16, t = 1,200–1,500 s: 113 reversals
-    of u2 in 10 min, y2 down to 0.1476 MJ/s; with the set-point bounded: none, y2 ≥ 0.1500). The
-    ceiling stays on the samples only: bounding the set-point there as well left OSQP (the CVXPY
-    reference path) unconverged after 20,000 iterations on a case where the bound is inactive. A
-    smaller cycle remains at the ceiling (07-17, y2 at 3.0 MJ/s near t = 36,000 s: u2 ± 0.015)."""
+    of u2 in 10 min, y2 down to 0.1476 MJ/s; with the set-point bounded: none, y2 ≥ 0.1500); the same
+    cycle at the ceiling (07-17, y2 at 3.0 MJ/s near t = 36,000 s, u2 ± 0.015: 118 reversals in 10
+    min) is gone with the set-point's ceiling (6)."""
     lo, hi = float(min_mjps), float(max_mjps)
     if not lo < hi:
         raise ValueError(f"heat_flow_range: needs min_mjps < max_mjps, got {[lo, hi]}")
 
     def qp(m):
         v2 = m.units.q_unit_mjps * m.v[:, 1]
-        return TermParts(constraints=[m.y2_mjps >= lo, m.y2_mjps <= hi, v2 >= lo])
+        return TermParts(constraints=[m.y2_mjps >= lo, m.y2_mjps <= hi, v2 >= lo, v2 <= hi])
 
     def nlp(m):
         return TermParts(constraints=[(y, lo, hi) for y in m.y2_mjps])

@@ -151,8 +151,11 @@ class QPSettings:
     #: 6e-6 (scaled units) on these runs and 1.2e-5 MJ/s in the first move near the nominal point,
     #: above the 1e-6 the LQR-oracle tests hold the QP to (``polishing=false`` is a valid choice
     #: where that accuracy is not needed; both paths then still agree to ≈ 2e-9).
+    #: ρ is re-adapted when the residuals' ratio passes 5 (OSQP's own default): the tighter 2 saved
+    #: ADMM iterations on the band's activation steps but never converged (20,000 iterations) once
+    #: heat_flow_range bounded y2's set-point from above while that bound was inactive.
     osqp: dict = field(default_factory=lambda: dict(eps_abs=1e-7, eps_rel=1e-7, max_iter=20000,
-                                                    polishing=True, adaptive_rho_tolerance=2.0,
+                                                    polishing=True, adaptive_rho_tolerance=5.0,
                                                     verbose=False))
     #: verification: a residual above verify_abs + verify_rel·|scale| rejects the plan
     verify_abs: float = 1e-4
