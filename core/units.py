@@ -24,6 +24,7 @@ UNITS: dict[str, dict[str, float]] = {
     "MW": {"kg": 1, "m": 2, "s": -3, "factor": 1e6},
     "MJ/s": {"kg": 1, "m": 2, "s": -3, "factor": 1e6},
     "J/Pa": {"m": 3},
+    "W/Pa": {"m": 3, "s": -1},
     "J/kg": {"m": 2, "s": -2},
     "kg/m3": {"kg": 1, "m": -3},
     "Hz": {"s": -1},

@@ -76,7 +76,8 @@ def summary_rows(model, market) -> list[tuple[str, str, str]]:
         rows += [(f"{stem}_min_{unit}", f"{stem} min [{units[name]}]", "{:.2f}"),
                  (f"{stem}_max_{unit}", f"{stem} max [{units[name]}]", "{:.2f}"),
                  (f"{stem}_outside_band_time_s", f"{stem} outside band [s]", "{:.0f}"),
-                 (f"{stem}_max_excursion_{unit}", f"{stem} max excursion [{units[name]}]", "{:.3f}")]
+                 (f"{stem}_max_excursion_{unit}", f"{stem} max excursion [{units[name]}]", "{:.3f}"),
+                 (f"{stem}_relief_time_s", f"{stem} safety valve open [s]", "{:.0f}")]
     rows += [(f"{v.name}_saturated_time_s", f"{v.name} at a limit [s]", "{:.0f}") for v in model.inputs]
     rows += [(f"{v.name}_chatter_max_per_10min", f"{v.name} reversals, most in 10 min", "{:d}") for v in model.inputs]
     rows += [("solve_time_median_ms", "solve time median [ms]", "{:.3f}"),
@@ -158,6 +159,7 @@ def compute_metrics(
     amplitude_mw: float | None = None,
     nominal_mw: float | None = None,
     ok_status: Iterable[str] | None = None,
+    relief_kpa: float | None = None,
 ) -> dict[str, float | int]:
     """Metrics of one run, time-weighted on its uniform grid.
 
@@ -187,6 +189,9 @@ def compute_metrics(
         ``status`` values (case-insensitive) that count as a successful decision; default: the
         names of the :class:`districtfr.core.contract.SolveStatus` members that are not fallbacks, as the
         master records them.
+    relief_kpa : float, optional
+        The sites' safety-valve set pressure [kPa]: adds each site's ``<site>_relief_time_s`` (time
+        above it, the valve venting). None: a plant without valves.
 
     Returns
     -------
@@ -281,6 +286,8 @@ def compute_metrics(
         out[f"{stem}_max_excursion_{unit}"] = exc = float(max(0.0, lo - np.min(p), np.max(p) - hi))
         if name in sites:
             excursions.append(exc)
+            if relief_kpa is not None:   # the site's safety valve venting
+                out[f"{stem}_relief_time_s"] = duration(p > relief_kpa)
     if excursions:
         out["site_pressure_max_excursion_kpa"] = max(excursions)
 

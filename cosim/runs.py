@@ -94,6 +94,13 @@ def measured_plant_overrides(scenario: Scenario, overrides=()) -> tuple[list[str
     return out, None
 
 
+def relief_set_kpa(model, params) -> float | None:
+    """The safety-valve set pressure [kPa] of a plant whose description has one (``relief_set_kpa``),
+    else None."""
+    fn = getattr(model, "relief_set_kpa", None)
+    return fn(params) if fn is not None else None
+
+
 def score(traj, scenario) -> dict:
     """Metrics of a trajectory (:func:`districtfr.cosim.metrics.compute_metrics` over t ≥ 0, the
     market's score from the recorded ``signal``); plant, market, limits and reference scale from
@@ -108,7 +115,8 @@ def score(traj, scenario) -> dict:
         return compute_metrics(traj, model=kw["model"], market=kw["market"], band_kpa=band,
                                u_min=tuple(kw["u_min"]), u_max=tuple(kw["u_max"]), t_from_s=0.0,
                                signal=traj["signal"].to_numpy(dtype=float), amplitude_mw=kw["amplitude_mw"],
-                               nominal_mw=kw["nominal_mw"], ok_status=OK_STATUSES)
+                               nominal_mw=kw["nominal_mw"], ok_status=OK_STATUSES,
+                               relief_kpa=relief_set_kpa(kw["model"], kw["params"]))
     except (ValueError, KeyError) as exc:
         return {"note": f"no metrics: {exc}"}
 

@@ -2,7 +2,8 @@
 
 Everything that needs the equations — the Python plant, the C code inside the FMU, the controller's
 Lie derivatives and linearizations, the NMPC baseline — gets them from :func:`symbolic_model`.
-The equations are those of paper Eq. (1); the physical parameters
+The equations are those of paper Eq. (1), with each header's safety valve added (a relief heat flow
+above its set pressure, exactly 0 below it, so every result inside the band is the paper's); the physical parameters
 enter as a symbolic vector ``p`` (order: :func:`districtfr.models.twosite.params.numeric_names`), so the
 generated C code keeps every parameter settable at run time.
 
@@ -100,6 +101,9 @@ def symbolic_model() -> SymbolicModel:
     s = P["friction_abs"]
     friction = D.k_F * U * ((1 - s) * U + s * ca.fabs(U))
     qn = D.k_Q * U
+    # safety valves: heat vented above the set pressure [units of Q_r]; exactly 0 below it
+    relief1 = P["k_relief"] * ca.fmax(0, D.p_origin + D.p_r * p1 - P["p_relief"]) / P["Q_r"]
+    relief2 = P["k_relief"] * ca.fmax(0, D.p_origin + D.p_r * p2 - P["p_relief"]) / P["Q_r"]
 
     f = ca.vertcat(
         (-V1 + P["alpha1"]) / P["t_v1"],
@@ -112,8 +116,8 @@ def symbolic_model() -> SymbolicModel:
         (Pm1 - P["D_a1"] * w1 - pe10 - pe12) / P["t_e1"],
         w2 / P["t_e2"],
         (Pm2 - P["D_a2"] * w2 - pe20 + pe12) / P["t_e2"],
-        (Q1 - D.q_L1 - qn) / D.t_h1,
-        (Q2 - D.q_L2 + qn) / D.t_h2,
+        (Q1 - D.q_L1 - qn - relief1) / D.t_h1,
+        (Q2 - D.q_L2 + qn - relief2) / D.t_h2,
         ((p1 - p2) - friction) / D.t_h3,
     )
     G = ca.SX.zeros(NX, NU)

@@ -78,6 +78,15 @@ class TwoSiteParams:
     rho_r: float = _p(4.16, "kg/m3", "reference density")
     h_r: float = _p(800.0e3 / 4.16, "J/kg", "reference specific enthalpy")
     P_base: float = _p(5.0e6, "W", "electric power base (1 p.u.)")
+    # Safety valves of the headers (one per site): above the set pressure a valve vents steam, a heat
+    # flow k_relief·(p − p_relief) out of the site's storage; exactly 0 below it. The paper's plant
+    # has none (k_relief = 0, the default, keeps every published trajectory: the authors' open-loop
+    # run reaches 875 kPa). k_relief = 600 W/Pa vents the largest surplus one site can make (full
+    # fuel, least demand: 6 − 2 = 4 MJ/s) within 7 kPa: no header then passes 860 kPa whatever the
+    # inputs (scenarios/real_plant.toml).
+    p_relief: float = _p(850.0e3, "Pa", "safety-valve set pressure of each site's header")
+    k_relief: float = _p(0.0, "W/Pa", "safety-valve relief heat flow per pascal above the set pressure "
+                         "(0: no valves, the paper's plant)", positive=False)
     friction_law: str = field(default="authors", metadata={
         "unit": "", "description": "'authors' (k_F*U*U) or 'physical' (k_F*U*|U|)"})
 
@@ -98,6 +107,8 @@ class TwoSiteParams:
                 bad.append(f"{f.name}={v!r} is not finite")
             elif f.metadata["positive"] and fv <= 0.0:
                 bad.append(f"{f.name}={v!r} must be > 0 [{f.metadata['unit']}]")
+        if isinstance(self.k_relief, (int, float)) and math.isfinite(self.k_relief) and self.k_relief < 0:
+            bad.append(f"k_relief={self.k_relief!r} must be >= 0 [W/Pa]")
         for a in ("alpha1", "alpha2"):
             v = getattr(self, a)
             if isinstance(v, (int, float)) and math.isfinite(v) and v >= 1.0:

@@ -265,6 +265,11 @@ class TwoSitePlant:
         from .safety import TwoSiteSafety
         return TwoSiteSafety(params, ts_s=ts_s, band_kpa=band_kpa, u_min=u_min, u_max=u_max, settings=settings)
 
+    def relief_set_kpa(self, params: TwoSiteParams) -> float | None:
+        """The headers' safety-valve set pressure [kPa], or None for a plant without valves
+        (``k_relief`` = 0, the paper's): above it a site vents heat (:mod:`.equations`)."""
+        return float(params.p_relief) / 1e3 if params.k_relief > 0 else None
+
     def portrait_guides(self, params: TwoSiteParams, u_min, u_max) -> dict:
         """What the (y1 [MW], y2 [MJ/s]) portrait of a run draws beside it (paper Fig. 9): the
         equilibrium line, the input-limit lines for quasi-steady flows (each ``(a, b, c, label)``:
