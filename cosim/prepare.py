@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from districtfr.controllers.registry import make_controller, make_estimator
 from districtfr.core.contract import ControllerContext, SamplingTimeMismatch
 from districtfr.cosim.loop.master import MasterSettings, check_sampling_time, run
@@ -124,6 +126,33 @@ def sensor_noise_at_nominal(sc: Scenario, params) -> dict[str, float]:
     return {name: sn.sigma_at(nominal[name]) for name, sn in sc.sensors.noise.items() if name in nominal}
 
 
+def _offer_check(model, sc: Scenario, reference: RegulationReference, settings: MasterSettings):
+    """The offer against what the district can deliver (``model.deliverable_power_mw`` of the
+    controller's model, rotor angles within ``signal.cap_at_angle_deg``): the controller's power
+    reference is capped there, so a request beyond it is not chased into a pole slip. Returns the
+    reference (capped where the plant has such a limit) and a note naming how often the request
+    passes the limit, or None."""
+    fn = getattr(model, "deliverable_power_mw", None)
+    if fn is None:
+        return reference, None
+    import dataclasses
+    import math
+
+    lo, hi = fn(sc.model_params(), math.radians(sc.signal.cap_at_angle_deg))
+    capped = dataclasses.replace(reference, power_limits_mw=(lo, hi))
+    t = settings.t0_s + settings.ts_s * np.arange(settings.n_steps, dtype=float)
+    req = reference.requested_mw(t)
+    over = (req > hi) | (req < lo)
+    if not over.any():
+        return capped, None
+    k = int(np.argmax(over))
+    return capped, (f"offer beyond what the district delivers: the power request reaches "
+                    f"{req.min():.2f}–{req.max():.2f} MW, the plant holds {lo:.2f}–{hi:.2f} MW in steady state "
+                    f"with rotor angles within {sc.signal.cap_at_angle_deg:g}°; the controller's reference is "
+                    f"capped there on {int(over.sum())} of {len(t)} steps (first at t = {t[k]:g} s); the score "
+                    f"still judges the full request")
+
+
 def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
     """Load the signal, build plant, controller and estimator, the reference and the master settings.
 
@@ -206,6 +235,9 @@ def prepare(sc: Scenario, *, plant_kind: str | None = None) -> Prepared:
     reference = RegulationReference(signal, model.roles.power, nominal_mw=sc.signal.nominal_mw,
                                     amplitude_mw=sc.signal.amplitude_mw, setpoints=sc.setpoints(),
                                     start_offset_s=sc.signal.start_offset_s)
+    reference, offer_note = _offer_check(model, sc, reference, settings)
+    if offer_note:
+        notes.append(offer_note)
     sensors = SensorModel(dict(sc.sensors.noise), sc.sensors.seed) if sc.sensors.noise else None
     d = sc.disturbances
     events = None

@@ -201,6 +201,7 @@ class SignalSpec:
     amplitude_mw: float = 2.0
     start_offset_s: float = 0.0
     references: Mapping[str, float | None] = field(default_factory=lambda: MappingProxyType({}))
+    cap_at_angle_deg: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -514,6 +515,9 @@ def scenario_schema(model) -> Section:
               doc="power reference = nominal_mw + amplitude_mw·signal"),
         Field("amplitude_mw", "float", op.amplitude_mw, unit="MW", doc="the regulation capability sold"),
         Field("start_offset_s", "float", 0.0, unit="s", min=0.0, doc="signal time at run time 0"),
+        Field("cap_at_angle_deg", "float", 60.0, unit="deg", min=0.0, min_exclusive=True, max=90.0,
+              doc="the controller's power reference is capped at what the plant delivers in steady state "
+                  "with every rotor angle within this (90: the static stability limit itself)"),
         *setpoints,
     ), doc="the market's signal and the references")
     band_doc = ("[low, high], or false (no pressure constraint)" if op.band_kpa is None else
@@ -683,7 +687,8 @@ def parse_scenario(raw: dict, *, source: Path | None = None) -> Scenario:
     refs = {name: sg[reference_name(name)] for name in model.roles.setpoints}
     signal = SignalSpec(file=spath if spath is not None else Path(sfile or ""), market=sg["market"],
                         column=sg["column"], nominal_mw=sg["nominal_mw"], amplitude_mw=sg["amplitude_mw"],
-                        start_offset_s=sg["start_offset_s"], references=MappingProxyType(refs))
+                        start_offset_s=sg["start_offset_s"], references=MappingProxyType(refs),
+                        cap_at_angle_deg=sg["cap_at_angle_deg"])
 
     rn = v["run"]
     run = RunSpec(ts_s=rn["ts_s"], t_start_s=rn["t_start_s"], duration_s=rn["duration_s"],
@@ -996,6 +1001,7 @@ def resolve(scenario: Scenario) -> dict:
                    "column": scenario.signal.column or mk.signal_column,
                    "nominal_mw": scenario.signal.nominal_mw, "amplitude_mw": scenario.signal.amplitude_mw,
                    "start_offset_s": scenario.signal.start_offset_s,
+                   "cap_at_angle_deg": scenario.signal.cap_at_angle_deg,
                    **{reference_name(name): value for name, value in setpoints.items()}},
         "run": {"ts_s": scenario.run.ts_s, "t_start_s": scenario.run.t_start_s,
                 "duration_s": scenario.run.duration_s,

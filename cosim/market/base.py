@@ -74,7 +74,9 @@ class RegulationReference:
     value at signal time ``signal.t_s[0] + start_offset_s + t`` (last sample held past the end: the
     paper's authors fall back to nominal instead; holding avoids an artificial step when a preview
     reaches past the data). ``power_output`` follows ``nominal_mw + amplitude_mw · signal`` [MW];
-    every output of ``setpoints`` (name → value in its unit) is held constant.
+    every output of ``setpoints`` (name → value in its unit) is held constant. ``power_limits_mw``
+    (low, high) caps the power reference there (what the plant can deliver: the market's request
+    beyond it is still what the score judges, from the signal).
     """
 
     signal: MarketSignal
@@ -83,6 +85,12 @@ class RegulationReference:
     amplitude_mw: float
     setpoints: Mapping[str, float] = field(default_factory=dict)
     start_offset_s: float = 0.0
+    power_limits_mw: tuple[float, float] | None = None
+
+    def requested_mw(self, t_s) -> np.ndarray:
+        """The market's power request ``nominal_mw + amplitude_mw · signal`` [MW] at run times ``t_s``,
+        before any cap."""
+        return self.nominal_mw + self.amplitude_mw * self.signal_at(t_s)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -98,7 +106,10 @@ class RegulationReference:
     def sample(self, t_s) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """(signal [-], {output: reference}) at run times ``t_s`` (n,) [s]."""
         s = self.signal_at(t_s)
-        refs = {self.power_output: self.nominal_mw + self.amplitude_mw * s}
+        power = self.nominal_mw + self.amplitude_mw * s
+        if self.power_limits_mw is not None:
+            power = np.clip(power, *self.power_limits_mw)
+        refs = {self.power_output: power}
         for name, value in self.setpoints.items():
             refs[name] = np.full(s.shape, float(value))
         return s, refs

@@ -265,6 +265,30 @@ class TwoSitePlant:
         from .safety import TwoSiteSafety
         return TwoSiteSafety(params, ts_s=ts_s, band_kpa=band_kpa, u_min=u_min, u_max=u_max, settings=settings)
 
+    def deliverable_power_mw(self, params: TwoSiteParams, max_angle_rad: float) -> tuple[float, float]:
+        """(low, high) [MW] of the power into the grid the district can hold in steady state with
+        both rotor angles within ``max_angle_rad`` of the bus. In steady state each generator's
+        electrical output equals its turbine's mechanical power (at most k_e,i at full fuel), and
+        the grid receives their sum P_e10 + P_e20 (the tie's flow P_e12 cancels); the high end is
+        the largest such sum over the angles (a two-variable maximization, solved once), the low
+        end 0 (no-load fuel gives no mechanical power)."""
+        import scipy.optimize
+
+        lim = min(float(max_angle_rad), math.pi / 2)
+        a = params.E1 * params.E0 * params.B10
+        b = params.E2 * params.E0 * params.B20
+        c = params.E1 * params.E2 * params.B12
+        grid = lambda d: a * math.sin(d[0]) + b * math.sin(d[1])              # noqa: E731
+        cons = [{"type": "ineq", "fun": lambda d: params.k_e1 - a * math.sin(d[0]) - c * math.sin(d[0] - d[1])},
+                {"type": "ineq", "fun": lambda d: params.k_e2 - b * math.sin(d[1]) + c * math.sin(d[0] - d[1])}]
+        best = 0.0
+        for start in ((0.5 * lim, 0.5 * lim), (lim, 0.2 * lim), (0.2 * lim, lim)):
+            r = scipy.optimize.minimize(lambda d: -grid(d), start, method="SLSQP", constraints=cons,
+                                        bounds=[(-lim, lim), (-lim, lim)], options={"ftol": 1e-12})
+            if r.success and all(g["fun"](r.x) >= -1e-9 for g in cons):
+                best = max(best, grid(r.x))
+        return 0.0, float(best * params.base_mw)
+
     def relief_set_kpa(self, params: TwoSiteParams) -> float | None:
         """The headers' safety-valve set pressure [kPa], or None for a plant without valves
         (``k_relief`` = 0, the paper's): above it a site vents heat (:mod:`.equations`)."""
