@@ -99,3 +99,19 @@ def test_known_model_cells_give_the_controller_the_true_plant():
     assert rb.summary(out) == (0, 1, ["nominal"])
     told = rb.cell_overrides("known", c["Q_L2 step +10% mid-run"], "python")
     assert "disturbances.told=true" in told and "disturbances.told=true" not in ov
+
+
+def test_the_band_criterion_judges_each_site_not_only_the_mean():
+    """A run whose mean pressure stays inside while site 1 is 1.3 kPa above the band for 342 s (as
+    Fig. 6-formulation runs were) misses the band criterion; the site's numbers are the cell's."""
+    import numpy as np
+    t = np.arange(-10.0, 1200.0, 2.0)
+    traj = pd.DataFrame({"t_s": t, "pressure_kpa": 800.0, "y1_mw": 5.0, "y1_ref_mw": 5.0,
+                         "decide_time_s": 1e-3, "status": "OK", "reason": ""})
+    metrics = {"pressure_max_excursion_kpa": 0.0, "pressure_outside_band_time_s": 0.0,
+               "p1_max_excursion_kpa": 1.3, "p1_outside_band_time_s": 342.0,
+               "p2_max_excursion_kpa": 0.0, "p2_outside_band_time_s": 0.0,
+               "site_pressure_max_excursion_kpa": 1.3, "pjm_composite": 0.9}
+    row = rb._cell_metrics(traj, metrics, (730.0, 830.0))
+    assert row["band_excursion_kpa"] == 1.3 and row["outside_band_s"] == 342.0
+    assert rb.judge({**row, "restarts": 0, "no_qp_steps": 0}, 0.9)["band"] == "missed"

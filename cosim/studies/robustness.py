@@ -7,7 +7,8 @@ with the state estimator and offset-free targets (``estimator = "ekf"``), with t
 knows the plant (``known``, below: each case's perfect-model run) and with the paper's full-state
 assumption (``estimator = "perfect"``, nominal model). Each EKF cell is marked met/missed against:
 
-* ``band``: the TRUE mean pressure leaves the band by at most 0.5 kPa;
+* ``band``: no site's TRUE pressure (nor their mean) leaves the band by more than 0.5 kPa (the supply
+  contract is per site: judging the mean alone called "met" runs with a site 1.3 kPa out for 342 s);
 * ``offset``: when the band is not active, the mean y1 tracking error is at most 0.02 MW (steps at
   t ≥ 0 whose true pressure is ≥ 2 kPa inside the band and whose soft-band slack is zero); "not
   judged" over fewer than :data:`MIN_INACTIVE_STEPS` such steps (a run too short to tell);
@@ -108,8 +109,11 @@ def _cell_metrics(traj, metrics: dict, band) -> dict:
         on = (lo <= band[0] + bo + 0.05) | (hi >= band[1] - bo - 0.05)
         active = float(on[t >= 0].mean()) if (t >= 0).any() else math.nan
     return {
-        "band_excursion_kpa": float(metrics.get("pressure_max_excursion_kpa", math.nan)),
-        "outside_band_s": float(metrics.get("pressure_outside_band_time_s", math.nan)),
+        "band_excursion_kpa": max(float(metrics.get("pressure_max_excursion_kpa", math.nan)),
+                                  float(metrics.get("site_pressure_max_excursion_kpa", 0.0))),
+        "outside_band_s": max([float(metrics.get("pressure_outside_band_time_s", math.nan))]
+                              + [float(v) for k, v in metrics.items()
+                                 if k.endswith("_outside_band_time_s") and k != "pressure_outside_band_time_s"]),
         "y1_offset_mw": float(np.mean(e[inactive])) if inactive.any() else math.nan,
         "inactive_steps": int(inactive.sum()),
         "y1_rms_mw": float(metrics.get("y1_err_rms_mw", math.nan)),
