@@ -12,7 +12,17 @@ from districtfr.models.twosite.params import TwoSiteParams
 def test_cases_are_computed_from_the_nominal_model():
     c = rb.cases(1200.0, TwoSiteParams())
     P = TwoSiteParams()
-    assert len(c) == 1 + 9 * 2 + 2 + 2
+    # nominal, ±each group, heat step, noise, all ±, 5 random draws, ±20 % untold steps, 3 faults × 2 sites
+    assert len(c) == 1 + 9 * 2 + 2 + 2 + 5 + 2 + 6
+    draws = [c[f"random draw {s}"] for s in rb.RANDOM_SEEDS]
+    assert len({tuple(d) for d in draws}) == 5 and draws[0] == rb.cases(1200.0, TwoSiteParams())["random draw 1"]
+    for d in draws:   # each parameter within its group's range of the nominal
+        for o in d:
+            if o.startswith("plant.params."):
+                name, v = o[len("plant.params."):].split("=")
+                frac = 0.2 if name in ("L", "lam", "d", "e1", "e2") else 0.1
+                assert abs(float(v) / getattr(P, name) - 1) <= frac + 1e-12
+    assert "sensors.p2_kpa.fault_stuck=true" in c["p2 stuck"] and "sensors.p2_kpa.fault_t_s=1200.0" in c["p2 stuck"]
     assert f"plant.params.k_e1={P.k_e1 * 1.1!r}" in c["k_e +10%"]
     assert f"plant.params.k_e2={P.k_e2 * 1.1!r}" in c["k_e +10%"]
     assert f"plant.params.d={P.d * 0.8!r}" in c["d -20%"]

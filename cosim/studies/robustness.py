@@ -52,6 +52,9 @@ PJM_TOL = 0.03
 #: a step counts as "band inactive" when the true pressure is at least this far inside [kPa]
 INACTIVE_MARGIN_KPA = 2.0
 
+#: seeds of the matrix's random draws of all parameters
+RANDOM_SEEDS = (1, 2, 3, 4, 5)
+
 NOISE_PRESSURE_KPA = 1.0
 NOISE_REL = 0.005
 _PRESSURES = ("p1_kpa", "p2_kpa", "pressure_kpa")
@@ -88,6 +91,24 @@ def cases(mid_run_s: float, params) -> dict[str, list[str]]:
         for names, frac in groups.values():
             ov += _scaled(params, names, 1 + sign * frac)
         out[tag] = ov + heat_step + noise_overrides()
+    # seeded random draws: every parameter of the groups off by up to its range, independently
+    for seed in RANDOM_SEEDS:
+        rng = np.random.default_rng(seed)
+        ov = []
+        for names, frac in groups.values():
+            for n in names:
+                ov += _scaled(params, (n,), 1 + float(rng.uniform(-frac, frac)))
+        out[f"random draw {seed}"] = ov + noise_overrides(seed)
+    # untold heat-demand steps of either sign, with the noise
+    for scale, tag in ((1.2, "+20%"), (0.8, "-20%")):
+        out[f"Q_L2 step {tag} untold, noise"] = [
+            f'disturbances.events=[{{param="Q_L2", t_s={mid_run_s!r}, scale={scale}}}]'] + noise_overrides()
+    # each fault class on each site's pressure sensor, from mid-run, with the noise
+    for s in ("p1_kpa", "p2_kpa"):
+        for fault, ov in (("bias +3 kPa", [f"sensors.{s}.fault_bias=3.0"]),
+                          ("stuck", [f"sensors.{s}.fault_stuck=true"]),
+                          ("dropout", [f"sensors.{s}.fault_dropout=true"])):
+            out[f"{s.split('_')[0]} {fault}"] = noise_overrides() + ov + [f"sensors.{s}.fault_t_s={mid_run_s!r}"]
     return out
 
 
