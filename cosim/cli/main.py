@@ -760,8 +760,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=_cmd_fmu)
 
     rb = sub.add_parser("robustness", help="the controller on a plant that is not its model: the mismatch matrix",
-                        description="Run the robustness matrix (parameter errors, a heat step, sensor noise, "
-                                    "all at once) with the EKF, with the controller that knows each plant "
+                        description="Run the robustness matrix (parameter errors and seeded random draws of them, "
+                                    "heat-demand steps, sensor noise and faults) with the EKF, with the "
+                                    "controller that knows each plant "
                                     "(its perfect-model run) and with the full-state assumption; table "
                                     "(CSV + printed) and one figure, each cell met/missed. Exit 0 when every "
                                     "EKF cell meets every criterion, 1 when one misses, 2 on bad options.")
