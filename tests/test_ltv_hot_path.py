@@ -138,7 +138,10 @@ def test_compiled_dynamics_residual_equals_the_numpy_one():
                  plan.z + scale * rng.standard_normal(plan.z.shape),
                  plan.w + scale * rng.standard_normal(plan.w.shape), plan.slack_kpa)
         a, b = ver.dynamics(p, qp.data, FG), ver.dynamics_numpy(p, qp.data, FG)
-        assert a == pytest.approx(b, rel=1e-9, abs=1e-12)
+        # in units of the acceptance tolerance (1 accepts): agreement to 1e-9 of it; the solved plan's
+        # residual (≈ 3e-5) is a difference of O(1) terms, whose last bits depend on numpy's summation
+        # order (2.4 and 2.5 differ by 2e-12 here)
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-9)
     assert ver.dynamics(plan, qp.data, FG) <= 1.0 < ver.dynamics(
         plan._replace(z=plan.z + 1e-2), qp.data, FG)
     for field in ("v", "z", "w"):
