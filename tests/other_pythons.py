@@ -3,10 +3,12 @@
 The README's test command runs the whole suite on the interpreter that made ``.venv``, then this: for
 each ``Programming Language :: Python :: 3.X`` classifier of ``pyproject.toml`` other than the running
 interpreter's, it finds that interpreter on the machine (``python3.X`` on PATH, else under pyenv's
-``versions/``), installs the package with its test extra into ``.venv-3.X`` and runs the quick half of
-the suite there (``-m "not slow"``: the whole suite on three interpreters would not fit the CI budget).
-``--full`` runs everything instead. A declared version with no interpreter on the machine is named,
-loudly, in the last lines; a failing install or test run is exit 1.
+``versions/``), installs the package with its test extra into ``.venv-3.X`` and runs the tests of what
+differs between interpreters there (:data:`PORTABILITY`: every module imported alone, the scenario and
+schema parsing, the compiled controller code and its QP solvers, the FMU built and run through fmpy,
+the plant, the loop, the records, the Python API), both interpreters at once. The whole suite on three
+interpreters would not fit the CI budget; ``--full`` runs it. A declared version with no interpreter on
+the machine is named, loudly, in the last lines; a failing install or test run is exit 1.
 """
 from __future__ import annotations
 
@@ -21,6 +23,10 @@ import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+
+#: the test files run on the other interpreters (module docstring)
+PORTABILITY = ("test_layering.py", "test_schema.py", "test_scenario.py", "test_plant.py", "test_master.py",
+               "test_condensed.py", "test_ltv_hot_path.py", "test_fmu.py", "test_records.py", "test_api.py")
 
 
 def declared_versions() -> list[str]:
@@ -54,39 +60,53 @@ def find_interpreter(version: str) -> Path | None:
     return None
 
 
+def _one(v: str, py: Path, full: bool) -> tuple[str, bool, str]:
+    """Install into .venv-<v> and run the tests there; (version, passed, everything it printed)."""
+    venv = REPO / f".venv-{v}"
+    t0 = time.perf_counter()
+    log = [f"== Python {v} ({py}): installing into {venv.name}/"]
+    steps = [[str(py), "-m", "venv", str(venv)],
+             [str(venv / "bin" / "pip"), "install", "-q", "-e", f"{REPO}[test]"]]
+    pytest = [str(venv / "bin" / "python"), "-m", "pytest", "-q", "-p", "no:cacheprovider"]
+    if not full:
+        pytest += [f"tests/{f}" for f in PORTABILITY]
+    ok = True
+    for cmd in steps:
+        r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+        if r.returncode != 0:
+            log += [r.stdout[-4000:], r.stderr[-4000:], f"== Python {v}: {' '.join(cmd[:3])} … failed"]
+            ok = False
+            break
+    if ok:
+        log.append(f"== Python {v}: pytest {'(the whole suite)' if full else ' '.join(PORTABILITY)}")
+        r = subprocess.run(pytest, cwd=REPO, capture_output=True, text=True)
+        log += [r.stdout[-20000:], r.stderr[-4000:]]
+        ok = r.returncode == 0
+    log.append(f"== Python {v}: {'passed' if ok else 'FAILED'} in {time.perf_counter() - t0:.0f} s")
+    return v, ok, "\n".join(x for x in log if x)
+
+
 def main(argv=None) -> int:
+    from concurrent.futures import ThreadPoolExecutor
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--full", action="store_true", help="the whole suite, not only -m 'not slow'")
+    ap.add_argument("--full", action="store_true", help="the whole suite, not only the portability tests")
     args = ap.parse_args(argv)
     here = "%d.%d" % sys.version_info[:2]
-    missing, failed = [], []
+    missing, found = [], []
     for v in declared_versions():
         if v == here:
             continue
         py = find_interpreter(v)
-        if py is None:
-            missing.append(v)
-            continue
-        venv = REPO / f".venv-{v}"
-        t0 = time.perf_counter()
-        print(f"== Python {v} ({py}): installing into {venv.name}/", flush=True)
-        steps = [[str(py), "-m", "venv", str(venv)],
-                 [str(venv / "bin" / "pip"), "install", "-q", "-e", f"{REPO}[test]"]]
-        pytest = [str(venv / "bin" / "python"), "-m", "pytest", "-q", "-p", "no:cacheprovider"]
-        if not args.full:
-            pytest += ["-m", "not slow"]
-        ok = True
-        for cmd in steps:
-            if subprocess.run(cmd, cwd=REPO).returncode != 0:
-                print(f"== Python {v}: {' '.join(cmd[:3])} … failed", flush=True)
-                ok = False
-                break
-        if ok:
-            print(f"== Python {v}: {' '.join(pytest[3:])}", flush=True)
-            ok = subprocess.run(pytest, cwd=REPO).returncode == 0
-        print(f"== Python {v}: {'passed' if ok else 'FAILED'} in {time.perf_counter() - t0:.0f} s", flush=True)
-        if not ok:
-            failed.append(v)
+        (missing.append(v) if py is None else found.append((v, py)))
+    failed = []
+    print(f"== other Pythons: {', '.join(v for v, _ in found) or 'none'} (this one: {here})", flush=True)
+    # each a pip install and a pytest in its own venv, as subprocesses side by side
+    with ThreadPoolExecutor(max_workers=max(1, len(found))) as ex:
+        for v, ok, text in ex.map(lambda a: _one(*a, args.full), found):
+            print(text, flush=True)
+            if not ok:
+                failed.append(v)
     for v in missing:
         print(f"!! NOT TESTED on Python {v} (declared in pyproject.toml): no python{v} on this machine", flush=True)
     return 1 if failed else 0
