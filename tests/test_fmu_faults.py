@@ -205,3 +205,45 @@ def test_fmpy_validation_is_kept_on_disk_by_the_archives_content(tmp_path, monke
     fmu.write_bytes(b"another archive, not a zip either")
     fp._VALIDATED.clear()
     assert fp._validation_problems(fmu)[0].startswith("cannot be validated") and calls == [fmu]
+
+
+@pytest.mark.slow
+def test_an_fmu_rebuilt_by_fmpy_compile_is_refused_until_signed_then_runs_as_the_original(fmu_path, tmp_path):
+    """A user rebuilds the shipped FMU's binary from its own sources with ``fmpy compile``: the
+    recorded SHA-256 no longer matches, so it is refused, and the message says how to record the new
+    one; after ``cosim fmu sign`` it loads, passes fmpy's validation and runs as the original."""
+    import shutil
+    import subprocess
+    import sys
+
+    import numpy as np
+    from fmpy.validation import validate_fmu
+
+    from districtfr.cosim.cli.main import main
+
+    if shutil.which("cmake") is None:
+        pytest.skip("fmpy compile needs cmake")
+    rebuilt = tmp_path / fmu_path.name
+    shutil.copy(fmu_path, rebuilt)
+    fmpy_cli = "import sys; from fmpy.cli import main; sys.argv = ['fmpy', 'compile', sys.argv[1]]; main()"
+    r = subprocess.run([sys.executable, "-c", fmpy_cli, str(rebuilt)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _read(rebuilt, BINARY) != _read(fmu_path, BINARY)
+    with pytest.raises(FMUInterfaceError, match="SHA-256") as exc:
+        FMUPlant(PLANT, rebuilt)
+    assert f"cosim fmu sign {rebuilt}" in str(exc.value)
+    assert main(["fmu", "sign", str(rebuilt)]) == 0
+    assert validate_fmu(str(rebuilt)) == []
+    outs = []
+    for f in (fmu_path, rebuilt):
+        plant = FMUPlant(PLANT, f)
+        try:
+            plant.reset(None, 0.0)
+            ys = []
+            for k in range(20):
+                plant.step(np.array([0.55 + 0.01 * (k % 3), 0.40]), 2.0)
+                ys.append([plant.outputs()[n] for n in ("y1_mw", "y2_mjps", "pressure_kpa")])
+            outs.append(np.array(ys))
+        finally:
+            plant.close()
+    np.testing.assert_allclose(outs[1], outs[0], rtol=1e-10, atol=1e-10)

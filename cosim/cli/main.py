@@ -557,6 +557,19 @@ def _cmd_fmu(args) -> int:
     if not p.is_file():
         print(f"error: {p}: FMU file not found", file=sys.stderr)
         return 2
+    if args.fmu_cmd == "sign":
+        import zipfile
+
+        from districtfr.cosim.plants.archive import FMUArchiveError, sign_fmu
+        try:
+            sums = sign_fmu(p)
+        except (zipfile.BadZipFile, FMUArchiveError) as exc:
+            print(f"error: {p}: cannot sign: {exc}", file=sys.stderr)
+            return 2
+        for name, h in sums.items():
+            print(f"{h}  {name}")
+        print(f"{p}: {len(sums)} binary checksum(s) recorded in extra/districtfr/SHA256SUMS")
+        return 0
     try:
         print(build.fmu_info(p))
     except Exception as exc:  # fmpy raises plain Exceptions for archives it cannot read
@@ -757,6 +770,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the plant description whose FMU to build (default twosite; ignored with --model)")
     fi = fsub.add_parser("info", help="print an FMU's interface")
     fi.add_argument("path")
+    fs = fsub.add_parser("sign", help="record the SHA-256 of an FMU's binaries (after rebuilding them yourself "
+                                      "from its sources, e.g. with fmpy compile)")
+    fs.add_argument("path")
     f.set_defaults(func=_cmd_fmu)
 
     rb = sub.add_parser("robustness", help="the controller on a plant that is not its model: the mismatch matrix",

@@ -25,7 +25,7 @@ from districtfr.core.errors import InputError
 
 __all__ = ["FMUArchiveError", "MAX_ENTRIES", "MAX_TOTAL_BYTES", "CHECKSUMS_PATH", "safe_extract",
            "read_checksums", "verify_checksums", "sha256_file", "entry_problem",
-           "built_by_this_project", "PROJECT_GENERATOR_PREFIX"]
+           "built_by_this_project", "PROJECT_GENERATOR_PREFIX", "sign_fmu"]
 
 # A plant FMU is a few hundred kB to a few tens of MB (binaries for several platforms, resources);
 # the limits leave ample room for that and stop an archive that would fill the disk.
@@ -172,6 +172,37 @@ def verify_checksums(unzipdir: str | os.PathLike, path: str = "FMU") -> list[str
         f = root / rel
         if f.is_file() and sha256_file(f) != digest:
             problems.append(f"{path}: {rel} does not match the SHA-256 recorded when the FMU was built "
-                            f"(corrupt or altered): rebuild it (cosim fmu build --force) or "
-                            f"re-export it from its tool")
+                            f"(corrupt or altered): rebuild it (cosim fmu build --force) or re-export it "
+                            f"from its tool; if you rebuilt its binary yourself from its sources "
+                            f"(fmpy compile), record the new one with: cosim fmu sign {path}")
     return problems
+
+
+def sign_fmu(path: str | os.PathLike) -> dict[str, str]:
+    """Record the SHA-256 of every binary in the FMU at ``path`` in its ``extra/districtfr/SHA256SUMS``
+    (``cosim fmu sign``): for an FMU whose binary its user rebuilt from the FMU's own sources
+    (``fmpy compile``) and trusts. The archive is rewritten beside itself and renamed into place.
+    Returns {entry: sha256} of what was recorded."""
+    path = Path(path)
+    sums: dict[str, str] = {}
+    with zipfile.ZipFile(path) as zf:
+        infos = zf.infolist()
+        for info in infos:
+            if info.filename.startswith("binaries/") and not info.is_dir():
+                sums[info.filename] = hashlib.sha256(zf.read(info)).hexdigest()
+        if not sums:
+            raise FMUArchiveError(str(path), [f"{path}: has no binaries/ to sign"])
+        text = "".join(f"{h}  {name}\n" for name, h in sorted(sums.items()))
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as out:
+                for info in infos:
+                    if info.filename != CHECKSUMS_PATH:
+                        out.writestr(info, zf.read(info))
+                out.writestr(CHECKSUMS_PATH, text)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    return sums
