@@ -61,8 +61,12 @@ def test_stuck_needs_the_plant_to_move_and_resets_fail_when_repeated():
     for k in range(8):   # the plant at rest: every reading constant, nothing is stuck
         h.after_step(k, 2.0 * k, np.array([1.0, 2.0, 3.0]), never, np.zeros(3), lambda d: None)
     assert not h.isolated.any()
-    for k in range(8, 16):   # s0 frozen while s2 moves by far more than 5 σ
+    for k in range(8, 16):   # s0, s1 repeat while s2 moves by far more than 5 σ, the filter agreeing
         h.after_step(k, 2.0 * k, np.array([1.0, 2.0, 3.0 + (k - 8)]), never, np.zeros(3), lambda d: None)
+    assert not h.isolated.any()   # (a valve at its limit: the filter expects the repeats)
+    for k in range(16, 24):   # now the filter comes to disagree with s0 and s1 (4 σ): stuck
+        h.after_step(k, 2.0 * k, np.array([1.0, 2.0, 3.0 + (k - 8)]), never,
+                     np.array([4.0, 4.0, 0.0]) * (k == 20), lambda d: None)
     assert list(h.isolated) == [True, True, False]
     assert "stuck" in h.events[0].cause and "s2" in h.events[0].cause
     r = _health(max_resets=2, reset_window_steps=10)
@@ -109,3 +113,31 @@ def test_a_wild_a_stuck_and_a_dropped_pressure_sensor_keep_the_estimate_and_the_
     assert nf == 0
     assert res.status.startswith("tripped") and "estimator failed" in res.status
     assert meta["supervisor"]["tripped_at_end"] and meta["estimator"]["failed"]
+
+
+@pytest.mark.slow
+def test_an_untold_heat_demand_step_is_a_change_of_the_plant_not_a_sensor_fault(tmp_path):
+    """Site 2's heat demand drops 20 % at t = 1,200 s, untold, with the matrix's sensor noise (Fig. 6
+    case, 40 min). The pipe's steam velocity moves first, far beyond the gate of a filter that
+    expects no change; rejecting it ten times isolated the one sensor that told the truth, froze the
+    offsets and failed the estimator (83 nominal restarts, PJM 0.648 against 0.800 for the controller
+    told the step). Widened, the filter's covariance explains the readings: nothing is isolated,
+    nothing fails, and the score is at least the told controller's less 0.03."""
+    from districtfr.cosim.runs import run_scenario
+    from districtfr.cosim.scenario import load_scenario
+    from districtfr.cosim.studies import robustness as rb
+    from districtfr.models.twosite.params import TwoSiteParams
+
+    case = rb.cases(1200.0, TwoSiteParams())["Q_L2 step -20% untold, noise"]
+    res = {}
+    for est in ("ekf", "known"):
+        sc = load_scenario("fig6", rb.cell_overrides(est, case, "python"))
+        res[est] = run_scenario(sc, run_dir=tmp_path / est, figures=False)
+    ekf = res["ekf"]
+    assert ekf.status == "complete", ekf.status
+    tr = ekf.trajectory()
+    assert not tr["info_est_failed"].astype(bool).any()
+    assert (tr["info_est_isolated"].fillna("").astype(str) == "").all()
+    assert (tr["reason"] != "nominal_restart").all()
+    assert "doubt" in " ".join(tr["info_est_event"].fillna("").astype(str))
+    assert ekf.metrics["pjm_composite"] >= res["known"].metrics["pjm_composite"] - 0.03

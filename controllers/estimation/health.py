@@ -9,10 +9,19 @@ innovations z_i = ν_i / √S_ii (what the filter expected of each reading):
 * **gate** — a reading with |z_i| > ``gate_sigma`` is not used this step (the step is redone
   without it): a spike or a wild value never reaches the estimate. Faults are taken one or two at a
   time: with more than ``gate_max`` readings beyond the gate at once the estimate is off, not the
-  sensors, and all are used; no gating during the first ``warmup_steps`` after a (re)start;
+  sensors, and all are used; no gating during the first ``warmup_steps`` after a (re)start. Once a
+  reading has been rejected on ``doubt_after`` consecutive steps the filter asks whether *it* is off
+  instead: the step is redone with the covariance of the steam network's states and of the offsets
+  widened ``doubt_factor`` times; if every reading is then within the gate, a change of the plant the
+  filter was not told of (an untold heat-demand step moves the pipe's steam velocity first) explains
+  them, and they are used ("doubt" event) — otherwise the readings beyond the gate are left out as
+  before (a 1e6-kPa value or a spike is far beyond even the widened gate). Only while no sensor is
+  isolated: without redundancy the filter cannot tell a change of the plant from its missing reading;
 * **isolate** — a sensor rejected on ``isolate_after`` consecutive steps, or **stuck** (its reading
   repeated exactly for ``stuck_steps`` steps while another sensor's reading moved by more than
-  ``stuck_move_sigma`` of that sensor's noise σ: the plant is not at rest), or **missing** (no
+  ``stuck_move_sigma`` of that sensor's noise σ — the plant is not at rest — and the filter came to
+  disagree with it, by more than ``stuck_z`` of its innovation's σ at some step of the run: a valve
+  at its limit reads the same value exactly, and rightly, as the filter expects), or **missing** (no
   reading) for ``isolate_after`` steps, is dropped from the filter for the rest of the run if the
   remaining sensors can still tell the plant (the filter's ``spare``, which may freeze offsets only
   that sensor revealed); otherwise the estimator is **failed**;
@@ -45,6 +54,15 @@ class HealthSettings:
     isolate_after: int = 10
     stuck_steps: int = 15
     stuck_move_sigma: float = 5.0
+    #: a repeated reading is stuck only if the filter disagreed with it by more than this at some
+    #: step of the run (|innovation| / its σ): a noise-free reading the filter predicts exactly (a
+    #: valve at its limit, |z| ≈ 1e-8) stays far below it, a frozen sensor on a moving plant passes
+    #: it within a few steps (3 σ delayed a stuck p1's isolation by 14 s, enough to slip a pole)
+    stuck_z: float = 1.0
+    #: the pre-step covariance is widened this many times to test "the estimate is off, not the
+    #: reading" (σ × 10) once a reading has been rejected on ``doubt_after`` consecutive steps
+    doubt_factor: float = 100.0
+    doubt_after: int = 3
     var_max_factor: float = 1e8
     max_resets: int = 3
     reset_window_steps: int = 300
@@ -54,7 +72,7 @@ class HealthSettings:
 class HealthEvent:
     k: int
     t_s: float
-    kind: str        # "rejected" | "isolated" | "missing" | "reset" | "failed"
+    kind: str        # "rejected" | "doubt" | "isolated" | "missing" | "reset" | "failed"
     sensor: str
     cause: str
 
@@ -83,6 +101,7 @@ class EstimatorHealth:
         self._resets: list[int] = []
         self._missing_said = np.zeros(self.m, dtype=bool)
         self._hist: list[np.ndarray] = []
+        self._z_hist: list[np.ndarray] = []
         self.events = []
         self.step_notes: list[str] = []
 
@@ -102,6 +121,11 @@ class EstimatorHealth:
             out[:] = False
         return out, z
 
+    def persistent(self, rejected: np.ndarray) -> bool:
+        """Whether a reading rejected now was rejected on the ``doubt_after`` − 1 steps before (a
+        single outlier is left out; a disagreement that persists asks whether the plant changed)."""
+        return bool(np.any(rejected & (self._rejected_run >= self.settings.doubt_after - 1)))
+
     def after_step(self, k: int, t_s: float, y: np.ndarray, rejected: np.ndarray,
                    innovation_z: np.ndarray, spare) -> list[int]:
         """Update the counters with step k's readings ``y`` (m,) and the ones ``rejected`` by the
@@ -118,8 +142,10 @@ class EstimatorHealth:
         self._stuck_run = np.where(finite & (y == self._prev_y), self._stuck_run + 1, 0)
         self._prev_y = y.copy()
         self._hist.append(self._prev_y)
+        self._z_hist.append(np.asarray(innovation_z, float))
         if len(self._hist) > s.stuck_steps + 1:
             del self._hist[0]
+            del self._z_hist[0]
         for i in np.flatnonzero(self._rejected_run == 1):
             self.event(k, t_s, "rejected", self.sensors[i],
                        f"reading {y[i]:.6g} is {innovation_z[i]:.1f} σ from the filter's prediction")
@@ -129,6 +155,8 @@ class EstimatorHealth:
             span = self._span()
             movers = live & (span / self.noise_std > s.stuck_move_sigma)
             stuck &= (movers.sum() - movers) > 0
+            # and the filter came to disagree with it (NaN: no innovation, no disagreement)
+            stuck &= np.fmax.reduce(np.array(self._z_hist), axis=0) > s.stuck_z
         due = stuck | (live & ((self._rejected_run >= s.isolate_after) | (self._missing_run >= s.isolate_after)))
         newly: list[int] = []
         for i in np.flatnonzero(due):

@@ -406,6 +406,17 @@ class TwoSiteEKF:
         self._freeze(freeze - self.frozen)
         return None
 
+    def _widened(self, P: np.ndarray) -> np.ndarray:
+        """``P`` with the rows and columns of the steam network's states (p1, p2, U) and of the
+        offsets scaled by √``doubt_factor`` (their variances × ``doubt_factor``): what an untold
+        change of heat demand, storage or friction makes uncertain; the electrical and fuel states,
+        measured directly, are left as they are (widening them too jolted the estimate and the
+        controller into a pole slip). Frozen offsets stay frozen (zero rows)."""
+        idx = np.r_[10, 11, 12, NX:P.shape[0]]
+        s = np.ones(P.shape[0])
+        s[idx] = math.sqrt(float(self.health.settings.doubt_factor))
+        return P * np.outer(s, s)
+
     def _freeze(self, names) -> None:
         """Hold the offsets ``names`` at their current estimate: no process noise, no covariance."""
         idx = [NX + self.estimated.index(n) for n in names]
@@ -434,7 +445,26 @@ class TwoSiteEKF:
         x0, P0, first = kf.x.copy(), kf.P.copy(), kf.first
         ks = kf.step(u, y)
         rejected, z = health.gate(ks.innovation, ks.innovation_var, self._since_reset)
-        if rejected.any():   # the step again without the readings it cannot believe
+        kd = None
+        if rejected.any() and health.persistent(rejected) and not health.isolated.any():
+            # a disagreement that persists: first the filter's own doubt, do the readings fit a
+            # widened covariance of the steam network and the offsets? Not once a sensor is
+            # dropped: the filter then has no redundancy left to tell a change of the plant from
+            # its own missing reading (allowed, a stuck p1's run slipped a pole at t = 600 s)
+            kf.x, kf.P, kf.first = x0, self._widened(P0), first
+            kd = kf.step(u, y)
+            doubt_rejected, _ = health.gate(kd.innovation, kd.innovation_var, self._since_reset)
+        if kd is not None and not doubt_rejected.any():
+            # the readings are used, by the filter's own gain (the widened step only judged them:
+            # applied, its jump jolted the controller)
+            kf.x, kf.P, kf.first = x0, P0, first
+            ks = kf.step(u, y)
+            health.event(k, t, "doubt", "", "readings beyond the gate ("
+                         + ", ".join(s for s, r in zip(self.sensors, rejected) if r)
+                         + ") fit an estimate widened ×" + f"{health.settings.doubt_factor:g}: a change "
+                         "of the plant, not a fault; used")
+            rejected = doubt_rejected
+        elif rejected.any():   # the step again without the readings it cannot believe
             kf.x, kf.P, kf.first = x0, P0, first
             y_used = y.copy()
             y_used[rejected] = math.nan
