@@ -137,7 +137,7 @@ def test_an_untold_heat_demand_step_is_a_change_of_the_plant_not_a_sensor_fault(
     assert ekf.status == "complete", ekf.status
     tr = ekf.trajectory()
     assert not tr["info_est_failed"].astype(bool).any()
-    assert (tr["info_est_isolated"].fillna("").astype(str) == "").all()
+    assert not tr["info_est_isolated"].astype(object).map(lambda v: isinstance(v, str) and v != "").any()
     assert (tr["reason"] != "nominal_restart").all()
-    assert "doubt" in " ".join(tr["info_est_event"].fillna("").astype(str))
+    assert "doubt" in " ".join(v for v in tr["info_est_event"].astype(object) if isinstance(v, str))
     assert ekf.metrics["pjm_composite"] >= res["known"].metrics["pjm_composite"] - 0.03
