@@ -97,6 +97,9 @@ DEFAULT_NOISE_STD: dict[str, float] = {
 #: process-noise σ per Ts on the normalized plant states (unmodelled dynamics)
 DEFAULT_STATE_STD = 1e-4
 
+#: the steam network's states, whose covariance the doubt test widens with the offsets
+_NETWORK_STATES = ("p1", "p2", "U")
+
 
 class ObservabilityError(InputError):
     """The chosen disturbances cannot all be estimated from the chosen sensors."""
@@ -412,7 +415,7 @@ class TwoSiteEKF:
         change of heat demand, storage or friction makes uncertain; the electrical and fuel states,
         measured directly, are left as they are (widening them too jolted the estimate and the
         controller into a pole slip). Frozen offsets stay frozen (zero rows)."""
-        idx = np.r_[10, 11, 12, NX:P.shape[0]]
+        idx = np.r_[[STATE_NAMES.index(n) for n in _NETWORK_STATES], NX:P.shape[0]]
         s = np.ones(P.shape[0])
         s[idx] = math.sqrt(float(self.health.settings.doubt_factor))
         return P * np.outer(s, s)
