@@ -69,6 +69,12 @@ SAFETY_FIELDS = (
 _DEFAULTS = {f.name: f.default for f in SAFETY_FIELDS}
 
 
+def speed_dev_hz(x, params) -> np.ndarray:
+    """Each generator's speed deviation [Hz] at state ``x``: f_dev = |ω| / (2π·t_e) (ω = t_e·dδ/dt)."""
+    x = np.asarray(x, float)
+    return np.abs(x[list(_OMEGA)]) / (2 * math.pi * np.array([params.t_e1, params.t_e2]))
+
+
 class SafeLaw:
     """u = sat(u_eq − K·(x − x_eq)): the LQR state feedback of the model linearized at its nominal
     equilibrium, discretized at ``ts_s`` (zero-order hold, as the master applies inputs).
@@ -172,8 +178,7 @@ class SafeLaw:
         x = np.asarray(x, float)
         p = (self._derived.p_origin + self._derived.p_r * x[list(_P)]) / 1e3
         lo, hi = self._band
-        slipping = any(abs(x[wi]) / (2 * math.pi * te) > self._max_speed_dev_hz
-                       for wi, te in zip(_OMEGA, (self.params.t_e1, self.params.t_e2)))
+        slipping = bool(np.any(speed_dev_hz(x, self.params) > self._max_speed_dev_hz))
         if not np.all(np.isfinite(p)):
             self._balancing = True
         elif self._balancing:
@@ -238,7 +243,6 @@ class TwoSiteSafety:
                            u_max=u_max, max_angle_rad=self.max_angle_rad, max_speed_dev_hz=self.max_speed_dev_hz,
                            margin_kpa=self.margin_kpa, recover_margin_kpa=self.recover_margin_kpa)
         self.y2_nominal_mjps = equilibrium_heat_flow_mjps(1.0, self.params)
-        self.t_e = (self.params.t_e1, self.params.t_e2)
         self._x_missing = None
 
     def state(self, m) -> np.ndarray | None:
@@ -259,8 +263,9 @@ class TwoSiteSafety:
 
     def trip_reason(self, m, x) -> str | None:
         x = np.full(NX, 0.0) if x is None else x        # neither state nor readings: outputs only
-        for i, (di, wi) in enumerate(zip(_DELTA, _OMEGA)):
-            f_hz = abs(x[wi]) / (2 * math.pi * self.t_e[i])
+        f = speed_dev_hz(x, self.params)
+        for i, di in enumerate(_DELTA):
+            f_hz = float(f[i])
             if not math.isfinite(f_hz) or f_hz > self.max_speed_dev_hz:
                 return (f"loss of synchronism: generator {i + 1} speed deviation {f_hz:.3g} Hz > "
                         f"{self.max_speed_dev_hz:g} Hz")
@@ -283,8 +288,9 @@ class TwoSiteSafety:
         p = float(m.pressure_kpa)
         if not (lo + self.recover_margin_kpa <= p <= hi - self.recover_margin_kpa):
             return False
-        for i, (di, wi) in enumerate(zip(_DELTA, _OMEGA)):
-            if abs(x[wi]) / (2 * math.pi * self.t_e[i]) > 0.5 * self.max_speed_dev_hz:
+        f = speed_dev_hz(x, self.params)
+        for i, di in enumerate(_DELTA):
+            if f[i] > 0.5 * self.max_speed_dev_hz:
                 return False
             if abs(x[di]) > self.max_angle_rad:
                 return False
